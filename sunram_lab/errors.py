@@ -1,0 +1,30 @@
+"""Domain errors. Each message says what was expected, what arrived, and what to do."""
+
+
+class SunramError(Exception):
+    """Base class of every error sunram_lab raises on purpose."""
+
+
+class UnreachableError(SunramError, ValueError):
+    """A tip/direction pair the Sunram 7 cannot reach: a helper circle is missed or a joint
+    limit is exceeded. ``reason`` names the circle or the joint."""
+
+    def __init__(self, message: str, reason: str = ""):
+        super().__init__(message)
+        self.reason = reason
+
+
+class DicomError(SunramError, ValueError):
+    """A DICOM file or series that cannot give a trustworthy volume (names the file and tag)."""
+
+
+class CalibrationError(SunramError, RuntimeError):
+    """Marker detection or registration that cannot give a trustworthy ``rbf_from_pcs``."""
+
+
+class PlanningError(SunramError, ValueError):
+    """A target, entry or path that cannot be planned (outside the breast, unreachable, ...)."""
+
+
+class ControllerError(SunramError, RuntimeError):
+    """The pneumatic controller link failed or answered out of protocol."""
