@@ -43,6 +43,9 @@ class RobotModel:
     step_size : (5,) one step of each joint, rad / mm.
     p_ee_mm : (3,) tip position at q = 0 (eq. 7), RBF mm.
     home_q : (5,) the known zero configuration Q = (0, 0, 0, 0, -100 mm) (II-D.3).
+    marker_names : the six base-plate markers' colours (Table III order).
+    markers_rbf_mm : (6, 3) their ground-truth centres in RBF, mm (Table IV, GT).
+    marker_diameter_mm : marker diameter (II-C.1: Ø10 mm).
     step_size_source : provenance of the step sizes.
     """
 
@@ -55,6 +58,9 @@ class RobotModel:
     step_size: np.ndarray
     p_ee_mm: np.ndarray
     home_q: np.ndarray
+    marker_names: tuple = ()
+    markers_rbf_mm: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    marker_diameter_mm: float = 10.0
     step_size_source: str = ""
 
     @property
@@ -170,6 +176,9 @@ def load_model(path: str | Path | None = None, step_sizes: str | None = None) ->
         step_size=_readonly(np.array(steps["values_deg_mm"]) * to_internal),
         p_ee_mm=_readonly(data["p_ee_mm"]),
         home_q=_readonly(np.array(data["home"]["q_deg_mm"], dtype=float) * to_internal),
+        marker_names=tuple(data["markers"]["rbf_mm"]),
+        markers_rbf_mm=_readonly(list(data["markers"]["rbf_mm"].values())),
+        marker_diameter_mm=float(data["markers"]["diameter_mm"]),
         step_size_source=f"{name}: {steps['source']}",
     )
 

@@ -1,0 +1,38 @@
+"""The thesis's published numbers, read from ``datasets/thesis/*.csv`` (never typed into a cell).
+
+Each CSV has a sibling ``<name>.md`` (or a ``source`` column) saying where in the thesis its
+numbers come from. ``load("table_v")`` returns a DataFrame; ``value("workspace_centre_share")``
+returns one number of ``results.csv`` (Section III's numeric results).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+__all__ = ["THESIS_DIR", "load", "value", "results"]
+
+THESIS_DIR = Path(__file__).resolve().parents[1] / "datasets" / "thesis"
+
+
+def load(name: str) -> pd.DataFrame:
+    """Table ``name`` (file stem in datasets/thesis, e.g. "table_v") as a DataFrame."""
+    path = THESIS_DIR / f"{name}.csv"
+    if not path.exists():
+        known = sorted(p.stem for p in THESIS_DIR.glob("*.csv"))
+        raise KeyError(f"no thesis table {name!r} in {THESIS_DIR}; known: {known}")
+    return pd.read_csv(path)
+
+
+def results() -> pd.DataFrame:
+    """Section III's numeric results: one row per number, indexed by ``key``."""
+    return load("results").set_index("key")
+
+
+def value(key: str) -> float:
+    """One published number of ``results.csv`` by its key (see that file for units/sources)."""
+    table = results()
+    if key not in table.index:
+        raise KeyError(f"no published result {key!r}; known: {sorted(table.index)}")
+    return float(table.loc[key, "value"])
