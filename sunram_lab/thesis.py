@@ -2,7 +2,8 @@
 
 Each CSV has a sibling ``<name>.md`` (or a ``source`` column) saying where in the thesis its
 numbers come from. ``load("table_v")`` returns a DataFrame; ``value("workspace_centre_share")``
-returns one number of ``results.csv`` (Section III's numeric results).
+returns one number of the ``results_<topic>.csv`` files (Section III's numeric results,
+columns ``key, value, unit, source``).
 """
 
 from __future__ import annotations
@@ -26,12 +27,17 @@ def load(name: str) -> pd.DataFrame:
 
 
 def results() -> pd.DataFrame:
-    """Section III's numeric results: one row per number, indexed by ``key``."""
-    return load("results").set_index("key")
+    """Section III's numeric results from every ``results_*.csv``, indexed by ``key``."""
+    frames = [pd.read_csv(p) for p in sorted(THESIS_DIR.glob("results_*.csv"))]
+    table = pd.concat(frames, ignore_index=True).set_index("key")
+    duplicated = table.index[table.index.duplicated()].tolist()
+    if duplicated:
+        raise ValueError(f"thesis results: keys defined twice: {duplicated}")
+    return table
 
 
 def value(key: str) -> float:
-    """One published number of ``results.csv`` by its key (see that file for units/sources)."""
+    """One published number of the ``results_*.csv`` files by its key (see that file for units/sources)."""
     table = results()
     if key not in table.index:
         raise KeyError(f"no published result {key!r}; known: {sorted(table.index)}")
