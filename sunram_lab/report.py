@@ -50,8 +50,9 @@ class Report:
         fig.savefig(self.folder / f"{name}.png", dpi=dpi, bbox_inches="tight")
         return fig
 
-    def compare(self, quantity: str, thesis, ours, unit: str = "", source: str = "",
-                note: str = "") -> None:
+    def compare(
+        self, quantity: str, thesis, ours, unit: str = "", source: str = "", note: str = ""
+    ) -> None:
         """Record one reproduced number beside the thesis's (``thesis`` may be None)."""
         self._rows.append(
             {

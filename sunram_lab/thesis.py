@@ -37,7 +37,7 @@ def results() -> pd.DataFrame:
 
 
 def value(key: str) -> float:
-    """One published number of the ``results_*.csv`` files by its key (see that file for units/sources)."""
+    """One published number of the ``results_*.csv`` files by its key (units, source there)."""
     table = results()
     if key not in table.index:
         raise KeyError(f"no published result {key!r}; known: {sorted(table.index)}")

@@ -60,9 +60,7 @@ def _check_vec3(v, name: str) -> np.ndarray:
 
 def _rodrigues(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """e^{ω̂θ} of eq. 5-6 for one unit axis and angles θ (...): (..., 3, 3)."""
-    w = np.array(
-        [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]]
-    )
+    w = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
     s = np.sin(theta)[..., None, None]
     c = np.cos(theta)[..., None, None]
     return np.eye(3) + s * w + (1.0 - c) * (w @ w)
@@ -70,9 +68,7 @@ def _rodrigues(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
 
 def _hat(axis: np.ndarray) -> np.ndarray:
     """ω̂ of eq. 5."""
-    return np.array(
-        [[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]]
-    )
+    return np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
 
 
 def _twist_exponential(i: int, theta, model: RobotModel) -> np.ndarray:
@@ -358,7 +354,9 @@ def inverse(tip, direction, model: RobotModel = SUNRAM7) -> np.ndarray:
         dvec = np.broadcast_to(np.asarray(direction, float), res.q.shape[:-1] + (3,))[idx]
         where = f"tip {np.round(t, 2).tolist()} mm, direction {np.round(dvec, 3).tolist()}"
         n_bad = int((~res.reachable).sum())
-        extra = f" ({n_bad} of {res.reachable.size} pairs unreachable)" if res.reachable.ndim else ""
+        extra = (
+            f" ({n_bad} of {res.reachable.size} pairs unreachable)" if res.reachable.ndim else ""
+        )
         if 3 <= code <= 7:
             detail = _fmt_joint(code - 3, float(res.q[idx][code - 3]), model)
         else:

@@ -1,0 +1,291 @@
+"""Workspace quality maps of the Sunram 7 (thesis II-B.3, III-1, Fig. 9-10).
+
+Two maps over the same voxel grid:
+
+* Monte Carlo (Rastegar & Fardanesh 1990): sample joint configurations uniformly within the
+  limits, bin the tips into voxels, and score each voxel by the standard deviation of the
+  angles between its needle directions and their mean direction (eq. 10).
+* Inverse kinematics: for every voxel of the Monte Carlo workspace, try ``n`` directions
+  spread evenly in a cone about +y and score the share that ``inverse_batch`` reaches.
+
+Both return a ``VoxelGrid``, the object entry-point selection (Algorithm 1) later uses as a
+mask. Choices the thesis leaves open are settings (``WorkspaceSettings``), each reading kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from .kinematics import _forward_unchecked, inverse_batch
+from .model import SUNRAM7, RobotModel
+
+__all__ = [
+    "WorkspaceSettings",
+    "VoxelGrid",
+    "sample_configurations",
+    "monte_carlo_map",
+    "ik_quality_map",
+    "cone_directions",
+    "share_in_box",
+    "CENTRE_REGION_MM",
+]
+
+#: III-1's centre region p = ([−40, 40], [0, 75], [20, 75]) mm in RBF, as (3, 2) bounds.
+CENTRE_REGION_MM = np.array([[-40.0, 40.0], [0.0, 75.0], [20.0, 75.0]])
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkspaceSettings:
+    """Settings of both maps (defaults: the readings that reproduce the thesis).
+
+    Attributes
+    ----------
+    n_samples : Monte Carlo joint samples (II-B.3: 100,000).
+    voxel_mm : isotropic voxel edge (II-B.3: 10 mm).
+    grid_origin : "rbf" — voxel edges at integer multiples of ``voxel_mm`` from the RBF origin;
+        "samples" — edges start at the smallest sampled tip coordinate.
+    n_directions : IK map directions (II-B.3: 100).
+    cone_half_angle_rad : half-angle of the IK direction cone about +y. The thesis's "cone of
+        90°" reads as a 90° apex (45° half-angle, default) or a 90° half-angle (a hemisphere).
+    ik_normalisation : "max" — reachable count over the largest count of any voxel (III-1:
+        "relatively large amount ... compared to others", default); "n_directions" — the share
+        of the ``n_directions`` vectors.
+    opaque_threshold : quality above which a voxel is drawn opaque (III-1: 0.4).
+    """
+
+    n_samples: int = 100_000
+    voxel_mm: float = 10.0
+    grid_origin: str = "rbf"
+    n_directions: int = 100
+    cone_half_angle_rad: float = np.pi / 4
+    ik_normalisation: str = "max"
+    opaque_threshold: float = 0.4
+
+    def __post_init__(self):
+        if self.grid_origin not in ("rbf", "samples"):
+            raise ValueError(f"grid_origin: expected 'rbf' or 'samples', got {self.grid_origin!r}")
+        if self.ik_normalisation not in ("max", "n_directions"):
+            raise ValueError(
+                f"ik_normalisation: expected 'max' or 'n_directions', got {self.ik_normalisation!r}"
+            )
+        if self.voxel_mm <= 0 or self.n_samples <= 0 or self.n_directions <= 0:
+            raise ValueError("voxel_mm, n_samples and n_directions must be positive")
+        if not 0 < self.cone_half_angle_rad <= np.pi:
+            raise ValueError("cone_half_angle_rad must lie in (0, π]")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class VoxelGrid:
+    """A scalar quality per occupied voxel of a regular grid in RBF.
+
+    Attributes
+    ----------
+    origin_mm : (3,) RBF position of the corner of voxel (0, 0, 0), mm.
+    voxel_mm : edge length, mm.
+    indices : (M, 3) int voxel indices of the occupied voxels.
+    quality : (M,) quality in [0, 1] per occupied voxel (NaN-free).
+    counts : (M,) samples (Monte Carlo) or reachable directions (IK) per voxel.
+    name : what the quality measures.
+    """
+
+    origin_mm: np.ndarray
+    voxel_mm: float
+    indices: np.ndarray
+    quality: np.ndarray
+    counts: np.ndarray
+    name: str = ""
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    @property
+    def centres_mm(self) -> np.ndarray:
+        """(M, 3) RBF centres of the occupied voxels, mm."""
+        return self.origin_mm + (self.indices + 0.5) * self.voxel_mm
+
+    @property
+    def volume_l(self) -> float:
+        """Occupied volume in litres (voxel count × voxel volume)."""
+        return len(self) * self.voxel_mm**3 / 1e6
+
+    def index_of(self, points_mm) -> np.ndarray:
+        """Integer voxel indices (..., 3) of RBF points (..., 3)."""
+        return np.floor((np.asarray(points_mm, float) - self.origin_mm) / self.voxel_mm).astype(
+            np.int64
+        )
+
+    def _lookup(self) -> dict:
+        return {tuple(ix): n for n, ix in enumerate(self.indices.tolist())}
+
+    def quality_at(self, points_mm) -> np.ndarray:
+        """Quality (...) of the voxel holding each RBF point; 0 outside the workspace."""
+        pts = np.asarray(points_mm, float)
+        table = self._lookup()
+        flat = self.index_of(pts).reshape(-1, 3).tolist()
+        out = np.array(
+            [self.quality[table[tuple(ix)]] if tuple(ix) in table else 0.0 for ix in flat]
+        )
+        return out.reshape(pts.shape[:-1])
+
+    def mask(self, threshold: float) -> VoxelGrid:
+        """The voxels whose quality is at least ``threshold`` (Algorithm 1's workspace mask)."""
+        keep = self.quality >= threshold
+        return dataclasses.replace(
+            self,
+            indices=self.indices[keep],
+            quality=self.quality[keep],
+            counts=self.counts[keep],
+            name=f"{self.name} >= {threshold:g}",
+        )
+
+    def contains(self, points_mm) -> np.ndarray:
+        """Boolean (...): the point lies in an occupied voxel of this grid."""
+        pts = np.asarray(points_mm, float)
+        table = self._lookup()
+        flat = self.index_of(pts).reshape(-1, 3).tolist()
+        return np.array([tuple(ix) in table for ix in flat], dtype=bool).reshape(pts.shape[:-1])
+
+    def save(self, path: str | Path) -> Path:
+        """Write the grid to ``path`` (.npz)."""
+        path = Path(path)
+        np.savez_compressed(
+            path,
+            origin_mm=self.origin_mm,
+            voxel_mm=self.voxel_mm,
+            indices=self.indices,
+            quality=self.quality,
+            counts=self.counts,
+            name=self.name,
+        )
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> VoxelGrid:
+        """Read a grid written by ``save``."""
+        with np.load(Path(path)) as data:
+            return cls(
+                origin_mm=data["origin_mm"],
+                voxel_mm=float(data["voxel_mm"]),
+                indices=data["indices"],
+                quality=data["quality"],
+                counts=data["counts"],
+                name=str(data["name"]),
+            )
+
+    def to_frame(self):
+        """A pandas DataFrame: centre x, y, z (mm), quality, count per voxel."""
+        import pandas as pd
+
+        c = self.centres_mm
+        return pd.DataFrame(
+            {
+                "x_mm": c[:, 0],
+                "y_mm": c[:, 1],
+                "z_mm": c[:, 2],
+                "quality": self.quality,
+                "count": self.counts,
+            }
+        )
+
+
+def sample_configurations(n: int, rng: np.random.Generator, model: RobotModel = SUNRAM7):
+    """``n`` joint configurations (n, 5) drawn uniformly within the joint limits."""
+    return rng.uniform(model.lower, model.upper, size=(n, 5))
+
+
+def _grid_origin(tips: np.ndarray, settings: WorkspaceSettings) -> np.ndarray:
+    if settings.grid_origin == "rbf":
+        return np.zeros(3)
+    return tips.min(axis=0)
+
+
+def monte_carlo_map(
+    rng: np.random.Generator,
+    settings: WorkspaceSettings = WorkspaceSettings(),
+    model: RobotModel = SUNRAM7,
+):
+    """The Monte Carlo quality map (II-B.3, eq. 10, Fig. 9).
+
+    Returns
+    -------
+    grid : VoxelGrid
+        quality = standard deviation of the angles θ_i between each direction in a voxel and
+        the voxel's mean direction (eq. 10), normalised by its largest value (III-1).
+    tips : ndarray (n, 3)
+        The sampled tip positions, RBF mm (for the centre-region share).
+    """
+    q = sample_configurations(settings.n_samples, rng, model)
+    tips, dirs = _forward_unchecked(q, model)
+    origin = _grid_origin(tips, settings)
+    idx = np.floor((tips - origin) / settings.voxel_mm).astype(np.int64)
+    voxels, inverse, counts = np.unique(idx, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
+    mean = np.zeros((len(voxels), 3))
+    np.add.at(mean, inverse, dirs)
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True)
+    # eq. 10: cos θ_i = v_i · v_m / (|v_i| |v_m|)
+    theta = np.arccos(np.clip(np.sum(dirs * mean[inverse], axis=1), -1.0, 1.0))
+    s1 = np.bincount(inverse, theta, len(voxels))
+    s2 = np.bincount(inverse, theta**2, len(voxels))
+    var = np.maximum(s2 / counts - (s1 / counts) ** 2, 0.0)
+    std = np.sqrt(var)
+    quality = std / std.max()
+    grid = VoxelGrid(
+        origin_mm=origin,
+        voxel_mm=settings.voxel_mm,
+        indices=voxels,
+        quality=quality,
+        counts=counts,
+        name="Monte Carlo: normalised std of angle",
+    )
+    return grid, tips
+
+
+def cone_directions(n: int, half_angle_rad: float) -> np.ndarray:
+    """``n`` unit vectors (n, 3) spread evenly (Fibonacci spiral) in a cone about +y.
+
+    Equal-area spacing on the spherical cap of the given half-angle: the i-th vector sits at
+    cos α_i = 1 − (i + 0.5)/n · (1 − cos half_angle), azimuth i · golden angle.
+    """
+    i = np.arange(n)
+    cos_a = 1.0 - (i + 0.5) / n * (1.0 - np.cos(half_angle_rad))
+    sin_a = np.sqrt(1.0 - cos_a**2)
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([sin_a * np.cos(phi), cos_a, sin_a * np.sin(phi)], axis=1)
+
+
+def ik_quality_map(
+    workspace: VoxelGrid,
+    settings: WorkspaceSettings = WorkspaceSettings(),
+    model: RobotModel = SUNRAM7,
+) -> VoxelGrid:
+    """The IK quality map (II-B.3, Fig. 10): share of cone directions reachable per voxel.
+
+    For each voxel centre of ``workspace`` (the Monte Carlo workspace), ``inverse_batch`` is
+    solved for ``settings.n_directions`` directions in the cone; quality = the reachable count
+    normalised by ``settings.ik_normalisation`` (the largest count, or ``n_directions``).
+    """
+    dirs = cone_directions(settings.n_directions, settings.cone_half_angle_rad)
+    centres = workspace.centres_mm
+    result = inverse_batch(centres[:, None, :], dirs[None, :, :], model)
+    counts = result.reachable.sum(axis=1)
+    scale = settings.n_directions if settings.ik_normalisation == "n_directions" else counts.max()
+    return VoxelGrid(
+        origin_mm=workspace.origin_mm,
+        voxel_mm=workspace.voxel_mm,
+        indices=workspace.indices,
+        quality=counts / max(scale, 1),
+        counts=counts,
+        name="IK: share of cone directions reachable",
+    )
+
+
+def share_in_box(points_mm, box_mm=CENTRE_REGION_MM) -> float:
+    """Fraction of points (n, 3) inside an axis-aligned box (3, 2) (III-1's centre region)."""
+    p = np.asarray(points_mm, float)
+    box = np.asarray(box_mm, float)
+    inside = np.all((p >= box[:, 0]) & (p <= box[:, 1]), axis=1)
+    return float(inside.mean())
