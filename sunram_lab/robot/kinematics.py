@@ -19,6 +19,7 @@ __all__ = [
     "inverse",
     "inverse_batch",
     "direction_from_q",
+    "joint_points",
     "IKResult",
     "REASONS",
 ]
@@ -198,6 +199,21 @@ def direction_from_q(q) -> np.ndarray:
     )
 
 
+def joint_points(q, model: RobotModel = SUNRAM7) -> np.ndarray:
+    """RBF positions (..., 5, 3) of the chain for drawing: the axis points q1..q4 moved by
+    the joints before them (eq. 9 for J3), then the needle tip (mm)."""
+    q = _check_q(q)
+    poses = [np.broadcast_to(np.eye(4), q.shape[:-1] + (4, 4))]
+    for i in range(4):
+        poses.append(poses[-1] @ _twist_exponential(i, q[..., i], model))
+    points = [
+        np.einsum("...ij,j->...i", poses[i][..., :3, :3], model.points_mm[i]) + poses[i][..., :3, 3]
+        for i in range(4)
+    ]
+    tip, _ = _forward_unchecked(q, model)
+    return np.stack(points + [tip], axis=-2)
+
+
 class IKResult:
     """Configurations of a batch of IK problems with a reachability mask.
 
@@ -342,9 +358,11 @@ def inverse(tip, direction, model: RobotModel = SUNRAM7) -> np.ndarray:
     Examples
     --------
     >>> import numpy as np
+    III-5's target (the thesis prints J1-J4 truncated: 0.16, 0.05, 0.20, 0.52 rad, -35.64 mm):
+
     >>> q = inverse([33.47, 94.32, 23.93], [-0.20, 0.93, -0.32])
-    >>> np.round(q, 2).tolist()
-    [0.16, 0.05, 0.2, 0.52, -35.64]
+    >>> np.round(q, 3).tolist()
+    [0.162, 0.05, 0.205, 0.53, -35.607]
     """
     res = inverse_batch(tip, direction, model)
     if not np.all(res.reachable):

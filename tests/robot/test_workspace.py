@@ -1,0 +1,85 @@
+"""Workspace maps (II-B.3): the numbers of III-1 and the VoxelGrid object."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sunram_lab import thesis
+from sunram_lab.robot import SUNRAM7, inverse_batch
+from sunram_lab.robot.workspace import (
+    VoxelGrid,
+    WorkspaceSettings,
+    cone_directions,
+    ik_quality_map,
+    monte_carlo_map,
+    share_in_box,
+)
+
+
+@pytest.fixture(scope="module")
+def mc():
+    return monte_carlo_map(np.random.default_rng(7))
+
+
+def test_centre_region_share_and_voxel_count(mc):
+    grid, tips = mc
+    share = 100 * share_in_box(tips)
+    # binomial sd of a share of 0.178 over 1e5 samples: 0.12 percentage points
+    assert abs(share - thesis.value("workspace_centre_share")) < 4 * 0.121
+    # voxel count over seeds varies by ~15: the thesis's 5,100 lies within
+    assert abs(len(grid) - thesis.value("workspace_voxels")) < 60
+    assert grid.volume_l == pytest.approx(len(grid) / 1000)
+
+
+def test_quality_is_normalised_std(mc):
+    grid, _ = mc
+    assert grid.quality.max() == pytest.approx(1.0)
+    assert np.all(grid.quality >= 0)
+    assert grid.counts.sum() == 100_000
+
+
+def test_cone_directions_spread_in_cone():
+    d = cone_directions(100, np.pi / 4)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
+    angles = np.arccos(d[:, 1])
+    assert angles.max() <= np.pi / 4 + 1e-12
+    # evenly spread: nearest-neighbour angles vary little
+    cos = d @ d.T
+    np.fill_diagonal(cos, -1)
+    nn = np.arccos(cos.max(axis=1))
+    assert nn.std() / nn.mean() < 0.25
+
+
+def test_ik_map_counts_reachable_directions(mc):
+    grid, _ = mc
+    sub = dataclasses.replace(grid, indices=grid.indices[:50], quality=grid.quality[:50],
+                              counts=grid.counts[:50])
+    settings = WorkspaceSettings(ik_normalisation="n_directions")
+    ik = ik_quality_map(sub, settings)
+    dirs = cone_directions(100, np.pi / 4)
+    for n in range(0, 50, 7):
+        reach = inverse_batch(np.broadcast_to(sub.centres_mm[n], (100, 3)), dirs, SUNRAM7)
+        assert ik.counts[n] == reach.reachable.sum()
+        assert ik.quality[n] == pytest.approx(reach.reachable.mean())
+
+
+def test_voxel_grid_mask_lookup_and_save(mc, tmp_path):
+    grid, _ = mc
+    masked = grid.mask(0.4)
+    assert 0 < len(masked) < len(grid)
+    assert np.all(masked.quality >= 0.4)
+    centres = masked.centres_mm[:5]
+    assert masked.contains(centres).all()
+    assert not masked.contains([[1000.0, 0, 0]]).any()
+    np.testing.assert_allclose(grid.quality_at(centres), masked.quality[:5])
+    back = VoxelGrid.load(grid.save(tmp_path / "mc.npz"))
+    np.testing.assert_array_equal(back.indices, grid.indices)
+    np.testing.assert_allclose(back.quality, grid.quality)
+
+
+def test_settings_reject_unknown_readings():
+    with pytest.raises(ValueError, match="grid_origin"):
+        WorkspaceSettings(grid_origin="centre")
+    with pytest.raises(ValueError, match="ik_normalisation"):
+        WorkspaceSettings(ik_normalisation="sum")
