@@ -1,0 +1,886 @@
+"""Read and write MR DICOM series as a :class:`~sunram_lab.imaging.volume.Volume`.
+
+Geometry (thesis II-F, eq. 23; DICOM PS3.3 C.7.6.2): ImageOrientationPatient (0020,0037) gives
+the row direction r (along a row, increasing column) and the column direction c (down a column,
+increasing row) in PCS (LPS); the slice normal is n = r × c. Slices are sorted by their
+ImagePositionPatient (0020,0032) projected on n, ascending, and the slice spacing Δk is the
+distance between neighbouring projections. Slice order never comes from InstanceNumber or
+SliceLocation, spacing never from SliceThickness or SpacingBetweenSlices, and nothing falls back
+to a default of 1 mm: a series whose geometry cannot be trusted raises
+:class:`~sunram_lab.errors.DicomError` naming the file and the tag.
+
+Single-slice series are rejected (``DicomError``): their slice spacing cannot be derived from
+positions, and a 2D image is not a calibration volume. Read a 2D image with pydicom directly.
+
+Files without the 128-byte preamble and ``DICM`` prefix are treated as non-DICOM and skipped
+(listed in ``metadata["skipped_files"]``); a file with the prefix that does not parse is an error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import warnings
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pydicom
+import pydicom.uid
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.sequence import Sequence as DicomSequence
+from pydicom.valuerep import format_number_as_ds
+
+from ..errors import DicomError
+from .volume import Volume, pcs_from_dcs_matrix
+
+__all__ = ["SeriesSelectionWarning", "read_series", "write_series", "write_enhanced"]
+
+#: Slice spacing may vary by at most this much (3D Slicer's threshold), mm.
+SPACING_TOLERANCE_MM = 0.01
+#: Direction cosines of two slices agree when every component differs by less than this.
+ORIENTATION_TOLERANCE = 1e-4
+
+_TAGS = {
+    "ImagePositionPatient": "(0020,0032)",
+    "ImageOrientationPatient": "(0020,0037)",
+    "PixelSpacing": "(0028,0030)",
+    "Rows": "(0028,0010)",
+    "Columns": "(0028,0011)",
+    "SeriesInstanceUID": "(0020,000E)",
+    "PixelData": "(7FE0,0010)",
+    "RescaleSlope": "(0028,1053)",
+    "RescaleIntercept": "(0028,1052)",
+    "BitsAllocated": "(0028,0100)",
+    "BitsStored": "(0028,0101)",
+    "PixelRepresentation": "(0028,0103)",
+    "SamplesPerPixel": "(0028,0002)",
+}
+
+_INSTALL_HINT = (
+    "install a decoder plugin (`pip install pylibjpeg pylibjpeg-libjpeg pylibjpeg-openjpeg` "
+    "or `pip install python-gdcm`; JPEG-LS also `pip install pyjpegls`), or decompress the "
+    "series first (e.g. `gdcmconv --raw in.dcm out.dcm` or dcmtk `dcmdjpeg`/`dcmdjpls`)"
+)
+
+
+class SeriesSelectionWarning(UserWarning):
+    """A folder held several series; the message names the one loaded and the others."""
+
+
+def _tag(name: str) -> str:
+    return f"{name} {_TAGS.get(name, '')}".rstrip()
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Frame:
+    """One 2D image of a series: a classic file or one frame of a multi-frame file."""
+
+    path: Path
+    frame: int | None  # None: single-frame file; else index into the multi-frame file
+    row_dir: np.ndarray
+    col_dir: np.ndarray
+    position_mm: np.ndarray
+    pixel_spacing_mm: np.ndarray  # (Δr, Δc)
+    rows: int
+    columns: int
+    slope: float
+    intercept: float
+
+    @property
+    def where(self) -> str:
+        return self.path.name if self.frame is None else f"{self.path.name} frame {self.frame + 1}"
+
+
+def _list_files(path, recursive: bool) -> list[Path]:
+    if isinstance(path, str | os.PathLike):
+        p = Path(path)
+        if p.is_dir():
+            pattern = "**/*" if recursive else "*"
+            return sorted(f for f in p.glob(pattern) if f.is_file())
+        if p.is_file():
+            return [p]
+        raise DicomError(f"{p}: no such file or folder; pass a folder of DICOM files or a list")
+    files = [Path(f) for f in path]
+    for f in files:
+        if not f.is_file():
+            raise DicomError(f"{f}: no such file; pass existing DICOM file paths")
+    return files
+
+
+def _has_dicm_prefix(path: Path) -> bool:
+    with open(path, "rb") as fh:
+        head = fh.read(132)
+    return len(head) == 132 and head[128:132] == b"DICM"
+
+
+def _read_header(path: Path) -> Dataset:
+    try:
+        return pydicom.dcmread(path, stop_before_pixels=True)
+    except Exception as exc:  # pydicom raises many types for a cut or corrupt file
+        raise DicomError(
+            f"{path.name}: has the DICM prefix but its header cannot be read "
+            f"({type(exc).__name__}: {exc}); the file is probably truncated or corrupt — "
+            "copy it again from the scanner/PACS or remove it from the folder"
+        ) from exc
+
+
+def _n_frames(ds: Dataset) -> int:
+    try:
+        return int(ds.get("NumberOfFrames", 1) or 1)
+    except (TypeError, ValueError):
+        return 1
+
+
+def _functional(ds: Dataset, frame: int, seq: str, attr: str):
+    """Value of ``seq > attr`` for one frame: per-frame group first, then the shared group."""
+    for groups_name, index in (
+        ("PerFrameFunctionalGroupsSequence", frame),
+        ("SharedFunctionalGroupsSequence", 0),
+    ):
+        groups = ds.get(groups_name)
+        if groups is None or len(groups) <= index:
+            continue
+        item = groups[index].get(seq)
+        if item is not None and len(item) > 0 and attr in item[0]:
+            return item[0].get(attr)
+    return None
+
+
+def _float_vector(value, n: int, where: str, name: str) -> np.ndarray:
+    try:
+        arr = np.asarray([float(v) for v in value], dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DicomError(f"{where}: {_tag(name)} is not numeric (got {value!r})") from exc
+    if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+        raise DicomError(f"{where}: {_tag(name)} expected {n} finite numbers, got {value!r}")
+    return arr
+
+
+def _frames_of(path: Path, ds: Dataset) -> list[_Frame]:
+    """Geometry and rescale of every 2D image in one file (classic or Enhanced multi-frame)."""
+    for name in ("Rows", "Columns"):
+        if name not in ds:
+            raise DicomError(f"{path.name}: missing {_tag(name)}; cannot size the image")
+    rows, columns = int(ds.Rows), int(ds.Columns)
+    out = []
+    multi = "PerFrameFunctionalGroupsSequence" in ds or "SharedFunctionalGroupsSequence" in ds
+    for f in range(_n_frames(ds)):
+        if multi:
+            where = f"{path.name} frame {f + 1}"
+            src = {
+                "ImagePositionPatient": _functional(
+                    ds, f, "PlanePositionSequence", "ImagePositionPatient"
+                ),
+                "ImageOrientationPatient": _functional(
+                    ds, f, "PlaneOrientationSequence", "ImageOrientationPatient"
+                ),
+                "PixelSpacing": _functional(ds, f, "PixelMeasuresSequence", "PixelSpacing"),
+                "RescaleSlope": _functional(
+                    ds, f, "PixelValueTransformationSequence", "RescaleSlope"
+                ),
+                "RescaleIntercept": _functional(
+                    ds, f, "PixelValueTransformationSequence", "RescaleIntercept"
+                ),
+            }
+            # some writers keep top-level attributes too; use them only as a last resort
+            for k in src:
+                if src[k] is None and k in ds:
+                    src[k] = ds.get(k)
+            ctx = "in PerFrameFunctionalGroupsSequence or SharedFunctionalGroupsSequence"
+        else:
+            where = path.name
+            src = {k: ds.get(k) for k in _TAGS if k in ds}
+            ctx = ""
+        for name in ("ImagePositionPatient", "ImageOrientationPatient", "PixelSpacing"):
+            if src.get(name) is None:
+                raise DicomError(
+                    f"{where}: missing {_tag(name)} {ctx}".rstrip()
+                    + "; the slice cannot be placed in the patient frame. Re-export the series "
+                    "with its geometry (an anonymiser may have stripped it); no default is assumed"
+                )
+        iop = _float_vector(src["ImageOrientationPatient"], 6, where, "ImageOrientationPatient")
+        r, c = iop[:3], iop[3:]
+        if (
+            abs(np.linalg.norm(r) - 1) > 1e-3
+            or abs(np.linalg.norm(c) - 1) > 1e-3
+            or abs(r @ c) > 1e-3
+        ):
+            raise DicomError(
+                f"{where}: {_tag('ImageOrientationPatient')} expected two orthonormal direction "
+                f"cosines, got {list(iop)}"
+            )
+        spacing = _float_vector(src["PixelSpacing"], 2, where, "PixelSpacing")
+        if np.any(spacing <= 0):
+            raise DicomError(f"{where}: {_tag('PixelSpacing')} expected > 0 mm, got {spacing}")
+        slope = src.get("RescaleSlope")
+        intercept = src.get("RescaleIntercept")
+        out.append(
+            _Frame(
+                path=path,
+                frame=f if multi or _n_frames(ds) > 1 else None,
+                row_dir=r / np.linalg.norm(r),
+                col_dir=c / np.linalg.norm(c),
+                position_mm=_float_vector(
+                    src["ImagePositionPatient"], 3, where, "ImagePositionPatient"
+                ),
+                pixel_spacing_mm=spacing,
+                rows=rows,
+                columns=columns,
+                slope=1.0 if slope is None else float(slope),
+                intercept=0.0 if intercept is None else float(intercept),
+            )
+        )
+    return out
+
+
+def _check_and_sort(frames: list[_Frame]) -> tuple[list[_Frame], float]:
+    """Check one orientation/matrix/spacing, sort along n and return (sorted frames, Δk mm)."""
+    first = frames[0]
+    for fr in frames[1:]:
+        if not (
+            np.allclose(fr.row_dir, first.row_dir, atol=ORIENTATION_TOLERANCE, rtol=0)
+            and np.allclose(fr.col_dir, first.col_dir, atol=ORIENTATION_TOLERANCE, rtol=0)
+        ):
+            raise DicomError(
+                f"mixed orientations: {fr.where} has {_tag('ImageOrientationPatient')} "
+                f"{np.round(np.r_[fr.row_dir, fr.col_dir], 6).tolist()} but {first.where} has "
+                f"{np.round(np.r_[first.row_dir, first.col_dir], 6).tolist()}; a volume needs one "
+                "orientation — this looks like a localiser or a multi-stack series; split it and "
+                "load one stack (pass its files as a list)"
+            )
+        if (fr.rows, fr.columns) != (first.rows, first.columns):
+            raise DicomError(
+                f"{fr.where}: {_tag('Rows')}/{_tag('Columns')} = {fr.rows}x{fr.columns}, but "
+                f"{first.where} is {first.rows}x{first.columns}; a volume needs one matrix size"
+            )
+        if not np.allclose(fr.pixel_spacing_mm, first.pixel_spacing_mm, atol=1e-4, rtol=0):
+            raise DicomError(
+                f"{fr.where}: {_tag('PixelSpacing')} = {fr.pixel_spacing_mm.tolist()} mm, but "
+                f"{first.where} has {first.pixel_spacing_mm.tolist()} mm; a volume needs one "
+                "pixel spacing"
+            )
+    if len(frames) < 2:
+        raise DicomError(
+            f"{first.where}: the series has a single slice; its slice spacing cannot be derived "
+            f"from {_tag('ImagePositionPatient')} (SliceThickness is never used), so it is not a "
+            "3D volume. Load a 3D series, or read this 2D image with pydicom directly"
+        )
+    n = np.cross(first.row_dir, first.col_dir)
+    n /= np.linalg.norm(n)
+    proj = np.array([fr.position_mm @ n for fr in frames])
+    order = np.argsort(proj, kind="stable")
+    frames = [frames[o] for o in order]
+    proj = proj[order]
+    p0 = frames[0].position_mm
+    for fr, s in zip(frames, proj, strict=True):
+        off = fr.position_mm - p0 - (s - proj[0]) * n
+        if np.linalg.norm(off) > SPACING_TOLERANCE_MM:
+            raise DicomError(
+                f"{fr.where}: {_tag('ImagePositionPatient')} is {np.linalg.norm(off):.3f} mm off "
+                f"the line through {frames[0].where} along the slice normal {n.round(6).tolist()} "
+                "(a gantry tilt or sheared stack); only stacks along the normal are supported"
+            )
+    gaps = np.diff(proj)
+    for a in range(len(gaps)):
+        if gaps[a] < SPACING_TOLERANCE_MM:
+            raise DicomError(
+                f"{frames[a].where} and {frames[a + 1].where} have the same "
+                f"{_tag('ImagePositionPatient')} along the normal ({proj[a]:.4f} mm): the series "
+                "holds several images per position (multi-echo, dynamic or duplicate files); "
+                "pass the files of one echo/time point as a list"
+            )
+    spacing = float(np.median(gaps))
+    bad = np.flatnonzero(np.abs(gaps - spacing) > SPACING_TOLERANCE_MM)
+    if bad.size:
+        a = int(bad[0])
+        missing = round(gaps[a] / spacing) - 1
+        hint = f"about {missing} slice(s) missing there" if missing >= 1 else "uneven spacing"
+        raise DicomError(
+            f"unequal slice spacing: expected {spacing:.4f} mm between neighbouring slices "
+            f"(median of {_tag('ImagePositionPatient')} along the normal), got {gaps[a]:.4f} mm "
+            f"between {frames[a].where} (at {proj[a]:.4f} mm) and {frames[a + 1].where} "
+            f"(at {proj[a + 1]:.4f} mm) — {hint}; {bad.size} gap(s) off by more than "
+            f"{SPACING_TOLERANCE_MM} mm. Re-export the complete series"
+        )
+    return frames, spacing
+
+
+def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
+    """Full read and pixel decode of one file; (dataset, raw stored values (frames, rows, cols))."""
+    try:
+        ds = pydicom.dcmread(path)
+    except Exception as exc:
+        raise DicomError(
+            f"{path.name}: cannot be read ({type(exc).__name__}: {exc}); the file is probably "
+            "truncated — copy it again or remove it"
+        ) from exc
+    if "PixelData" not in ds:
+        raise DicomError(
+            f"{path.name}: no {_tag('PixelData')}; the file is truncated or holds no image"
+        )
+    ts = ds.file_meta.get("TransferSyntaxUID", pydicom.uid.ImplicitVRLittleEndian)
+    if int(ds.get("SamplesPerPixel", 1)) != 1:
+        raise DicomError(
+            f"{path.name}: {_tag('SamplesPerPixel')} = {ds.SamplesPerPixel}; expected 1 "
+            "(greyscale MR magnitude image)"
+        )
+    frames = _n_frames(ds)
+    bits_alloc = int(ds.get("BitsAllocated", 16))
+    if not ts.is_compressed:
+        expected = ds.Rows * ds.Columns * frames * bits_alloc // 8
+        got = len(ds.PixelData)
+        if got < expected:
+            raise DicomError(
+                f"{path.name}: {_tag('PixelData')} holds {got} bytes, expected {expected} "
+                f"({ds.Rows}x{ds.Columns}x{frames} frames x {bits_alloc} bits): the file is "
+                "truncated — copy it again from the scanner/PACS"
+            )
+    try:
+        arr = ds.pixel_array
+    except Exception as exc:
+        if ts.is_compressed:
+            raise DicomError(
+                f"{path.name}: cannot decode {_tag('PixelData')} with transfer syntax "
+                f"{ts.name} ({ts}): {type(exc).__name__}: {str(exc).splitlines()[0]} — "
+                f"{_INSTALL_HINT}"
+            ) from exc
+        raise DicomError(
+            f"{path.name}: cannot decode {_tag('PixelData')} ({ts.name}): "
+            f"{type(exc).__name__}: {exc}; check BitsAllocated/Rows/Columns or re-export"
+        ) from exc
+    arr = np.asarray(arr).reshape(frames, ds.Rows, ds.Columns).astype(np.int64)
+    # BitsStored < BitsAllocated: clear unused high bits (overlays) and sign-extend if signed.
+    bits_stored = int(ds.get("BitsStored", bits_alloc))
+    if 0 < bits_stored < bits_alloc:
+        arr &= (1 << bits_stored) - 1
+        if int(ds.get("PixelRepresentation", 0)) == 1:
+            arr = np.where(arr >= 1 << (bits_stored - 1), arr - (1 << bits_stored), arr)
+    if ds.get("PhotometricInterpretation", "MONOCHROME2") == "MONOCHROME1":
+        raise DicomError(
+            f"{path.name}: PhotometricInterpretation (0028,0004) is MONOCHROME1 (inverted "
+            "grey scale); expected MONOCHROME2 for MR magnitude data"
+        )
+    return ds, arr
+
+
+def _is_mr(ds: Dataset) -> bool:
+    sop = str(ds.get("SOPClassUID", ""))
+    return ds.get("Modality", "") == "MR" or sop.startswith("1.2.840.10008.5.1.4.1.1.4")
+
+
+def read_series(
+    path: str | os.PathLike | Iterable[str | os.PathLike],
+    series_uid: str | None = None,
+    *,
+    recursive: bool = False,
+) -> Volume:
+    """Load one MR series (classic or Enhanced multi-frame) as a :class:`Volume`.
+
+    Parameters
+    ----------
+    path : folder, single file, or iterable of files
+        A folder is scanned for files of any name (``recursive=True`` descends into
+        sub-folders); files without the DICM prefix are skipped.
+    series_uid : str, optional
+        SeriesInstanceUID to load. Default: the MR series with the most images; when the folder
+        holds other series too, a :class:`SeriesSelectionWarning` names them.
+    recursive : bool
+        Scan sub-folders as well.
+
+    Returns
+    -------
+    Volume
+        ``voxels`` (K, I, J) float32 after RescaleSlope/RescaleIntercept, sorted ascending along
+        n = r × c; ``spacing_mm`` (Δk, Δr, Δc) with Δk from the positions; ``pcs_from_dcs``
+        (4, 4) of eq. 23; ``metadata`` with ``series_uid``, ``description``, ``files`` (sorted
+        slice order), ``frames`` ((file, frame) per slice), ``other_series``, ``patient_position``,
+        ``manufacturer``, ``model``, ``field_strength_t``, ``transfer_syntax``,
+        ``skipped_files`` and more.
+
+    Raises
+    ------
+    DicomError
+        No DICOM/MR files, unknown ``series_uid``, missing geometry tags, mixed orientations,
+        matrix sizes or pixel spacings, duplicate positions, a single slice, unequal slice
+        spacing (> 0.01 mm; the message says between which files), truncated files or pixel data
+        that cannot be decoded (the message names the transfer syntax and the plugin to install).
+
+    Examples
+    --------
+    >>> vol = read_series("scans/calibration_01")            # doctest: +SKIP
+    >>> vol.pcs_from_index([0, 0, 0])                        # doctest: +SKIP
+    """
+    files = _list_files(path, recursive)
+    if not files:
+        raise DicomError(f"{path}: the folder is empty; expected DICOM files of an MR series")
+    skipped: list[str] = []
+    series: dict[str, list[tuple[Path, Dataset]]] = {}
+    non_mr: dict[str, str] = {}
+    for f in files:
+        if not _has_dicm_prefix(f):
+            skipped.append(str(f))
+            continue
+        ds = _read_header(f)
+        if "PixelData" not in ds and "Rows" not in ds:
+            skipped.append(str(f))  # DICOMDIR, structured report, presentation state ...
+            continue
+        uid = ds.get("SeriesInstanceUID")
+        if not uid:
+            raise DicomError(
+                f"{f.name}: missing {_tag('SeriesInstanceUID')}; cannot group it into a series"
+            )
+        if not _is_mr(ds):
+            non_mr[str(uid)] = str(ds.get("Modality", "?"))
+            continue
+        series.setdefault(str(uid), []).append((f, ds))
+    if not series:
+        extra = f" (found non-MR series: {sorted(set(non_mr.values()))})" if non_mr else ""
+        raise DicomError(
+            f"{path}: no MR image series among {len(files)} file(s){extra}; expected MR Image "
+            "Storage or Enhanced MR Image Storage files (Modality MR)"
+        )
+    sizes = {uid: sum(_n_frames(ds) for _, ds in items) for uid, items in series.items()}
+    if series_uid is not None:
+        if series_uid not in series:
+            raise DicomError(
+                f"series_uid {series_uid!r} not found; the MR series here are: "
+                + ", ".join(f"{u} ({sizes[u]} images)" for u in sorted(series))
+            )
+        chosen = series_uid
+    else:
+        chosen = max(sorted(series), key=lambda u: sizes[u])
+    others = [
+        {
+            "series_uid": u,
+            "description": str(series[u][0][1].get("SeriesDescription", "")),
+            "n_images": sizes[u],
+            "modality": "MR",
+        }
+        for u in sorted(series)
+        if u != chosen
+    ] + [
+        {"series_uid": u, "description": "", "n_images": None, "modality": m}
+        for u, m in sorted(non_mr.items())
+    ]
+    if others and series_uid is None:
+        warnings.warn(
+            f"{len(others) + 1} series found; loaded {chosen} "
+            f"({series[chosen][0][1].get('SeriesDescription', '')!s}, {sizes[chosen]} images); "
+            "others: "
+            + "; ".join(f"{o['series_uid']} ({o['description']}, {o['modality']})" for o in others)
+            + ". Pass series_uid= to choose",
+            SeriesSelectionWarning,
+            stacklevel=2,
+        )
+
+    frames: list[_Frame] = []
+    for f, ds in series[chosen]:
+        frames.extend(_frames_of(f, ds))
+    frames, slice_spacing = _check_and_sort(frames)
+
+    raw: dict[Path, tuple[Dataset, np.ndarray]] = {}
+    for f, _ in series[chosen]:
+        raw[f] = _decode(f)
+    voxels = np.empty((len(frames), frames[0].rows, frames[0].columns), dtype=np.float32)
+    for k, fr in enumerate(frames):
+        stored = raw[fr.path][1][0 if fr.frame is None else fr.frame]
+        voxels[k] = stored * fr.slope + fr.intercept
+    first = frames[0]
+    spacing = np.array([slice_spacing, *first.pixel_spacing_mm])
+    pcs_from_dcs = pcs_from_dcs_matrix(first.row_dir, first.col_dir, first.position_mm, spacing)
+    ds0 = raw[first.path][0]
+    metadata: dict[str, Any] = {
+        "series_uid": chosen,
+        "study_uid": str(ds0.get("StudyInstanceUID", "")),
+        "frame_of_reference_uid": str(ds0.get("FrameOfReferenceUID", "")),
+        "description": str(ds0.get("SeriesDescription", "")),
+        "series_number": ds0.get("SeriesNumber"),
+        "files": list(dict.fromkeys(str(fr.path) for fr in frames)),
+        "frames": [(str(fr.path), fr.frame) for fr in frames],
+        "other_series": others,
+        "skipped_files": skipped,
+        "patient_position": str(ds0.get("PatientPosition", "")),
+        "manufacturer": str(ds0.get("Manufacturer", "")),
+        "model": str(ds0.get("ManufacturerModelName", "")),
+        "field_strength_t": (
+            float(ds0.MagneticFieldStrength) if "MagneticFieldStrength" in ds0 else None
+        ),
+        "modality": str(ds0.get("Modality", "")),
+        "sop_class_uid": str(ds0.get("SOPClassUID", "")),
+        "transfer_syntax": str(ds0.file_meta.get("TransferSyntaxUID", "")),
+        "multi_frame": first.frame is not None,
+        "image_orientation_patient": np.r_[first.row_dir, first.col_dir].tolist(),
+        "rescale_slope": sorted({fr.slope for fr in frames}),
+        "rescale_intercept": sorted({fr.intercept for fr in frames}),
+        # recorded for reference only; never used for geometry
+        "slice_thickness_tag_mm": _maybe_float(ds0, "SliceThickness"),
+        "spacing_between_slices_tag_mm": _maybe_float(ds0, "SpacingBetweenSlices"),
+    }
+    return Volume(voxels, spacing, pcs_from_dcs, metadata)
+
+
+def _maybe_float(ds: Dataset, name: str) -> float | None:
+    value = ds.get(name)
+    if value is None:
+        value = _functional(ds, 0, "PixelMeasuresSequence", name)
+    try:
+        return None if value is None else float(value)
+    except (TypeError, ValueError):
+        return None
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+# --------------------------------------------------------------------------------------------
+
+
+def _ds(x) -> str:
+    return format_number_as_ds(float(x))
+
+
+def _canonical(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(voxels, row_dir, col_dir, p0) with slices ascending along n = r × c (DICOM's order).
+
+    ``volume.pcs_from_dcs`` must have orthonormal columns (n', c, r) with n' = ±(r × c); a
+    volume whose k axis runs against r × c is written flipped, which keeps every voxel's PCS
+    position.
+    """
+    lin = volume.pcs_from_dcs[:3, :3]
+    if not np.allclose(lin.T @ lin, np.eye(3), atol=1e-6):
+        raise DicomError(
+            "write: pcs_from_dcs[:3, :3] must have orthonormal columns (DCS is in mm); got "
+            f"{lin.round(6).tolist()} — DICOM cannot store sheared or scaled geometry"
+        )
+    n_dcs, c, r = lin[:, 0], lin[:, 1], lin[:, 2]
+    vox = np.asarray(volume.voxels)
+    p0 = volume.pcs_from_dcs[:3, 3].copy()
+    if n_dcs @ np.cross(r, c) < 0:
+        p0 = p0 + n_dcs * volume.spacing_mm[0] * (vox.shape[0] - 1)
+        vox = vox[::-1]
+    return vox, r, c, p0
+
+
+def _quantise(voxels: np.ndarray, bits_stored: int) -> tuple[np.ndarray, float, float]:
+    """Stored uint16 values, slope and intercept with ``voxels ≈ stored·slope + intercept``."""
+    v = np.asarray(voxels, dtype=np.float64)
+    if not np.all(np.isfinite(v)):
+        raise DicomError("write: voxels contain NaN or inf; DICOM cannot store them")
+    top = (1 << bits_stored) - 1
+    lo, hi = float(v.min()), float(v.max())
+    if np.all(v == np.round(v)) and lo >= 0 and hi <= top:
+        return v.astype(np.uint16), 1.0, 0.0
+    intercept = float(_ds(lo))
+    slope = float(_ds((hi - intercept) / top)) if hi > intercept else 1.0
+    while np.round((hi - intercept) / slope) > top:  # DS rounding made the slope too small
+        slope = float(_ds(slope * (1 + 1e-12) + 1e-15))
+    stored = np.clip(np.round((v - intercept) / slope), 0, top).astype(np.uint16)
+    return stored, slope, intercept
+
+
+def _common(
+    ds: Dataset,
+    *,
+    series_description: str,
+    manufacturer_model: str,
+    patient_name: str,
+    patient_id: str,
+    patient_position: str,
+    series_number: int,
+    series_uid: str,
+    study_uid: str,
+    frame_of_reference_uid: str,
+    rows: int,
+    columns: int,
+    bits_stored: int,
+) -> None:
+    """Patient, study, series, equipment and image-pixel attributes (Siemens-like)."""
+    ds.SpecificCharacterSet = "ISO_IR 100"
+    ds.PatientName = patient_name
+    ds.PatientID = patient_id
+    ds.PatientBirthDate = ""
+    ds.PatientSex = "O"
+    ds.StudyInstanceUID = study_uid
+    ds.SeriesInstanceUID = series_uid
+    ds.FrameOfReferenceUID = frame_of_reference_uid
+    ds.PositionReferenceIndicator = ""
+    ds.StudyDate = ds.SeriesDate = ds.ContentDate = "20240101"
+    ds.StudyTime = ds.SeriesTime = ds.ContentTime = "120000.000000"
+    ds.StudyID = "1"
+    ds.AccessionNumber = ""
+    ds.ReferringPhysicianName = ""
+    ds.Modality = "MR"
+    ds.SeriesNumber = series_number
+    ds.SeriesDescription = series_description
+    ds.ProtocolName = series_description
+    ds.BodyPartExamined = "BREAST"
+    ds.PatientPosition = patient_position
+    ds.Manufacturer = "SIEMENS"
+    ds.ManufacturerModelName = manufacturer_model
+    ds.InstitutionName = "University of Twente"
+    ds.StationName = "SUNRAMTWIN"
+    ds.SoftwareVersions = "syngo MR E11"
+    ds.MagneticFieldStrength = "1.5"
+    ds.ImagingFrequency = "63.676"
+    ds.ImagedNucleus = "1H"
+    ds.ScanningSequence = "GR"
+    ds.SequenceVariant = ["SP", "OSP"]
+    ds.ScanOptions = ""
+    ds.MRAcquisitionType = "3D"
+    ds.RepetitionTime = "5.0"
+    ds.EchoTime = "2.0"
+    ds.FlipAngle = "10"
+    ds.EchoTrainLength = 1
+    ds.ReceiveCoilName = "BreastCoil"
+    ds.TransmitCoilName = "Body"
+    ds.InPlanePhaseEncodingDirection = "ROW"
+    ds.AcquisitionMatrix = [0, columns, rows, 0]
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.Rows = rows
+    ds.Columns = columns
+    ds.BitsAllocated = 16
+    ds.BitsStored = bits_stored
+    ds.HighBit = bits_stored - 1
+    ds.PixelRepresentation = 0
+
+
+def _file_meta(sop_class: str, sop_instance: str) -> FileMetaDataset:
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = sop_class
+    meta.MediaStorageSOPInstanceUID = sop_instance
+    meta.TransferSyntaxUID = pydicom.uid.ExplicitVRLittleEndian
+    meta.ImplementationClassUID = pydicom.uid.PYDICOM_IMPLEMENTATION_UID
+    return meta
+
+
+def _check_volume(volume, bits_stored: int) -> None:
+    if not isinstance(volume, Volume):
+        raise DicomError(f"write: expected a Volume, got {type(volume).__name__}")
+    if not 8 <= bits_stored <= 16:
+        raise DicomError(f"write: bits_stored expected 8..16, got {bits_stored}")
+
+
+def write_series(
+    volume: Volume,
+    folder: str | os.PathLike,
+    *,
+    series_description: str = "sunram_lab t1_fl3d_tra",
+    manufacturer_model: str = "MAGNETOM Aera",
+    patient_name: str = "Phantom^Sunram",
+    patient_id: str = "SUNRAM-PHANTOM",
+    patient_position: str = "HFP",
+    series_number: int = 1,
+    series_uid: str | None = None,
+    study_uid: str | None = None,
+    frame_of_reference_uid: str | None = None,
+    bits_stored: int = 16,
+    filename_pattern: str = "IM_{index:04d}.dcm",
+) -> list[Path]:
+    """Write ``volume`` as an MR Image Storage series, one file per slice.
+
+    Per slice k: ImagePositionPatient = ``pcs_from_dcs @ (k·Δk, 0, 0)`` (eq. 23),
+    ImageOrientationPatient = (r, c) from its columns, PixelSpacing = (Δr, Δc), SliceThickness =
+    SpacingBetweenSlices = Δk, SliceLocation = position along n, InstanceNumber = k + 1. Float
+    data (or integers outside 0..2**bits_stored − 1) are stored as uint16 with one
+    RescaleSlope/RescaleIntercept for the series; the round trip error is at most slope / 2.
+    Equipment tags are Siemens-like (Manufacturer SIEMENS, 1.5 T, ``manufacturer_model``), and
+    the patient position defaults to HFP (prone, as in breast MRI).
+
+    Parameters
+    ----------
+    volume : Volume
+        Voxels (K, I, J); ``pcs_from_dcs`` with orthonormal columns (mm).
+    folder : path
+        Created if missing; existing files of the same name are overwritten.
+    series_uid, study_uid, frame_of_reference_uid : str, optional
+        UIDs; generated when omitted.
+    bits_stored : int
+        8..16; values use 0..2**bits_stored − 1 of the uint16 words.
+    filename_pattern : str
+        ``str.format`` pattern with ``index`` (0-based slice index).
+
+    Returns
+    -------
+    list of Path
+        The files written, in slice order (ascending along n).
+
+    Raises
+    ------
+    DicomError
+        A non-orthonormal ``pcs_from_dcs`` or NaN/inf voxels.
+    """
+    _check_volume(volume, bits_stored)
+    vox, r, c, p0 = _canonical(volume)
+    stored, slope, intercept = _quantise(vox, bits_stored)
+    n = np.cross(r, c)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    series_uid = series_uid or pydicom.uid.generate_uid()
+    study_uid = study_uid or pydicom.uid.generate_uid()
+    frame_of_reference_uid = frame_of_reference_uid or pydicom.uid.generate_uid()
+    dk, dr, dc = volume.spacing_mm
+    out = []
+    for k in range(vox.shape[0]):
+        sop = pydicom.uid.generate_uid()
+        ds = Dataset()
+        ds.file_meta = _file_meta(pydicom.uid.MRImageStorage, sop)
+        ds.SOPClassUID = pydicom.uid.MRImageStorage
+        ds.SOPInstanceUID = sop
+        ds.ImageType = ["ORIGINAL", "PRIMARY", "M", "ND"]
+        _common(
+            ds,
+            series_description=series_description,
+            manufacturer_model=manufacturer_model,
+            patient_name=patient_name,
+            patient_id=patient_id,
+            patient_position=patient_position,
+            series_number=series_number,
+            series_uid=series_uid,
+            study_uid=study_uid,
+            frame_of_reference_uid=frame_of_reference_uid,
+            rows=vox.shape[1],
+            columns=vox.shape[2],
+            bits_stored=bits_stored,
+        )
+        position = p0 + n * (k * dk)
+        ds.InstanceNumber = k + 1
+        ds.AcquisitionNumber = 1
+        ds.ImagePositionPatient = [_ds(x) for x in position]
+        ds.ImageOrientationPatient = [_ds(x) for x in np.r_[r, c]]
+        ds.SliceLocation = _ds(position @ n)
+        ds.PixelSpacing = [_ds(dr), _ds(dc)]
+        ds.SliceThickness = _ds(dk)
+        ds.SpacingBetweenSlices = _ds(dk)
+        ds.RescaleSlope = _ds(slope)
+        ds.RescaleIntercept = _ds(intercept)
+        ds.RescaleType = "US"
+        ds.WindowCenter = _ds(intercept + slope * float(stored.mean()))
+        ds.WindowWidth = _ds(max(slope * float(np.ptp(stored)), 1.0))
+        ds.PixelData = np.ascontiguousarray(stored[k]).tobytes()
+        path = folder / filename_pattern.format(index=k)
+        ds.save_as(path, enforce_file_format=True)
+        out.append(path)
+    return out
+
+
+def write_enhanced(
+    volume: Volume,
+    path: str | os.PathLike,
+    *,
+    series_description: str = "sunram_lab enhanced",
+    manufacturer_model: str = "MAGNETOM Aera",
+    series_uid: str | None = None,
+    frame_order: Sequence[int] | None = None,
+    per_frame_geometry: bool = False,
+    bits_stored: int = 16,
+) -> Path:
+    """Write ``volume`` as one Enhanced MR Image Storage file (multi-frame).
+
+    Geometry lives in the functional groups: PlanePositionSequence per frame;
+    PlaneOrientationSequence, PixelMeasuresSequence and PixelValueTransformationSequence in
+    SharedFunctionalGroupsSequence (or per frame with ``per_frame_geometry=True``). The file
+    carries what :func:`read_series` and common viewers need; it is not a complete IOD (no
+    MR image/contrast functional groups beyond those named here).
+
+    Parameters
+    ----------
+    volume : Volume
+    path : file path (parent folders are created)
+    frame_order : sequence of int, optional
+        Slice index stored in each frame (a permutation of range(K)); lets tests store frames
+        out of spatial order. Default: ascending.
+    per_frame_geometry : bool
+        Put orientation, pixel measures and rescale in every per-frame item instead of shared.
+
+    Returns
+    -------
+    Path of the file written.
+    """
+    _check_volume(volume, bits_stored)
+    vox, r, c, p0 = _canonical(volume)
+    stored, slope, intercept = _quantise(vox, bits_stored)
+    K = vox.shape[0]
+    order = list(range(K)) if frame_order is None else [int(i) for i in frame_order]
+    if sorted(order) != list(range(K)):
+        raise DicomError(f"write_enhanced: frame_order must permute range({K}), got {order}")
+    n = np.cross(r, c)
+    dk, dr, dc = volume.spacing_mm
+    sop = pydicom.uid.generate_uid()
+    ds = Dataset()
+    ds.file_meta = _file_meta(pydicom.uid.EnhancedMRImageStorage, sop)
+    ds.SOPClassUID = pydicom.uid.EnhancedMRImageStorage
+    ds.SOPInstanceUID = sop
+    ds.ImageType = ["ORIGINAL", "PRIMARY", "M", "NONE"]
+    _common(
+        ds,
+        series_description=series_description,
+        manufacturer_model=manufacturer_model,
+        patient_name="Phantom^Sunram",
+        patient_id="SUNRAM-PHANTOM",
+        patient_position="HFP",
+        series_number=1,
+        series_uid=series_uid or pydicom.uid.generate_uid(),
+        study_uid=pydicom.uid.generate_uid(),
+        frame_of_reference_uid=pydicom.uid.generate_uid(),
+        rows=vox.shape[1],
+        columns=vox.shape[2],
+        bits_stored=bits_stored,
+    )
+    ds.InstanceNumber = 1
+    ds.NumberOfFrames = K
+    ds.ContentQualification = "RESEARCH"
+
+    def orientation():
+        item = Dataset()
+        item.ImageOrientationPatient = [_ds(x) for x in np.r_[r, c]]
+        return DicomSequence([item])
+
+    def measures():
+        item = Dataset()
+        item.PixelSpacing = [_ds(dr), _ds(dc)]
+        item.SliceThickness = _ds(dk)
+        item.SpacingBetweenSlices = _ds(dk)
+        return DicomSequence([item])
+
+    def value_transform():
+        item = Dataset()
+        item.RescaleSlope = _ds(slope)
+        item.RescaleIntercept = _ds(intercept)
+        item.RescaleType = "US"
+        return DicomSequence([item])
+
+    shared = Dataset()
+    if not per_frame_geometry:
+        shared.PlaneOrientationSequence = orientation()
+        shared.PixelMeasuresSequence = measures()
+        shared.PixelValueTransformationSequence = value_transform()
+    per_frame = []
+    for f, k in enumerate(order):
+        item = Dataset()
+        pos = Dataset()
+        pos.ImagePositionPatient = [_ds(x) for x in p0 + n * (k * dk)]
+        item.PlanePositionSequence = DicomSequence([pos])
+        content = Dataset()
+        content.InStackPositionNumber = k + 1
+        content.StackID = "1"
+        content.FrameAcquisitionNumber = f + 1
+        item.FrameContentSequence = DicomSequence([content])
+        if per_frame_geometry:
+            item.PlaneOrientationSequence = orientation()
+            item.PixelMeasuresSequence = measures()
+            item.PixelValueTransformationSequence = value_transform()
+        per_frame.append(item)
+    ds.SharedFunctionalGroupsSequence = DicomSequence([shared])
+    ds.PerFrameFunctionalGroupsSequence = DicomSequence(per_frame)
+    ds.PixelData = np.ascontiguousarray(stored[order]).tobytes()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ds.save_as(path, enforce_file_format=True)
+    return path
