@@ -8,8 +8,9 @@ final table of ``reproduce`` is built from.
 >>> import tempfile, os
 >>> os.environ["SUNRAM_LAB_REPORTS"] = tempfile.mkdtemp()
 >>> r = Report("00_doctest")
+>>> del os.environ["SUNRAM_LAB_REPORTS"]
 >>> r.compare("centre-region share", thesis=17.78, ours=17.74, unit="%", source="III-1")
->>> r.comparisons().iloc[0]["ours"]
+>>> float(r.comparisons().iloc[0]["ours"])
 17.74
 """
 

@@ -357,9 +357,9 @@ def inverse(tip, direction, model: RobotModel = SUNRAM7) -> np.ndarray:
 
     Examples
     --------
-    >>> import numpy as np
     III-5's target (the thesis prints J1-J4 truncated: 0.16, 0.05, 0.20, 0.52 rad, -35.64 mm):
 
+    >>> import numpy as np
     >>> q = inverse([33.47, 94.32, 23.93], [-0.20, 0.93, -0.32])
     >>> np.round(q, 3).tolist()
     [0.162, 0.05, 0.205, 0.53, -35.607]
