@@ -65,6 +65,16 @@ _INSTALL_HINT = (
 )
 
 
+#: SOP classes read as MR images: MR, Enhanced MR, Legacy Converted Enhanced MR.
+_MR_IMAGE_CLASSES = frozenset(
+    {
+        str(pydicom.uid.MRImageStorage),
+        str(pydicom.uid.EnhancedMRImageStorage),
+        "1.2.840.10008.5.1.4.1.1.4.4",
+    }
+)
+
+
 class SeriesSelectionWarning(UserWarning):
     """A folder held several series; the message names the one loaded and the others."""
 
@@ -370,11 +380,6 @@ def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
     return ds, arr
 
 
-def _is_mr(ds: Dataset) -> bool:
-    sop = str(ds.get("SOPClassUID", ""))
-    return ds.get("Modality", "") == "MR" or sop.startswith("1.2.840.10008.5.1.4.1.1.4")
-
-
 def read_series(
     path: str | os.PathLike | Iterable[str | os.PathLike],
     series_uid: str | None = None,
@@ -428,18 +433,27 @@ def read_series(
             skipped.append(str(f))
             continue
         ds = _read_header(f)
-        if "PixelData" not in ds and "Rows" not in ds:
-            skipped.append(str(f))  # DICOMDIR, structured report, presentation state ...
-            continue
-        uid = ds.get("SeriesInstanceUID")
-        if not uid:
+        sop = str(ds.get("SOPClassUID", "") or ds.file_meta.get("MediaStorageSOPClassUID", ""))
+        if not sop:
             raise DicomError(
-                f"{f.name}: missing {_tag('SeriesInstanceUID')}; cannot group it into a series"
+                f"{f.name}: has the DICM prefix but no MediaStorageSOPClassUID (0002,0002) or "
+                "SOPClassUID (0008,0016): the file is truncated or corrupt — copy it again or "
+                "remove it from the folder"
             )
-        if not _is_mr(ds):
-            non_mr[str(uid)] = str(ds.get("Modality", "?"))
-            continue
-        series.setdefault(str(uid), []).append((f, ds))
+        if sop in _MR_IMAGE_CLASSES:
+            # pydicom stops quietly at the end of a cut file: an MR image without these is cut
+            for name in ("SeriesInstanceUID", "Rows", "Columns"):
+                if name not in ds:
+                    raise DicomError(
+                        f"{f.name}: MR image without {_tag(name)}: the file is truncated, "
+                        "incomplete or stripped by an anonymiser — copy it again from the "
+                        "scanner/PACS or remove it"
+                    )
+            series.setdefault(str(ds.SeriesInstanceUID), []).append((f, ds))
+        elif "Rows" in ds and "SeriesInstanceUID" in ds:
+            non_mr[str(ds.SeriesInstanceUID)] = str(ds.get("Modality", "?"))
+        else:
+            skipped.append(str(f))  # DICOMDIR, structured report, presentation state ...
     if not series:
         extra = f" (found non-MR series: {sorted(set(non_mr.values()))})" if non_mr else ""
         raise DicomError(
