@@ -318,13 +318,10 @@ def test_pydicom_mr_small_transfer_syntaxes_load(tmp_path, name):
 
 
 def test_pydicom_jpeg_ls_without_plugin_names_syntax_and_fix(tmp_path):
-    pytest.importorskip("PIL")
-    try:
-        import jpeg_ls  # noqa: F401
+    import importlib.util
 
-        pytest.skip("a JPEG-LS decoder is installed")
-    except ImportError:
-        pass
+    if any(importlib.util.find_spec(m) for m in ("jpeg_ls", "pylibjpeg", "gdcm")):
+        pytest.skip("a JPEG-LS decoder plugin is installed")
     stack_from_testfile("MR_small_jpeg_ls_lossless.dcm", tmp_path)
     with pytest.raises(DicomError, match=r"slice0: cannot decode .*JPEG-LS Lossless.*pip install"):
         read_series(tmp_path)
