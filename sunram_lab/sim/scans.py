@@ -197,6 +197,9 @@ class ScanTruth:
         (the box of voxel centres grown by half a voxel); 0 for hidden markers.
     markers_in_fov : (6,) bool, present and wholly inside the field of view.
     marker_even : (6,) bool, uniform sphere (its intensity centroid is its centre).
+    markers_signal_centroid_rbf_mm : (6, 3) centroid of each marker's noise-free signal, RBF
+        mm. It departs from the centre for uneven markers (partial fill, dark cap, bubble,
+        patches): the bias of any centroid-based detector, for comparison.
     lesions_rbf_mm, lesions_pcs_mm, lesions_dcs_mm : (L, 3) lesion centres.
     lesion_radii_mm : (L,).
     debris_rbf_mm : (D, 3) debris centres.
@@ -215,6 +218,7 @@ class ScanTruth:
     marker_fraction_in_fov: np.ndarray
     markers_in_fov: np.ndarray
     marker_even: np.ndarray
+    markers_signal_centroid_rbf_mm: np.ndarray
     lesions_rbf_mm: np.ndarray
     lesions_pcs_mm: np.ndarray
     lesions_dcs_mm: np.ndarray
@@ -483,6 +487,19 @@ def _fraction_in_box(centres_scan, radius, lo, hi, n=2000) -> np.ndarray:
     return inside.mean(axis=1)
 
 
+def _signal_centroids_rbf(scene: Scene, step_mm: float = 0.25) -> np.ndarray:
+    """(n, 3) RBF mm: centroid of each marker's signal on a ``step_mm`` grid in its ball."""
+    r = scene.markers.radius_mm
+    g = np.arange(-r + step_mm / 2, r, step_mm)
+    grid = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    grid = grid[np.einsum("ij,ij->i", grid, grid) <= r * r]
+    out = []
+    for c in scene.markers.centres_rbf_mm:
+        w = scene_mod.intensity_rbf(scene, c + grid)  # markers override everything in their ball
+        out.append(c + (w @ grid) / w.sum() if w.sum() > 0 else c)
+    return np.array(out)
+
+
 def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
     """Render one 3D calibration scan and its ground truth.
 
@@ -555,6 +572,7 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
         marker_fraction_in_fov=fraction,
         markers_in_fov=present & (fraction > 0.999),
         marker_even=np.array([look.is_even for look in mk.looks]),
+        markers_signal_centroid_rbf_mm=_signal_centroids_rbf(full_scene),
         lesions_rbf_mm=np.array(les.centres_rbf_mm),
         lesions_pcs_mm=lesions_pcs,
         lesions_dcs_mm=frames.apply(dcs_from_pcs, lesions_pcs),

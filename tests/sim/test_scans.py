@@ -16,6 +16,8 @@ POSE_ANGLE_TOL_DEG = 1e-9
 GEOMETRY_TOL_MM = 1e-6
 
 CLEAN = dict(snr=None, bias_strength=0.0, marker_unevenness="even")
+#: coarse voxels for tests that check bookkeeping, not partial volume
+COARSE = dict(voxel_mm=(3.0, 3.0, 3.0), supersample_mm=1.0)
 
 
 def _marker_centroid_dcs(volume, centre_dcs, half_width_mm=6.5):
@@ -35,17 +37,17 @@ def _angle_deg(rot):
 
 
 def test_same_seed_same_scan():
-    a, ta = render_calibration_scan(ScanRecipe(seed=3, snr=20))
-    b, tb = render_calibration_scan(ScanRecipe(seed=3, snr=20))
+    a, ta = render_calibration_scan(ScanRecipe(seed=3, snr=20, **COARSE))
+    b, tb = render_calibration_scan(ScanRecipe(seed=3, snr=20, **COARSE))
     np.testing.assert_array_equal(a.voxels, b.voxels)
     np.testing.assert_array_equal(ta.pcs_from_rbf, tb.pcs_from_rbf)
-    c, _ = render_calibration_scan(ScanRecipe(seed=4, snr=20))
+    c, _ = render_calibration_scan(ScanRecipe(seed=4, snr=20, **COARSE))
     assert c.shape != a.shape or not np.array_equal(c.voxels, a.voxels)
 
 
 def test_snr_does_not_change_pose_or_geometry():
-    _, ta = render_calibration_scan(ScanRecipe(seed=3, snr=8))
-    _, tb = render_calibration_scan(ScanRecipe(seed=3, snr=80))
+    _, ta = render_calibration_scan(ScanRecipe(seed=3, snr=8, **COARSE))
+    _, tb = render_calibration_scan(ScanRecipe(seed=3, snr=80, **COARSE))
     np.testing.assert_array_equal(ta.pcs_from_rbf, tb.pcs_from_rbf)
     np.testing.assert_array_equal(ta.pcs_from_dcs, tb.pcs_from_dcs)
 
@@ -123,8 +125,8 @@ def test_noise_level_matches_snr(snr):
 
 
 def test_bias_field_is_smooth_and_bounded():
-    clean = ScanRecipe(seed=9, snr=None, bias_strength=0.0)
-    biased = ScanRecipe(seed=9, snr=None, bias_strength=0.4)
+    clean = ScanRecipe(seed=9, snr=None, bias_strength=0.0, **COARSE)
+    biased = ScanRecipe(seed=9, snr=None, bias_strength=0.4, **COARSE)
     a, _ = render_calibration_scan(clean)
     b, _ = render_calibration_scan(biased)
     mask = a.voxels > 500
@@ -143,7 +145,9 @@ def test_partial_marker_is_half_outside():
 
 
 def test_hidden_marker_leaves_no_signal():
-    vol, truth = render_calibration_scan(ScanRecipe(seed=2, hidden_markers=("red",), **CLEAN))
+    vol, truth = render_calibration_scan(
+        ScanRecipe(seed=2, hidden_markers=("red",), **CLEAN, **COARSE)
+    )
     m = truth.marker_names.index("red")
     assert not truth.markers_present[m] and not truth.markers_in_fov[m]
     k, i, j = np.round(truth.markers_dcs_mm[m] / vol.spacing_mm).astype(int)
@@ -153,11 +157,13 @@ def test_hidden_marker_leaves_no_signal():
 def test_render_time_of_a_thesis_scan():
     import time
 
-    recipe = ScanRecipe(seed=1)
-    render_calibration_scan(recipe)
-    t0 = time.perf_counter()
-    vol, _ = render_calibration_scan(recipe)
-    assert time.perf_counter() - t0 < 3.0
+    recipe = ScanRecipe(seed=1)  # 1.5 mm, noise, bias: a thesis-like scan
+    times_s = []
+    for _ in range(2):  # the best of two: other jobs may share the cores
+        t0 = time.perf_counter()
+        vol, _ = render_calibration_scan(recipe)
+        times_s.append(time.perf_counter() - t0)
+    assert min(times_s) < 3.0
     assert vol.voxels.size > 1e6
 
 
@@ -176,7 +182,9 @@ def test_bad_recipe_fields_raise():
 
 def test_dicom_round_trip_keeps_geometry(tmp_path):
     dicom = pytest.importorskip("sunram_lab.imaging.dicom")
-    recipe = ScanRecipe(name="rt", seed=6, orientation="oblique", voxel_mm=(2.0, 1.5, 1.5))
+    recipe = ScanRecipe(
+        name="rt", seed=6, orientation="oblique", voxel_mm=(3.0, 2.0, 2.5), supersample_mm=1.0
+    )
     folder, truth = scans.write_scan(recipe, tmp_path / "rt")
     vol = dicom.read_series(folder / "dicom")
     ref, _ = render_calibration_scan(recipe)
@@ -185,3 +193,12 @@ def test_dicom_round_trip_keeps_geometry(tmp_path):
     np.testing.assert_allclose(vol.pcs_from_dcs, ref.pcs_from_dcs, atol=1e-4)
     np.testing.assert_allclose(vol.voxels, ref.voxels, atol=0.05 * float(ref.voxels.max()) / 1000)
     assert (folder / "truth.json").exists()
+
+
+def test_signal_centroid_truth():
+    _, even = render_calibration_scan(ScanRecipe(seed=1, **CLEAN, **COARSE))
+    np.testing.assert_allclose(even.markers_signal_centroid_rbf_mm, even.markers_rbf_mm, atol=1e-9)
+    recipe = ScanRecipe(seed=1, snr=None, marker_features=(("red", "dark_cap"),), **COARSE)
+    _, capped = render_calibration_scan(recipe)
+    offset = capped.markers_signal_centroid_rbf_mm - capped.markers_rbf_mm
+    assert np.linalg.norm(offset[capped.marker_names.index("red")]) > 0.3
