@@ -419,8 +419,18 @@ def read_series(
 
     Examples
     --------
-    >>> vol = read_series("scans/calibration_01")            # doctest: +SKIP
-    >>> vol.pcs_from_index([0, 0, 0])                        # doctest: +SKIP
+    >>> import tempfile
+    >>> import numpy as np
+    >>> from sunram_lab.imaging import Volume, pcs_from_dcs_matrix
+    >>> geometry = pcs_from_dcs_matrix([1, 0, 0], [0, 1, 0], [-50, -50, 10], [2.0, 0.5, 0.5])
+    >>> vol = Volume(np.ones((3, 4, 5)), [2.0, 0.5, 0.5], geometry)
+    >>> folder = tempfile.mkdtemp()
+    >>> _ = write_series(vol, folder)
+    >>> back = read_series(folder)
+    >>> back.shape, back.spacing_mm.tolist()
+    ((3, 4, 5), [2.0, 0.5, 0.5])
+    >>> back.pcs_from_index([2, 0, 0]).tolist()   # slice 2 is 4 mm up the normal
+    [-50.0, -50.0, 14.0]
     """
     files = _list_files(path, recursive)
     if not files:

@@ -212,11 +212,17 @@ def mpr_slices(volume: Volume, point_dcs=None, *, index=None) -> OrthogonalViews
 
     Examples
     --------
-    >>> import matplotlib.pyplot as plt                                   # doctest: +SKIP
-    >>> views = mpr_slices(vol, [30.0, 40.0, 50.0])                       # doctest: +SKIP
-    >>> fig, axes = plt.subplots(1, 3)                                    # doctest: +SKIP
-    >>> for ax, v in zip(axes, views.views.values()):                     # doctest: +SKIP
-    ...     ax.imshow(v.image, **v.imshow_kwargs())
+    >>> import numpy as np
+    >>> from sunram_lab.imaging import Volume
+    >>> vol = Volume(np.zeros((10, 20, 30)), [3.0, 1.0, 0.5], np.eye(4))
+    >>> views = mpr_slices(vol, [9.0, 4.0, 5.0])
+    >>> views.index
+    (3, 4, 10)
+    >>> views["xz"].image.shape, views["xz"].extent_mm   # columns j (0.5 mm), rows k (3 mm)
+    ((10, 30), (-0.25, 14.75, 28.5, -1.5))
+
+    Plot with ``ax.imshow(view.image, **view.imshow_kwargs())`` for each view; a click's
+    ``(xdata, ydata)`` maps back with ``view.pixel_from_mm`` and :func:`dcs_from_pixel`.
     """
     if point_dcs is not None and index is not None:
         raise ValueError("mpr_slices: give point_dcs or index, not both")
@@ -251,7 +257,12 @@ def mpr_slices(volume: Volume, point_dcs=None, *, index=None) -> OrthogonalViews
             image=image,
             pixel_spacing_mm=np.array([dx, dy]),
             dcs_from_pixel=dcs_from_pixel_matrix(volume, plane),
-            extent_mm=(-dx / 2, (cols - 0.5) * dx, (rows - 0.5) * dy, -dy / 2),
+            extent_mm=(
+                float(-dx / 2),
+                float((cols - 0.5) * dx),
+                float((rows - 0.5) * dy),
+                float(-dy / 2),
+            ),
             axis_labels=(_LABELS[col_axis], _LABELS[row_axis]),
             crosshair_mm=np.array([idx[col_axis] * dx, idx[row_axis] * dy]),
         )

@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pydicom
 import pytest
-from conftest import edit, make_volume, oblique_rotation, stack_from_testfile
+from imaging_synth import edit, make_volume, oblique_rotation, stack_from_testfile
 
 from sunram_lab import frames
 from sunram_lab.errors import DicomError

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import make_volume, oblique_rotation
 from hypothesis import given
 from hypothesis import strategies as st
+from imaging_synth import make_volume, oblique_rotation
 
 from sunram_lab import frames
 from sunram_lab.imaging import (

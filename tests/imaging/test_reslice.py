@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import make_volume, oblique_rotation
+from imaging_synth import make_volume, oblique_rotation
 from scipy.spatial.transform import Rotation
 
 from sunram_lab import frames
