@@ -1,0 +1,582 @@
+"""Marker detection in a 3D calibration scan (thesis II-C.1), then sub-voxel refinement.
+
+The thesis's pipeline, step by step (each a function here):
+
+1. Gaussian filter (``smooth``).
+2. Otsu's threshold [29] separates background from tissue and markers (``otsu_threshold``).
+3. FFT template matching [30] of the binary image with a cube holding a +1 sphere of the
+   marker's diameter inside a −1 margin of 3 mm (``sphere_template``, ``match_template``).
+4. A threshold on the correlation, connected components, and each component's centroid
+   (``candidates_from_score``): the thesis's marker positions.
+
+Beyond the thesis:
+
+5. ``refine_centre``: each centre is re-estimated to a fraction of a voxel by fitting a sphere
+   to the marker's *outer edge*, sampled along rays from the coarse centre. The outer edge is
+   where the sphere is, whatever its inside looks like: a hollow shell, a bubble or a dark cap
+   (Fig. 11) moves the intensity centroid but not the outer edge; the points that do not lie
+   on the outer edge (a dark cap's inner boundary, the side where the phantom touches) are
+   rejected by a robust fit with the radius known.
+6. ``detect_markers`` lowers the threshold automatically when fewer candidates than markers
+   come out (the thesis lowered Otsu's threshold by hand in 5 of 32 scans); extra candidates
+   (debris) are left for the correspondence step, which knows the constellation's geometry.
+
+All positions are DCS mm (``Volume.dcs_from_index``) unless named otherwise; voxel indices
+are (slice, row, column).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.fft
+import scipy.ndimage as ndi
+import scipy.optimize
+
+from ..imaging.volume import Volume
+
+__all__ = [
+    "DetectionSettings",
+    "Candidate",
+    "Detection",
+    "smooth",
+    "otsu_threshold",
+    "sphere_template",
+    "match_template",
+    "candidates_from_score",
+    "refine_centre",
+    "refine_detection",
+    "detect_markers",
+    "fibonacci_directions",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectionSettings:
+    """Settings of the detection, with their units in their names.
+
+    Attributes
+    ----------
+    marker_diameter_mm : marker diameter (II-C.1: Ø10 mm).
+    margin_mm : width of the template's −1 margin around the sphere (II-C.1: 3 mm).
+    gaussian_sigma_mm : σ of the Gaussian filter before Otsu (the thesis does not give it).
+    shell_weight : value of the margin voxels. ``None`` (default) balances the template
+        (margin = −n_sphere / n_margin, so a uniform region scores 0 and a marker half-wrapped
+        in phantom still scores ~0.5); ``-1.0`` is the thesis's literal template, under which
+        a marker touching the phantom can score below zero.
+    score_threshold : fraction of a perfect isolated marker's correlation above which voxels
+        belong to a candidate (step 4).
+    threshold_factors : Otsu's threshold times each factor, tried in turn while fewer than
+        ``expected_count`` candidates are found (the thesis's manual fix, automated).
+    expected_count : markers in the constellation (six, Table III).
+    max_candidates : candidates kept (best score first) for the correspondence step.
+    refine : run the sub-voxel refinement (step 5); ``False`` gives the thesis's centroids.
+    refine_sigma_mm : σ of the light smoothing of the image the edge is sampled in.
+    n_rays : ray directions of the edge sampling.
+    ray_step_mm : sampling step along a ray.
+    edge_window_mm : edge points are searched within ± this of the expected edge radius.
+    inlier_mm : edge points further than this from the fitted sphere are rejected.
+    refine_iterations : rays are recast from the updated centre this many times.
+    """
+
+    marker_diameter_mm: float = 10.0
+    margin_mm: float = 3.0
+    gaussian_sigma_mm: float = 1.0
+    shell_weight: float | None = None
+    score_threshold: float = 0.4
+    threshold_factors: tuple[float, ...] = (1.0, 0.75, 0.55, 0.4, 0.3)
+    expected_count: int = 6
+    max_candidates: int = 16
+    refine: bool = True
+    refine_sigma_mm: float = 0.5
+    n_rays: int = 400
+    ray_step_mm: float = 0.2
+    edge_window_mm: float = 2.5
+    inlier_mm: float = 0.6
+    refine_iterations: int = 3
+
+    @property
+    def radius_mm(self) -> float:
+        return self.marker_diameter_mm / 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """One marker candidate.
+
+    Attributes
+    ----------
+    centroid_dcs_mm : (3,) the thesis's estimate: the score-weighted centroid of the connected
+        component (step 4), DCS mm.
+    centre_dcs_mm : (3,) the refined centre (step 5), DCS mm; equal to the centroid when the
+        refinement is off or failed.
+    score : peak correlation, 1.0 for an isolated perfect marker.
+    n_voxels : voxels in the component.
+    peak_dcs_mm : (3,) the component's best voxel, DCS mm (where the refinement starts).
+    edge_points : edge points the sphere was fitted to (inliers).
+    edge_rms_mm : RMS distance of the inlier edge points from the fitted sphere.
+    radius_mm : fitted edge radius (NaN when not refined).
+    refined : whether the refinement succeeded.
+    """
+
+    centroid_dcs_mm: np.ndarray
+    centre_dcs_mm: np.ndarray
+    score: float
+    n_voxels: int
+    peak_dcs_mm: np.ndarray | None = None
+    edge_points: int = 0
+    edge_rms_mm: float = float("nan")
+    radius_mm: float = float("nan")
+    refined: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Detection:
+    """The outcome of ``detect_markers``.
+
+    Attributes
+    ----------
+    candidates : candidates, best score first.
+    otsu_threshold : Otsu's threshold of the smoothed image (intensity units).
+    threshold : the threshold finally used (Otsu's times ``threshold_factor``).
+    threshold_factor : the factor of ``DetectionSettings.threshold_factors`` that was used.
+    attempts : (factor, number of candidates) for every threshold tried.
+    phantom_centre_dcs_mm : (3,) centroid of the largest foreground component (the phantom)
+        or ``None`` when there is none much larger than a marker.
+    """
+
+    candidates: tuple[Candidate, ...]
+    otsu_threshold: float
+    threshold: float
+    threshold_factor: float
+    attempts: tuple[tuple[float, int], ...]
+    phantom_centre_dcs_mm: np.ndarray | None
+
+    @property
+    def centres_dcs_mm(self) -> np.ndarray:
+        """(N, 3) refined centres, DCS mm."""
+        return np.array([c.centre_dcs_mm for c in self.candidates]).reshape(-1, 3)
+
+    @property
+    def centroids_dcs_mm(self) -> np.ndarray:
+        """(N, 3) the thesis's component centroids, DCS mm."""
+        return np.array([c.centroid_dcs_mm for c in self.candidates]).reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------------------
+# steps 1-2
+
+
+def smooth(voxels, spacing_mm, sigma_mm: float) -> np.ndarray:
+    """Gaussian filter (step 1) with σ given in mm, so anisotropic voxels are handled.
+
+    Returns float32 (K, I, J).
+    """
+    sigma_vox = float(sigma_mm) / np.asarray(spacing_mm, dtype=float)
+    return ndi.gaussian_filter(np.asarray(voxels, dtype=np.float32), sigma_vox, mode="nearest")
+
+
+def otsu_threshold(values, bins: int = 256) -> float:
+    """Otsu's threshold [29]: the level maximising the between-class variance.
+
+    Parameters
+    ----------
+    values : array of intensities (any shape).
+    bins : histogram bins.
+
+    Returns the threshold (intensity units); voxels ``> threshold`` are foreground.
+    """
+    v = np.asarray(values, dtype=np.float64).ravel()
+    lo, hi = float(v.min()), float(v.max())
+    if hi <= lo:
+        return lo
+    hist, edges = np.histogram(v, bins=bins, range=(lo, hi))
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centres)
+    mean0 = m0 / np.maximum(w0, 1)
+    mean1 = (m0[-1] - m0) / np.maximum(w1, 1)
+    between = w0 * w1 * (mean0 - mean1) ** 2
+    return float(edges[1:][int(np.argmax(between[:-1]))])
+
+
+# --------------------------------------------------------------------------------------
+# step 3
+
+
+def sphere_template(
+    spacing_mm,
+    diameter_mm: float = 10.0,
+    margin_mm: float = 3.0,
+    shell_weight: float | None = None,
+    supersample: int = 5,
+) -> np.ndarray:
+    """The matching template (II-C.1): a +1 sphere inside a cube with a −1 margin.
+
+    The cube is odd-sized along every axis and the sphere centred on its middle voxel, so
+    matching does not shift a marker by half a voxel (an even-sized or corner-anchored
+    template does: ~0.75 mm at 1.5 mm voxels). Voxels cut by the sphere's surface take
+    their covered fraction (``supersample``³ sub-samples), the rest of the cube the margin
+    weight.
+
+    Parameters
+    ----------
+    spacing_mm : (3,) voxel spacing (Δk, Δr, Δc), mm.
+    diameter_mm, margin_mm : sphere diameter and margin width, mm.
+    shell_weight : margin value; ``None`` balances the template to zero sum, ``-1.0`` is the
+        thesis's.
+    supersample : sub-samples per voxel and axis for the sphere's partial voxels.
+
+    Returns float32 (2h_k+1, 2h_r+1, 2h_c+1).
+    """
+    spacing = np.asarray(spacing_mm, dtype=float)
+    radius = diameter_mm / 2.0
+    half = np.ceil((radius + margin_mm) / spacing - 1e-9).astype(int)
+    sub = (np.arange(supersample) + 0.5) / supersample - 0.5  # sub-sample offsets, voxels
+    axes = []
+    for h, dx in zip(half, spacing, strict=True):
+        centres = np.arange(-h, h + 1)
+        axes.append(((centres[:, None] + sub[None, :]) * dx).ravel())
+    kk, ii, jj = np.meshgrid(*axes, indexing="ij", sparse=True)
+    inside = (kk**2 + ii**2 + jj**2) <= radius**2
+    shape = tuple(2 * half + 1)
+    frac = inside.reshape(shape[0], supersample, shape[1], supersample, shape[2], supersample).mean(
+        axis=(1, 3, 5)
+    )
+    n_in = frac.sum()
+    n_out = (1.0 - frac).sum()
+    weight = -n_in / n_out if shell_weight is None else float(shell_weight)
+    return (frac + (1.0 - frac) * weight).astype(np.float32)
+
+
+def match_template(image, template, workers: int = -1, pad: str = "edge") -> np.ndarray:
+    """Correlation of ``image`` with a symmetric, odd-sized ``template`` by FFT (step 3).
+
+    ``score[x] = Σ_t template[t] · image[x + t]``; same shape as the image, float32. The
+    template is centred, so ``score`` peaks at the marker's voxel.
+
+    Outside the field of view the image is unknown. ``pad="edge"`` (default) continues it by
+    its border voxels, so a slab of phantom cut by the border is penalised like the rest of
+    the phantom, and a marker cut in half by the border still scores ~0.9; ``pad="zero"``
+    treats outside as background (a cut slab then looks like a marker).
+    """
+    tpl = np.asarray(template, dtype=np.float32)[::-1, ::-1, ::-1]  # correlation = flipped conv
+    h = [(m - 1) // 2 for m in tpl.shape]
+    img = np.asarray(image, dtype=np.float32)
+    shape = img.shape
+    if pad == "edge":
+        img = np.pad(img, [(a, a) for a in h], mode="edge")
+    elif pad != "zero":
+        raise ValueError(f"pad: expected 'edge' or 'zero', got {pad!r}")
+    full = [n + m - 1 for n, m in zip(img.shape, tpl.shape, strict=True)]
+    fast = [scipy.fft.next_fast_len(n, real=True) for n in full]
+    spec = scipy.fft.rfftn(img, fast, workers=workers)
+    spec *= scipy.fft.rfftn(tpl, fast, workers=workers)
+    out = scipy.fft.irfftn(spec, fast, workers=workers)
+    o = [2 * a for a in h] if pad == "edge" else h
+    return np.ascontiguousarray(
+        out[o[0] : o[0] + shape[0], o[1] : o[1] + shape[1], o[2] : o[2] + shape[2]],
+        dtype=np.float32,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# step 4
+
+
+def candidates_from_score(
+    score, spacing_mm, threshold: float, max_candidates: int = 16, separation_mm: float = 5.0
+):
+    """Threshold the correlation, group connected voxels, and give each group's centroid.
+
+    Parameters
+    ----------
+    score : (K, I, J) normalised correlation (1.0 = a perfect isolated marker).
+    spacing_mm : (3,) voxel spacing.
+    threshold : voxels with ``score > threshold`` belong to a candidate.
+    max_candidates : the best-scoring candidates kept.
+    separation_mm : a group with several score maxima further apart than this (a marker
+        whose group has merged with a lump of phantom next to it) is split: each maximum is a
+        candidate, with the centroid of the group's voxels within this distance of it.
+
+    Returns a list of (centroid_dcs_mm (3,), peak_dcs_mm (3,), peak score, n_voxels), best
+    first. The centroid is score-weighted (the thesis's estimate); the peak is the best voxel.
+    """
+    mask = score > threshold
+    labels, n = ndi.label(mask)
+    spacing = np.asarray(spacing_mm, dtype=float)
+    size = 2 * np.ceil(separation_mm / spacing).astype(int) + 1
+    out = []
+    for lab, sl in enumerate(ndi.find_objects(labels), start=1):
+        if sl is None:
+            continue
+        own = labels[sl] == lab
+        local = np.where(own, score[sl], threshold)
+        origin = np.array([s.start for s in sl])
+        w = local - threshold
+        grid = np.indices(local.shape).reshape(3, -1).T  # (V, 3) local voxel indices
+        if np.all(np.asarray(local.shape) * spacing <= 2 * separation_mm):
+            peaks = [np.unravel_index(int(np.argmax(local)), local.shape)]
+        else:  # large group: its local maxima, best first, at least separation_mm apart
+            is_max = (
+                local == ndi.maximum_filter(local, size=size, mode="constant", cval=threshold)
+            ) & own
+            cand = np.argwhere(is_max)
+            cand = cand[np.argsort(-local[tuple(cand.T)])]
+            peaks = []
+            for c in cand:
+                if all(np.linalg.norm((c - p) * spacing) > separation_mm for p in peaks):
+                    peaks.append(tuple(c))
+        for peak in peaks:
+            near = (
+                np.linalg.norm((grid - np.array(peak)) * spacing, axis=1) <= separation_mm
+                if len(peaks) > 1
+                else np.ones(len(grid), bool)
+            )
+            ww = w.ravel() * near
+            centroid = (grid.T @ ww) / ww.sum() if ww.sum() > 0 else np.array(peak, float)
+            out.append(
+                (
+                    (origin + centroid) * spacing,
+                    (origin + np.array(peak)) * spacing,
+                    float(local[peak]),
+                    int((own.ravel() & near).sum()),
+                )
+            )
+    out.sort(key=lambda c: -c[2])
+    return out[:max_candidates]
+
+
+# --------------------------------------------------------------------------------------
+# step 5
+
+
+def fibonacci_directions(n: int) -> np.ndarray:
+    """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = np.pi * (1.0 + 5**0.5) * i
+    rho = np.sqrt(1.0 - z**2)
+    return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
+
+
+def _edge_points(image, spacing, centre_mm, radius_mm, settings, directions):
+    """Outer-edge points (M, 3) DCS mm around ``centre_mm``: one per ray at most."""
+    w = settings.edge_window_mm
+    radii = np.arange(
+        max(radius_mm - w - 1.5, 0.0), radius_mm + w + 1.5 + 1e-9, settings.ray_step_mm
+    )
+    pts = centre_mm + directions[:, None, :] * radii[None, :, None]  # (D, S, 3) mm
+    idx = (pts / spacing).reshape(-1, 3).T
+    prof = ndi.map_coordinates(image, idx, order=1, mode="constant", cval=np.nan)
+    prof = prof.reshape(len(directions), len(radii))
+    inside = radii <= radius_mm
+    ring = (radii >= radius_mm + 1.5) & (radii <= radius_mm + w + 1.5)
+    fg = np.nanpercentile(prof[:, inside], 90)
+    bg = np.nanpercentile(prof[:, ring], 20)
+    if not np.isfinite(fg) or not np.isfinite(bg) or fg <= bg:
+        return np.zeros((0, 3))
+    level = 0.5 * (fg + bg)
+    above = prof >= level
+    falling = above[:, :-1] & ~above[:, 1:] & np.isfinite(prof[:, 1:])  # (D, S-1)
+    # position of each falling crossing, linearly interpolated
+    p0, p1 = prof[:, :-1], prof[:, 1:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.clip((p0 - level) / (p0 - p1), 0.0, 1.0)
+    r_cross = radii[:-1] + t * settings.ray_step_mm
+    dist = np.where(falling, np.abs(r_cross - radius_mm), np.inf)
+    best = np.argmin(dist, axis=1)
+    ok = np.isfinite(dist[np.arange(len(directions)), best])
+    ok &= dist[np.arange(len(directions)), best] <= w
+    r_edge = r_cross[np.arange(len(directions)), best]
+    return centre_mm + directions[ok] * r_edge[ok, None]
+
+
+def _fit_sphere(points, centre0, radius0, f_scale_mm, iterations: int = 12):
+    """Robust sphere (centre, radius) through ``points``: Gauss-Newton with Cauchy weights.
+
+    The radius is kept within ±1.5 mm of ``radius0`` (the marker's size is known).
+    """
+    c, r = np.asarray(centre0, float).copy(), float(radius0)
+    for _ in range(iterations):
+        d = points - c
+        dist = np.linalg.norm(d, axis=1)
+        e = dist - r
+        w = 1.0 / (1.0 + (e / f_scale_mm) ** 2)
+        jac = np.concatenate([-d / np.maximum(dist, 1e-9)[:, None], -np.ones((len(e), 1))], 1)
+        jw = jac * w[:, None]
+        step = np.linalg.lstsq(jw.T @ jac, -jw.T @ e, rcond=None)[0]
+        c = c + step[:3]
+        r = float(np.clip(r + step[3], radius0 - 1.5, radius0 + 1.5))
+        if np.linalg.norm(step) < 1e-5:
+            break
+    return c, r
+
+
+def refine_centre(
+    voxels, spacing_mm, centre_dcs_mm, settings: DetectionSettings | None = None, directions=None
+):
+    """Sub-voxel centre of one marker from its outer edge (step 5).
+
+    A box around the coarse centre is lightly smoothed (``settings.refine_sigma_mm``). Rays
+    are cast from the current centre; on each, the falling crossing of the half level
+    between the marker (90th percentile inside the sphere) and the background (20th
+    percentile just outside) nearest to the expected radius is one edge point. A sphere is
+    fitted to the points with a robust loss, points off it by more than
+    ``settings.inlier_mm`` are dropped, it is refitted, and the rays recast from the new
+    centre (``settings.refine_iterations`` times). Since only the outer edge is used, a
+    hollow, capped or bubbled marker is centred where the sphere is, and the side where the
+    phantom touches (no falling edge there) simply gives no points.
+
+    Parameters
+    ----------
+    voxels : (K, I, J) the scan.
+    spacing_mm : (3,) voxel spacing.
+    centre_dcs_mm : (3,) coarse centre, DCS mm.
+    settings : detection settings (radius, rays, window, inlier distance).
+    directions : (D, 3) ray directions (default: ``settings.n_rays`` Fibonacci directions).
+
+    Returns (centre_dcs_mm (3,), radius_mm, n_inliers, rms_mm, ok). ``ok`` is False (and the
+    coarse centre returned) when too few edge points lie on a sphere.
+    """
+    settings = settings or DetectionSettings()
+    spacing = np.asarray(spacing_mm, dtype=float)
+    directions = fibonacci_directions(settings.n_rays) if directions is None else directions
+    centre0 = np.asarray(centre_dcs_mm, dtype=float)
+    # a smoothed box around the marker: room for the rays plus the centre's movement
+    reach = settings.radius_mm * 2 + settings.edge_window_mm + 1.5 + 3 * settings.refine_sigma_mm
+    shape = np.asarray(voxels.shape)
+    lo = np.clip(np.floor((centre0 - reach) / spacing).astype(int), 0, shape)
+    hi = np.clip(np.ceil((centre0 + reach) / spacing).astype(int) + 1, 0, shape)
+    if np.any(hi - lo < 3):
+        return centre0, float("nan"), 0, float("nan"), False
+    box = smooth(
+        voxels[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], spacing, settings.refine_sigma_mm
+    )
+    origin = lo * spacing
+    centre, radius = centre0 - origin, settings.radius_mm
+    start = centre.copy()
+    inliers = np.zeros((0, 3))
+    for _ in range(settings.refine_iterations):
+        pts = _edge_points(box, spacing, centre, settings.radius_mm, settings, directions)
+        if len(pts) < 0.2 * len(directions):
+            break
+        c, r = _fit_sphere(pts, centre, radius, f_scale_mm=0.5 * settings.inlier_mm)
+        res = np.abs(np.linalg.norm(pts - c, axis=1) - r)
+        keep = res <= settings.inlier_mm
+        if keep.sum() < 0.2 * len(directions):
+            break
+        c, r = _fit_sphere(pts[keep], c, r, f_scale_mm=0.5 * settings.inlier_mm)
+        if np.linalg.norm(c - start) > settings.radius_mm:
+            break
+        centre, radius, inliers = c, r, pts[keep]
+    if len(inliers) == 0:
+        return centre0, float("nan"), 0, float("nan"), False
+    rms = float(np.sqrt(np.mean((np.linalg.norm(inliers - centre, axis=1) - radius) ** 2)))
+    return centre + origin, radius, len(inliers), rms, True
+
+
+def refine_detection(
+    volume: Volume, detection: Detection, indices=None, settings: DetectionSettings | None = None
+) -> Detection:
+    """``detection`` with candidates ``indices`` (default: all) refined by ``refine_centre``."""
+    settings = settings or DetectionSettings()
+    indices = range(len(detection.candidates)) if indices is None else indices
+    directions = fibonacci_directions(settings.n_rays)
+    cands = list(detection.candidates)
+    for i in indices:
+        c = cands[i]
+        centre, radius, n_pts, rms, ok = refine_centre(
+            volume.voxels, volume.spacing_mm, c.peak_dcs_mm, settings, directions
+        )
+        cands[i] = dataclasses.replace(
+            c,
+            centre_dcs_mm=centre if ok else c.centroid_dcs_mm,
+            edge_points=n_pts,
+            edge_rms_mm=rms,
+            radius_mm=radius,
+            refined=ok,
+        )
+    return dataclasses.replace(detection, candidates=tuple(cands))
+
+
+# --------------------------------------------------------------------------------------
+# the pipeline
+
+
+def _phantom_centre(mask, spacing, marker_volume_vox):
+    labels, n = ndi.label(mask)
+    if n == 0:
+        return None
+    sizes = np.bincount(labels.ravel())[1:]
+    big = int(np.argmax(sizes))
+    if sizes[big] < 5 * marker_volume_vox:
+        return None
+    return np.asarray(ndi.center_of_mass(labels == big + 1)) * spacing
+
+
+def detect_markers(
+    volume: Volume, settings: DetectionSettings | None = None, workers: int = -1
+) -> Detection:
+    """Find marker candidates in a calibration scan (steps 1-6).
+
+    Parameters
+    ----------
+    volume : the scan (any orientation and spacing).
+    settings : ``DetectionSettings`` (defaults: the thesis's Ø10 mm sphere, 3 mm margin).
+    workers : FFT worker threads (−1: all cores).
+
+    Returns a ``Detection``: candidates (best first) with the thesis's centroid and the
+    refined centre in DCS mm. Fewer than ``settings.expected_count`` candidates is not an
+    error here; ``sunram_lab.calibration.calibrate`` decides what it can register.
+
+    Examples
+    --------
+    >>> from sunram_lab.calibration import detect_markers          # doctest: +SKIP
+    >>> detect_markers(volume).centres_dcs_mm.shape                # doctest: +SKIP
+    (6, 3)
+    """
+    settings = settings or DetectionSettings()
+    spacing = np.asarray(volume.spacing_mm, dtype=float)
+    smoothed = smooth(volume.voxels, spacing, settings.gaussian_sigma_mm)
+    otsu = otsu_threshold(smoothed)
+    template = sphere_template(
+        spacing, settings.marker_diameter_mm, settings.margin_mm, settings.shell_weight
+    )
+    # a perfect isolated marker on a binary image scores the sphere's (fractional) volume
+    perfect = float(template[template > 0].sum())
+    marker_vox = perfect
+    attempts = []
+    raw = []
+    factor = settings.threshold_factors[0]
+    mask = None
+    for factor in settings.threshold_factors:
+        mask = smoothed > otsu * factor
+        score = match_template(mask, template, workers=workers) / perfect
+        raw = candidates_from_score(
+            score, spacing, settings.score_threshold, settings.max_candidates
+        )
+        attempts.append((float(factor), len(raw)))
+        if len(raw) >= settings.expected_count:
+            break
+    candidates = tuple(
+        Candidate(
+            np.asarray(centroid),
+            np.asarray(centroid),
+            peak_score,
+            n_vox,
+            peak_dcs_mm=np.asarray(peak),
+        )
+        for centroid, peak, peak_score, n_vox in raw
+    )
+    detection = Detection(
+        candidates=candidates,
+        otsu_threshold=otsu,
+        threshold=otsu * factor,
+        threshold_factor=float(factor),
+        attempts=tuple(attempts),
+        phantom_centre_dcs_mm=_phantom_centre(mask, spacing, marker_vox),
+    )
+    return refine_detection(volume, detection, settings=settings) if settings.refine else detection

@@ -1,0 +1,146 @@
+"""Marker detection (II-C.1): template, Otsu, template matching, sub-voxel refinement."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from calib_synth import render
+
+from sunram_lab.calibration import markers as mk
+
+SETTINGS = mk.DetectionSettings()
+CLEAN_MM = 0.1  # issue target: clean scans, mean error < 0.1 mm
+NOISY_MM = 0.3  # SNR 8 with uneven markers
+WORST_MM = 0.6  # no marker further off, even where the phantom touches it
+
+
+def one_marker(
+    offset_vox,
+    spacing=(1.5, 1.5, 1.5),
+    kind="solid",
+    noise=0.0,
+    seed=0,
+    direction=(0, 0, 1.0),
+    boxes=(),
+    shape=(24, 24, 24),
+):
+    spacing = np.asarray(spacing, float)
+    centre = (np.asarray(shape) // 2 + np.asarray(offset_vox)) * spacing
+    rng = np.random.default_rng(seed)
+    vol = render(
+        shape, spacing, [(centre, 5.0, 1.0, kind, direction)], noise=noise, rng=rng, boxes=boxes
+    )
+    return vol, centre
+
+
+def nearest_error(points, centre):
+    return np.linalg.norm(np.asarray(points) - centre, axis=1).min()
+
+
+# -- template and threshold ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("spacing", [(1.5, 1.5, 1.5), (2.5, 1.2, 0.9)])
+def test_template_is_odd_centred_and_symmetric(spacing):
+    t = mk.sphere_template(spacing)
+    assert all(n % 2 == 1 for n in t.shape)
+    np.testing.assert_allclose(t, t[::-1, ::-1, ::-1], atol=1e-6)
+    assert t[tuple(n // 2 for n in t.shape)] == pytest.approx(1.0)
+    assert abs(t.sum()) < 1e-2 * t[t > 0].sum()  # balanced by default
+
+
+def test_thesis_template_margin_is_minus_one():
+    t = mk.sphere_template((1.5, 1.5, 1.5), shell_weight=-1.0)
+    assert t[0, 0, 0] == -1.0 and t.max() == 1.0
+    # side = diameter + 2 x 3 mm margin, rounded up to whole odd voxels
+    assert t.shape == (2 * int(np.ceil(8 / 1.5)) + 1,) * 3
+
+
+def test_otsu_splits_two_modes():
+    rng = np.random.default_rng(0)
+    values = np.r_[rng.normal(0.0, 0.1, 5000), rng.normal(1.0, 0.1, 1000)]
+    assert 0.3 < mk.otsu_threshold(values) < 0.7
+
+
+# -- no half-voxel bias --------------------------------------------------------------------
+
+
+def test_marker_between_voxels_is_found_there():
+    vol, centre = one_marker((0.5, 0.5, 0.5))
+    det = mk.detect_markers(vol)
+    assert len(det.candidates) == 1
+    # the thesis's centroid (odd, centred template) and the refined centre, both unbiased
+    assert nearest_error(det.centroids_dcs_mm, centre) < 0.05
+    assert nearest_error(det.centres_dcs_mm, centre) < 0.02
+
+
+def test_even_template_would_shift_by_half_a_voxel():
+    """Why the template is odd-sized: an even-sized one (sphere centred between its two middle
+    voxels) moves the match by half a voxel, 0.75 mm at 1.5 mm voxels."""
+    vol, centre = one_marker((0.0, 0.0, 0.0))
+    spacing = vol.spacing_mm
+    mask = mk.smooth(vol.voxels, spacing, 1.0) > 0.5
+    odd = mk.sphere_template(spacing)
+    x = (np.arange(12) - 5.5) * 1.5
+    r2 = x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2
+    even = np.where(r2 <= 25.0, 1.0, -(r2 <= 25.0).sum() / (r2 > 25.0).sum())
+    for template, expected_mm in ((odd, 0.0), (even, 0.75)):
+        score = mk.match_template(mask, template) / template[template > 0].sum()
+        found = mk.candidates_from_score(score, spacing, 0.4)[0][0]
+        assert np.abs(np.abs(found - centre) - expected_mm).max() < 0.1
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_subvoxel_positions_anisotropic(seed):
+    rng = np.random.default_rng(seed)
+    vol, centre = one_marker(rng.uniform(-0.5, 0.5, 3), spacing=(2.5, 1.2, 0.9), shape=(14, 30, 40))
+    assert nearest_error(mk.detect_markers(vol).centres_dcs_mm, centre) < CLEAN_MM
+
+
+# -- uneven markers, noise, the phantom ----------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["hollow", "cap", "bubble"])
+def test_uneven_marker_at_snr_8_is_centred_on_the_sphere(kind):
+    errors_refined, errors_thesis = [], []
+    for seed in range(4):
+        rng = np.random.default_rng(100 + seed)
+        direction = rng.normal(size=3)
+        vol, centre = one_marker(
+            rng.uniform(-0.5, 0.5, 3), kind=kind, noise=1 / 8, seed=seed, direction=direction
+        )
+        det = mk.detect_markers(vol)
+        errors_refined.append(nearest_error(det.centres_dcs_mm, centre))
+        errors_thesis.append(nearest_error(det.centroids_dcs_mm, centre))
+    assert np.mean(errors_refined) < NOISY_MM
+    assert np.max(errors_refined) < WORST_MM
+    if kind == "cap":  # the intensity centroid is pulled away from the cap; the edge fit is not
+        assert np.mean(errors_thesis) > 2 * np.mean(errors_refined)
+
+
+@pytest.mark.parametrize("gap_mm", [0.0, 1.0])
+def test_marker_touching_the_phantom_is_still_centred(gap_mm):
+    shape = (30, 30, 30)
+    vol, centre = one_marker(
+        (0.3, -0.2, 0.1), shape=shape, noise=1 / 8, boxes=[((0, 0, 0), (45.0, 45.0, 0.0), 0.0)]
+    )
+    # a block of phantom (as bright as the marker) whose face touches the sphere
+    face = centre[2] + 5.0 + gap_mm
+    box = ((0.0, 0.0, face), (45.0, 45.0, 45.0), 0.9)
+    vol = render(
+        shape,
+        vol.spacing_mm,
+        [(centre, 5.0, 1.0, "solid", (0, 0, 1.0))],
+        noise=1 / 8,
+        rng=np.random.default_rng(1),
+        boxes=[box],
+    )
+    det = mk.detect_markers(vol)
+    assert nearest_error(det.centres_dcs_mm, centre) < WORST_MM
+
+
+def test_candidate_order_and_limits():
+    vol, _ = one_marker((0, 0, 0))
+    det = mk.detect_markers(vol, dataclasses.replace(SETTINGS, max_candidates=0))
+    assert det.candidates == ()
+    assert det.attempts[0][0] == 1.0

@@ -1,0 +1,191 @@
+"""Correspondence, the whole ``calibrate`` chain on synthetic scans, and the command."""
+
+import json
+
+import numpy as np
+import pytest
+from calib_synth import calibration_scene, random_pose, render
+
+from sunram_lab import calibration, frames
+from sunram_lab.calibration import command
+from sunram_lab.calibration.correspondence import match_markers
+from sunram_lab.errors import CalibrationError
+from sunram_lab.robot.model import SUNRAM7
+
+MARKERS = np.asarray(SUNRAM7.markers_rbf_mm)
+NAMES = SUNRAM7.marker_names
+CLEAN_MM = 0.1
+NOISY_MM = 0.3
+WORST_MM = 0.6
+
+
+def moved_markers(rng, noise_mm=0.3):
+    pose = frames.make_transform(random_pose(rng), rng.uniform(-100, 100, 3))
+    return frames.apply(pose, MARKERS) + rng.normal(0, noise_mm, MARKERS.shape)
+
+
+# -- correspondence ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_correspondence_with_debris_and_shuffling(seed):
+    rng = np.random.default_rng(seed)
+    points = moved_markers(rng)
+    debris = points.mean(0) + rng.uniform(-100, 100, (6, 3))
+    cand = np.r_[points, debris]
+    order = rng.permutation(len(cand))
+    corr = match_markers(cand[order], MARKERS, NAMES)
+    np.testing.assert_array_equal(order[corr.candidate_of_marker], np.arange(6))
+
+
+def test_correspondence_with_one_missing_marker():
+    rng = np.random.default_rng(1)
+    points = moved_markers(rng)
+    cand = np.r_[np.delete(points, 2, axis=0), points.mean(0) + [[40.0, 0, 0]]]
+    corr = match_markers(cand, MARKERS, NAMES)
+    assert corr.n_matched == 5 and corr.candidate_of_marker[2] == -1
+    np.testing.assert_array_equal(corr.candidate_of_marker[[0, 1, 3, 4, 5]], [0, 1, 2, 3, 4])
+
+
+def test_correspondence_refuses_a_mirror_image():
+    rng = np.random.default_rng(2)
+    mirrored = moved_markers(rng, 0.0) * [1.0, -1.0, 1.0]
+    with pytest.raises(CalibrationError, match="mirrored"):
+        match_markers(mirrored, MARKERS, NAMES)
+
+
+def test_correspondence_names_what_was_found():
+    rng = np.random.default_rng(3)
+    with pytest.raises(CalibrationError, match=r"found 3 marker candidate\(s\).*red, green"):
+        match_markers(moved_markers(rng)[:3], MARKERS, NAMES)
+
+
+# -- the chain -----------------------------------------------------------------------------
+
+
+def located_errors(cal, truth):
+    return np.linalg.norm(cal.markers_dcs_mm - truth["markers_dcs_mm"], axis=1)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_clean_scan_calibrates_to_truth(seed):
+    rng = np.random.default_rng(seed)
+    vol, truth = calibration_scene(rng, MARKERS)
+    cal = calibration.calibrate(vol)
+    err = located_errors(cal, truth)
+    assert cal.found.all() and np.mean(err) < CLEAN_MM
+    np.testing.assert_allclose(cal.rbf_from_pcs, truth["rbf_from_pcs"], atol=0.05)
+    np.testing.assert_allclose(cal.rbf_from_dcs, cal.rbf_from_pcs @ vol.pcs_from_dcs)
+    assert cal.fre_mm < CLEAN_MM and cal.warnings == ()
+    assert 0 < cal.expected_tre_at_phantom_mm < cal.fre_mm
+
+
+def test_noisy_uneven_anisotropic_scan_with_debris():
+    rng = np.random.default_rng(10)
+    kinds = ["hollow", "cap", "bubble", "solid", "cap", "hollow"]
+    vol, truth = calibration_scene(
+        rng, MARKERS, spacing_mm=(2.0, 1.2, 1.2), kinds=kinds, noise=1 / 8, debris=3
+    )
+    cal = calibration.calibrate(vol)
+    err = located_errors(cal, truth)
+    assert cal.found.all()
+    assert np.mean(err) < NOISY_MM and np.max(err) < WORST_MM
+
+
+def test_marker_touching_phantom():
+    rng = np.random.default_rng(4)
+    vol, truth = calibration_scene(rng, MARKERS, noise=1 / 8, touch=1)
+    err = located_errors(calibration.calibrate(vol), truth)
+    assert np.max(err) < WORST_MM
+
+
+def test_one_marker_missing():
+    rng = np.random.default_rng(5)
+    vol, truth = calibration_scene(rng, MARKERS, drop=2, debris=2, noise=0.1)
+    cal = calibration.calibrate(vol)
+    assert cal.found.tolist() == [True, True, False, True, True, True]
+    assert np.isnan(cal.markers_dcs_mm[2]).all()
+    assert any("blue" in w for w in cal.warnings)
+    np.testing.assert_allclose(cal.rbf_from_pcs, truth["rbf_from_pcs"], atol=0.1)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_marker_half_outside_the_field_of_view(seed):
+    rng = np.random.default_rng(20 + seed)
+    vol, truth = calibration_scene(rng, MARKERS, half_out=seed, noise=1 / 8)
+    cal = calibration.calibrate(vol)
+    err = located_errors(cal, truth)
+    assert cal.found.sum() >= 5
+    assert np.nanmax(np.delete(err, seed)) < WORST_MM
+    assert np.isnan(err[seed]) or err[seed] < 1.0
+    np.testing.assert_allclose(cal.rbf_from_pcs, truth["rbf_from_pcs"], atol=0.2)
+
+
+def test_dim_marker_recovered_where_the_fit_predicts_it():
+    rng = np.random.default_rng(6)
+    intensities = np.array([1.0, 1.0, 0.3, 1.0, 1.0, 1.0])
+    vol, truth = calibration_scene(rng, MARKERS, intensities=intensities, phantom=False)
+    cal = calibration.calibrate(vol)
+    assert cal.found.all() and any("where the fit put them" in w for w in cal.warnings)
+    assert np.max(located_errors(cal, truth)) < WORST_MM
+
+
+def test_dim_markers_recovered_by_lowering_the_threshold():
+    rng = np.random.default_rng(7)
+    intensities = np.array([1.0, 0.3, 0.3, 0.3, 1.0, 1.0])  # only three pass Otsu's level
+    vol, truth = calibration_scene(rng, MARKERS, intensities=intensities, phantom=False)
+    cal = calibration.calibrate(vol)
+    assert cal.found.all() and cal.detection.threshold_factor < 1.0
+    assert np.max(located_errors(cal, truth)) < WORST_MM
+
+
+def test_three_markers_raise_naming_what_was_found():
+    spacing = np.array([1.5, 1.5, 1.5])
+    spheres = [
+        (np.array([20.0, 20.0, 20.0]) + [0, 50.0 * i, 0], 5.0, 1.0, "solid", (0, 0, 1))
+        for i in range(3)
+    ]
+    vol = render((28, 130, 28), spacing, spheres)
+    with pytest.raises(CalibrationError, match="found 3 marker candidate"):
+        calibration.calibrate(vol)
+
+
+# -- the command ---------------------------------------------------------------------------
+
+
+@pytest.fixture
+def scan(monkeypatch):
+    rng = np.random.default_rng(0)
+    vol, truth = calibration_scene(rng, MARKERS)
+    monkeypatch.setattr(command, "_load_volume", lambda path: vol)
+    return vol, truth
+
+
+def test_command_json(scan, capsys):
+    from sunram_lab.cli import main
+
+    assert main(["calibrate", "scan-folder", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [m["name"] for m in out["markers"]] == list(NAMES)
+    assert set(out["markers"][0]) >= {"name", "dcs_mm", "pcs_mm", "rbf_mm", "residual_mm"}
+    assert np.asarray(out["rbf_from_pcs"]).shape == (4, 4)
+    np.testing.assert_allclose([m["rbf_mm"] for m in out["markers"]], MARKERS, atol=0.2)
+    assert out["fre_mm"] < CLEAN_MM and out["expected_tre_mm"] > 0
+
+
+def test_command_text(scan, capsys):
+    from sunram_lab.cli import main
+
+    assert main(["calibrate", "scan-folder"]) == 0
+    text = capsys.readouterr().out
+    assert "rbf_from_pcs" in text and "FRE" in text and "expected TRE" in text
+    assert all(name in text for name in NAMES)
+
+
+def test_command_reports_failure(monkeypatch, capsys):
+    from sunram_lab.cli import main
+
+    vol = render((20, 20, 20), (1.5, 1.5, 1.5), [])
+    monkeypatch.setattr(command, "_load_volume", lambda path: vol)
+    assert main(["calibrate", "empty"]) == 2
+    assert "calibrate" in capsys.readouterr().err
