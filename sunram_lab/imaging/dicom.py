@@ -325,12 +325,21 @@ def _check_and_sort(frames: list[_Frame]) -> tuple[list[_Frame], float]:
 def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
     """Full read and pixel decode of one file; (dataset, raw stored values (frames, rows, cols))."""
     try:
-        ds = pydicom.dcmread(path)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            ds = pydicom.dcmread(path)
     except Exception as exc:
         raise DicomError(
             f"{path.name}: cannot be read ({type(exc).__name__}: {exc}); the file is probably "
             "truncated — copy it again or remove it"
         ) from exc
+    for w in caught:
+        if "end of file" in str(w.message).lower():
+            raise DicomError(
+                f"{path.name}: the file ends early ({w.message}): it is truncated — copy it "
+                "again from the scanner/PACS or remove it"
+            )
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if "PixelData" not in ds:
         raise DicomError(
             f"{path.name}: no {_tag('PixelData')}; the file is truncated or holds no image"
@@ -355,7 +364,8 @@ def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
     try:
         arr = ds.pixel_array
     except Exception as exc:
-        if ts.is_compressed:
+        missing_plugin = any(w in str(exc).lower() for w in ("plugin", "dependenc", "handler"))
+        if ts.is_compressed and missing_plugin:
             raise DicomError(
                 f"{path.name}: cannot decode {_tag('PixelData')} with transfer syntax "
                 f"{ts.name} ({ts}): {type(exc).__name__}: {str(exc).splitlines()[0]} — "
@@ -363,7 +373,8 @@ def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
             ) from exc
         raise DicomError(
             f"{path.name}: cannot decode {_tag('PixelData')} ({ts.name}): "
-            f"{type(exc).__name__}: {exc}; check BitsAllocated/Rows/Columns or re-export"
+            f"{type(exc).__name__}: {exc}; the data may be truncated or corrupt, or "
+            "BitsAllocated/Rows/Columns may be wrong — copy the file again or re-export"
         ) from exc
     arr = np.asarray(arr).reshape(frames, ds.Rows, ds.Columns).astype(np.int64)
     # BitsStored < BitsAllocated: clear unused high bits (overlays) and sign-extend if signed.
@@ -434,7 +445,12 @@ def read_series(
     """
     files = _list_files(path, recursive)
     if not files:
-        raise DicomError(f"{path}: the folder is empty; expected DICOM files of an MR series")
+        what = (
+            f"{path}: the folder is empty"
+            if isinstance(path, str | os.PathLike)
+            else ("no files given")
+        )
+        raise DicomError(f"{what}; expected DICOM files of an MR series")
     skipped: list[str] = []
     series: dict[str, list[tuple[Path, Dataset]]] = {}
     non_mr: dict[str, str] = {}

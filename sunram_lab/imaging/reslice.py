@@ -130,7 +130,7 @@ class Plane:
         return frames.make_transform(np.stack([self.read, self.phase, self.normal], 1), p00)
 
     @property
-    def pcs_from_pixel(self) -> np.ndarray:
+    def pcs_from_pixel_matrix(self) -> np.ndarray:
         """(4, 4): homogeneous pixel (row, col, 0, 1) -> PCS mm (third column: unit normal)."""
         dr, dc = self.pixel_spacing_mm
         t = self.pcs_from_ics
@@ -171,7 +171,7 @@ class Slice:
         rc = np.asarray(rc, dtype=float)
         if rc.ndim == 0 or rc.shape[-1] != 2:
             raise ValueError(f"rc: expected (..., 2) (row, col), got shape {rc.shape}")
-        m = self.plane.pcs_from_pixel
+        m = self.plane.pcs_from_pixel_matrix
         return rc[..., 0:1] * m[:3, 0] + rc[..., 1:2] * m[:3, 1] + m[:3, 3]
 
     def pixel_from_pcs(self, points_pcs) -> tuple[np.ndarray, np.ndarray]:
@@ -224,7 +224,7 @@ def reslice(
     offsets *= plane.thickness_mm
     # one map: homogeneous pixel (row, col, normal offset) -> fractional voxel index (k, i, j)
     index_from_pixel = np.diag([*(1 / volume.spacing_mm), 1.0]) @ (
-        volume.dcs_from_pcs @ plane.pcs_from_pixel
+        volume.dcs_from_pcs @ plane.pcs_from_pixel_matrix
     )
     rr, cc = np.meshgrid(np.arange(rows, dtype=float), np.arange(cols, dtype=float), indexing="ij")
     shape = np.array(volume.shape, dtype=float)

@@ -516,3 +516,15 @@ def test_write_rejects_sheared_geometry(tmp_path, integer_volume):
 def test_write_enhanced_rejects_bad_frame_order(tmp_path, integer_volume):
     with pytest.raises(DicomError, match="frame_order must permute"):
         write_enhanced(integer_volume, tmp_path / "e.dcm", frame_order=[0, 0, 1, 2, 3])
+
+
+def test_truncated_compressed_pixel_data(tmp_path):
+    files = stack_from_testfile("MR_small_RLE.dcm", tmp_path)
+    files[1].write_bytes(files[1].read_bytes()[:-2000])
+    with pytest.raises(DicomError, match=r"slice1: .*(truncated|cannot decode)"):
+        read_series(tmp_path)
+
+
+def test_empty_file_list():
+    with pytest.raises(DicomError, match="no files given"):
+        read_series([])

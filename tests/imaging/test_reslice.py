@@ -36,7 +36,7 @@ def test_plane_convention_normal_read_phase():
 def test_centre_is_between_middle_pixels(rng):
     r, ph, _ = _random_frame(rng)
     p = Plane([1.0, 2.0, 3.0], r, ph, fov_mm=(64, 96), matrix=(32, 48))
-    corners = frames.apply(p.pcs_from_pixel, [[0, 0, 0], [31, 47, 0]])
+    corners = frames.apply(p.pcs_from_pixel_matrix, [[0, 0, 0], [31, 47, 0]])
     np.testing.assert_allclose(corners.mean(axis=0), p.centre_pcs_mm, atol=GRID_TOL_MM)
 
 
