@@ -7,7 +7,8 @@ oblique; any voxel size), and renders:
 1. the noise-free signal with partial volume: voxels near an edge (``scene.
    edge_distance_bound_rbf`` below their half diagonal) are averaged over a regular grid of
    sub-voxel samples, ``ceil(voxel / supersample_mm)`` per axis; the others take the value
-   at their centre (exact: they hold one constant signal);
+   at their centre (exact: they hold one constant signal); optionally blurred by a Gaussian
+   point-spread function (``psf_sigma_mm``);
 2. a smooth multiplicative bias field (receive-coil sensitivity): ``1 + bias_strength·P``
    with P a random second-order polynomial of the scanner coordinates scaled to |P| ≤ 1
    over the field of view;
@@ -91,6 +92,8 @@ class ScanRecipe:
         (half of it outside), or None.
     breast_touches_marker : name of a marker the breast is moved against, or None.
     supersample_mm : largest sub-sample spacing for partial volume, mm.
+    psf_sigma_mm : Gaussian point-spread function (blur) applied before the bias field and
+        noise, σ in mm (0: none; box partial volume only).
     signal_scale : stored value of the PVC signal (float voxels before any DICOM scaling).
     description : one line for humans.
     """
@@ -115,6 +118,7 @@ class ScanRecipe:
     partial_marker: str | None = None
     breast_touches_marker: str | None = None
     supersample_mm: float = 0.4
+    psf_sigma_mm: float = 0.0
     signal_scale: float = 1000.0
     description: str = ""
 
@@ -161,6 +165,8 @@ class ScanRecipe:
                     f"{self.name}: marker feature {feature!r} for {marker!r} not one of "
                     f"{scene_mod.MARKER_FEATURES}"
                 )
+        if self.psf_sigma_mm < 0:
+            raise ValueError(f"{self.name}: psf_sigma_mm must be >= 0, got {self.psf_sigma_mm}")
         if self.debris_count < 0 or self.supersample_mm <= 0 or self.marker_contrast <= 0:
             raise ValueError(
                 f"{self.name}: debris_count >= 0, supersample_mm > 0, marker_contrast > 0"
@@ -540,6 +546,10 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
     breast_signal = full_scene.breast.signal if full_scene.breast is not None else 1.0
     signal = _render_signal(seen, rbf_from_dcs, spacing, matrix, recipe.supersample_mm)
     signal *= recipe.signal_scale / breast_signal
+    if recipe.psf_sigma_mm > 0:
+        from scipy import ndimage
+
+        signal = ndimage.gaussian_filter(signal, recipe.psf_sigma_mm / spacing, mode="constant")
     signal *= _bias_field(rng_bias, matrix, recipe.bias_strength)
     sigma = 0.0
     if recipe.snr is not None:

@@ -191,7 +191,8 @@ def test_dicom_round_trip_keeps_geometry(tmp_path):
     assert vol.shape == ref.shape
     np.testing.assert_allclose(vol.spacing_mm, ref.spacing_mm, atol=1e-4)
     np.testing.assert_allclose(vol.pcs_from_dcs, ref.pcs_from_dcs, atol=1e-4)
-    np.testing.assert_allclose(vol.voxels, ref.voxels, atol=0.05 * float(ref.voxels.max()) / 1000)
+    quantum = float(ref.voxels.max()) / (2**16 - 1)  # uint16 with one rescale slope
+    np.testing.assert_allclose(vol.voxels, ref.voxels, atol=quantum)
     assert (folder / "truth.json").exists()
 
 
@@ -202,3 +203,13 @@ def test_signal_centroid_truth():
     _, capped = render_calibration_scan(recipe)
     offset = capped.markers_signal_centroid_rbf_mm - capped.markers_rbf_mm
     assert np.linalg.norm(offset[capped.marker_names.index("red")]) > 0.3
+
+
+def test_psf_blurs_but_keeps_the_centroid():
+    recipe = ScanRecipe(seed=11, psf_sigma_mm=0.8, **CLEAN)
+    vol, truth = render_calibration_scan(recipe)
+    sharp, _ = render_calibration_scan(ScanRecipe(seed=11, **CLEAN))
+    assert vol.voxels.max() < sharp.voxels.max()
+    for m in range(6):
+        centroid = _marker_centroid_dcs(vol, truth.markers_dcs_mm[m], half_width_mm=8.0)
+        assert np.linalg.norm(centroid - truth.markers_dcs_mm[m]) < CENTROID_TOL_MM
