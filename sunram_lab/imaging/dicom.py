@@ -740,7 +740,8 @@ def write_series(
     folder : path
         Created if missing; existing files of the same name are overwritten.
     series_uid, study_uid, frame_of_reference_uid : str, optional
-        UIDs; generated when omitted.
+        UIDs; generated when omitted. SOP instance UIDs (and omitted study/frame-of-reference
+        UIDs) derive from the series UID, so the same volume and UIDs give identical files.
     bits_stored : int
         8..16; values use 0..2**bits_stored − 1 of the uint16 words.
     filename_pattern : str
@@ -763,12 +764,15 @@ def write_series(
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     series_uid = series_uid or pydicom.uid.generate_uid()
-    study_uid = study_uid or pydicom.uid.generate_uid()
-    frame_of_reference_uid = frame_of_reference_uid or pydicom.uid.generate_uid()
+    study_uid = study_uid or pydicom.uid.generate_uid(entropy_srcs=[series_uid, "study"])
+    frame_of_reference_uid = frame_of_reference_uid or pydicom.uid.generate_uid(
+        entropy_srcs=[series_uid, "frame of reference"]
+    )
     dk, dr, dc = volume.spacing_mm
     out = []
     for k in range(vox.shape[0]):
-        sop = pydicom.uid.generate_uid()
+        # deterministic from the series UID, so a rebuild with the same UIDs is byte-identical
+        sop = pydicom.uid.generate_uid(entropy_srcs=[series_uid, "slice", str(k)])
         ds = Dataset()
         ds.file_meta = _file_meta(pydicom.uid.MRImageStorage, sop)
         ds.SOPClassUID = pydicom.uid.MRImageStorage

@@ -528,3 +528,11 @@ def test_truncated_compressed_pixel_data(tmp_path):
 def test_empty_file_list():
     with pytest.raises(DicomError, match="no files given"):
         read_series([])
+
+
+def test_same_uids_give_identical_files(tmp_path, oblique_volume):
+    a = write_series(oblique_volume, tmp_path / "a", series_uid="1.2.826.0.1.3680043.9.7.1")
+    b = write_series(oblique_volume, tmp_path / "b", series_uid="1.2.826.0.1.3680043.9.7.1")
+    assert [f.read_bytes() for f in a] == [f.read_bytes() for f in b]
+    sops = {pydicom.dcmread(f).SOPInstanceUID for f in a}
+    assert len(sops) == len(a)
