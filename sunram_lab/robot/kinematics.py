@@ -110,7 +110,21 @@ def _const_matvec(m: np.ndarray, v: np.ndarray) -> list:
 
 
 def _rotate(axis: np.ndarray, sin: np.ndarray, one_minus_cos: np.ndarray, v: list) -> list:
-    """e^{ω̂θ} v = v + ω̂v sin θ + ω̂²v (1 − cos θ), eq. 6 applied to vectors (3 rows of (N,))."""
+    """e^{ω̂θ} v = v + ω̂v sin θ + ω̂²v (1 − cos θ), eq. 6 applied to vectors (3 rows of (N,)).
+
+    For an axis along ±x, ±y or ±z (all of Table I's) this is a planar rotation of the other
+    two coordinates, computed as such; any other axis takes the general form.
+    """
+    nonzero = np.flatnonzero(axis)
+    if len(nonzero) == 1:
+        k = int(nonzero[0])
+        a, b = (k + 1) % 3, (k + 2) % 3  # right-handed pair about axis k
+        s = sin * np.sign(axis[k])
+        c = 1.0 - one_minus_cos
+        out = list(v)
+        out[a] = c * v[a] - s * v[b]
+        out[b] = s * v[a] + c * v[b]
+        return out
     w = _hat(axis)
     wv = _const_matvec(w, v)
     wwv = _const_matvec(w @ w, v)
