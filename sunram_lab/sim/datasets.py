@@ -18,7 +18,7 @@ import json
 import time
 from pathlib import Path
 
-from .scans import ScanRecipe, write_scan
+from .scans import RENDER_VERSION, ScanRecipe, write_scan
 
 __all__ = [
     "RECIPES_DIR",
@@ -98,9 +98,10 @@ def build(
 ) -> list[Path]:
     """Render the recipe ``sets`` (default: all) as DICOM + ``truth.json`` under ``out``.
 
-    A scan whose folder holds a ``truth.json`` written from the same recipe is skipped unless
-    ``force``. ``only`` restricts to scans whose name is in it. Writes ``out/<set>/index.json``
-    (scan names, recipes). Returns the scan folders.
+    A scan whose folder holds a ``truth.json`` written from the same recipe by the same
+    ``scans.RENDER_VERSION`` is skipped unless ``force``. ``only`` restricts to scans whose
+    name is in it. Writes ``out/<set>/index.json`` (scan names, recipes). Returns the scan
+    folders.
     """
     out = CACHE_DIR if out is None else Path(out)
     sets = recipe_sets() if not sets else list(sets)
@@ -115,8 +116,10 @@ def build(
             folder = set_dir / recipe.name
             truth_file = folder / "truth.json"
             if not force and truth_file.exists():
-                old = json.loads(truth_file.read_text()).get("recipe")
-                if old == recipe.to_dict():
+                old = json.loads(truth_file.read_text())
+                if old.get("recipe") == recipe.to_dict() and (
+                    old.get("render_version") == RENDER_VERSION
+                ):
                     log(f"{set_name} {n}/{len(recipes)} {recipe.name}: up to date")
                     folders.append(folder)
                     continue

@@ -47,9 +47,14 @@ __all__ = [
     "render_calibration_scan",
     "write_scan",
     "ORIENTATIONS",
+    "RENDER_VERSION",
 ]
 
 ORIENTATIONS = ("axial", "sagittal", "coronal", "oblique")
+
+#: Bumped whenever the same recipe would render different voxels; cached scans written by
+#: another version are rebuilt by ``sunram-lab datasets build``.
+RENDER_VERSION = 1
 
 #: Nominal robot placement: RBF x -> LPS +x (patient left), RBF y (towards the breast) ->
 #: LPS -z (feet), RBF z (up, away from the table) -> LPS +y (posterior: the patient lies
@@ -243,7 +248,7 @@ class ScanTruth:
 
     def to_dict(self) -> dict:
         """JSON-ready mapping of the truth (arrays as nested lists, mm)."""
-        out = {"recipe": self.recipe.to_dict()}
+        out = {"render_version": RENDER_VERSION, "recipe": self.recipe.to_dict()}
         for f in dataclasses.fields(self):
             if f.name in ("recipe", "scene"):
                 continue
@@ -426,38 +431,58 @@ def _cut_at_marker(recipe, scene, pcs_from_rbf, axes, start, matrix, spacing):
 # --------------------------------------------------------------------------- rendering
 
 
+def _object_blocks(scene, rbf_from_dcs, spacing, matrix, pad_vox: int = 1) -> list:
+    """Index blocks (tuples of 3 slices) holding each box of ``scene.object_boxes_rbf_mm``.
+
+    Outside all blocks the signal is 0 (a pad of one voxel covers the partial-volume rim).
+    """
+    index_from_rbf = np.linalg.inv(rbf_from_dcs)
+    index_from_rbf[:3] /= spacing[:, None]
+    blocks = []
+    for lo, hi in scene_mod.object_boxes_rbf_mm(scene):
+        corners = np.array([[(lo, hi)[a][0], (lo, hi)[b][1], (lo, hi)[c][2]]
+                            for a in (0, 1) for b in (0, 1) for c in (0, 1)])  # fmt: skip
+        ijk = frames.apply(index_from_rbf, corners)
+        first = np.maximum(np.floor(ijk.min(axis=0)).astype(int) - pad_vox, 0)
+        last = np.minimum(np.ceil(ijk.max(axis=0)).astype(int) + pad_vox + 1, matrix)
+        if np.all(last > first):
+            blocks.append(tuple(slice(f, t) for f, t in zip(first, last, strict=True)))
+    return blocks
+
+
 def _render_signal(scene, rbf_from_dcs, spacing, matrix, supersample_mm, chunk=200_000):
-    """Noise-free partial-volume signal (K, I, J) float64 of ``scene`` on the scan grid."""
-    K, I, J = matrix
+    """Noise-free partial-volume signal (K, I, J) float64 of ``scene`` on the scan grid.
+
+    Works block by block (``_object_blocks``); blocks may overlap (a marker touching the
+    breast), and then write the same values twice.
+    """
     lin = rbf_from_dcs[:3, :3] * spacing  # columns: RBF step per k, i, j index
     origin = rbf_from_dcs[:3, 3]
-    k = np.arange(K, dtype=float)
-    i = np.arange(I, dtype=float)
-    j = np.arange(J, dtype=float)
-    pts = (
-        origin
-        + k[:, None, None, None] * lin[:, 0]
-        + i[None, :, None, None] * lin[:, 1]
-        + j[None, None, :, None] * lin[:, 2]
-    ).reshape(-1, 3)
     half_diag = 0.5 * float(np.linalg.norm(spacing))
-    bound = scene_mod.edge_distance_bound_rbf(scene, pts)
-    edge = np.flatnonzero(bound < half_diag)
-    smooth = np.flatnonzero(bound >= half_diag)
-    signal = np.zeros(len(pts))
-    # voxels holding one constant signal: their centre value is exact
-    # (evaluate only where the scene can be non-zero: the breast and debris interiors)
-    signal[smooth] = scene_mod.intensity_rbf(scene, pts[smooth])
-    # partial volume: mean over a regular sub-voxel grid
     counts = np.maximum(np.ceil(spacing / supersample_mm).astype(int), 1)
     grids = [((np.arange(c) + 0.5) / c - 0.5) for c in counts]
     sub = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, 3) @ lin.T  # (s, 3)
     step = max(1, chunk // len(sub))
-    for a in range(0, len(edge), step):
-        idx = edge[a : a + step]
-        p = pts[idx][:, None, :] + sub[None]
-        signal[idx] = scene_mod.intensity_rbf(scene, p).mean(axis=1)
-    return signal.reshape(K, I, J)
+    signal = np.zeros(matrix)
+    for block in _object_blocks(scene, rbf_from_dcs, spacing, matrix):
+        k, i, j = (np.arange(sl.start, sl.stop, dtype=float) for sl in block)
+        pts = (
+            origin
+            + k[:, None, None, None] * lin[:, 0]
+            + i[None, :, None, None] * lin[:, 1]
+            + j[None, None, :, None] * lin[:, 2]
+        ).reshape(-1, 3)
+        out = np.empty(len(pts))
+        near = scene_mod.edge_distance_bound_rbf(scene, pts) < half_diag
+        # voxels holding one constant signal: their centre value is exact
+        out[~near] = scene_mod.intensity_rbf(scene, pts[~near])
+        # partial volume: mean over a regular sub-voxel grid
+        edge = np.flatnonzero(near)
+        for a in range(0, len(edge), step):
+            idx = edge[a : a + step]
+            out[idx] = scene_mod.intensity_rbf(scene, pts[idx][:, None, :] + sub[None]).mean(axis=1)
+        signal[block] = out.reshape(signal[block].shape)
+    return signal
 
 
 def _bias_field(rng: np.random.Generator, matrix, strength: float) -> np.ndarray:
@@ -551,12 +576,14 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
 
         signal = ndimage.gaussian_filter(signal, recipe.psf_sigma_mm / spacing, mode="constant")
     signal *= _bias_field(rng_bias, matrix, recipe.bias_strength)
+    signal = signal.astype(np.float32)
     sigma = 0.0
     if recipe.snr is not None:
         sigma = recipe.signal_scale / recipe.snr
-        noise = rng_noise.standard_normal((2,) + matrix) * sigma
-        signal = np.hypot(signal + noise[0], noise[1])
-    voxels = signal.astype(np.float32)
+        noise = rng_noise.standard_normal((2,) + matrix, dtype=np.float32)
+        noise *= np.float32(sigma)
+        signal = np.hypot(signal + noise[0], noise[1])  # Rician: |S + n_re + i n_im|
+    voxels = signal
 
     mk = full_scene.markers
     names = tuple(mk.names)

@@ -38,6 +38,7 @@ __all__ = [
     "intensity_rbf",
     "edge_distance_bound_rbf",
     "roi_box_rbf_mm",
+    "object_boxes_rbf_mm",
     "random_marker_looks",
     "marker_look_feature",
     "random_debris",
@@ -449,6 +450,28 @@ def edge_distance_bound_rbf(scene: Scene, points_rbf) -> np.ndarray:
     for c in scene.markers.centres_rbf_mm:
         np.minimum(bound, np.maximum(_dist_xyz(xyz, c) - r, 0.0), out=bound)
     return bound.reshape(shape)
+
+
+def object_boxes_rbf_mm(scene: Scene) -> np.ndarray:
+    """(m, 2, 3) lower and upper corners, RBF mm, of boxes holding every non-zero signal.
+
+    Outside all of them ``intensity_rbf`` is 0 and there is no edge: renderers evaluate only
+    the voxels these boxes touch.
+    """
+    boxes = []
+    br = scene.breast
+    if br is not None:
+        top = br.centre_rbf_mm + br.semi_axes_mm
+        top[1] = min(top[1], br.base_y_mm)
+        boxes.append((br.centre_rbf_mm - br.semi_axes_mm, top))
+    for blob in scene.debris:
+        c = np.asarray(blob.centre_rbf_mm, dtype=float)
+        a = np.asarray(blob.semi_axes_mm, dtype=float)
+        boxes.append((c - a, c + a))
+    r = scene.markers.radius_mm
+    for c in scene.markers.centres_rbf_mm:
+        boxes.append((c - r, c + r))
+    return np.array(boxes, dtype=float).reshape(-1, 2, 3)
 
 
 def roi_box_rbf_mm(scene: Scene, margin_mm: float = 10.0) -> np.ndarray:
