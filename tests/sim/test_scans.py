@@ -213,3 +213,19 @@ def test_psf_blurs_but_keeps_the_centroid():
     for m in range(6):
         centroid = _marker_centroid_dcs(vol, truth.markers_dcs_mm[m], half_width_mm=8.0)
         assert np.linalg.norm(centroid - truth.markers_dcs_mm[m]) < CENTROID_TOL_MM
+
+
+def test_lesion_truth_points_at_the_lesion():
+    vol, truth = render_calibration_scan(ScanRecipe(seed=8, orientation="oblique", **CLEAN))
+    k, i, j = np.round(truth.lesions_dcs_mm / vol.spacing_mm).astype(int).T
+    np.testing.assert_allclose(vol.voxels[k, i, j], 1000.0 * truth.scene.lesions.signals, rtol=1e-4)
+    np.testing.assert_allclose(truth.lesions_rbf_mm[0], (33.47, 94.32, 23.93))
+
+
+@pytest.mark.parametrize("level", ["even", "fig11", "strong"])
+def test_unevenness_levels(level):
+    sc = scans.scene_for_recipe(ScanRecipe(seed=1, marker_unevenness=level))
+    n_even = sum(look.is_even for look in sc.markers.looks)
+    assert n_even == (6 if level == "even" else 0)
+    n_partial = sum(look.fill_fraction < 1 for look in sc.markers.looks)
+    assert n_partial == (2 if level == "strong" else 0)
