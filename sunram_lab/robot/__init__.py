@@ -1,6 +1,14 @@
 """The Sunram 7: model (Table I), kinematics (eq. 1-9), workspace maps (II-B.3)."""
 
 from ..errors import UnreachableError
+from .discretise import (
+    Discretisation,
+    grid_search,
+    joint_effect_search,
+    optimal_steps,
+    pareto_front,
+    round_steps,
+)
 from .kinematics import (
     REASONS,
     IKResult,
@@ -25,4 +33,10 @@ __all__ = [
     "IKResult",
     "REASONS",
     "UnreachableError",
+    "Discretisation",
+    "round_steps",
+    "grid_search",
+    "joint_effect_search",
+    "optimal_steps",
+    "pareto_front",
 ]

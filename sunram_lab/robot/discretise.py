@@ -1,0 +1,758 @@
+"""From a continuous joint configuration to integer steps (thesis II-E, eq. 21-22, Algorithm 2).
+
+The Sunram 7's pneumatic steppers reach only a lattice of configurations ``q = steps * step_size``.
+This module holds the thesis's three ways to pick a step vector for a target tip and needle
+direction, faithful enough to rerun its Table V, and one of ours:
+
+``round_steps``
+    Plain rounding of the exact steps of the IK solution (Table V, "Rounded").
+``grid_search``
+    Every step vector in a 10-per-joint box around the rounded one, 10^5 evaluations, vectorised
+    (Table V, "Grid"). Reading of "10 values per joint": offsets −5..+4 about the rounded steps,
+    joint 1 outermost (``itertools.product`` order), the printed iteration is the 1-based index
+    of the first best. That reading reproduces the printed iteration number of all five trials
+    of Table V from the printed configurations (e.g. trial 2: index 66786 = digits 6,6,7,8,6 =
+    offsets +1,+1,+2,+3,+1 from (−73, 21, 29, 53, −56)).
+``joint_effect_search``
+    Algorithm 2 with eq. 21-22: from the rounded steps, move the joint whose one-step effect has
+    the largest component along the tip error, in the direction of its sign, to an untried
+    configuration; two steps if all one-step moves were tried, and so on.
+``optimal_steps``
+    Ours: the step vector with the least tip error over the whole joint range among those whose
+    needle direction is within ``max_angle_deg`` of the asked one, with a certificate of
+    optimality (see ``OptimalityCertificate``).
+
+Why ``optimal_steps`` is exact. The needle direction depends on yaw θ1+θ2 and pitch θ3−θ4 only
+(``kinematics.direction_from_q``). An angle ≤ α to the asked direction (yaw0, pitch0) implies
+|pitch − pitch0| ≤ α and cos(pitch0)·|sin(yaw − yaw0)| ≤ sin α (the distance from the asked
+direction to the vertical plane of the needle), two linear bands in step space for the pairs
+(s1, s2) and (s3, s4). Write the tip as ``R(yaw) X(s3, s4, s5) + b(s1, s2)``: J1 and J2 rotate
+about z, J3 and J4 about x and J5 slides along the needle, so in the frame of the (s1, s2) pair
+the tip error is |X(s3, s4, s5) − T'(s1, s2)| with ``T' = R(−yaw)(T − b)``. X is
+``P(s3, s4) + d5 w(s3, s4)`` with ``P_x = 13.5`` mm and ``w_x = 0`` for every (s3, s4), so
+``|T'_x − 13.5|`` is a lower bound of the tip error of every candidate of that (s1, s2) pair,
+and for each (s1, s2, s3, s4) the error is a convex quadratic in d5, minimised over the integer
+steps by the floor or ceiling of the projection (clipped into J5's limits). Pairs are visited in
+increasing order of their bound; the search stops when the next bound is no better than the best
+error found. Every candidate of the bands is either evaluated exactly or has a lower bound
+no better than the result, so nothing within the tolerance is better. ``brute_force`` checks
+this on small boxes (tests/robot/test_discretise.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import time
+
+import numpy as np
+
+from ..errors import UnreachableError
+from .kinematics import _check_vec3, _forward_unchecked, inverse
+from .model import SUNRAM7, RobotModel
+
+__all__ = [
+    "Discretisation",
+    "OptimalityCertificate",
+    "angle_deg",
+    "evaluate_steps",
+    "exact_steps_for",
+    "round_steps",
+    "grid_search",
+    "joint_effect_search",
+    "optimal_steps",
+    "brute_force",
+    "pareto_front",
+    "error_at_angle",
+    "direction_from_angles",
+    "random_targets",
+    "GRID_OFFSETS",
+    "table_v_trials",
+]
+
+#: Grid search offsets about the rounded steps: 10 values per joint (Table V caption).
+GRID_OFFSETS = tuple(range(-5, 5))
+_COS_EPS = 1e-15  # cos rounding slack; far below the Pareto step of pareto_front
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimalityCertificate:
+    """Why no step vector within the tolerance is better than the one returned.
+
+    Attributes
+    ----------
+    max_angle_deg : the orientation tolerance asked.
+    n_yaw_pairs : admissible (s1, s2) pairs: within limits and the yaw band.
+    n_pitch_pairs : admissible (s3, s4) pairs: within limits and the pitch band.
+    n_candidates : ``n_yaw_pairs * n_pitch_pairs``, every (s1..s4) that can meet the tolerance;
+        each stands for all its s5 (the best s5 is found in closed form).
+    n_evaluated : candidates whose tip error was computed exactly.
+    pruned_lower_bound_mm : the least lower bound among the (s1, s2) pairs not evaluated
+        (``inf`` if none was pruned); it is ≥ the returned tip error.
+    """
+
+    max_angle_deg: float
+    n_yaw_pairs: int
+    n_pitch_pairs: int
+    n_candidates: int
+    n_evaluated: int
+    pruned_lower_bound_mm: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Discretisation:
+    """One integer step vector for a target, and how it was found.
+
+    Attributes
+    ----------
+    method : "rounding", "grid", "joint_effect", "optimal" or "brute_force".
+    steps : (5,) int step vector.
+    q : (5,) its configuration, rad/mm.
+    tip_mm : (3,) its needle tip, RBF mm.
+    tip_error_mm : distance from the target tip, mm.
+    angle_deg : angle between its needle and the asked direction, degrees.
+    iteration : the thesis's "Iter." column: 1-based index of the best evaluation (grid), the
+        iteration that reached it (joint effect; 0 = the rounded start); None otherwise.
+    evaluations : tip positions computed.
+    seconds : wall time of the search.
+    history_mm : joint effect only: (iterations + 1,) tip error of the configuration of each
+        iteration (index 0 = the rounded start).
+    certificate : optimal only: the evidence of optimality.
+    """
+
+    method: str
+    steps: np.ndarray
+    q: np.ndarray
+    tip_mm: np.ndarray
+    tip_error_mm: float
+    angle_deg: float
+    iteration: int | None = None
+    evaluations: int = 1
+    seconds: float = 0.0
+    history_mm: np.ndarray | None = None
+    certificate: OptimalityCertificate | None = None
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary (the ``sunram-lab discretise --json`` object)."""
+        out = {
+            "method": self.method,
+            "steps": [int(s) for s in self.steps],
+            "q": [float(v) for v in self.q],
+            "tip_mm": [float(v) for v in self.tip_mm],
+            "tip_error_mm": float(self.tip_error_mm),
+            "angle_deg": float(self.angle_deg),
+            "seconds": float(self.seconds),
+            "evaluations": int(self.evaluations),
+            "iteration": self.iteration,
+        }
+        if self.certificate is not None:
+            out["certificate"] = dataclasses.asdict(self.certificate)
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def _unit(direction) -> np.ndarray:
+    d = _check_vec3(direction, "direction")
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    if np.any(n < 1e-12):
+        raise ValueError("direction: has zero length; pass a needle direction vector")
+    return d / n
+
+
+def _check_target(tip, direction):
+    tip = _check_vec3(tip, "tip")
+    if tip.shape != (3,):
+        raise ValueError(f"tip: expected shape (3,) (one target, RBF mm), got {tip.shape}")
+    d = _unit(direction)
+    if d.shape != (3,):
+        raise ValueError(f"direction: expected shape (3,), got {d.shape}")
+    return tip, d
+
+
+def _check_angle(max_angle_deg: float) -> float:
+    a = float(max_angle_deg)
+    if not (np.isfinite(a) and 0.0 <= a <= 45.0):
+        raise ValueError(
+            "max_angle_deg: expected an orientation tolerance in [0, 45] degrees, "
+            f"got {max_angle_deg}"
+        )
+    return np.radians(a)
+
+
+def angle_deg(direction_a, direction_b) -> np.ndarray:
+    """Angle (...) in degrees between needle directions (..., 3) (any non-zero lengths).
+
+    Computed as atan2(|a × b|, a · b), accurate for small angles.
+    """
+    a, b = _unit(direction_a), _unit(direction_b)
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+
+
+def _yaw_pitch(d: np.ndarray):
+    return np.arctan2(-d[..., 0], d[..., 1]), np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
+
+
+def _tips(steps: np.ndarray, model: RobotModel):
+    return _forward_unchecked(steps.astype(float) * model.step_size, model)
+
+
+def _in_limits(steps: np.ndarray, model: RobotModel) -> np.ndarray:
+    return np.all((steps >= model.step_lower) & (steps <= model.step_upper), axis=-1)
+
+
+def evaluate_steps(
+    steps, tip, direction, model: RobotModel = SUNRAM7, method: str = "given", **extra
+) -> Discretisation:
+    """The tip error and needle angle of one integer step vector (5,) for a target.
+
+    Raises
+    ------
+    ValueError if ``steps`` is not 5 integers within the joint limits.
+    """
+    tip, d = _check_target(tip, direction)
+    steps = np.asarray(steps)
+    q = model.q_from_steps(steps)
+    if steps.shape != (5,):
+        raise ValueError(f"steps: expected shape (5,), got {steps.shape}")
+    steps = steps.astype(np.int64)
+    if not _in_limits(steps, model):
+        raise ValueError(
+            f"steps {steps.tolist()} outside the joint limits "
+            f"[{model.step_lower.tolist()}, {model.step_upper.tolist()}]"
+        )
+    t, u = _forward_unchecked(q, model)
+    return Discretisation(
+        method=method,
+        steps=steps,
+        q=q,
+        tip_mm=t,
+        tip_error_mm=float(np.linalg.norm(t - tip)),
+        angle_deg=float(angle_deg(u, d)),
+        **extra,
+    )
+
+
+def exact_steps_for(tip, direction, model: RobotModel = SUNRAM7) -> np.ndarray:
+    """Continuous step counts (5,) of the IK solution (eq. 8-9); raises ``UnreachableError``."""
+    tip, d = _check_target(tip, direction)
+    return model.exact_steps(inverse(tip, d, model))
+
+
+# --------------------------------------------------------------------------------------------
+# the thesis's methods
+
+
+def round_steps(tip, direction, model: RobotModel = SUNRAM7) -> Discretisation:
+    """Table V "Rounded": the nearest integer of each exact step count of the IK solution.
+
+    Parameters
+    ----------
+    tip : (3,) target needle tip, RBF mm.
+    direction : (3,) asked needle direction, RBF (normalised here).
+
+    Raises
+    ------
+    UnreachableError
+        If the IK has no solution within the joint limits, or rounding leaves them.
+
+    Examples
+    --------
+    >>> r = round_steps([9.90, 109.25, 55.59], [-0.0674, 0.9964, -0.0507])
+    >>> r.steps.tolist(), round(r.tip_error_mm, 2)
+    ([6, 8, 34, 39, -26], 0.23)
+    """
+    t0 = time.perf_counter()
+    steps = np.rint(exact_steps_for(tip, direction, model)).astype(np.int64)
+    if not _in_limits(steps, model):
+        raise UnreachableError(
+            f"rounded steps {steps.tolist()} leave the joint limits "
+            f"[{model.step_lower.tolist()}, {model.step_upper.tolist()}]; use optimal_steps",
+            reason="rounding leaves the joint limits",
+        )
+    res = evaluate_steps(steps, tip, direction, model, method="rounding")
+    return dataclasses.replace(res, seconds=time.perf_counter() - t0)
+
+
+def _start(tip, direction, start, model):
+    if start is None:
+        return round_steps(tip, direction, model).steps
+    start = np.asarray(start)
+    model.q_from_steps(start)  # validates integers and shape
+    return start.astype(np.int64)
+
+
+def grid_search(
+    tip, direction, model: RobotModel = SUNRAM7, start=None, offsets=GRID_OFFSETS
+) -> Discretisation:
+    """Table V "Grid": every step vector ``start + o``, o in ``offsets``^5, the least tip error.
+
+    10 offsets per joint give the thesis's 100,000 evaluations, computed in one vectorised FK.
+    Configurations beyond a joint limit are skipped (never returned).
+
+    Parameters
+    ----------
+    tip, direction : the target (RBF mm; any non-zero length).
+    start : (5,) int, the centre; default the rounded steps (``round_steps``).
+    offsets : the step offsets per joint; default −5..+4 (see the module docstring).
+
+    Returns
+    -------
+    Discretisation with ``iteration`` = the 1-based index of the first best in
+    ``itertools.product(offsets, repeat=5)`` order (joint 1 outermost), as Table V prints it.
+    """
+    t0 = time.perf_counter()
+    tip, d = _check_target(tip, direction)
+    centre = _start(tip, direction, start, model)
+    off = np.asarray(offsets, dtype=np.int64)
+    grid = np.stack(np.meshgrid(*([off] * 5), indexing="ij"), axis=-1).reshape(-1, 5)
+    steps = centre + grid
+    t, _ = _tips(steps, model)
+    err = np.linalg.norm(t - tip, axis=-1)
+    err[~_in_limits(steps, model)] = np.inf
+    best = int(np.argmin(err))  # the first of equals, as a strict "<" loop keeps it
+    if not np.isfinite(err[best]):
+        raise UnreachableError(
+            "grid search: every configuration leaves the joint limits", reason="joint limits"
+        )
+    res = evaluate_steps(
+        steps[best], tip, d, model, method="grid", iteration=best + 1, evaluations=len(steps)
+    )
+    return dataclasses.replace(res, seconds=time.perf_counter() - t0)
+
+
+def joint_effect_search(
+    tip,
+    direction,
+    model: RobotModel = SUNRAM7,
+    iterations: int = 1000,
+    start=None,
+    normalise_effects: bool = False,
+) -> Discretisation:
+    """Table V "Joint": the joint-effect search of Algorithm 2 (eq. 21-22).
+
+    Each iteration at the current steps c (Algorithm 2):
+
+    1. effect vectors ``v_i = t(c + e_i) − t(c)`` of one step of each joint (eq. 21);
+    2. target error ``t_e = target − t(c)``; weights ``w_i = v_i · t_e / |t_e|`` (eq. 22);
+    3. joints ordered by ``|w_i|``, largest first; the sign of ``w_i`` gives the direction;
+    4. for k = 1, 2, ... ("Max Steps"): for the ordered joints, the first ``c + k sign(w_i) e_i``
+       not tried before (and within the joint limits) becomes the next iteration's
+       configuration.
+
+    Every configuration's error is saved; the result is the best of them.
+
+    Parameters
+    ----------
+    iterations : number of moves (Table V: 1000).
+    start : (5,) int; default the rounded steps (Algorithm 2: "round(exact joint steps)").
+    normalise_effects : use ``v_i / |v_i|`` in eq. 22, as the text's "normalized joint effects"
+        reads; False (default) is eq. 22 as printed.
+
+    Returns
+    -------
+    Discretisation with ``iteration`` = the iteration at which the best was reached (0 = start)
+    and ``history_mm`` (iterations + 1,) the error of each iteration's configuration.
+    """
+    t0 = time.perf_counter()
+    tip, d = _check_target(tip, direction)
+    if int(iterations) < 0:
+        raise ValueError(f"iterations: expected a count ≥ 0, got {iterations}")
+    c = _start(tip, direction, start, model)
+    lo, hi = model.step_lower, model.step_upper
+    eye = np.eye(5, dtype=np.int64)
+    tried = {tuple(c)}
+    history = np.empty(int(iterations) + 1)
+    best_err, best_steps, best_it = np.inf, c, 0
+    evaluations = 0
+    max_k = int(np.max(hi - lo))
+    for it in range(int(iterations) + 1):
+        # eq. 21: the current tip and the tip after one more step of each joint, in one FK
+        t, _ = _tips(np.vstack([c, c + eye]), model)
+        evaluations += 6
+        tc = t[0]
+        err = float(np.linalg.norm(tip - tc))
+        history[it] = err
+        if err < best_err:
+            best_err, best_steps, best_it = err, c.copy(), it
+        if it == int(iterations):
+            break
+        v = t[1:] - tc  # eq. 21
+        te = tip - tc
+        if normalise_effects:
+            v = v / np.linalg.norm(v, axis=1, keepdims=True)
+        w = v @ te / np.linalg.norm(te)  # eq. 22
+        order = np.argsort(-np.abs(w), kind="stable")
+        sign = np.where(w >= 0, 1, -1)
+        moved = False
+        for k in range(1, max_k + 1):  # Algorithm 2: "for Max Steps"
+            for i in order:  # "for Ordered Joints"
+                cand = c + k * sign[i] * eye[i]
+                key = tuple(cand)
+                if key in tried or cand[i] < lo[i] or cand[i] > hi[i]:
+                    continue
+                tried.add(key)
+                c, moved = cand, True
+                break
+            if moved:
+                break
+        if not moved:  # every move along every joint tried: nothing new to visit
+            history = history[: it + 1]
+            break
+    res = evaluate_steps(
+        best_steps,
+        tip,
+        d,
+        model,
+        method="joint_effect",
+        iteration=best_it,
+        evaluations=evaluations,
+        history_mm=history,
+    )
+    return dataclasses.replace(res, seconds=time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------------------------
+# ours
+
+
+def _pairs(lo_a, hi_a, lo_b, hi_b, a, b, centre, half, sign_b):
+    """Integer pairs (sa, sb) within limits with |a sa + sign_b b sb − centre| ≤ half (+eps)."""
+    sa = np.arange(lo_a, hi_a + 1)
+    eps = 1e-9
+    if sign_b > 0:
+        lo = np.ceil((centre - half - a * sa) / b - eps)
+        hi = np.floor((centre + half - a * sa) / b + eps)
+    else:
+        lo = np.ceil((a * sa - centre - half) / b - eps)
+        hi = np.floor((a * sa - centre + half) / b + eps)
+    lo = np.maximum(lo, lo_b).astype(np.int64)
+    hi = np.minimum(hi, hi_b).astype(np.int64)
+    count = np.maximum(hi - lo + 1, 0)
+    rep_a = np.repeat(sa, count)
+    start = np.repeat(lo - np.concatenate([[0], np.cumsum(count)[:-1]]), count)
+    rep_b = start + np.arange(count.sum())
+    return rep_a, rep_b
+
+
+def optimal_steps(
+    tip,
+    direction,
+    max_angle_deg: float = 2.0,
+    model: RobotModel = SUNRAM7,
+    step_lower=None,
+    step_upper=None,
+    chunk: int = 32,
+) -> Discretisation:
+    """Ours: the least tip error of any step vector with the needle within a tolerance.
+
+    Exhaustive over the joint range (or the box ``step_lower..step_upper``), with the
+    certificate of the module docstring.
+
+    Parameters
+    ----------
+    tip : (3,) target tip, RBF mm.
+    direction : (3,) asked needle direction, RBF.
+    max_angle_deg : orientation tolerance, degrees, in [0, 45] (default 2°).
+    step_lower, step_upper : (5,) int, optional box (default: the joint limits), for checks.
+    chunk : (s1, s2) pairs evaluated per vectorised batch.
+
+    Returns
+    -------
+    Discretisation with ``certificate``. Ties in tip error go to the smaller angle.
+
+    Raises
+    ------
+    UnreachableError
+        If no step vector within the limits points within the tolerance.
+
+    Examples
+    --------
+    >>> r = optimal_steps([9.90, 109.25, 55.59], [-0.0674, 0.9964, -0.0507], 2.0)
+    >>> bool(r.tip_error_mm < 0.04 and r.angle_deg <= 2.0)
+    True
+    """
+    t0 = time.perf_counter()
+    tip, d0 = _check_target(tip, direction)
+    alpha = _check_angle(max_angle_deg)
+    lo = model.step_lower if step_lower is None else np.maximum(step_lower, model.step_lower)
+    hi = model.step_upper if step_upper is None else np.minimum(step_upper, model.step_upper)
+    lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
+    a = model.step_size
+    yaw0, pitch0 = _yaw_pitch(d0)
+    cos_alpha = np.cos(alpha)
+
+    # pitch band: |a3 s3 − a4 s4 − pitch0| ≤ α
+    s3, s4 = _pairs(lo[2], hi[2], lo[3], hi[3], a[2], a[3], pitch0, alpha, -1)
+    # yaw band: cos(pitch0) |sin Δyaw| ≤ sin α, i.e. |Δyaw| ≤ asin(sin α / cos pitch0)
+    if alpha < np.pi / 2 - abs(pitch0) and np.sin(alpha) < np.cos(pitch0):
+        half_yaw = np.arcsin(np.sin(alpha) / np.cos(pitch0))
+    else:
+        half_yaw = np.pi
+    s1, s2 = _pairs(lo[0], hi[0], lo[1], hi[1], a[0], a[1], yaw0, half_yaw, +1)
+    n_yaw, n_pitch = len(s1), len(s3)
+    none_msg = (
+        f"no step vector within the joint limits points within {max_angle_deg}° of "
+        f"direction {np.round(d0, 4).tolist()}; allow a larger max_angle_deg"
+    )
+    if n_yaw == 0 or n_pitch == 0:
+        raise UnreachableError(none_msg, reason="orientation tolerance")
+
+    # (s3, s4) part in the frame of the J1/J2 pair: X = P + d5 w (P_x = 13.5, w_x = 0)
+    pitch = a[2] * s3 - a[3] * s4
+    q34 = np.zeros((n_pitch, 5))
+    q34[:, 2], q34[:, 3] = a[2] * s3, a[3] * s4
+    p_k, w_k = _forward_unchecked(q34, model)
+    exact_x = bool(np.all(np.abs(w_k[:, 0]) < 1e-12))
+    px_lo, px_hi = p_k[:, 0].min(), p_k[:, 0].max()
+
+    # (s1, s2) part: tip = R(yaw) X + b, T' = R(−yaw)(T − b)
+    th1, th2 = a[0] * s1, a[1] * s2
+    yaw = th1 + th2
+    p1, p2 = model.points_mm[0], model.points_mm[1]
+    c1, n1 = np.cos(th1), np.sin(th1)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    r = p2 - p1
+    bx = p1[0] + c1 * r[0] - n1 * r[1] - (cy * p2[0] - sy * p2[1])
+    by = p1[1] + n1 * r[0] + c1 * r[1] - (sy * p2[0] + cy * p2[1])
+    ux, uy = tip[0] - bx, tip[1] - by
+    # J1 and J2 turn about z, so T'_z = T_z
+    tj = np.stack([cy * ux + sy * uy, -sy * ux + cy * uy, np.full(n_yaw, tip[2])], axis=-1)
+    bound = (
+        np.maximum(np.maximum(px_lo - tj[:, 0], tj[:, 0] - px_hi), 0.0)
+        if exact_x
+        else np.zeros(n_yaw)
+    )
+    order = np.argsort(bound, kind="stable")
+
+    cos_p0, sin_p0 = np.cos(pitch0), np.sin(pitch0)
+    cos_pk, sin_pk = np.cos(pitch), np.sin(pitch)
+    best = (np.inf, np.inf, None)  # (error, angle, (j, k, s5))
+    evaluated = 0
+    visited = np.zeros(n_yaw, dtype=bool)
+    a5, lo5, hi5 = a[4], lo[4], hi[4]
+    for startj in range(0, n_yaw, chunk):
+        js = order[startj : startj + chunk]
+        if bound[js[0]] >= best[0]:
+            break
+        js = js[bound[js] < best[0]]
+        visited[js] = True
+        # exact angle of every (j, k): cos = cos p cos p0 cos Δyaw + sin p sin p0
+        cosang = (
+            cos_pk[None, :] * cos_p0 * np.cos(yaw[js] - yaw0)[:, None] + sin_pk[None, :] * sin_p0
+        )
+        ok = cosang >= cos_alpha - _COS_EPS
+        jj, kk = np.nonzero(ok)
+        evaluated += len(jj)
+        if len(jj) == 0:
+            continue
+        rel = tj[js[jj]] - p_k[kk]  # (M, 3)
+        proj = np.sum(rel * w_k[kk], axis=1) / a5  # continuous s5 (eq. J5 along the needle)
+        cand = np.stack([np.floor(proj), np.floor(proj) + 1], axis=1)
+        cand = np.clip(cand, lo5, hi5)
+        resid = rel[:, None, :] - cand[..., None] * a5 * w_k[kk][:, None, :]
+        err2 = np.sum(resid**2, axis=-1)
+        pick = np.argmin(err2, axis=1)
+        e = np.sqrt(err2[np.arange(len(jj)), pick])
+        ang = np.arccos(np.clip(cosang[jj, kk], -1.0, 1.0))
+        m = np.lexsort((ang, e))[0]
+        if (e[m], ang[m]) < best[:2]:
+            best = (float(e[m]), float(ang[m]), (js[jj[m]], kk[m], int(cand[m, pick[m]])))
+    if best[2] is None:
+        raise UnreachableError(none_msg, reason="orientation tolerance")
+    j, k, s5 = best[2]
+    pruned_bound = float(bound[~visited].min()) if not visited.all() else np.inf
+    steps = np.array([s1[j], s2[j], s3[k], s4[k], s5], dtype=np.int64)
+    cert = OptimalityCertificate(
+        max_angle_deg=float(max_angle_deg),
+        n_yaw_pairs=n_yaw,
+        n_pitch_pairs=n_pitch,
+        n_candidates=n_yaw * n_pitch,
+        n_evaluated=evaluated,
+        pruned_lower_bound_mm=pruned_bound,
+    )
+    res = evaluate_steps(
+        steps, tip, d0, model, method="optimal", certificate=cert, evaluations=evaluated
+    )
+    return dataclasses.replace(res, seconds=time.perf_counter() - t0)
+
+
+def brute_force(
+    tip, direction, step_lower, step_upper, max_angle_deg: float = 2.0, model: RobotModel = SUNRAM7
+) -> Discretisation:
+    """Every step vector in the box ``step_lower..step_upper`` (5,), the least tip error.
+
+    The reference ``optimal_steps`` is held to on small boxes. Ties go to the smaller angle.
+    """
+    t0 = time.perf_counter()
+    tip, d0 = _check_target(tip, direction)
+    alpha = _check_angle(max_angle_deg)
+    lo = np.maximum(np.asarray(step_lower, np.int64), model.step_lower)
+    hi = np.minimum(np.asarray(step_upper, np.int64), model.step_upper)
+    axes = [np.arange(lo[i], hi[i] + 1) for i in range(5)]
+    steps = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 5)
+    t, u = _tips(steps, model)
+    err = np.linalg.norm(t - tip, axis=-1)
+    ang = np.radians(angle_deg(u, d0))
+    ok = ang <= alpha + 1e-9
+    if not np.any(ok):
+        raise UnreachableError(
+            f"brute force: nothing in the box within {max_angle_deg}°",
+            reason="orientation tolerance",
+        )
+    idx = np.nonzero(ok)[0]
+    best = idx[np.lexsort((ang[idx], err[idx]))[0]]
+    res = evaluate_steps(steps[best], tip, d0, model, method="brute_force", evaluations=len(steps))
+    return dataclasses.replace(res, seconds=time.perf_counter() - t0)
+
+
+def pareto_front(
+    tip,
+    direction,
+    max_angle_deg: float = 5.0,
+    model: RobotModel = SUNRAM7,
+    max_error_mm: float = 1.0,
+):
+    """The Pareto front of tip error against needle angle, up to ``max_angle_deg``.
+
+    Exact: starting at the tolerance ``max_angle_deg``, the optimum's own angle minus a hair
+    is the next tolerance, until no step vector is left or the error exceeds ``max_error_mm``.
+    Every step vector within the joint limits, ``max_angle_deg`` and ``max_error_mm`` is
+    dominated by (or equal to) a row.
+
+    Returns
+    -------
+    pandas.DataFrame with columns ``angle_deg``, ``tip_error_mm``, ``steps`` (tuples), sorted
+    by increasing angle (so decreasing error).
+    """
+    import pandas as pd
+
+    rows = []
+    alpha = float(max_angle_deg)
+    while alpha >= 0:
+        try:
+            r = optimal_steps(tip, direction, alpha, model)
+        except UnreachableError:
+            break
+        if r.tip_error_mm > max_error_mm:
+            break
+        if rows and r.angle_deg >= rows[-1]["angle_deg"]:
+            break  # no progress (rounding at the tolerance boundary): stop rather than loop
+        rows.append(
+            {
+                "angle_deg": r.angle_deg,
+                "tip_error_mm": r.tip_error_mm,
+                "steps": tuple(int(s) for s in r.steps),
+            }
+        )
+        alpha = r.angle_deg - max(1e-6, 1e-5 * r.angle_deg)
+    return pd.DataFrame(rows[::-1], columns=["angle_deg", "tip_error_mm", "steps"])
+
+
+def error_at_angle(front, angle_deg_value) -> float:
+    """Least tip error (mm) of a ``pareto_front`` table with the needle within an angle (°)."""
+    sel = front[front["angle_deg"] <= angle_deg_value + 1e-9]
+    return float(sel["tip_error_mm"].min()) if len(sel) else float("inf")
+
+
+# --------------------------------------------------------------------------------------------
+# rerunning Table V
+
+
+def direction_from_angles(steps, angles_deg, guess, model: RobotModel = SUNRAM7) -> np.ndarray:
+    """The unit direction whose angles to the needles of ``steps`` (n, 5) are ``angles_deg`` (n,).
+
+    Table V prints its directions to two decimals, too coarse to rerun its searches; the three
+    needle angles it prints per trial pin the direction it used. Least squares in (yaw, pitch)
+    from ``guess`` (3,), e.g. the printed direction.
+    """
+    from scipy.optimize import least_squares
+
+    steps = np.asarray(steps)
+    _, u = _tips(steps.astype(np.int64), model)
+    target = np.asarray(angles_deg, float)
+    y0, p0 = _yaw_pitch(_unit(guess))
+
+    def d_of(x):
+        return np.array([-np.sin(x[0]) * np.cos(x[1]), np.cos(x[0]) * np.cos(x[1]), np.sin(x[1])])
+
+    def resid(x):
+        return angle_deg(u, d_of(x)) - target
+
+    best = None
+    for dy, dp in itertools.product(np.radians([-1.0, 0.0, 1.0]), repeat=2):
+        sol = least_squares(resid, [y0 + dy, p0 + dp], xtol=1e-14, ftol=1e-14)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    return d_of(best.x)
+
+
+def random_targets(
+    n: int, rng: np.random.Generator, model: RobotModel = SUNRAM7, decimals: int = 2
+):
+    """``n`` reachable targets like Table V's: FK of random configurations inside the limits.
+
+    Joints drawn uniformly in the middle 60 % of each range (d5 in [−60, −20] mm, the breast
+    depth of Table V's trials), tip and direction rounded to ``decimals`` as the thesis prints
+    them, and kept only if the rounded pair is reachable and rounds within the limits.
+
+    Returns
+    -------
+    tips : (n, 3) RBF mm; directions : (n, 3) (rounded, so not exactly unit).
+    """
+    tips, dirs = [], []
+    lo, hi = model.lower.copy(), model.upper.copy()
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * 0.6
+    lo4, hi4 = mid - half, mid + half
+    lo4[4], hi4[4] = -60.0, -20.0
+    while len(tips) < n:
+        q = rng.uniform(lo4, hi4)
+        t, u = _forward_unchecked(q, model)
+        t, u = np.round(t, decimals), np.round(u, decimals)
+        try:
+            round_steps(t, u, model)
+        except UnreachableError:
+            continue
+        tips.append(t)
+        dirs.append(u)
+    return np.array(tips), np.array(dirs)
+
+
+def table_v_trials(table, model: RobotModel = SUNRAM7):
+    """Table V's trials as targets to rerun: one row per trial.
+
+    Parameters
+    ----------
+    table : the DataFrame of ``sunram_lab.thesis.load("table_v")`` (one row per trial and method).
+
+    Returns
+    -------
+    pandas.DataFrame indexed by trial with ``tip`` (3,), ``direction_printed`` (3,),
+    ``direction`` (3,) reconstructed from the three printed needle angles
+    (``direction_from_angles``), ``angle_fit_deg`` (largest residual of that fit), and the
+    printed ``steps_<method>`` (5,) and ``iteration_<method>`` for rounded, grid, joint_effect.
+    """
+    import pandas as pd
+
+    rows = []
+    for trial, g in table.groupby("trial"):
+        first = g.iloc[0]
+        tip = first[["target_x_mm", "target_y_mm", "target_z_mm"]].to_numpy(float)
+        printed = first[["dir_x", "dir_y", "dir_z"]].to_numpy(float)
+        steps = g[["s1", "s2", "s3", "s4", "s5"]].to_numpy(np.int64)
+        d = direction_from_angles(steps, g["angle_deg"].to_numpy(float), printed, model)
+        _, u = _tips(steps, model)
+        row = {
+            "trial": int(trial),
+            "tip": tip,
+            "direction_printed": printed,
+            "direction": d,
+            "angle_fit_deg": float(np.max(np.abs(angle_deg(u, d) - g["angle_deg"].to_numpy()))),
+        }
+        for (_, r), s in zip(g.iterrows(), steps, strict=True):
+            row[f"steps_{r['method']}"] = s
+            row[f"iteration_{r['method']}"] = r["iterations"]
+        rows.append(row)
+    return pd.DataFrame(rows).set_index("trial")
