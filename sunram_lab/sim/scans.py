@@ -506,24 +506,22 @@ def _bias_field(rng: np.random.Generator, matrix, strength: float) -> np.ndarray
     return 1.0 + strength * poly
 
 
-def _fraction_in_box(centres_scan, radius, lo, hi, n=2000) -> np.ndarray:
-    """Fraction (m,) of balls (centres (m, 3) in scan coordinates) inside the box [lo, hi]."""
-    g = np.random.default_rng(12345)  # fixed quadrature points, not a random draw
-    pts = g.standard_normal((n, 3))
-    pts = pts / np.linalg.norm(pts, axis=1, keepdims=True) * (g.uniform(size=(n, 1)) ** (1 / 3))
-    inside = np.all(
-        (centres_scan[:, None] + radius * pts >= lo) & (centres_scan[:, None] + radius * pts <= hi),
-        axis=-1,
-    )
-    return inside.mean(axis=1)
+def _ball_grid(radius_mm: float, step_mm: float) -> np.ndarray:
+    """(m, 3) centres of a cubic ``step_mm`` grid inside the ball of ``radius_mm`` (quadrature)."""
+    g = np.arange(-radius_mm + step_mm / 2, radius_mm, step_mm)
+    grid = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    return grid[np.einsum("ij,ij->i", grid, grid) <= radius_mm * radius_mm]
+
+
+def _fraction_in_box(centres_dcs, radius_mm, lo, hi, step_mm=0.5) -> np.ndarray:
+    """Volume fraction (m,) of balls (centres (m, 3), DCS mm) inside the box [lo, hi]."""
+    pts = centres_dcs[:, None, :] + _ball_grid(radius_mm, step_mm)[None]
+    return np.all((pts >= lo) & (pts <= hi), axis=-1).mean(axis=1)
 
 
 def _signal_centroids_rbf(scene: Scene, step_mm: float = 0.25) -> np.ndarray:
     """(n, 3) RBF mm: centroid of each marker's signal on a ``step_mm`` grid in its ball."""
-    r = scene.markers.radius_mm
-    g = np.arange(-r + step_mm / 2, r, step_mm)
-    grid = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-    grid = grid[np.einsum("ij,ij->i", grid, grid) <= r * r]
+    grid = _ball_grid(scene.markers.radius_mm, step_mm)
     out = []
     for c in scene.markers.centres_rbf_mm:
         w = scene_mod.intensity_rbf(scene, c + grid)  # markers override everything in their ball
