@@ -113,3 +113,149 @@ def robot_chain(
     ax.set_box_aspect(np.ptp(allp, axis=0) + 1.0)
     ax.legend(loc="upper left", fontsize=8)
     return fig
+
+
+def fig11_marker_cross_section(
+    volume,
+    centre_dcs_mm,
+    found_dcs_mm=None,
+    half_width_vox: int = 10,
+    ax=None,
+    title: str = "Fig. 11: marker, slice through its centre",
+):
+    """Fig. 11: the slice of ``volume`` through a marker's centre (DCS mm), with the true
+    centre (white +) and, if given, the detected one (red +)."""
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(4, 4))
+    fig = ax.figure
+    spacing = volume.spacing_mm
+    k, i, j = np.round(np.asarray(centre_dcs_mm) / spacing).astype(int)
+    i0, j0 = max(i - half_width_vox, 0), max(j - half_width_vox, 0)
+    patch = volume.voxels[k, i0 : i + half_width_vox + 1, j0 : j + half_width_vox + 1]
+    extent = (
+        j0 * spacing[2],
+        (j0 + patch.shape[1]) * spacing[2],
+        (i0 + patch.shape[0]) * spacing[1],
+        i0 * spacing[1],
+    )
+    ax.imshow(
+        patch,
+        cmap="gray",
+        extent=[e - s / 2 for e, s in zip(extent, spacing[[2, 2, 1, 1]], strict=True)],
+    )
+    points = [(centre_dcs_mm, "white", "truth")]
+    if found_dcs_mm is not None:
+        points.append((found_dcs_mm, "red", "detected"))
+    for p, colour, label in points:
+        ax.plot(p[2], p[1], "+", color=colour, ms=14, label=label)
+    ax.set_xlabel("column direction, DCS z (mm)")
+    ax.set_ylabel("row direction, DCS y (mm)")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.set_title(title)
+    return fig
+
+
+# ---------------------------------------------------------------------------- II-D: planning
+
+__all__ += ["mpr_target", "fig8_entry_point", "planning_scene"]
+
+
+def mpr_target(views, target_dcs=None, axes=None, titles=None):
+    """The three linked MPR views (II-D.1) with the crosshair and the picked target.
+
+    Parameters
+    ----------
+    views : ``imaging.OrthogonalViews`` (``mpr_slices``).
+    target_dcs : (3,) DCS mm, optional: drawn as a red ring where its slice is shown.
+    axes : three matplotlib axes, optional (re-drawn in place, for the picker widget).
+    titles : dict plane -> title, optional.
+    """
+    if axes is None:
+        fig, axes = plt.subplots(1, 3, figsize=(11, 3.8))
+    fig = axes[0].figure
+    dcs_axis = {"x_DCS (mm)": 0, "y_DCS (mm)": 1, "z_DCS (mm)": 2}
+    for ax, plane in zip(axes, ("yz", "xz", "xy"), strict=True):
+        view = views[plane]
+        ax.clear()
+        ax.imshow(view.image, **view.imshow_kwargs())
+        cx, cy = view.crosshair_mm
+        ax.axvline(cx, color="yellow", lw=0.6, alpha=0.8)
+        ax.axhline(cy, color="yellow", lw=0.6, alpha=0.8)
+        if target_dcs is not None:
+            t = np.asarray(target_dcs, float)
+            tx, ty = (t[dcs_axis[label]] for label in view.axis_labels)
+            ax.scatter([tx], [ty], s=80, facecolors="none", edgecolors="red", linewidths=1.5)
+        ax.set_xlabel(view.axis_labels[0])
+        ax.set_ylabel(view.axis_labels[1])
+        ax.set_title((titles or {}).get(plane, f"{plane}, slice {view.slice_index}"), fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def _mesh_surface(ax, mesh, max_faces: int = 6000, color="tan", alpha=0.15):
+    faces = np.asarray(mesh.faces)
+    if len(faces) > max_faces:  # every n-th triangle: enough to see the shape, fast to draw
+        faces = faces[:: int(np.ceil(len(faces) / max_faces))]
+    ax.plot_trisurf(
+        *np.asarray(mesh.vertices).T, triangles=faces, color=color, alpha=alpha, linewidth=0
+    )
+
+
+def fig8_entry_point(mesh, entry, ax=None, line_mm: float = 40.0, model: RobotModel = SUNRAM7):
+    """Fig. 8: the line along the chosen orientation (red), the vertices nearest it (eq. 20),
+    the entry point and the distance through the tissue (blue), in RBF.
+
+    Parameters
+    ----------
+    mesh : breast surface (trimesh) in RBF mm.
+    entry : ``planning.Entry`` (manual: its 25 vertices are drawn; otherwise the entry vertex).
+    line_mm : how far the red line extends beyond the entry and the target, mm.
+    """
+    fig, ax = _axes3d(ax)
+    _mesh_surface(ax, mesh)
+    e, t, d = entry.entry_rbf_mm, entry.target_rbf_mm, entry.direction
+    line = np.stack([e - line_mm * d, t + line_mm * d])
+    ax.plot(*line.T, color="red", lw=1.5, label="line along the orientation")
+    if entry.vertex_indices is not None:
+        v = np.asarray(mesh.vertices)[entry.vertex_indices]
+        ax.scatter(*v.T, color="k", s=8, label=f"{len(v)} nearest vertices (eq. 20)")
+    ax.plot(*np.stack([e, t]).T, color="blue", lw=3,
+            label=f"through tissue: {entry.tissue_depth_mm:.1f} mm")
+    ax.scatter(*e, color="orange", s=50, edgecolors="k", label=f"entry ({entry.method})")
+    ax.scatter(*t, color="red", s=50, edgecolors="k", label="target")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    ax.set_box_aspect(np.ptp(np.asarray(mesh.vertices), axis=0) + 1e-9)
+    ax.set_title("Fig. 8: entry point from the chosen orientation")
+    ax.legend(loc="upper left", fontsize=7)
+    return fig
+
+
+def planning_scene(
+    q, mesh=None, markers_rbf_mm=None, path_tips_mm=None, target_rbf_mm=None, ax=None,
+    model: RobotModel = SUNRAM7,
+):
+    """A 3D scene in RBF: the robot's chain at ``q``, the phantom mesh, the markers (ground
+    truth and, if given, the calibrated ones) and the planned tip path (Fig. 5 surrogate)."""
+    fig = robot_chain(q, model, ax=ax, markers=True, label="Sunram 7 at the target")
+    ax = fig.axes[0]
+    pts = [np.vstack([[0.0, 0.0, 0.0], joint_points(q, model)]), model.markers_rbf_mm]
+    if mesh is not None:
+        _mesh_surface(ax, mesh)
+        pts.append(np.asarray(mesh.vertices))
+    if markers_rbf_mm is not None:
+        m = np.asarray(markers_rbf_mm, float)
+        ax.scatter(*m.T, marker="x", color="k", s=40, label="markers (calibrated)")
+    if path_tips_mm is not None:
+        p = np.asarray(path_tips_mm, float)
+        ax.plot(*p.T, "-", color="green", lw=1.5, label="planned tip path")
+        ax.scatter(*p.T, color="green", s=10)
+    if target_rbf_mm is not None:
+        ax.scatter(*np.asarray(target_rbf_mm, float), color="red", s=60, marker="*",
+                   label="target")
+    allp = np.vstack(pts)
+    ax.set_box_aspect(np.ptp(allp, axis=0) + 1.0)
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title("Robot, phantom and markers in RBF")
+    return fig
