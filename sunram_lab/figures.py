@@ -184,7 +184,18 @@ def mpr_target(views, target_dcs=None, axes=None, titles=None):
         if target_dcs is not None:
             t = np.asarray(target_dcs, float)
             tx, ty = (t[dcs_axis[label]] for label in view.axis_labels)
-            ax.scatter([tx], [ty], s=80, facecolors="none", edgecolors="red", linewidths=1.5)
+            normal = ({0, 1, 2} - {dcs_axis[label] for label in view.axis_labels}).pop()
+            spacing = view.dcs_from_pixel[normal, 2]
+            on_slice = abs(t[normal] / spacing - view.slice_index) <= 0.5 + 1e-9
+            ax.scatter(  # solid in the target's slice, faint in the others
+                [tx],
+                [ty],
+                s=80,
+                facecolors="none",
+                edgecolors="red",
+                linewidths=1.5,
+                alpha=1.0 if on_slice else 0.35,
+            )
         ax.set_xlabel(view.axis_labels[0])
         ax.set_ylabel(view.axis_labels[1])
         ax.set_title((titles or {}).get(plane, f"{plane}, slice {view.slice_index}"), fontsize=9)
@@ -192,7 +203,7 @@ def mpr_target(views, target_dcs=None, axes=None, titles=None):
     return fig
 
 
-def _mesh_surface(ax, mesh, max_faces: int = 6000, color="tan", alpha=0.15):
+def _mesh_surface(ax, mesh, max_faces: int = 6000, color="tan", alpha=0.2):
     faces = np.asarray(mesh.faces)
     if len(faces) > max_faces:  # every n-th triangle: enough to see the shape, fast to draw
         faces = faces[:: int(np.ceil(len(faces) / max_faces))]
@@ -219,8 +230,12 @@ def fig8_entry_point(mesh, entry, ax=None, line_mm: float = 40.0, model: RobotMo
     if entry.vertex_indices is not None:
         v = np.asarray(mesh.vertices)[entry.vertex_indices]
         ax.scatter(*v.T, color="k", s=8, label=f"{len(v)} nearest vertices (eq. 20)")
-    ax.plot(*np.stack([e, t]).T, color="blue", lw=3,
-            label=f"through tissue: {entry.tissue_depth_mm:.1f} mm")
+    ax.plot(
+        *np.stack([e, t]).T,
+        color="blue",
+        lw=3,
+        label=f"through tissue: {entry.tissue_depth_mm:.1f} mm",
+    )
     ax.scatter(*e, color="orange", s=50, edgecolors="k", label=f"entry ({entry.method})")
     ax.scatter(*t, color="red", s=50, edgecolors="k", label="target")
     ax.set_xlabel("x (mm)")
@@ -233,7 +248,12 @@ def fig8_entry_point(mesh, entry, ax=None, line_mm: float = 40.0, model: RobotMo
 
 
 def planning_scene(
-    q, mesh=None, markers_rbf_mm=None, path_tips_mm=None, target_rbf_mm=None, ax=None,
+    q,
+    mesh=None,
+    markers_rbf_mm=None,
+    path_tips_mm=None,
+    target_rbf_mm=None,
+    ax=None,
     model: RobotModel = SUNRAM7,
 ):
     """A 3D scene in RBF: the robot's chain at ``q``, the phantom mesh, the markers (ground
@@ -252,8 +272,7 @@ def planning_scene(
         ax.plot(*p.T, "-", color="green", lw=1.5, label="planned tip path")
         ax.scatter(*p.T, color="green", s=10)
     if target_rbf_mm is not None:
-        ax.scatter(*np.asarray(target_rbf_mm, float), color="red", s=60, marker="*",
-                   label="target")
+        ax.scatter(*np.asarray(target_rbf_mm, float), color="red", s=60, marker="*", label="target")
     allp = np.vstack(pts)
     ax.set_box_aspect(np.ptp(allp, axis=0) + 1.0)
     ax.legend(loc="upper left", fontsize=7)

@@ -1,0 +1,100 @@
+"""Breast surface: surface nets, winding-number inside test, ray crossings, mesh from a scan."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from sunram_lab import frames
+from sunram_lab.errors import PlanningError
+from sunram_lab.planning import (
+    breast_mesh_from_scan,
+    contains,
+    depth_along_line_mm,
+    load_breast_mesh,
+    ray_intersections,
+    surface_nets,
+    transform_mesh,
+)
+
+SURFACE_TOL_VOXEL = 0.1
+
+
+def _sphere_field(shape, centre, radius, spacing):
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), axis=-1)
+    return radius - np.linalg.norm(idx * spacing - centre, axis=-1)
+
+
+@pytest.mark.parametrize("spacing", [(1.0, 1.0, 1.0), (2.0, 0.8, 1.1)])
+def test_surface_nets_sphere_is_closed_and_accurate(spacing):
+    spacing = np.array(spacing)
+    centre, radius = np.array([20.3, 19.7, 21.1]), 12.0
+    shape = tuple(int(n) for n in np.ceil(42 / spacing))
+    mesh = surface_nets(_sphere_field(shape, centre, radius, spacing), 0.0, spacing)
+    assert mesh.is_watertight
+    assert mesh.volume > 0  # wound outwards
+    radial = np.linalg.norm(mesh.vertices - centre, axis=1) - radius
+    assert np.abs(radial).max() < SURFACE_TOL_VOXEL * spacing.max()
+    assert mesh.volume == pytest.approx(4 / 3 * np.pi * radius**3, rel=0.03)
+
+
+def test_surface_nets_closes_at_the_array_border():
+    field = np.ones((4, 5, 6))  # everything inside: the padding closes the box
+    mesh = surface_nets(field, 0.5)
+    assert mesh.is_watertight and mesh.volume > 0
+
+
+def test_surface_nets_rejects_an_empty_level_set():
+    with pytest.raises(PlanningError, match="no voxel above the level"):
+        surface_nets(np.zeros((3, 3, 3)), 1.0)
+
+
+def test_contains_and_rays_on_a_sphere():
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    assert contains(sphere, [[0, 0, 0], [9.5, 0, 0], [10.5, 0, 0], [0, 0, 30]]).tolist() == [
+        True,
+        True,
+        False,
+        False,
+    ]
+    t = ray_intersections(sphere, [0.1, 0.2, 0.0], [1.0, 0.0, 0.0])
+    assert len(t) == 2 and t[0] < 0 < t[1]
+    assert t[1] - t[0] == pytest.approx(20.0, abs=0.1)
+    # a segment from outside to the centre crosses 10 mm of "tissue"
+    assert depth_along_line_mm(sphere, [-25, 0, 0], [0, 0, 0]) == pytest.approx(10.0, abs=0.1)
+
+
+def test_transform_with_a_reflection_keeps_the_winding_outwards():
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
+    mirrored = transform_mesh(sphere, np.diag([1.0, 1.0, -1.0, 1.0]))
+    assert mirrored.volume > 0
+
+
+def test_load_breast_mesh_round_trip(tmp_path, breast_mesh):
+    path = tmp_path / "breast.stl"
+    breast_mesh.export(path)
+    shift = frames.make_transform(None, [1.0, 2.0, 3.0])
+    loaded = load_breast_mesh(path, shift)
+    assert np.allclose(loaded.bounds, breast_mesh.bounds + [1.0, 2.0, 3.0], atol=1e-4)
+
+
+def test_load_breast_mesh_missing_file(tmp_path):
+    with pytest.raises(PlanningError, match="not found"):
+        load_breast_mesh(tmp_path / "none.stl")
+
+
+def test_mesh_from_a_scan_is_the_phantom_in_rbf(clean_scan):
+    volume, truth = clean_scan
+    mesh = breast_mesh_from_scan(volume, truth.rbf_from_dcs, truth.markers_dcs_mm)
+    assert mesh.is_watertight and mesh.volume > 0
+    b = truth.scene.breast
+    v = np.asarray(mesh.vertices)
+    dome = v[:, 1] < b.base_y_mm - 3.0
+    level = np.linalg.norm((v[dome] - b.centre_rbf_mm) / b.semi_axes_mm, axis=1)
+    # within ~1/3 voxel of the ellipsoid on the dome (1.5 mm voxels, semi-axes >= 45 mm)
+    assert np.abs(level - 1.0).max() * b.semi_axes_mm.min() < 1.0
+    # no marker left in the surface
+    gap = np.linalg.norm(v[:, None, :] - truth.markers_rbf_mm[None], axis=-1).min()
+    assert gap > 15.0
+    assert contains(mesh, truth.lesions_rbf_mm).all()

@@ -1,0 +1,156 @@
+"""The Table II pose sequence, its integer steps and the 10 Hz schedule."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from sunram_lab import thesis
+from sunram_lab.errors import PlanningError
+from sunram_lab.planning import (
+    PathSettings,
+    compare_table_ii,
+    discretise_path,
+    line_entry,
+    plan_from_entry,
+    plan_path,
+    schedule,
+    table_ii_q,
+)
+from sunram_lab.robot import SUNRAM7, forward, inverse
+
+PRINT_TOL = 0.005  # Table II prints two decimals (° and mm)
+
+
+@pytest.fixture(scope="module")
+def table_ii():
+    return thesis.load("table_ii")
+
+
+def test_table_ii_from_its_entry_and_target(table_ii):
+    q = table_ii_q(table_ii)
+    path = plan_path(q[4], q[8])
+    assert path.entry_pose == 4 and len(path.q) == 9
+    assert np.allclose(path.q, q, atol=1e-12)
+    assert path.labels[3] == "J1, J2"  # the table, not the text's "J1 and J4"
+
+
+def test_table_ii_from_its_target_by_ik(table_ii):
+    """FK of pose 8 gives the target and direction; IK and the 37.88 mm depth give the table."""
+    q = table_ii_q(table_ii)
+    target, direction = forward(q[8])
+    q_target = inverse(target, direction)
+    q_entry = q_target.copy()
+    q_entry[4] -= 37.88
+    diff = compare_table_ii(plan_path(q_entry, q_target), table_ii)
+    assert diff["max_diff_deg"].max() < PRINT_TOL
+    assert diff["diff_j5_mm"].max() < PRINT_TOL
+
+
+def test_table_ii_with_the_entry_from_the_mesh(breast_mesh, table_ii):
+    target, direction = forward(table_ii_q(table_ii)[8])
+    path = plan_from_entry(line_entry(breast_mesh, target, direction))
+    diff = compare_table_ii(path, table_ii)
+    assert diff["max_diff_deg"].max() < PRINT_TOL
+    assert diff["diff_j5_mm"].max() < 1.0  # the entry depends on the phantom's surface
+
+
+def test_stages_never_leave_a_zero_length_pose():
+    q_t = np.array([*np.radians([0.0, 0.0, 20.0, 30.0]), -30.0])
+    q_e = q_t.copy()
+    q_e[4] = -60.0  # exactly 3 stages of 10 mm
+    path = plan_path(q_e, q_t)
+    assert path.q[:, 4].tolist() == [-100, -100, -100, -100, -60, -50, -40, -30]
+    assert np.all(np.diff(path.q[path.entry_pose :, 4]) > 0)
+
+
+def test_entry_at_the_target_is_a_single_pose():
+    q_t = np.array([*np.radians([0.0, 0.0, 20.0, 30.0]), -30.0])
+    path = plan_path(q_t, q_t)
+    assert len(path.q) == 5
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"j": 3, "value": np.radians(55.0)}, r"pose 2 \(J3, J4\): J4 = 55.00° outside \[0, 50\]°"),
+        ({"j": 0, "value": np.radians(-25.0)}, r"pose 3 \(J1, J2\): J1 = -25.00° outside"),
+        ({"j": 4, "value": 20.0}, r"J5 = 20.00 mm outside \[-120, 15\] mm"),
+    ],
+)
+def test_every_pose_is_checked_against_the_limits(change, match):
+    q_t = np.array([*np.radians([0.0, 0.0, 20.0, 30.0]), -30.0])
+    q_t[change["j"]] = change["value"]
+    q_e = q_t.copy()
+    q_e[4] = min(q_t[4], -30.0) - 20.0
+    with pytest.raises(PlanningError, match=match):
+        plan_path(q_e, q_t)
+
+
+def test_entry_and_target_on_different_lines():
+    q_t = np.array([*np.radians([0.0, 0.0, 20.0, 30.0]), -30.0])
+    q_e = q_t.copy()
+    q_e[0] = 0.1
+    with pytest.raises(PlanningError, match="differ in J1-J4"):
+        plan_path(q_e, q_t)
+
+
+def test_entry_beyond_the_target():
+    q_t = np.array([*np.radians([0.0, 0.0, 20.0, 30.0]), -30.0])
+    q_e = q_t.copy()
+    q_e[4] = -20.0
+    with pytest.raises(PlanningError, match="beyond the target"):
+        plan_path(q_e, q_t)
+
+
+@pytest.mark.parametrize("method", ["optimal", "rounding"])
+def test_discretised_path(table_ii, method):
+    q = table_ii_q(table_ii)
+    path = plan_path(q[4], q[8])
+    dp = discretise_path(path, method=method, max_angle_deg=2.0)
+    s = dp.steps
+    assert s.dtype.kind == "i" and s.shape == (9, 5)
+    assert np.all((s >= SUNRAM7.step_lower) & (s <= SUNRAM7.step_upper))
+    assert np.array_equal(s[-1], dp.target.steps)
+    assert np.all(s[3:, :4] == s[-1, :4])  # one needle line from pose 3 on
+    assert np.all(s[2:, 2:4] == s[-1, 2:4])
+    assert s[1, 3] == round(np.radians(10.0) / SUNRAM7.step_size[3])
+    # the stages keep their planned length to half a step
+    stage = np.diff(dp.q[path.entry_pose :, 4])
+    planned = np.diff(path.q[path.entry_pose :, 4])
+    assert np.all(np.abs(stage - planned) <= SUNRAM7.step_size[4] + 1e-9)
+    if method == "optimal":
+        assert dp.tip_error_mm < 0.2 and dp.angle_deg <= 2.0 + 1e-9
+
+
+def test_schedule_example():
+    s = schedule(np.array([[0, 0, 0, 0, 0], [3, 1, 0, 0, -2], [3, 1, 0, 0, -2]]))
+    assert s.setpoints[:, 0].tolist() == [0, 1, 2, 3]
+    assert s.pose_ticks.tolist() == [0, 3, 0]
+    assert s.seconds == pytest.approx(0.3)
+
+
+@given(
+    st.lists(st.lists(st.integers(-60, 60), min_size=5, max_size=5), min_size=2, max_size=6),
+    st.sampled_from([5.0, 10.0]),
+)
+def test_schedule_moves_at_most_one_step_per_tick(rows, hz):
+    steps = np.array(rows, dtype=np.int64)
+    s = schedule(steps, stepper_hz=hz)
+    assert np.abs(np.diff(s.setpoints, axis=0)).max(initial=0) <= 1
+    ends = np.cumsum(s.pose_ticks)
+    assert np.array_equal(s.setpoints[ends], steps)  # every pose reached at its segment end
+    assert np.array_equal(s.pose_ticks[1:], np.abs(np.diff(steps, axis=0)).max(axis=1))
+    assert s.seconds == pytest.approx(s.pose_ticks.sum() / hz)
+
+
+def test_schedule_rejects_real_valued_steps():
+    with pytest.raises(ValueError, match="integers"):
+        schedule(np.zeros((2, 5)))
+
+
+def test_settings_validate():
+    with pytest.raises(ValueError):
+        PathSettings(stage_mm=0.0)
