@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from imaging_synth import make_volume, oblique_rotation
@@ -107,14 +105,14 @@ def test_pixel_from_pcs_round_trip(rng):
     np.testing.assert_allclose(offset, 2.5, atol=1e-9)
 
 
-def test_reslice_256_is_fast(rng):
+def test_reslice_256_of_an_oblique_volume(rng):
+    # its speed is measured in benchmarks/bench_imaging.py, not asserted here
     vol = make_volume(rng.normal(size=(64, 128, 128)), (1.5, 1.5, 1.5), oblique_rotation())
     r, ph, _ = _random_frame(rng)
     plane = Plane(vol.centre_pcs_mm, r, ph, fov_mm=(200, 200), matrix=(256, 256))
-    reslice(vol, plane)
-    t0 = time.perf_counter()
-    reslice(vol, plane)
-    assert time.perf_counter() - t0 < 0.1  # s; real-time slices at 30 Hz leave ~33 ms
+    out = reslice(vol, plane)
+    assert out.image.shape == (256, 256)
+    assert np.count_nonzero(out.image) > 0
 
 
 def test_rejects_non_orthogonal_read_phase():

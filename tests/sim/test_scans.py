@@ -154,16 +154,9 @@ def test_hidden_marker_leaves_no_signal():
     assert vol.voxels[k, i, j] == 0.0
 
 
-def test_render_time_of_a_thesis_scan():
-    import time
-
-    recipe = ScanRecipe(seed=1)  # 1.5 mm, noise, bias: a thesis-like scan
-    times_s = []
-    for _ in range(2):  # the best of two: other jobs may share the cores
-        t0 = time.perf_counter()
-        vol, _ = render_calibration_scan(recipe)
-        times_s.append(time.perf_counter() - t0)
-    assert min(times_s) < 3.0
+def test_thesis_scan_covers_the_field_of_view():
+    # render time is measured in benchmarks/bench_imaging.py, not asserted here
+    vol, _ = render_calibration_scan(ScanRecipe(seed=1))  # 1.5 mm, noise, bias
     assert vol.voxels.size > 1e6
 
 
