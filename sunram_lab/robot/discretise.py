@@ -61,6 +61,7 @@ __all__ = [
     "grid_search",
     "joint_effect_search",
     "optimal_steps",
+    "admissible_pairs",
     "brute_force",
     "pareto_front",
     "error_at_angle",
@@ -441,6 +442,38 @@ def _pairs(lo_a, hi_a, lo_b, hi_b, a, b, centre, half, sign_b):
     return rep_a, rep_b
 
 
+def admissible_pairs(
+    direction, max_angle_deg: float, model: RobotModel = SUNRAM7, step_lower=None, step_upper=None
+):
+    """The step pairs that can point the needle within ``max_angle_deg`` of ``direction``.
+
+    A needle angle ≤ α to (yaw0, pitch0) implies |pitch − pitch0| ≤ α (pitch = θ3 − θ4) and
+    cos(pitch0) |sin(yaw − yaw0)| ≤ sin α (yaw = θ1 + θ2; the left side is the sine of the
+    distance from the asked direction to the needle's vertical plane). Both bands are necessary
+    conditions, so every step vector within the tolerance has its (s1, s2) and (s3, s4) here.
+
+    Returns
+    -------
+    ((s1, s2), (s3, s4)): int arrays of the admissible pairs within the limits (or the box).
+    """
+    d0 = _unit(direction)
+    alpha = _check_angle(max_angle_deg)
+    lo = model.step_lower if step_lower is None else np.maximum(step_lower, model.step_lower)
+    hi = model.step_upper if step_upper is None else np.minimum(step_upper, model.step_upper)
+    a = model.step_size
+    yaw0, pitch0 = _yaw_pitch(d0)
+    # pitch band: |a3 s3 − a4 s4 − pitch0| ≤ α
+    s3, s4 = _pairs(lo[2], hi[2], lo[3], hi[3], a[2], a[3], pitch0, alpha, -1)
+    # yaw band: |Δyaw| ≤ asin(sin α / cos pitch0), valid while α < 90° − |pitch0| (beyond it
+    # the needle may point backwards: no yaw band, every (s1, s2) within the limits)
+    if alpha < np.pi / 2 - abs(pitch0) and np.sin(alpha) < np.cos(pitch0):
+        centre, half_yaw = yaw0, np.arcsin(np.sin(alpha) / np.cos(pitch0))
+    else:
+        centre, half_yaw = 0.0, 4 * np.pi
+    s1, s2 = _pairs(lo[0], hi[0], lo[1], hi[1], a[0], a[1], centre, half_yaw, +1)
+    return (s1, s2), (s3, s4)
+
+
 def optimal_steps(
     tip,
     direction,
@@ -488,14 +521,7 @@ def optimal_steps(
     yaw0, pitch0 = _yaw_pitch(d0)
     cos_alpha = np.cos(alpha)
 
-    # pitch band: |a3 s3 − a4 s4 − pitch0| ≤ α
-    s3, s4 = _pairs(lo[2], hi[2], lo[3], hi[3], a[2], a[3], pitch0, alpha, -1)
-    # yaw band: cos(pitch0) |sin Δyaw| ≤ sin α, i.e. |Δyaw| ≤ asin(sin α / cos pitch0)
-    if alpha < np.pi / 2 - abs(pitch0) and np.sin(alpha) < np.cos(pitch0):
-        half_yaw = np.arcsin(np.sin(alpha) / np.cos(pitch0))
-    else:
-        half_yaw = np.pi
-    s1, s2 = _pairs(lo[0], hi[0], lo[1], hi[1], a[0], a[1], yaw0, half_yaw, +1)
+    (s1, s2), (s3, s4) = admissible_pairs(d0, max_angle_deg, model, lo, hi)
     n_yaw, n_pitch = len(s1), len(s3)
     none_msg = (
         f"no step vector within the joint limits points within {max_angle_deg}° of "

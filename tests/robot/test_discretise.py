@@ -135,19 +135,23 @@ def test_joint_effect_beats_rounding(trials):
 # ---- ours -----------------------------------------------------------------------------------
 
 
+BOX_TOLERANCES_DEG = (0.5, 1.0, 2.0, 3.0, 5.0, 1.5, 2.5, 4.0)
+
+
 def _box_cases():
+    """Seeded targets, each with an off-centre box of 7 x 5 x 7 x 7 x 5 step vectors."""
     rng = np.random.default_rng(20240501)
-    tips, dirs = dz.random_targets(4, rng)
+    tips, dirs = dz.random_targets(len(BOX_TOLERANCES_DEG), rng)
     cases = []
-    for k, (t, d) in enumerate(zip(tips, dirs, strict=True)):
+    for t, d, angle in zip(tips, dirs, BOX_TOLERANCES_DEG, strict=True):
         centre = dz.round_steps(t, d).steps
         half = np.array([3, 2, 3, 3, 2])
         lo = centre - half + rng.integers(-2, 3, size=5)
-        cases.append((t, d, lo, lo + 2 * half, (1.0, 2.0, 3.0)[k % 3]))
+        cases.append((t, d, lo, lo + 2 * half, angle))
     return cases
 
 
-@pytest.mark.parametrize("case", range(4))
+@pytest.mark.parametrize("case", range(len(BOX_TOLERANCES_DEG)))
 def test_optimal_equals_brute_force_on_small_boxes(case):
     tip, d, lo, hi, angle = _box_cases()[case]
     ours = dz.optimal_steps(tip, d, angle, step_lower=lo, step_upper=hi)
@@ -155,6 +159,38 @@ def test_optimal_equals_brute_force_on_small_boxes(case):
     assert ours.tip_error_mm == pytest.approx(ref.tip_error_mm, abs=TIP_ERROR_TOL_MM)
     assert ours.steps.tolist() == ref.steps.tolist()
     assert ours.angle_deg <= angle + 1e-9
+
+
+def test_optimal_equals_brute_force_on_table_v_boxes(trials):
+    """Boxes around the thesis's own results, at the joint effect's printed angle."""
+    for row in trials.itertuples():
+        lo = np.minimum(row.steps_rounded, row.steps_joint_effect) - 1
+        hi = lo + np.array([5, 4, 5, 5, 4])
+        angle = float(dz.evaluate_steps(row.steps_joint_effect, row.tip, row.direction).angle_deg)
+        ours = dz.optimal_steps(row.tip, row.direction, angle, step_lower=lo, step_upper=hi)
+        ref = dz.brute_force(row.tip, row.direction, lo, hi, angle)
+        assert ours.steps.tolist() == ref.steps.tolist()
+
+
+@pytest.mark.parametrize("angle", (0.5, 2.0, 3.0, 8.0))
+def test_admissible_pairs_contain_every_step_vector_within_tolerance(trials, angle):
+    """The bands are necessary: random step vectors within the tolerance all fall in them."""
+    rng = np.random.default_rng(7)
+    row = trials.loc[2]
+    (s1, s2), (s3, s4) = dz.admissible_pairs(row.direction, angle)
+    yaw_set, pitch_set = set(zip(s1, s2, strict=True)), set(zip(s3, s4, strict=True))
+    centre = dz.round_steps(row.tip, row.direction).steps
+    spread = np.array([60, 40, 20, 20, 5])
+    steps = np.clip(
+        centre + rng.integers(-spread, spread + 1, size=(200_000, 5)),
+        SUNRAM7.step_lower,
+        SUNRAM7.step_upper,
+    )
+    _, u = forward(SUNRAM7.q_from_steps(steps))
+    inside = steps[dz.angle_deg(u, row.direction) <= angle]
+    assert len(inside) > 100
+    assert all((a, b) in yaw_set for a, b in inside[:, :2])
+    assert all((a, b) in pitch_set for a, b in inside[:, 2:4])
 
 
 def test_optimal_full_range_not_worse_than_box_brute_force(trials):
