@@ -67,9 +67,11 @@ def test_rounding_reproduces_table_v(trials, trial):
 
 @pytest.mark.parametrize("trial", (1, 4))
 def test_rounding_not_reproduced(trials, trial):
-    """Not reproducible from the printed inputs: trial 1's target z is a reconstruction
-    (missing in the thesis text) and trial 4's IK at the angle-fitted direction rounds J3/J4 to
-    (29, 59), one step above the printed (28, 58). Recorded, not hidden by a tolerance."""
+    """Not reproducible from the printed inputs. Trial 1: no direction in the printed
+    direction's rounding box rounds to the printed steps; its target z is a reconstruction
+    (missing in the thesis text). Trial 4: the angle-fitted direction rounds J3/J4 to (29, 59),
+    one above the printed (28, 58); box directions that give (28, 58) miss a printed angle by
+    ≥ 0.009°, beyond two-decimal printing (0.005°). Recorded, not hidden by a tolerance."""
     row = trials.loc[trial]
     assert dz.round_steps(row.tip, row.direction).steps.tolist() != row.steps_rounded.tolist()
 
