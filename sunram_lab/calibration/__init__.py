@@ -34,7 +34,7 @@ from .registration import (
     register,
     residuals_mm,
 )
-from .study import evaluate_scans
+from .study import THESIS_DETECTION, calibrate_series, evaluate_scans, otsu_alone_study
 
 __all__ = [
     "Calibration",
@@ -57,4 +57,7 @@ __all__ = [
     "expected_tre_fitzpatrick_mm",
     "manual_pick_dcs_mm",
     "evaluate_scans",
+    "otsu_alone_study",
+    "calibrate_series",
+    "THESIS_DETECTION",
 ]
