@@ -278,3 +278,59 @@ def planning_scene(
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title("Robot, phantom and markers in RBF")
     return fig
+
+
+def joint_effect_error_over_iterations(histories, threshold_mm: float = 0.2, ax=None):
+    """III-4: the best tip error so far over the iterations of Algorithm 2, one line a trial."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(7, 3.6))
+    for n, h in enumerate(histories, start=1):
+        ax.plot(np.minimum.accumulate(h), label=f"trial {n}", lw=1)
+    ax.axhline(threshold_mm, color="k", ls=":", lw=0.8)
+    ax.set(
+        xscale="symlog",
+        yscale="log",
+        xlabel="iteration",
+        ylabel="best tip error so far (mm)",
+        title="Joint-effect search (Algorithm 2): error over iterations",
+    )
+    ax.legend(ncol=2, fontsize=7)
+    return ax.figure
+
+
+def discretisation_pareto_fronts(
+    fronts, table, mean_error_curve, thesis_error_mm: float, match_deg: float, max_angle_deg: float
+):
+    """Left: tip error against needle angle, the exact Pareto front of each trial with the
+    grid and joint-effect results; right: the mean optimal error against the tolerance, with
+    the thesis's joint-effect mean and the tolerance at which ours matches it.
+
+    ``mean_error_curve(angles_deg) -> errors_mm`` gives the right panel's curve.
+    """
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for n, f in enumerate(fronts, start=1):
+        axes[0].step(f["angle_deg"], f["tip_error_mm"], where="post", label=f"trial {n}", lw=1)
+    jm = table[table.method == "joint_effect"]
+    gm = table[table.method == "grid"]
+    axes[0].scatter(
+        jm["angle_deg"], jm["tip_error_mm"], marker="x", c="k", label="joint effect", zorder=3
+    )
+    axes[0].scatter(gm["angle_deg"], gm["tip_error_mm"], marker="+", c="r", label="grid", zorder=3)
+    axes[0].set(
+        yscale="log", xlabel="needle angle (°)", ylabel="tip error (mm)", title="Pareto fronts"
+    )
+    axes[0].legend(ncol=2, fontsize=6)
+    a = np.linspace(0.05, max_angle_deg, 400)
+    axes[1].plot(a, mean_error_curve(a))
+    axes[1].axhline(
+        thesis_error_mm, color="k", ls=":", label=f"thesis joint effect, {thesis_error_mm:g} mm"
+    )
+    axes[1].axvline(match_deg, color="g", ls="--", label=f"ours matches at {match_deg:.2f}°")
+    axes[1].set(
+        xlabel="tolerance (°)",
+        ylabel="mean optimal tip error (mm)",
+        yscale="log",
+        title="Ten trials: optimum against tolerance",
+    )
+    axes[1].legend(fontsize=7)
+    return fig

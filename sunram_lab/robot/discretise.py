@@ -503,7 +503,9 @@ def optimal_steps(
     Raises
     ------
     UnreachableError
-        If no step vector within the limits points within the tolerance.
+        If the continuous IK of (tip, direction) fails (the target is outside the workspace
+        for that direction: ``inverse``'s message says which circle or joint), or no step
+        vector within the limits points within the tolerance.
 
     Examples
     --------
@@ -514,6 +516,7 @@ def optimal_steps(
     t0 = time.perf_counter()
     tip, d0 = _check_target(tip, direction)
     alpha = _check_angle(max_angle_deg)
+    inverse(tip, d0, model)  # an unreachable target is an error, not a far-off step vector
     lo = model.step_lower if step_lower is None else np.maximum(step_lower, model.step_lower)
     hi = model.step_upper if step_upper is None else np.minimum(step_upper, model.step_upper)
     lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)

@@ -214,10 +214,10 @@ def test_optimal_never_worse_than_thesis_at_its_angle(trials):
             assert ours.tip_error_mm <= theirs.tip_error_mm + TIP_ERROR_TOL_MM
 
 
-def test_optimal_is_fast_up_to_3_deg(trials):
-    row = trials.loc[2]
-    res = dz.optimal_steps(row.tip, row.direction, 3.0)
-    assert res.seconds < 0.2
+def test_optimal_rejects_a_target_outside_the_workspace():
+    # its speed (< 0.2 s per target up to 3°) is measured in benchmarks/bench_discretise.py
+    with pytest.raises(UnreachableError, match="J5 = 273.00 mm outside"):
+        dz.optimal_steps([13.5, 400.0, 41.0], [0.0, 1.0, 0.0], 2.0)
 
 
 def test_pareto_front_is_monotone(trials):
