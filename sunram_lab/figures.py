@@ -333,4 +333,5 @@ def discretisation_pareto_fronts(
         title="Ten trials: optimum against tolerance",
     )
     axes[1].legend(fontsize=7)
+    fig.tight_layout()
     return fig

@@ -1,0 +1,10 @@
+"""Test-wide settings for pytest over tests/, the doctests and nbval over notebooks/.
+
+Notebooks write their reports through ``sunram_lab.report``; under test they go to a
+temporary folder (the kernels nbval starts inherit this environment), not into the checkout.
+"""
+
+import os
+import tempfile
+
+os.environ.setdefault("SUNRAM_LAB_REPORTS", tempfile.mkdtemp(prefix="sunram_lab_reports_"))
