@@ -9,21 +9,12 @@ for the whole frame is the later target).
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+from timing import best_of
 
 from sunram_lab.imaging.reslice import Plane, reslice
 from sunram_lab.sim.scans import ScanRecipe, render_calibration_scan
-
-
-def best_of(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:

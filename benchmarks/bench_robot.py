@@ -7,21 +7,12 @@ Prints the best of N runs of each, with its target and the ratio target / measur
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+from timing import best_of
 
 from sunram_lab.robot import SUNRAM7, forward, inverse_batch
 from sunram_lab.robot.workspace import WorkspaceSettings, ik_quality_map, monte_carlo_map
-
-
-def best_of(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> None:
@@ -37,10 +28,16 @@ def main() -> None:
     rows = [
         ("FK, 100,000 configurations", lambda: forward(q), 0.050),
         (f"IK, {len(tips):,} (tip, direction) pairs", lambda: inverse_batch(tips, dirs), None),
-        ("Monte Carlo map, 100,000 samples", lambda: monte_carlo_map(np.random.default_rng(1)),
-         None),
-        (f"IK map, {len(grid):,} voxels x 100 directions",
-         lambda: ik_quality_map(grid, settings), 5.0),
+        (
+            "Monte Carlo map, 100,000 samples",
+            lambda: monte_carlo_map(np.random.default_rng(1)),
+            None,
+        ),
+        (
+            f"IK map, {len(grid):,} voxels x 100 directions",
+            lambda: ik_quality_map(grid, settings),
+            5.0,
+        ),
     ]
     print(f"{'what':<46} {'best (s)':>10} {'target (s)':>11} {'target/measured':>16}")
     for name, fn, target in rows:

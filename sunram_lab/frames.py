@@ -30,9 +30,9 @@ def check_points(points, name: str = "points") -> np.ndarray:
     """Return ``points`` as a float64 array of shape (..., 3); raise ValueError otherwise."""
     arr = np.asarray(points, dtype=float)
     if arr.ndim == 0 or arr.shape[-1] != 3:
-        raise ValueError(f"{name}: expected an array of shape (..., 3), got shape {arr.shape}")
+        raise ValueError(f"{name}: expected shape (..., 3), got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: contains NaN or inf; pass finite coordinates in mm")
+        raise ValueError(f"{name}: contains NaN or inf; pass finite values")
     return arr
 
 

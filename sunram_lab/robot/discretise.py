@@ -48,7 +48,8 @@ import time
 import numpy as np
 
 from ..errors import UnreachableError
-from .kinematics import _check_vec3, _forward_unchecked, inverse
+from ..frames import check_points
+from .kinematics import _forward_unchecked, inverse
 from .model import SUNRAM7, RobotModel
 
 __all__ = [
@@ -160,7 +161,7 @@ class Discretisation:
 
 
 def _unit(direction) -> np.ndarray:
-    d = _check_vec3(direction, "direction")
+    d = check_points(direction, "direction")
     n = np.linalg.norm(d, axis=-1, keepdims=True)
     if np.any(n < 1e-12):
         raise ValueError("direction: has zero length; pass a needle direction vector")
@@ -168,7 +169,7 @@ def _unit(direction) -> np.ndarray:
 
 
 def _check_target(tip, direction):
-    tip = _check_vec3(tip, "tip")
+    tip = check_points(tip, "tip")
     if tip.shape != (3,):
         raise ValueError(f"tip: expected shape (3,) (one target, RBF mm), got {tip.shape}")
     d = _unit(direction)

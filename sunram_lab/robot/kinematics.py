@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import UnreachableError
+from ..frames import check_points
 from .model import SUNRAM7, RobotModel
 
 __all__ = [
@@ -48,23 +49,6 @@ def _check_q(q) -> np.ndarray:
     if not np.all(np.isfinite(q)):
         raise ValueError("q: contains NaN or inf; pass finite joint values (rad, mm)")
     return q
-
-
-def _check_vec3(v, name: str) -> np.ndarray:
-    v = np.asarray(v, dtype=float)
-    if v.ndim == 0 or v.shape[-1] != 3:
-        raise ValueError(f"{name}: expected shape (..., 3), got {v.shape}")
-    if not np.all(np.isfinite(v)):
-        raise ValueError(f"{name}: contains NaN or inf; pass finite values")
-    return v
-
-
-def _rodrigues(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """e^{ω̂θ} of eq. 5-6 for one unit axis and angles θ (...): (..., 3, 3)."""
-    w = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    s = np.sin(theta)[..., None, None]
-    c = np.cos(theta)[..., None, None]
-    return np.eye(3) + s * w + (1.0 - c) * (w @ w)
 
 
 def _hat(axis: np.ndarray) -> np.ndarray:
@@ -329,8 +313,8 @@ def inverse_batch(tip, direction, model: RobotModel = SUNRAM7) -> IKResult:
     -------
     IKResult with ``q`` (..., 5), ``reachable`` (...) and ``reason`` (...).
     """
-    tip = _check_vec3(tip, "tip")
-    direction = _check_vec3(direction, "direction")
+    tip = check_points(tip, "tip")
+    direction = check_points(direction, "direction")
     tip, direction = np.broadcast_arrays(tip, direction)
     if np.any(np.linalg.norm(direction, axis=-1) < 1e-12):
         raise ValueError("direction: has zero length; pass a needle direction vector")

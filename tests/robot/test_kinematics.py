@@ -71,16 +71,20 @@ def test_iii5_example_within_printed_precision():
     # J1-J4 agree when truncated to the printed two decimals (the thesis truncates: 0.205 and
     # 0.5295 rad print as 0.20 and 0.52) ...
     np.testing.assert_array_equal(np.trunc(q[:4] * 100) / 100, published[:4])
-    # ... and the direction is printed to two decimals: inside its rounding box there are
-    # directions whose IK rounds to every printed joint value, J5 = -35.64 mm included.
+    # ... and the direction is printed to two decimals: inside its rounding box (±0.005 per
+    # component) there are directions whose IK rounds to every printed joint value, J5 =
+    # -35.64 mm included, and J5 spreads over ±0.3 mm across the box.
     g = np.linspace(-0.005, 0.005, 11)
     box = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3) + d
     qs = inverse(tip, box)
     rounds = np.all(np.isclose(np.round(qs[:, :4], 2), published[:4]), axis=1) & (
         np.abs(qs[:, 4] - published[4]) <= 0.005
     )
-    assert rounds.any()
-    assert abs(q[4] - published[4]) < 0.05
+    assert 0 < rounds.sum() < 0.2 * len(box)  # found, and only in a part of the box
+    assert qs[:, 4].min() < published[4] < qs[:, 4].max()
+    # at the printed direction itself J5 is -35.607 mm: 0.033 mm from the print, a tenth of
+    # the spread the direction's rounding allows
+    assert abs(q[4] - published[4]) < 0.1 * np.ptp(qs[:, 4])
 
 
 def test_forward_matches_4x4_product_path():
@@ -102,8 +106,9 @@ def test_vectorised_over_leading_axes():
     assert inverse(tip, d).shape == (4, 3, 5)
 
 
-joint = st.tuples(*[st.floats(float(lo), float(hi)) for lo, hi in
-                    zip(SUNRAM7.lower, SUNRAM7.upper, strict=True)])
+joint = st.tuples(
+    *[st.floats(float(lo), float(hi)) for lo, hi in zip(SUNRAM7.lower, SUNRAM7.upper, strict=True)]
+)
 
 
 @given(joint)
@@ -173,8 +178,10 @@ def test_inverse_rejects_bad_input(tip, direction, match):
 
 @pytest.mark.parametrize(
     "q, match",
-    [([0.0, 0.0, 0.0, 0.0], r"expected shape \(\.\.\., 5\)"),
-     ([0.0, 0.0, np.nan, 0.0, 0.0], r"NaN")],
+    [
+        ([0.0, 0.0, 0.0, 0.0], r"expected shape \(\.\.\., 5\)"),
+        ([0.0, 0.0, np.nan, 0.0, 0.0], r"NaN"),
+    ],
 )
 def test_forward_rejects_bad_input(q, match):
     with pytest.raises(ValueError, match=match):

@@ -11,6 +11,8 @@ from sunram_lab.robot.workspace import (
     VoxelGrid,
     WorkspaceSettings,
     cone_directions,
+    grid_origin_readings,
+    ik_cone_readings,
     ik_quality_map,
     monte_carlo_map,
     share_in_box,
@@ -53,8 +55,9 @@ def test_cone_directions_spread_in_cone():
 
 def test_ik_map_counts_reachable_directions(mc):
     grid, _ = mc
-    sub = dataclasses.replace(grid, indices=grid.indices[:50], quality=grid.quality[:50],
-                              counts=grid.counts[:50])
+    sub = dataclasses.replace(
+        grid, indices=grid.indices[:50], quality=grid.quality[:50], counts=grid.counts[:50]
+    )
     settings = WorkspaceSettings(ik_normalisation="n_directions")
     ik = ik_quality_map(sub, settings)
     dirs = cone_directions(100, np.pi / 4)
@@ -83,3 +86,32 @@ def test_settings_reject_unknown_readings():
         WorkspaceSettings(grid_origin="centre")
     with pytest.raises(ValueError, match="ik_normalisation"):
         WorkspaceSettings(ik_normalisation="sum")
+
+
+def test_grid_origin_readings_rows():
+    table = grid_origin_readings([3], WorkspaceSettings(n_samples=5000))
+    assert table["grid_origin"].tolist() == ["rbf", "samples"]
+    assert (table["voxels"] > 0).all()
+
+
+def test_ik_cone_readings_keep_every_reading(mc):
+    grid, _ = mc
+    sub = dataclasses.replace(
+        grid, indices=grid.indices[::40], quality=grid.quality[::40], counts=grid.counts[::40]
+    )
+    table, maps = ik_cone_readings(sub)
+    assert len(table) == 4 and set(maps) == {
+        (45.0, "max"),
+        (45.0, "n_directions"),
+        (90.0, "max"),
+        (90.0, "n_directions"),
+    }
+    # the share out of 100 and out of the best voxel rank the voxels alike
+    a, b = maps[(45.0, "max")], maps[(45.0, "n_directions")]
+    np.testing.assert_array_equal(a.counts, b.counts)
+    assert a.quality.max() == pytest.approx(1.0)
+    # a narrower cone is reachable from at least as many voxels as a hemisphere
+    assert (
+        table.iloc[0]["voxels reachable from any direction"]
+        >= table.iloc[2]["voxels reachable from any direction"]
+    )
