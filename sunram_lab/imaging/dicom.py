@@ -33,7 +33,7 @@ from pydicom.sequence import Sequence as DicomSequence
 from pydicom.valuerep import format_number_as_ds
 
 from ..errors import DicomError
-from .volume import Volume, pcs_from_dcs_matrix
+from .volume import Volume, orthonormal_directions, pcs_from_dcs_matrix
 
 __all__ = ["SeriesSelectionWarning", "read_series", "write_series", "write_enhanced"]
 
@@ -41,6 +41,10 @@ __all__ = ["SeriesSelectionWarning", "read_series", "write_series", "write_enhan
 SPACING_TOLERANCE_MM = 0.01
 #: Direction cosines of two slices agree when every component differs by less than this.
 ORIENTATION_TOLERANCE = 1e-4
+#: ImageOrientationPatient is accepted when |r|, |c| are within this of 1 and |r·c| below it
+#: (scanners round the cosines, e.g. to 5 or 6 decimals); r and c are then re-orthonormalised
+#: (c against r, Gram-Schmidt). write_series accepts geometry within the same tolerance.
+IOP_TOLERANCE = 1e-3
 
 _TAGS = {
     "ImagePositionPatient": "(0020,0032)",
@@ -94,8 +98,9 @@ class _Frame:
 
     path: Path
     frame: int | None  # None: single-frame file; else index into the multi-frame file
-    row_dir: np.ndarray
-    col_dir: np.ndarray
+    row_dir: np.ndarray  # unit
+    col_dir: np.ndarray  # unit, Gram-Schmidt'ed against row_dir
+    iop_raw: np.ndarray  # (6,) ImageOrientationPatient as stored
     position_mm: np.ndarray
     pixel_spacing_mm: np.ndarray  # (Δr, Δc)
     rows: int
@@ -163,6 +168,11 @@ def _functional(ds: Dataset, frame: int, seq: str, attr: str):
     return None
 
 
+def _fmt(values) -> str:
+    """Numbers for a message: ``[2.0, 0.0, 0.5]`` (plain floats, not ``np.float64(2.0)``)."""
+    return str([float(f"{float(v):.6g}") for v in np.ravel(values)])
+
+
 def _float_vector(value, n: int, where: str, name: str) -> np.ndarray:
     try:
         arr = np.asarray([float(v) for v in value], dtype=float)
@@ -218,25 +228,31 @@ def _frames_of(path: Path, ds: Dataset) -> list[_Frame]:
         iop = _float_vector(src["ImageOrientationPatient"], 6, where, "ImageOrientationPatient")
         r, c = iop[:3], iop[3:]
         if (
-            abs(np.linalg.norm(r) - 1) > 1e-3
-            or abs(np.linalg.norm(c) - 1) > 1e-3
-            or abs(r @ c) > 1e-3
+            abs(np.linalg.norm(r) - 1) > IOP_TOLERANCE
+            or abs(np.linalg.norm(c) - 1) > IOP_TOLERANCE
+            or abs(r @ c) > IOP_TOLERANCE
         ):
             raise DicomError(
                 f"{where}: {_tag('ImageOrientationPatient')} expected two orthonormal direction "
-                f"cosines, got {list(iop)}"
+                f"cosines (within {IOP_TOLERANCE:g}), got {_fmt(iop)} "
+                f"(|r| = {np.linalg.norm(r):.6g}, |c| = {np.linalg.norm(c):.6g}, "
+                f"r·c = {r @ c:.3g})"
             )
+        r_unit, c_unit = orthonormal_directions(r, c)
         spacing = _float_vector(src["PixelSpacing"], 2, where, "PixelSpacing")
         if np.any(spacing <= 0):
-            raise DicomError(f"{where}: {_tag('PixelSpacing')} expected > 0 mm, got {spacing}")
+            raise DicomError(
+                f"{where}: {_tag('PixelSpacing')} expected > 0 mm, got {_fmt(spacing)}"
+            )
         slope = src.get("RescaleSlope")
         intercept = src.get("RescaleIntercept")
         out.append(
             _Frame(
                 path=path,
                 frame=f if multi or _n_frames(ds) > 1 else None,
-                row_dir=r / np.linalg.norm(r),
-                col_dir=c / np.linalg.norm(c),
+                row_dir=r_unit,
+                col_dir=c_unit,
+                iop_raw=iop,
                 position_mm=_float_vector(
                     src["ImagePositionPatient"], 3, where, "ImagePositionPatient"
                 ),
@@ -307,19 +323,46 @@ def _check_and_sort(frames: list[_Frame]) -> tuple[list[_Frame], float]:
                 "pass the files of one echo/time point as a list"
             )
     spacing = float(np.median(gaps))
-    bad = np.flatnonzero(np.abs(gaps - spacing) > SPACING_TOLERANCE_MM)
-    if bad.size:
-        a = int(bad[0])
-        missing = round(gaps[a] / spacing) - 1
-        hint = f"about {missing} slice(s) missing there" if missing >= 1 else "uneven spacing"
-        raise DicomError(
-            f"unequal slice spacing: expected {spacing:.4f} mm between neighbouring slices "
-            f"(median of {_tag('ImagePositionPatient')} along the normal), got {gaps[a]:.4f} mm "
-            f"between {frames[a].where} (at {proj[a]:.4f} mm) and {frames[a + 1].where} "
-            f"(at {proj[a + 1]:.4f} mm) — {hint}; {bad.size} gap(s) off by more than "
-            f"{SPACING_TOLERANCE_MM} mm. Re-export the complete series"
-        )
+    if np.any(np.abs(gaps - spacing) > SPACING_TOLERANCE_MM):
+        raise DicomError(_spacing_message(frames, proj, gaps))
     return frames, spacing
+
+
+def _spacing_message(frames: list[_Frame], proj: np.ndarray, gaps: np.ndarray) -> str:
+    """Why the gaps between sorted slices are not equal: missing slices, or uneven spacing.
+
+    With few slices the median gap can be wrong (0, 1, 3 has gaps 2, 4 and median 3), so the
+    unit is the smallest gap (the median of the gaps within tolerance of it): when every gap is
+    a whole multiple of it, slices are missing; otherwise the spacing is uneven.
+    """
+    tol = SPACING_TOLERANCE_MM
+    unit = float(np.median(gaps[gaps <= gaps.min() + tol]))
+    multiple = np.rint(gaps / unit)
+    tail = "Re-export the complete series"
+    if np.all(np.abs(gaps - multiple * unit) <= tol * multiple) and np.any(multiple >= 2):
+        holes = np.flatnonzero(multiple >= 2)
+        a = int(holes[0])
+        n_missing = int(multiple[holes].sum() - holes.size)
+        return (
+            f"unequal slice spacing: expected {unit:.4f} mm between neighbouring slices (the "
+            f"smallest gap of {_tag('ImagePositionPatient')} along the normal; every other gap "
+            f"is a whole multiple of it), got {gaps[a]:.4f} mm between {frames[a].where} (at "
+            f"{proj[a]:.4f} mm) and {frames[a + 1].where} (at {proj[a + 1]:.4f} mm) — "
+            f"{int(multiple[a]) - 1} missing slice(s) between positions {proj[a]:.4f} and "
+            f"{proj[a + 1]:.4f} mm; {n_missing} missing slice(s) in {holes.size} gap(s) in all. "
+            + tail
+        )
+    spacing = float(np.median(gaps))
+    bad = np.flatnonzero(np.abs(gaps - spacing) > tol)
+    a = int(bad[0])
+    return (
+        f"unequal slice spacing: expected {spacing:.4f} mm between neighbouring slices (median "
+        f"of {_tag('ImagePositionPatient')} along the normal), got {gaps[a]:.4f} mm between "
+        f"{frames[a].where} (at {proj[a]:.4f} mm) and {frames[a + 1].where} (at "
+        f"{proj[a + 1]:.4f} mm) — uneven spacing (gaps range {gaps.min():.4f} to "
+        f"{gaps.max():.4f} mm, not whole multiples of one spacing); {bad.size} gap(s) off by "
+        f"more than {tol} mm. " + tail
+    )
 
 
 def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
@@ -344,7 +387,17 @@ def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
         raise DicomError(
             f"{path.name}: no {_tag('PixelData')}; the file is truncated or holds no image"
         )
-    ts = ds.file_meta.get("TransferSyntaxUID", pydicom.uid.ImplicitVRLittleEndian)
+    ts = pydicom.uid.UID(
+        str(ds.file_meta.get("TransferSyntaxUID", pydicom.uid.ImplicitVRLittleEndian))
+    )
+    if not ts.is_transfer_syntax:
+        kind = "a private" if ts.is_private else "an unknown"
+        raise DicomError(
+            f"{path.name}: cannot decode {_tag('PixelData')}: TransferSyntaxUID (0002,0010) "
+            f"{ts} is {kind} transfer syntax that neither pydicom nor its plugins know; "
+            "convert the series with the vendor's tool (or dcmtk/gdcm) to an uncompressed "
+            "transfer syntax, e.g. Explicit VR Little Endian (1.2.840.10008.1.2.1)"
+        )
     if int(ds.get("SamplesPerPixel", 1)) != 1:
         raise DicomError(
             f"{path.name}: {_tag('SamplesPerPixel')} = {ds.SamplesPerPixel}; expected 1 "
@@ -391,6 +444,14 @@ def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
     return ds, arr
 
 
+def _stack(items: list[tuple[Path, Dataset]]) -> tuple[list[_Frame], float]:
+    """Frames of one series' files, checked and sorted along n (headers only, no pixels)."""
+    frames: list[_Frame] = []
+    for f, ds in items:
+        frames.extend(_frames_of(f, ds))
+    return _check_and_sort(frames)
+
+
 def read_series(
     path: str | os.PathLike | Iterable[str | os.PathLike],
     series_uid: str | None = None,
@@ -405,8 +466,13 @@ def read_series(
         A folder is scanned for files of any name (``recursive=True`` descends into
         sub-folders); files without the DICM prefix are skipped.
     series_uid : str, optional
-        SeriesInstanceUID to load. Default: the MR series with the most images; when the folder
-        holds other series too, a :class:`SeriesSelectionWarning` names them.
+        SeriesInstanceUID to load; any problem with that series raises. Default: the largest
+        (most images) MR series that is a valid 3D volume — every MR series is checked from
+        its headers (geometry, one orientation, no duplicate positions, equal spacing) and
+        invalid ones (e.g. a multi-echo 2D series, a localiser) are passed over. When the folder
+        holds other series too, a :class:`SeriesSelectionWarning` names each with why it was
+        not loaded (``metadata["other_series"][i]["status"]``); when none is valid,
+        ``DicomError`` lists every series with its reason.
     recursive : bool
         Scan sub-folders as well.
 
@@ -487,6 +553,9 @@ def read_series(
             "Storage or Enhanced MR Image Storage files (Modality MR)"
         )
     sizes = {uid: sum(_n_frames(ds) for _, ds in items) for uid, items in series.items()}
+    descriptions = {u: str(items[0][1].get("SeriesDescription", "")) for u, items in series.items()}
+    # reason (None: a valid 3D volume) of every MR series that was validated
+    reasons: dict[str, str | None] = {}
     if series_uid is not None:
         if series_uid not in series:
             raise DicomError(
@@ -494,36 +563,73 @@ def read_series(
                 + ", ".join(f"{u} ({sizes[u]} images)" for u in sorted(series))
             )
         chosen = series_uid
+        frames, slice_spacing = _stack(series[chosen])  # strict: its own error, as is
     else:
-        chosen = max(sorted(series), key=lambda u: sizes[u])
+        # validate every MR series (headers only) and load the largest valid 3D one
+        stacks: dict[str, tuple[list[_Frame], float]] = {}
+        errors: dict[str, DicomError] = {}
+        for u in series:
+            try:
+                stacks[u] = _stack(series[u])
+                reasons[u] = None
+            except DicomError as exc:
+                errors[u] = exc
+                reasons[u] = str(exc)
+        if not stacks:
+            if len(series) == 1:
+                raise next(iter(errors.values()))
+            raise DicomError(
+                f"{path}: none of the {len(series)} MR series is a valid 3D volume: "
+                + "; ".join(
+                    f"{u} ({descriptions[u]!r}, {sizes[u]} images): {reasons[u]}"
+                    for u in sorted(series, key=lambda u: (-sizes[u], u))
+                )
+                + ". Pass series_uid= to load one series and see only its error"
+            ) from next(iter(errors.values()))
+        chosen = min(stacks, key=lambda u: (-sizes[u], u))
+        frames, slice_spacing = stacks[chosen]
+
+    def status(u: str) -> str:
+        if u not in reasons:
+            return "not checked (series_uid= was given)"
+        if reasons[u] is None:
+            return "valid 3D series, not loaded: fewer images"
+        return f"rejected: {reasons[u]}"
+
     others = [
         {
             "series_uid": u,
-            "description": str(series[u][0][1].get("SeriesDescription", "")),
+            "description": descriptions[u],
             "n_images": sizes[u],
             "modality": "MR",
+            "status": status(u),
         }
         for u in sorted(series)
         if u != chosen
     ] + [
-        {"series_uid": u, "description": "", "n_images": None, "modality": m}
+        {
+            "series_uid": u,
+            "description": "",
+            "n_images": None,
+            "modality": m,
+            "status": f"skipped: not MR (Modality {m})",
+        }
         for u, m in sorted(non_mr.items())
     ]
     if others and series_uid is None:
         warnings.warn(
             f"{len(others) + 1} series found; loaded {chosen} "
-            f"({series[chosen][0][1].get('SeriesDescription', '')!s}, {sizes[chosen]} images); "
-            "others: "
-            + "; ".join(f"{o['series_uid']} ({o['description']}, {o['modality']})" for o in others)
+            f"({descriptions[chosen]}, {sizes[chosen]} images), the largest valid 3D MR "
+            "series; others: "
+            + "; ".join(
+                f"{o['series_uid']} ({o['description']}, {o['modality']}, "
+                f"{o['n_images'] if o['n_images'] is not None else '?'} images) — {o['status']}"
+                for o in others
+            )
             + ". Pass series_uid= to choose",
             SeriesSelectionWarning,
             stacklevel=2,
         )
-
-    frames: list[_Frame] = []
-    for f, ds in series[chosen]:
-        frames.extend(_frames_of(f, ds))
-    frames, slice_spacing = _check_and_sort(frames)
 
     raw: dict[Path, tuple[Dataset, np.ndarray]] = {}
     for f, _ in series[chosen]:
@@ -556,7 +662,9 @@ def read_series(
         "sop_class_uid": str(ds0.get("SOPClassUID", "")),
         "transfer_syntax": str(ds0.file_meta.get("TransferSyntaxUID", "")),
         "multi_frame": first.frame is not None,
+        # orthonormalised (c Gram-Schmidt'ed against r), as used for pcs_from_dcs
         "image_orientation_patient": np.r_[first.row_dir, first.col_dir].tolist(),
+        "image_orientation_patient_raw": first.iop_raw.tolist(),
         "rescale_slope": sorted({fr.slope for fr in frames}),
         "rescale_intercept": sorted({fr.intercept for fr in frames}),
         # recorded for reference only; never used for geometry
@@ -588,17 +696,21 @@ def _ds(x) -> str:
 def _canonical(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(voxels, row_dir, col_dir, p0) with slices ascending along n = r × c (DICOM's order).
 
-    ``volume.pcs_from_dcs`` must have orthonormal columns (n', c, r) with n' = ±(r × c); a
-    volume whose k axis runs against r × c is written flipped, which keeps every voxel's PCS
-    position.
+    ``volume.pcs_from_dcs`` must have orthonormal columns (n', c, r) with n' = ±(r × c), within
+    the tolerance :func:`read_series` accepts for ImageOrientationPatient (``IOP_TOLERANCE``):
+    r and c are re-orthonormalised (c against r) before writing, so what the reader accepts the
+    writer writes. A volume whose k axis runs against r × c is written flipped, which keeps
+    every voxel's PCS position.
     """
     lin = volume.pcs_from_dcs[:3, :3]
-    if not np.allclose(lin.T @ lin, np.eye(3), atol=1e-6):
+    if not np.allclose(lin.T @ lin, np.eye(3), atol=2 * IOP_TOLERANCE, rtol=0):
         raise DicomError(
-            "write: pcs_from_dcs[:3, :3] must have orthonormal columns (DCS is in mm); got "
-            f"{lin.round(6).tolist()} — DICOM cannot store sheared or scaled geometry"
+            "write: pcs_from_dcs[:3, :3] must have orthonormal columns (DCS is in mm; within "
+            f"{2 * IOP_TOLERANCE:g}); got {lin.round(6).tolist()} — DICOM cannot store sheared "
+            "or scaled geometry"
         )
-    n_dcs, c, r = lin[:, 0], lin[:, 1], lin[:, 2]
+    n_dcs = lin[:, 0]
+    r, c = orthonormal_directions(lin[:, 2], lin[:, 1])
     vox = np.asarray(volume.voxels)
     p0 = volume.pcs_from_dcs[:3, 3].copy()
     if n_dcs @ np.cross(r, c) < 0:

@@ -85,7 +85,9 @@ def dcs_from_pixel(volume: Volume, plane: str, slice_index, pixel_xy, *, check: 
     pixel_xy : array (..., 2)
         Pixel (x = image column, y = image row) of the view image, fractional allowed.
     check : bool
-        Raise ValueError for pixels or slices outside the volume (half a voxel margin).
+        Raise ValueError for pixels or slices outside the volume: outside the voxels' extent,
+        indices −0.5 … shape − 0.5 (:meth:`Volume.contains_index`; the same box inside which
+        :func:`~sunram_lab.imaging.reslice` samples rather than fills).
 
     Returns
     -------
@@ -123,8 +125,9 @@ def pcs_from_pixel(volume: Volume, plane: str, slice_index, pixel_xy, *, check: 
 
 
 def _check_inside(volume: Volume, index: np.ndarray, what: str) -> None:
-    shape = np.array(volume.shape)
-    outside = np.any((index < -0.5) | (index > shape - 0.5), axis=-1)
+    """Raise unless every index lies in the voxels' extent, centres ± half a voxel
+    (:meth:`Volume.contains_index`, the convention :func:`~sunram_lab.imaging.reslice` uses)."""
+    outside = ~volume.contains_index(index)
     if np.any(outside):
         bad = index[outside][0]
         raise ValueError(

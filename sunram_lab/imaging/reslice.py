@@ -197,7 +197,10 @@ def reslice(
     volume : Volume
     plane : Plane
     fill_value : float
-        Value of pixels whose sample point lies outside the volume's voxel centres.
+        Value of pixels whose sample point lies outside the voxels' extent (centres ± half a
+        voxel, indices −0.5 … shape − 0.5: :meth:`Volume.contains_index`, the box
+        :mod:`~sunram_lab.imaging.mpr` accepts clicks in). In the half-voxel border beyond the
+        outer voxel centres the nearest edge voxel's value is used (no extrapolation).
     order : int
         Spline order for ``scipy.ndimage.map_coordinates`` (1 = trilinear).
     slab_samples : int, optional
@@ -227,7 +230,6 @@ def reslice(
         volume.dcs_from_pcs @ plane.pcs_from_pixel_matrix
     )
     rr, cc = np.meshgrid(np.arange(rows, dtype=float), np.arange(cols, dtype=float), indexing="ij")
-    shape = np.array(volume.shape, dtype=float)
     acc = np.zeros((rows, cols))
     for off in offsets:
         idx = (
@@ -239,9 +241,11 @@ def reslice(
         for a in range(3):
             near = np.abs(idx[a] - np.rint(idx[a])) < 1e-6
             idx[a][near] = np.rint(idx[a][near])
-        inside = np.all((idx >= 0) & (idx <= (shape - 1)[:, None, None]), axis=0)
+        inside = volume.contains_index(np.moveaxis(idx, 0, -1))
+        # the half-voxel border takes the edge voxels' values (clamped, for any spline order)
+        clamped = np.clip(idx, 0, (np.array(volume.shape) - 1.0)[:, None, None])
         sample = ndimage.map_coordinates(
-            volume.voxels, idx, order=order, mode="nearest", prefilter=order > 1
+            volume.voxels, clamped, order=order, mode="nearest", prefilter=order > 1
         )
         acc += np.where(inside, sample, fill_value)
     return Slice(image=(acc / slab_samples).astype(np.float32), plane=plane)

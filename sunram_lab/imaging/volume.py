@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import frames
 
-__all__ = ["Volume", "pcs_from_dcs_matrix"]
+__all__ = ["Volume", "orthonormal_directions", "pcs_from_dcs_matrix"]
 
 
 def pcs_from_dcs_matrix(row_dir, col_dir, first_position_mm, spacing_mm) -> np.ndarray:
@@ -36,16 +36,29 @@ def pcs_from_dcs_matrix(row_dir, col_dir, first_position_mm, spacing_mm) -> np.n
     spacing_mm : (3,) (Δk, Δr, Δc): slice spacing, row spacing, column spacing.
 
     DCS is already in mm, so the linear part has unit columns (n, c, r); spacing is only used
-    to check it is positive.
+    to check it is positive. ``col_dir`` is made orthogonal to ``row_dir`` (Gram-Schmidt: c
+    against r), so direction cosines rounded as scanners write them (e.g. 5 decimals) give an
+    orthonormal matrix, as :func:`~sunram_lab.imaging.write_series` needs.
+
+    >>> m = pcs_from_dcs_matrix([1, 0, 0], [0.0008, 1, 0], [0, 0, 0], [1, 1, 1])
+    >>> bool(np.allclose(m[:3, :3].T @ m[:3, :3], np.eye(3), atol=1e-12))
+    True
     """
-    r = np.asarray(row_dir, dtype=float)
-    c = np.asarray(col_dir, dtype=float)
-    r = r / np.linalg.norm(r)
-    c = c / np.linalg.norm(c)
+    r, c = orthonormal_directions(row_dir, col_dir)
     n = np.cross(r, c)
     if np.any(np.asarray(spacing_mm, dtype=float) <= 0):
         raise ValueError(f"spacing_mm must be positive, got {spacing_mm}")
     return frames.make_transform(np.stack([n, c, r], axis=1), first_position_mm)
+
+
+def orthonormal_directions(row_dir, col_dir) -> tuple[np.ndarray, np.ndarray]:
+    """(r, c) unit and orthogonal: r normalised, c Gram-Schmidt'ed against r, then normalised."""
+    r = np.asarray(row_dir, dtype=float)
+    c = np.asarray(col_dir, dtype=float)
+    r = r / np.linalg.norm(r)
+    c = c - (c @ r) * r
+    c = c / np.linalg.norm(c)
+    return r, c
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -101,6 +114,20 @@ class Volume:
     def extent_dcs_mm(self) -> np.ndarray:
         """DCS coordinates (3,) of the last voxel centre: (K−1, I−1, J−1)·spacing."""
         return (np.array(self.shape) - 1) * self.spacing_mm
+
+    def contains_index(self, index) -> np.ndarray:
+        """Bool (...) for fractional voxel indices (..., 3): inside the voxels' extent.
+
+        One convention for the whole package: voxel (k, i, j) covers its centre ± half a voxel,
+        so the volume spans indices −0.5 … shape − 0.5 on every axis (what ``imshow`` shows).
+        :mod:`~sunram_lab.imaging.mpr` rejects clicks outside it and
+        :func:`~sunram_lab.imaging.reslice` fills samples outside it; in the half-voxel border
+        beyond the outer centres, reslice takes the nearest edge voxel's value.
+        """
+        idx = np.asarray(index, dtype=float)
+        shape = np.array(self.shape, dtype=float)
+        slack = 1e-9  # round-off of a point exactly on the border stays inside
+        return np.all((idx >= -0.5 - slack) & (idx <= shape - 0.5 + slack), axis=-1)
 
     @property
     def centre_pcs_mm(self) -> np.ndarray:

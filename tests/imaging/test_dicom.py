@@ -389,7 +389,18 @@ def test_missing_series_uid(series_dir):
 
 def test_non_orthonormal_orientation(series_dir):
     edit(series_dir[1][1], lambda ds: setattr(ds, "ImageOrientationPatient", [1, 0, 0, 1, 0, 0]))
-    with pytest.raises(DicomError, match=r"IM_0001\.dcm: ImageOrientationPatient.*orthonormal"):
+    with pytest.raises(
+        DicomError,
+        match=r"IM_0001\.dcm: ImageOrientationPatient.*orthonormal.*got \[1\.0, 0\.0, 0\.0, 1\.0, "
+        r"0\.0, 0\.0\] \(",
+    ) as info:
+        read_series(series_dir[0])
+    assert "np.float64" not in str(info.value)
+
+
+def test_bad_pixel_spacing_message_has_plain_numbers(series_dir):
+    edit(series_dir[1][0], lambda ds: setattr(ds, "PixelSpacing", [0.8, -1.0]))
+    with pytest.raises(DicomError, match=r"PixelSpacing.*expected > 0 mm, got \[0\.8, -1\.0\]$"):
         read_series(series_dir[0])
 
 
@@ -421,7 +432,7 @@ def test_missing_slice_gap_is_located(series_dir):
     with pytest.raises(
         DicomError,
         match=r"unequal slice spacing: expected 2\.5000 mm.*got 5\.0000 mm between IM_0002\.dcm"
-        r".* and IM_0004\.dcm.*about 1 slice\(s\) missing",
+        r".* and IM_0004\.dcm.*1 missing slice\(s\) between positions",
     ):
         read_series(folder)
 

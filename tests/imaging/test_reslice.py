@@ -148,3 +148,34 @@ def test_rejects_read_parallel_to_normal():
 def test_rejects_non_plane(oblique_volume):
     with pytest.raises(TypeError, match="plane: expected a Plane"):
         reslice(oblique_volume, {"centre": (0, 0, 0)})
+
+
+def test_half_voxel_border_convention_agrees_with_mpr():
+    """One convention (Volume.contains_index): a voxel covers its centre ± half a voxel. reslice
+    samples (nearest edge value) in the half-voxel border beyond the outer centres and fills
+    beyond it; mpr accepts clicks in exactly the same box."""
+    from sunram_lab.imaging import dcs_from_pixel
+
+    shape = (4, 5, 6)
+    vol = make_volume(np.arange(np.prod(shape), dtype=float).reshape(shape), (2.0, 1.0, 1.0))
+    k, i = 1, 2
+    j = -1.0 + 0.2 * np.arange(36)  # -1.0 ... 6.0 in steps of 0.2 voxel (never exactly ±0.5)
+    centre = vol.pcs_from_index([k, i, (j[0] + j[-1]) / 2])
+    plane = Plane(centre, [1, 0, 0], [0, 1, 0], fov_mm=(1.0, 36 * 0.2), matrix=(1, 36))
+    np.testing.assert_allclose(
+        plane.pcs_from_pixel_matrix[:3, 3], vol.pcs_from_index([k, i, j[0]]), atol=1e-9
+    )
+    image = reslice(vol, plane, fill_value=-1.0).image[0]
+    inside = (j >= -0.5) & (j <= shape[2] - 0.5)
+    line = vol.voxels[k, i]
+    expected = np.where(inside, np.interp(np.clip(j, 0, shape[2] - 1), np.arange(6), line), -1.0)
+    np.testing.assert_allclose(image, expected, atol=1e-5)
+    assert image[3] == line[0] and image[-4] == line[-1]  # j = -0.4 and 5.4: edge values
+    for jj, ok in zip(j, inside, strict=True):
+        if ok:
+            dcs_from_pixel(vol, "yz", k, [jj, i])
+        else:
+            with pytest.raises(ValueError, match="outside the volume"):
+                dcs_from_pixel(vol, "yz", k, [jj, i])
+    assert vol.contains_index([[-0.5, 0, 0], [3.5, 4.5, 5.5]]).all()
+    assert not vol.contains_index([[-0.51, 0, 0], [0, 0, 5.51]]).any()
