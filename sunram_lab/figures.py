@@ -203,13 +203,21 @@ def mpr_target(views, target_dcs=None, axes=None, titles=None):
     return fig
 
 
-def _mesh_surface(ax, mesh, max_faces: int = 6000, color="tan", alpha=0.2):
-    faces = np.asarray(mesh.faces)
-    if len(faces) > max_faces:  # every n-th triangle: enough to see the shape, fast to draw
-        faces = faces[:: int(np.ceil(len(faces) / max_faces))]
-    ax.plot_trisurf(
-        *np.asarray(mesh.vertices).T, triangles=faces, color=color, alpha=alpha, linewidth=0
-    )
+def _mesh_surface(ax, mesh, color=(0.82, 0.71, 0.55), alpha=0.22):
+    """Draw a trimesh surface, Lambert-shaded, translucent, under everything else."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    normals = np.asarray(mesh.face_normals)
+    light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    shade = 0.55 + 0.45 * np.clip(normals @ light, 0.0, 1.0)
+    colours = np.column_stack([np.outer(shade, color), np.full(len(shade), alpha)])
+    faces = Poly3DCollection(np.asarray(mesh.triangles), facecolors=colours, edgecolors="none")
+    faces.set_zorder(0)
+    ax.computed_zorder = False  # lines and points stay visible through the surface
+    ax.add_collection3d(faces)
+    lo, hi = np.asarray(mesh.bounds)
+    for setter, a, b in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), lo, hi, strict=True):
+        setter(a, b)
 
 
 def fig8_entry_point(mesh, entry, ax=None, line_mm: float = 40.0, model: RobotModel = SUNRAM7):
@@ -274,7 +282,11 @@ def planning_scene(
     if target_rbf_mm is not None:
         ax.scatter(*np.asarray(target_rbf_mm, float), color="red", s=60, marker="*", label="target")
     allp = np.vstack(pts)
-    ax.set_box_aspect(np.ptp(allp, axis=0) + 1.0)
+    lo, hi = allp.min(axis=0) - 5.0, allp.max(axis=0) + 5.0
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(hi - lo)
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title("Robot, phantom and markers in RBF")
     return fig

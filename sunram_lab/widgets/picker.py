@@ -29,7 +29,14 @@ import numpy as np
 
 from .. import frames
 from ..errors import PlanningError
-from ..imaging.mpr import PLANES, OrthogonalViews, anatomical_name, dcs_from_pixel, mpr_slices
+from ..imaging.mpr import (
+    PLANES,
+    OrthogonalViews,
+    anatomical_name,
+    dcs_from_pixel,
+    mpr_slices,
+    pixel_from_dcs,
+)
 from ..imaging.volume import Volume
 from ..robot.model import SUNRAM7, RobotModel
 
@@ -108,6 +115,23 @@ class TargetPicker:
         new = [v if n is None else int(n) for v, n in zip(self.index, (k, i, j), strict=True)]
         self.index = tuple(int(v) for v in np.clip(new, 0, np.array(self.volume.shape) - 1))
         self._changed()
+
+    def pixel_of(self, plane: str, point, frame: str = "RBF"):
+        """Where a point (mm, in ``frame``) shows in a view: ``(slice_index, pixel_xy)``,
+        fractional (``mpr.pixel_from_dcs``); e.g. to click the pixel nearest a known lesion."""
+        p = frames.check_points(point, "point").reshape(3)
+        dcs = {
+            "RBF": lambda: frames.apply(self.dcs_from_rbf, p),
+            "PCS": lambda: frames.apply(self.volume.dcs_from_pcs, p),
+            "DCS": lambda: p,
+        }[frame]()
+        s, px = pixel_from_dcs(self.volume, plane, dcs)
+        return float(s), np.asarray(px, dtype=float)
+
+    def show_slice_of(self, point, frame: str = "RBF") -> None:
+        """Move the crosshair to the voxel holding a point (mm, in ``frame``)."""
+        s = [self.pixel_of(plane, point, frame)[0] for plane in PLANES]
+        self.set_index(*np.rint(s).astype(int))
 
     def plane_name(self, plane: str) -> str:
         """ "yz (axial)" etc.: the view's DCS plane and its anatomical name."""
@@ -286,8 +310,14 @@ class PickerWidget:
         self.button.on_click(self._on_set)
         self.status = w.HTML()
         self.interactive = interactive_backend()
-        with plt.ioff():
-            self.fig, axes = plt.subplots(1, 3, figsize=figsize)
+        if self.interactive:  # an ipympl canvas: a pyplot figure
+            with plt.ioff():
+                self.fig = plt.figure(figsize=figsize)
+        else:  # a bare Figure, drawn only into the Output (inline would show it twice)
+            from matplotlib.figure import Figure
+
+            self.fig = Figure(figsize=figsize)
+        axes = self.fig.subplots(1, 3)
         self.axes = dict(zip(PLANES, axes, strict=True))
         self.output = w.Output()
         if self.interactive:
