@@ -34,7 +34,19 @@ from .registration import (
     register,
     residuals_mm,
 )
-from .study import THESIS_DETECTION, calibrate_series, evaluate_scans, otsu_alone_study
+from .study import (
+    THESIS_DETECTION,
+    ScanEvaluation,
+    calibrate_series,
+    evaluate_scan,
+    evaluate_scans,
+    found_per_case,
+    otsu_alone_study,
+    residual_anova,
+    table_iii,
+    table_iv,
+    tabulate_evaluations,
+)
 
 __all__ = [
     "Calibration",
@@ -57,6 +69,13 @@ __all__ = [
     "expected_tre_fitzpatrick_mm",
     "manual_pick_dcs_mm",
     "evaluate_scans",
+    "evaluate_scan",
+    "tabulate_evaluations",
+    "ScanEvaluation",
+    "found_per_case",
+    "table_iii",
+    "table_iv",
+    "residual_anova",
     "otsu_alone_study",
     "calibrate_series",
     "THESIS_DETECTION",

@@ -7,9 +7,12 @@ the FRE and the TRE expected at the phantom's centre. With ``--json`` it prints 
                   "residual_mm": r}, ...],
      "rbf_from_pcs": [[4x4]], "rbf_from_dcs": [[4x4]], "fre_mm": f, "expected_tre_mm": t,
      "fle_mm": e, "scale": s, "missing": [...], "warnings": [...],
-     "phantom_centre_pcs_mm": [..], "threshold_factor": k}
+     "phantom_centre_pcs_mm": [..], "threshold_factor": k, "ok": true,
+     "max_residual_mm": m}
 
-Exit status 0 on success, 2 when the scan cannot be calibrated (the message says why).
+Exit status 0 on success, 2 when the scan cannot be calibrated, 3 when it calibrated but
+a marker's residual exceeds ``--max-residual-mm`` (``"ok": false``; the calibration is still
+printed, and stderr says why) unless ``--accept-large-residual`` is given.
 """
 
 from __future__ import annotations
@@ -29,6 +32,17 @@ def add_arguments(parser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument(
         "--min-markers", type=int, default=4, help="fewest markers accepted (default 4)"
+    )
+    parser.add_argument(
+        "--max-residual-mm",
+        type=float,
+        default=1.5,
+        help="largest marker residual of a good fit (default 1.5 mm)",
+    )
+    parser.add_argument(
+        "--accept-large-residual",
+        action="store_true",
+        help="exit 0 even when a residual exceeds --max-residual-mm",
     )
 
 
@@ -53,6 +67,8 @@ def calibration_summary(cal) -> dict:
         "warnings": list(cal.warnings),
         "phantom_centre_pcs_mm": np.asarray(cal.phantom_centre_pcs_mm).tolist(),
         "threshold_factor": float(cal.detection.threshold_factor),
+        "ok": bool(cal.ok),
+        "max_residual_mm": float(cal.max_residual_mm),
     }
 
 
@@ -65,14 +81,25 @@ def run(args) -> int:
 
     try:
         volume = _load_volume(args.path)
-        cal = calibrate(volume, min_matched=args.min_markers)
+        cal = calibrate(volume, min_matched=args.min_markers, max_residual_mm=args.max_residual_mm)
     except SunramError as exc:
         print(f"sunram-lab calibrate: {exc}", file=sys.stderr)
         return 2
     summary = calibration_summary(cal)
+    status = 0
+    if not cal.ok:
+        if args.accept_large_residual:
+            print(f"sunram-lab calibrate: accepted although {cal.problem}", file=sys.stderr)
+        else:
+            print(
+                f"sunram-lab calibrate: bad fit: {cal.problem}; the calibration is not to "
+                "be trusted (--accept-large-residual to accept it)",
+                file=sys.stderr,
+            )
+            status = 3
     if args.json:
         print(json.dumps(summary))
-        return 0
+        return status
     print(
         f"calibration of {args.path}: {len(summary['markers'])} of {len(cal.marker_names)} markers"
     )
@@ -97,4 +124,5 @@ def run(args) -> int:
     )
     for w in summary["warnings"]:
         print(f"warning: {w}")
-    return 0
+    print("ok" if cal.ok else "NOT ok: " + cal.problem)
+    return status

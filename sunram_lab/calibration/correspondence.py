@@ -9,6 +9,14 @@ assignments with the most markers it keeps the one whose proper (det +1) similar
 the smallest residual. Distances cannot tell a constellation from its mirror image; the
 proper fit can, so a mirrored assignment loses.
 
+An accepted pairing is unique: the runner-up is kept, and when a second assignment with as
+many markers also fits within the tolerance, about as well, but puts the constellation
+elsewhere (a different transform), ``CalibrationError`` names the ambiguity instead of
+guessing. The six
+markers of Table III are not symmetric, but four of them are: red, blue, yellow and cyan map
+onto yellow, cyan, red and blue under a 180 deg turn about the vertical axis x = 0, y = 95 mm,
+so with green and purple missing the scan cannot tell the robot from its turned twin.
+
 Robust to extra candidates (debris, phantom lumps) and to missing markers down to
 ``min_matched``.
 """
@@ -36,12 +44,15 @@ class Correspondence:
     rms_mm : RMS residual of the similarity fit over the matched markers.
     scale : that fit's scale.
     n_assignments : geometrically consistent assignments with the most markers examined.
+    runner_up_rms_mm : RMS of the best other assignment with as many markers (it gives the
+        same transform, e.g. a debris candidate beside a marker), NaN when there is none.
     """
 
     candidate_of_marker: np.ndarray
     rms_mm: float
     scale: float
     n_assignments: int
+    runner_up_rms_mm: float = float("nan")
 
     @property
     def matched(self) -> np.ndarray:
@@ -102,6 +113,7 @@ def match_markers(
     min_matched: int = 4,
     scale_range: tuple[float, float] = (0.9, 1.1),
     max_assignments: int = 20000,
+    rival_factor: float = 2.0,
 ) -> Correspondence:
     """Pair candidates (any frame, mm) with the known markers by their mutual distances.
 
@@ -115,11 +127,16 @@ def match_markers(
         freedom, so 4 is the fewest that still checks itself).
     scale_range : accepted scale of the similarity (both frames are in mm).
     max_assignments : cap on the consistent assignments examined.
+    rival_factor : a second assignment with as many markers, a fit within ``tolerance_mm``
+        and a different transform makes the pairing ambiguous unless its RMS exceeds
+        ``rival_factor`` x the best's + 0.5 mm (a symmetric subset fits its rivals equally
+        well; a near-symmetric one, red/blue/purple/cyan, leaves a rival ~2 mm worse).
 
     Raises
     ------
     CalibrationError : fewer than ``min_matched`` markers can be paired; the message names
-        the candidates found and the largest pairing.
+        the candidates found and the largest pairing. Also when the pairing is ambiguous
+        (a symmetric subset of markers): the message names the markers and the swap.
     """
     cand = frames.check_points(candidates_pcs_mm, "candidates_pcs_mm").reshape(-1, 3)
     mark = frames.check_points(markers_rbf_mm, "markers_rbf_mm").reshape(-1, 3)
@@ -132,7 +149,7 @@ def match_markers(
         )
     d_cand = np.linalg.norm(cand[:, None] - cand[None], axis=-1)
     d_mark = np.linalg.norm(mark[:, None] - mark[None], axis=-1)
-    best = None
+    fits = []
     n_examined = 0
     # a scale other than 1 (a miscalibrated gradient) stretches distances: try the prior's
     # ends too when nothing matches at 1
@@ -152,12 +169,10 @@ def match_markers(
             rms = float(np.sqrt(np.mean(residuals_mm(t, cand[a[ok]], mark[ok]) ** 2)))
             if rms > tolerance_mm:  # distances agree but no proper motion fits: a mirror image
                 continue
-            key = (-int(ok.sum()), rms)
-            if best is None or key < best[0]:
-                best = (key, a, rms, scale)
-        if best is not None:
+            fits.append(((-int(ok.sum()), rms), a, rms, scale, t))
+        if fits:
             break
-    if best is None:
+    if not fits:
         raise CalibrationError(
             f"could not pair at least {min_matched} of the {len(mark)} markers "
             f"({', '.join(names)}) with the {len(cand)} candidates found at "
@@ -165,5 +180,52 @@ def match_markers(
             f"within {tolerance_mm} mm and a proper (not mirrored) similarity fit. Check the "
             f"scan covers the base plate and that positions are in PCS, not DCS."
         )
-    _, a, rms, scale = best
-    return Correspondence(candidate_of_marker=a, rms_mm=rms, scale=scale, n_assignments=n_examined)
+    fits.sort(key=lambda f: f[0])
+    (key, a, rms, scale, t) = fits[0]
+    runner_up = float("nan")
+    for key2, a2, rms2, _, t2 in fits[1:]:
+        if key2[0] != key[0]:
+            break  # fewer markers: not a rival
+        if _moved_apart_mm(t, t2, mark) > tolerance_mm and rms2 <= rival_factor * rms + 0.5:
+            raise CalibrationError(_ambiguity_message(a, a2, rms, rms2, names, tolerance_mm))
+        if np.isnan(runner_up):
+            runner_up = rms2
+    return Correspondence(
+        candidate_of_marker=a,
+        rms_mm=rms,
+        scale=scale,
+        n_assignments=n_examined,
+        runner_up_rms_mm=runner_up,
+    )
+
+
+def _moved_apart_mm(t1, t2, mark) -> float:
+    """Largest distance between where two fits (marker frame from candidate frame) put the
+    markers in the candidates' frame."""
+    return float(
+        np.max(
+            np.linalg.norm(
+                frames.apply(frames.invert(t1), mark) - frames.apply(frames.invert(t2), mark),
+                axis=-1,
+            )
+        )
+    )
+
+
+def _ambiguity_message(a, a2, rms, rms2, names, tolerance_mm) -> str:
+    """Name the markers of an ambiguous (symmetric) pairing and how the rivals swap them."""
+    found = [names[m] for m in np.flatnonzero(a >= 0)]
+    # rival: candidate a[m] is marker m in the best pairing, marker m2 in the other
+    marker_in_rival = {int(c): m2 for m2, c in enumerate(a2) if c >= 0}
+    swaps = [
+        f"{names[m]}<->{names[marker_in_rival[int(c)]]}"
+        for m, c in enumerate(a)
+        if c >= 0 and int(c) in marker_in_rival and marker_in_rival[int(c)] > m
+    ]
+    return (
+        f"markers {', '.join(found)} found form a symmetric subset; the pairing is ambiguous: "
+        f"two pairings fit within {tolerance_mm} mm (RMS {rms:.2f} mm and {rms2:.2f} mm"
+        + (f", swapping {', '.join(swaps)}" if swaps else "")
+        + ") and put the robot in different places: rescan with more markers in the field "
+        "of view"
+    )

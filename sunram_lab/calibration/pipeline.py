@@ -52,6 +52,7 @@ class Calibration:
     phantom_centre_pcs_mm : (3,) centre of the phantom (largest foreground blob) or of the
         volume when there is none.
     warnings : what was unusual (a missing marker, a lowered threshold).
+    max_residual_mm : the largest residual ``calibrate`` accepts (``ok``).
     """
 
     detection: Detection
@@ -62,6 +63,29 @@ class Calibration:
     markers_pcs_mm: np.ndarray
     phantom_centre_pcs_mm: np.ndarray
     warnings: tuple[str, ...] = ()
+    max_residual_mm: float = 1.5
+
+    @property
+    def max_residual_found_mm(self) -> float:
+        """Largest residual over the fitted markers (mm)."""
+        return float(np.max(self.registration.residuals_mm))
+
+    @property
+    def ok(self) -> bool:
+        """No residual above ``max_residual_mm``: the fit can be trusted."""
+        return self.max_residual_found_mm <= self.max_residual_mm
+
+    @property
+    def problem(self) -> str:
+        """Why the calibration is not ``ok`` ('' when it is)."""
+        if self.ok:
+            return ""
+        k = int(np.argmax(self.registration.residuals_mm))
+        worst = self.marker_names[int(np.flatnonzero(self.found)[k])]
+        return (
+            f"largest residual {self.max_residual_found_mm:.2f} mm ({worst}) exceeds "
+            f"{self.max_residual_mm} mm"
+        )
 
     @property
     def rbf_from_pcs(self) -> np.ndarray:
@@ -204,7 +228,9 @@ def calibrate(
     min_matched : fewest markers accepted (4).
     tolerance_mm : pair-distance tolerance of the correspondence.
     max_residual_mm : a fit with a larger residual (or fewer markers than six) makes the
-        next lower threshold be tried; the best fit over the thresholds is kept.
+        next lower threshold be tried; the best fit over the thresholds is kept. When even
+        that one has a larger residual the calibration is returned with ``ok`` False (and a
+        warning): check ``cal.ok`` before using it.
     workers : FFT threads.
 
     Raises
@@ -286,6 +312,7 @@ def calibrate(
         markers_pcs_mm=pcs,
         phantom_centre_pcs_mm=frames.apply(volume.pcs_from_dcs, centre_dcs),
         warnings=tuple(warn),
+        max_residual_mm=float(max_residual_mm),
     )
 
 

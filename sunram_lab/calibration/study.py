@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import time
+
 import numpy as np
 
 from .. import frames
@@ -9,81 +12,273 @@ from ..errors import CalibrationError
 from .markers import DetectionSettings, detect_markers
 from .pipeline import calibrate, manual_pick_dcs_mm
 
-__all__ = ["evaluate_scans", "otsu_alone_study", "calibrate_series", "THESIS_DETECTION"]
+__all__ = [
+    "ScanEvaluation",
+    "evaluate_scan",
+    "tabulate_evaluations",
+    "evaluate_scans",
+    "found_per_case",
+    "table_iii",
+    "table_iv",
+    "residual_anova",
+    "otsu_alone_study",
+    "calibrate_series",
+    "THESIS_DETECTION",
+]
 
 
-def evaluate_scans(recipes, robot=None):
-    """Calibrate simulated scans and tabulate every marker (Table III/IV, in simulation).
+@dataclasses.dataclass(frozen=True, eq=False)
+class ScanEvaluation:
+    """One simulated scan, calibrated: what ``tabulate_evaluations`` needs.
 
-    Parameters
+    Attributes
     ----------
-    recipes : ``sunram_lab.sim.scans.ScanRecipe`` objects.
-
-    Returns (markers, scans): two pandas DataFrames. ``markers`` has one row per scan and
-    marker: ``error_mm`` (refined centre vs truth), ``thesis_error_mm`` (the thesis's
-    component centroid vs truth), ``vs_manual_mm`` (refined centre vs the manual pick),
-    ``thesis_vs_manual_mm``,
-    ``rbf_x/y/z_mm`` (fitted), ``residual_mm``. ``scans`` has one row per scan: found, FRE,
-    expected and true TRE (mean over the lesions), threshold factor, seconds, or ``error``.
+    name : the recipe's name.
+    truth : the scan's ``ScanTruth``.
+    manual_pick_dcs_mm : (6, 3) the truth snapped to the voxel grid (the thesis's reference).
+    calibration : the ``Calibration``, None when it failed.
+    seconds : detection plus registration time.
+    error : the ``CalibrationError`` message when it failed, else ''.
     """
-    import time
 
-    import pandas as pd
+    name: str
+    truth: object
+    manual_pick_dcs_mm: np.ndarray
+    calibration: object
+    seconds: float
+    error: str = ""
 
+
+def evaluate_scan(recipe, robot=None) -> ScanEvaluation:
+    """Render one ``ScanRecipe``, calibrate it with the defaults and time the calibration."""
     from ..sim.scans import render_calibration_scan
 
+    volume, truth = render_calibration_scan(recipe)
+    manual = manual_pick_dcs_mm(truth.markers_dcs_mm, volume.spacing_mm)
+    t0 = time.perf_counter()
+    try:
+        cal = calibrate(volume, robot=robot)
+    except CalibrationError as exc:
+        return ScanEvaluation(recipe.name, truth, manual, None, time.perf_counter() - t0, str(exc))
+    return ScanEvaluation(recipe.name, truth, manual, cal, time.perf_counter() - t0)
+
+
+def _marker_rows(ev: ScanEvaluation) -> list[dict]:
+    cal, truth, manual = ev.calibration, ev.truth, ev.manual_pick_dcs_mm
+    fitted = frames.apply(cal.rbf_from_pcs, cal.markers_pcs_mm)
+    coarse = np.full((len(cal.marker_names), 3), np.nan)
+    for m, i in enumerate(cal.correspondence.candidate_of_marker):
+        if i >= 0:
+            coarse[m] = cal.detection.candidates[i].centroid_dcs_mm
+    residual = np.full(len(cal.marker_names), np.nan)
+    residual[cal.found] = cal.registration.residuals_mm
+    expected = np.asarray(truth.markers_in_fov, dtype=bool)
+    rows = []
+    for m, name in enumerate(cal.marker_names):
+        rows.append(
+            {
+                "scan": ev.name,
+                "marker": name,
+                "found": bool(cal.found[m]),
+                "expected": bool(expected[m]),
+                "error_mm": np.linalg.norm(cal.markers_dcs_mm[m] - truth.markers_dcs_mm[m]),
+                "thesis_error_mm": np.linalg.norm(coarse[m] - truth.markers_dcs_mm[m]),
+                "vs_manual_mm": np.linalg.norm(cal.markers_dcs_mm[m] - manual[m]),
+                "thesis_vs_manual_mm": np.linalg.norm(coarse[m] - manual[m]),
+                "rbf_x_mm": fitted[m, 0],
+                "rbf_y_mm": fitted[m, 1],
+                "rbf_z_mm": fitted[m, 2],
+                "residual_mm": residual[m],
+            }
+        )
+    return rows
+
+
+def tabulate_evaluations(evaluations):
+    """The (markers, scans) tables of ``evaluate_scans`` from ``ScanEvaluation`` objects."""
+    import pandas as pd
+
     rows, scan_rows = [], []
-    for recipe in recipes:
-        volume, truth = render_calibration_scan(recipe)
-        t0 = time.perf_counter()
-        try:
-            cal = calibrate(volume, robot=robot)
-        except CalibrationError as exc:
-            scan_rows.append({"scan": recipe.name, "calibrated": False, "error": str(exc)})
+    for ev in evaluations:
+        cal, truth = ev.calibration, ev.truth
+        if cal is None:
+            scan_rows.append({"scan": ev.name, "calibrated": False, "error": ev.error})
             continue
-        seconds = time.perf_counter() - t0
-        manual = manual_pick_dcs_mm(truth.markers_dcs_mm, volume.spacing_mm)
-        fitted = frames.apply(cal.rbf_from_pcs, cal.markers_pcs_mm)
-        coarse = np.full((len(cal.marker_names), 3), np.nan)
-        idx = cal.correspondence.candidate_of_marker
-        for m, i in enumerate(idx):
-            if i >= 0:
-                coarse[m] = cal.detection.candidates[i].centroid_dcs_mm
-        residual = np.full(len(cal.marker_names), np.nan)
-        residual[cal.found] = cal.registration.residuals_mm
-        for m, name in enumerate(cal.marker_names):
-            rows.append(
-                {
-                    "scan": recipe.name,
-                    "marker": name,
-                    "found": bool(cal.found[m]),
-                    "error_mm": np.linalg.norm(cal.markers_dcs_mm[m] - truth.markers_dcs_mm[m]),
-                    "thesis_error_mm": np.linalg.norm(coarse[m] - truth.markers_dcs_mm[m]),
-                    "vs_manual_mm": np.linalg.norm(cal.markers_dcs_mm[m] - manual[m]),
-                    "thesis_vs_manual_mm": np.linalg.norm(coarse[m] - manual[m]),
-                    "rbf_x_mm": fitted[m, 0],
-                    "rbf_y_mm": fitted[m, 1],
-                    "rbf_z_mm": fitted[m, 2],
-                    "residual_mm": residual[m],
-                }
-            )
+        rows.extend(_marker_rows(ev))
         lesions_rbf = truth.lesions_rbf_mm
         scan_rows.append(
             {
-                "scan": recipe.name,
+                "scan": ev.name,
                 "calibrated": True,
                 "found": int(cal.found.sum()),
+                "expected": int(np.sum(truth.markers_in_fov)),
+                "ok": bool(cal.ok),
                 "fre_mm": cal.fre_mm,
                 "expected_tre_mm": float(np.mean(cal.registration.expected_tre_mm(lesions_rbf))),
                 "true_tre_mm": float(
                     np.mean(cal.registration.target_errors_mm(truth.lesions_pcs_mm, lesions_rbf))
                 ),
                 "threshold_factor": cal.detection.threshold_factor,
-                "seconds": seconds,
+                "seconds": ev.seconds,
                 "warnings": "; ".join(cal.warnings),
             }
         )
     return pd.DataFrame(rows), pd.DataFrame(scan_rows)
+
+
+def evaluate_scans(recipes, robot=None):
+    """Calibrate simulated scans and tabulate every marker (Table III/IV, in simulation).
+
+    ``evaluate_scan`` per recipe, then ``tabulate_evaluations``.
+
+    Parameters
+    ----------
+    recipes : ``sunram_lab.sim.scans.ScanRecipe`` objects.
+
+    Returns (markers, scans): two pandas DataFrames. ``markers`` has one row per scan and
+    marker: ``found``, ``expected`` (wholly inside the field of view and present, so it must
+    be found), ``error_mm`` (refined centre vs truth), ``thesis_error_mm`` (the thesis's
+    component centroid vs truth), ``vs_manual_mm`` (refined centre vs the manual pick),
+    ``thesis_vs_manual_mm``,
+    ``rbf_x/y/z_mm`` (fitted), ``residual_mm``. ``scans`` has one row per scan: found,
+    expected, ok, FRE, expected and true TRE (mean over the lesions), threshold factor,
+    seconds, or ``error``.
+    """
+    return tabulate_evaluations([evaluate_scan(r, robot=robot) for r in recipes])
+
+
+def found_per_case(markers, scans):
+    """Per scan: markers found of those expected, which expected ones are missing, which
+    were allowed to be missing (hidden, or cut by the field of view), and the errors.
+
+    A NaN error (a marker not found) would drop silently out of a mean; this table says how
+    many markers each mean is over. Columns ``found``, ``expected``, ``missing`` (expected
+    but not found: must be empty), ``may_be_missing`` (not expected; found or not),
+    ``mean_error_mm``, ``max_error_mm`` (over the markers found), ``fre_mm``,
+    ``true_tre_mm``, ``threshold_factor``.
+    """
+    import pandas as pd
+
+    rows = []
+    for scan, g in markers.groupby("scan", sort=False):
+        rows.append(
+            {
+                "scan": scan,
+                "found": int(g.found.sum()),
+                "expected": int(g.expected.sum()),
+                "missing": ", ".join(g.marker[g.expected & ~g.found]),
+                "may_be_missing": ", ".join(g.marker[~g.expected]),
+                "mean_error_mm": g.error_mm[g.found].mean(),
+                "max_error_mm": g.error_mm[g.found].max(),
+            }
+        )
+    table = pd.DataFrame(rows).set_index("scan")
+    cols = ["fre_mm", "true_tre_mm", "threshold_factor"]
+    return table.join(scans.set_index("scan")[cols])
+
+
+TABLE_III_COLUMNS = {
+    "error_mm": "ours vs truth",
+    "thesis_error_mm": "thesis pipeline vs truth",
+    "vs_manual_mm": "ours vs manual pick",
+    "thesis_vs_manual_mm": "thesis pipeline vs manual pick",
+}
+
+
+def table_iii(markers, published=None, marker_names=None):
+    """Table III: per-marker mean and SD of the localisation errors, and over all markers.
+
+    ``markers`` is ``evaluate_scans``'s first table; ``published`` the thesis's Table III
+    (``thesis.load("table_iii")``: columns marker, mean_mm, sd_mm), added as ("thesis",
+    "mean"/"SD"). Rows in ``marker_names`` order (default SUNRAM7's), then "all".
+    """
+    import pandas as pd
+
+    names = _names(marker_names)
+    cols = list(TABLE_III_COLUMNS)
+    g = markers.groupby("marker")[cols]
+    table = pd.concat({"mean": g.mean(), "SD": g.std()}, axis=1).reindex(names)
+    table = table.rename(columns=TABLE_III_COLUMNS, level=1)
+    table.index.name = "marker"
+    overall = pd.concat({"mean": markers[cols].mean(), "SD": markers[cols].std()})
+    table.loc["all"] = overall.rename(index=TABLE_III_COLUMNS, level=1)
+    if published is not None:
+        published = published.set_index("marker")
+        table[("thesis", "mean")] = published["mean_mm"]
+        table[("thesis", "SD")] = published["sd_mm"]
+    return table
+
+
+def table_iv(markers, printed_trials, markers_rbf_mm=None, marker_names=None):
+    """Table IV's layout: fitted RBF x, y, z per marker and trial, GT, AAT and AAM.
+
+    Rows (marker, axis) in ``marker_names`` order, then ("AAM", "error (mm)") and ("AAM",
+    "SD (mm)"); columns "GT (mm)", the ``printed_trials``, "AAT (mm)" and "SD AAT (mm)" (the
+    residual per marker over all trials). AAM is the residual per trial over the markers;
+    the AAM row's AAT cells hold the mean and SD over every marker and trial.
+    """
+    import pandas as pd
+
+    names = _names(marker_names)
+    if markers_rbf_mm is None:
+        from ..robot.model import SUNRAM7
+
+        markers_rbf_mm = SUNRAM7.markers_rbf_mm
+    gt = pd.DataFrame(np.asarray(markers_rbf_mm), index=names, columns=["x", "y", "z"])
+    printed = list(printed_trials)
+    index = pd.MultiIndex.from_product([names, ["x", "y", "z"]], names=["marker", "axis"])
+    by = markers.set_index(["scan", "marker"])
+    table = pd.DataFrame(index=index, columns=["GT (mm)", *printed], dtype=float)
+    table.columns.name = "scan"
+    for m, a in index:
+        table.loc[(m, a), "GT (mm)"] = gt.loc[m, a]
+        for trial in printed:
+            table.loc[(m, a), trial] = by.loc[(trial, m), f"rbf_{a}_mm"]
+    aat = markers.groupby("marker").residual_mm.agg(["mean", "std"])
+    table["AAT (mm)"] = [aat.loc[m, "mean"] for m, _ in index]
+    table["SD AAT (mm)"] = [aat.loc[m, "std"] for m, _ in index]
+    aam = markers.groupby("scan").residual_mm.agg(["mean", "std"])
+    table.loc[("AAM", "error (mm)"), printed] = aam.loc[printed, "mean"].values
+    table.loc[("AAM", "SD (mm)"), printed] = aam.loc[printed, "std"].values
+    table.loc[("AAM", "error (mm)"), ["AAT (mm)", "SD AAT (mm)"]] = [
+        markers.residual_mm.mean(),
+        markers.residual_mm.std(),
+    ]
+    return table
+
+
+def residual_anova(markers, marker_names=None):
+    """III-3's one-way ANOVA of the residuals across markers and Tukey's HSD (scipy.stats).
+
+    The groups are taken in ``marker_names`` order (default SUNRAM7's), so the pair labels
+    match the groups whatever order the rows come in; markers not found (NaN residuals)
+    are left out of their group. Returns (anova, pairs): scipy's ``F_onewayResult`` and a
+    DataFrame with columns "marker a", "marker b", "p (Tukey HSD)", one row per pair.
+    """
+    import pandas as pd
+    from scipy import stats
+
+    names = _names(marker_names)
+    groups = [
+        markers.residual_mm[(markers.marker == n) & markers.residual_mm.notna()].to_numpy()
+        for n in names
+    ]
+    anova = stats.f_oneway(*groups)
+    tukey = stats.tukey_hsd(*groups)
+    k = len(names)
+    pairs = pd.DataFrame(
+        [(names[a], names[b], tukey.pvalue[a, b]) for a in range(k) for b in range(a + 1, k)],
+        columns=["marker a", "marker b", "p (Tukey HSD)"],
+    )
+    return anova, pairs
+
+
+def _names(marker_names) -> list[str]:
+    if marker_names is None:
+        from ..robot.model import SUNRAM7
+
+        marker_names = SUNRAM7.marker_names
+    return list(marker_names)
 
 
 #: The thesis's detection as printed (II-C.1, III-2): Otsu's threshold alone, the literal

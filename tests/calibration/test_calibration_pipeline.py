@@ -189,3 +189,75 @@ def test_command_reports_failure(monkeypatch, capsys):
     monkeypatch.setattr(command, "_load_volume", lambda path: vol)
     assert main(["calibrate", "empty"]) == 2
     assert "calibrate" in capsys.readouterr().err
+
+
+# -- review fixes: symmetric subsets, a bad fit's status -----------------------------------
+
+SYMMETRIC = [0, 2, 3, 5]  # red, blue, yellow, cyan: 180 deg about the axis x = 0, y = 95 mm
+
+
+def test_the_symmetric_subset_is_symmetric():
+    turned = MARKERS[SYMMETRIC] * [-1.0, -1.0, 1.0] + [0.0, 190.0, 0.0]
+    np.testing.assert_allclose(turned, MARKERS[[3, 5, 0, 2]])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_symmetric_four_markers_raise_an_ambiguity(seed):
+    # the reviewer's case: green and purple missing, 0.5 mm noise, two debris candidates
+    rng = np.random.default_rng(100 + seed)
+    points = moved_markers(rng, 0.5)[SYMMETRIC]
+    cand = np.r_[points, points.mean(0) + rng.normal(0, 60, (2, 3))]
+    with pytest.raises(CalibrationError, match=r"red, blue, yellow, cyan found form a symmetric"):
+        match_markers(cand[rng.permutation(len(cand))], MARKERS, NAMES)
+
+
+def test_symmetric_four_markers_in_a_scan_raise_not_a_turned_calibration():
+    rng = np.random.default_rng(0)
+    intensities = np.array([1.0, 0.0, 1.0, 1.0, 0.0, 1.0])  # green and purple absent
+    vol, _ = calibration_scene(rng, MARKERS, intensities=intensities, noise=0.05)
+    with pytest.raises(CalibrationError, match="pairing is ambiguous.*more markers"):
+        calibration.calibrate(vol)
+
+
+@pytest.mark.parametrize("n_kept", [6, 5])
+def test_every_five_and_six_marker_subset_is_paired_right(n_kept):
+    import itertools
+
+    rng = np.random.default_rng(n_kept)
+    for keep in itertools.combinations(range(6), n_kept):
+        for _ in range(5):
+            points = moved_markers(rng, 0.5)[list(keep)]
+            cand = np.r_[points, points.mean(0) + rng.normal(0, 60, (2, 3))]
+            order = rng.permutation(len(cand))
+            corr = match_markers(cand[order], MARKERS, NAMES)
+            expected = np.full(6, -1)
+            for i, c in enumerate(order):
+                if c < n_kept:
+                    expected[keep[c]] = i
+            np.testing.assert_array_equal(corr.candidate_of_marker, expected)
+
+
+def test_calibration_ok_follows_the_largest_residual():
+    rng = np.random.default_rng(0)
+    vol, _ = calibration_scene(rng, MARKERS)
+    good = calibration.calibrate(vol)
+    assert good.ok and good.problem == ""
+    bad = calibration.calibrate(vol, max_residual_mm=1e-4)
+    assert not bad.ok and "exceeds" in bad.problem
+    assert bad.max_residual_found_mm == pytest.approx(good.max_residual_found_mm, abs=1e-9)
+
+
+def test_command_exits_non_zero_on_a_bad_fit(scan, capsys):
+    from sunram_lab.cli import main
+
+    assert main(["calibrate", "scan-folder", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["ok"] is True
+    argv = ["calibrate", "scan-folder", "--json", "--max-residual-mm", "0.0001"]
+    assert main(argv) == 3
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["ok"] is False
+    assert "bad fit" in captured.err and "exceeds" in captured.err
+    assert main([*argv, "--accept-large-residual"]) == 0
+    assert json.loads(capsys.readouterr().out)["ok"] is False
+    assert main(argv[:2] + argv[3:]) == 3  # text output too
+    assert "NOT ok" in capsys.readouterr().out

@@ -12,7 +12,7 @@ from sunram_lab.sim.scans import ScanRecipe
 
 
 @pytest.mark.parametrize(
-    ("name", "count"), [("table_iv_trials", 15), ("calibration_32", 32), ("stress", 18)]
+    ("name", "count"), [("table_iv_trials", 15), ("calibration_32", 32), ("stress", 22)]
 )
 def test_recipe_sets_load_with_their_counts(name, count):
     recipes = datasets.load_recipes(name)
