@@ -417,13 +417,17 @@ def table_ii_q(frame: pd.DataFrame) -> np.ndarray:
 
 
 def compare_table_ii(path: PlannedPath, thesis: pd.DataFrame) -> pd.DataFrame:
-    """Ours beside the thesis's poses, with the largest difference per pose (° and mm)."""
+    """Ours beside the thesis's poses (``<joint>`` ours, ``<joint> thesis``), with the largest
+    J1-J4 difference (°) and the J5 difference (mm) per pose, rounded to 0.001."""
     ours = path.table()
     if len(ours) != len(thesis):
         raise ValueError(f"{len(ours)} poses planned, the thesis lists {len(thesis)}")
     cols = ["j1_deg", "j2_deg", "j3_deg", "j4_deg", "j5_mm"]
-    out = ours[cols].copy()
     t = thesis.set_index("pose")[cols] if "pose" in thesis.columns else thesis[cols]
+    out = pd.DataFrame(index=ours.index)
+    for c in cols:
+        out[c] = ours[c].to_numpy()
+        out[f"{c} thesis"] = t[c].to_numpy()
     diff = np.abs(ours[cols].to_numpy() - t.to_numpy())
     out["max_diff_deg"] = diff[:, :4].max(axis=1)
     out["diff_j5_mm"] = diff[:, 4]
