@@ -13,8 +13,10 @@ From a calibration scan (``breast_mesh_from_scan``):
    ``VoxelGrid.marching_cubes`` needs) is not a dependency, so ``surface_nets`` here does it
    in numpy: one vertex per voxel cell the level crosses, placed at the mean of the cell's
    linearly interpolated edge crossings (sub-voxel), and one quad (two triangles) per voxel
-   edge the level crosses. The result is closed, consistently wound and accurate to a fraction
-   of a voxel on a smooth surface (tests/planning/test_mesh.py: a sphere within 0.1 voxel).
+   edge the level crosses. A 2x2 square of voxels with only two diagonal ones inside is
+   bridged first (it would make four quads share one edge), so the result is closed, manifold
+   along its edges, consistently wound, and accurate to a fraction of a voxel on a smooth
+   surface (tests/planning/test_mesh.py: a sphere within 0.1 voxel).
 5. Vertices DCS -> RBF with the calibration's ``rbf_from_dcs`` (eq. 16).
 
 From a file (``load_breast_mesh``): any format trimesh reads, with an optional
@@ -62,6 +64,31 @@ _EDGES = [
 ]
 
 
+def _without_diagonal_squares(inside: np.ndarray, max_iterations: int = 50) -> np.ndarray:
+    """The inside set grown until no 2x2 square of voxels (in any axis pair) holds only two
+    diagonal voxels: those squares would make four quads share one mesh edge (non-manifold)."""
+    inside = inside.copy()
+    for _ in range(max_iterations):
+        changed = False
+        for a, b in ((1, 2), (0, 2), (0, 1)):
+
+            def sl(da, db, a=a, b=b):
+                out = [slice(None)] * 3
+                out[a] = slice(da, inside.shape[a] - 1 + da)
+                out[b] = slice(db, inside.shape[b] - 1 + db)
+                return tuple(out)
+
+            v00, v01, v10, v11 = (inside[sl(i, j)] for i, j in ((0, 0), (0, 1), (1, 0), (1, 1)))
+            diag = (v00 & v11 & ~v01 & ~v10) | (v01 & v10 & ~v00 & ~v11)
+            if diag.any():
+                inside[sl(0, 0)] |= diag  # fill the square's (0, 0) corner (and so bridge it)
+                inside[sl(0, 1)] |= diag
+                changed = True
+        if not changed:
+            return inside
+    return inside
+
+
 def surface_nets(field, level: float, spacing_mm=(1.0, 1.0, 1.0)) -> trimesh.Trimesh:
     """Closed triangle mesh of the level set ``field == level`` (inside: ``field > level``).
 
@@ -92,7 +119,10 @@ def surface_nets(field, level: float, spacing_mm=(1.0, 1.0, 1.0)) -> trimesh.Tri
         )
     low = min(float(f.min()), level) - 1.0
     f = np.pad(f, 1, constant_values=low)
-    inside = f > level
+    inside = _without_diagonal_squares(f > level)
+    # voxels added to keep the surface manifold sit just above the level
+    added = inside & ~(f > level)
+    f[added] = level + 1e-6 * max(abs(level), 1.0)
     shape = np.array(f.shape)
 
     # active cells: their 8 corners are not all on one side

@@ -98,3 +98,33 @@ def test_mesh_from_a_scan_is_the_phantom_in_rbf(clean_scan):
     gap = np.linalg.norm(v[:, None, :] - truth.markers_rbf_mm[None], axis=-1).min()
     assert gap > 15.0
     assert contains(mesh, truth.lesions_rbf_mm).all()
+
+
+def test_a_marker_touching_the_breast_is_cut_away():
+    """The breast moved against the green marker: with the markers' centres the mesh keeps
+    the breast's own surface (a dent of the cleared ball at most); without them the marker
+    becomes part of the breast."""
+    from sunram_lab.sim.scans import ScanRecipe, render_calibration_scan
+
+    volume, truth = render_calibration_scan(
+        ScanRecipe(name="touch", seed=11, snr=30, breast_touches_marker="green")
+    )
+    b = truth.scene.breast
+
+    def worst_mm(mesh):
+        v = np.asarray(mesh.vertices)
+        v = v[v[:, 1] < b.base_y_mm - 3.0]
+        level = np.linalg.norm((v - b.centre_rbf_mm) / b.semi_axes_mm, axis=1)
+        return np.abs(level - 1.0).max() * b.semi_axes_mm.min()
+
+    cut = breast_mesh_from_scan(volume, truth.rbf_from_dcs, truth.markers_dcs_mm)
+    assert cut.is_watertight
+    assert worst_mm(cut) < 1.0
+    assert worst_mm(breast_mesh_from_scan(volume, truth.rbf_from_dcs)) > 3.0
+
+
+def test_surface_nets_bridges_diagonal_voxels():
+    field = np.zeros((4, 4, 4))
+    field[1, 1, 1] = field[1, 2, 2] = 1.0  # touching along an edge only
+    mesh = surface_nets(field, 0.5)
+    assert mesh.is_watertight
