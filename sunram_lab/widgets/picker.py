@@ -372,7 +372,8 @@ class PickerWidget:
             titles={p: picker.plane_name(p) for p in PLANES},
         )
         colour = "#b00" if picker.error else ("#060" if picker.reachable else "#444")
-        self.status.value = f"<span style='color:{colour}'>{picker.status}</span>"
+        frames_html = picker.table().to_html() if picker.target_dcs is not None else ""
+        self.status.value = f"<span style='color:{colour}'>{picker.status}</span>{frames_html}"
         if picker.target_rbf is not None and picker.error is None:
             shown = {"RBF": picker.target_rbf, "DCS": picker.target_dcs, "PCS": picker.target_pcs}
             for c, v in zip(self.coords, shown[self.frame.value], strict=True):

@@ -190,3 +190,34 @@ def test_widget_handlers_drive_the_picker(phantom, capsys):
     assert w.picker.target_dcs[1] == pytest.approx(180.0)
     assert w.picker.target_dcs[2] == pytest.approx(view.slice_index * 2.0)
     w._on_press(types.SimpleNamespace(inaxes=None, xdata=None, ydata=None))  # outside: ignored
+
+
+IPYMPL_CLICK = """
+import matplotlib
+matplotlib.use("module://ipympl.backend_nbagg")
+import numpy as np
+from matplotlib.backend_bases import MouseEvent
+from sunram_lab.imaging import Volume
+from sunram_lab.widgets import PickerWidget, TargetPicker
+vol = Volume(np.zeros((20, 30, 40), np.float32), [1.5, 1.5, 1.5], np.eye(4))
+w = PickerWidget(TargetPicker(vol, np.eye(4), check_reach=False))
+assert w.interactive and w.widget.children[0] is w.fig.canvas
+w.fig.canvas.draw()
+x, y = w.axes["xy"].transData.transform((9.0, 6.0))   # plot mm: y_DCS = 9, x_DCS = 6
+MouseEvent("button_press_event", w.fig.canvas, x, y, button=1)._process()
+print(np.round(w.picker.target_dcs, 6).tolist())
+"""
+
+
+def test_ipympl_click_sets_the_target():
+    """With ipympl the canvas is the widget and a real matplotlib click event sets the target
+    (run in a subprocess: the backend is process-wide)."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("ipympl")
+    out = subprocess.run(
+        [sys.executable, "-c", IPYMPL_CLICK], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[6.0, 9.0, 28.5]"
