@@ -3,7 +3,10 @@
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
-    "sunram", derandomize=True, max_examples=200, deadline=None,
+    "sunram",
+    derandomize=True,
+    max_examples=200,
+    deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile("sunram")
