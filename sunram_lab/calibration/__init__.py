@@ -1,17 +1,9 @@
 """System calibration (thesis II-C): markers in a scan -> ``rbf_from_pcs``.
 
-``calibrate(volume)`` runs the whole chain and returns a ``Calibration``:
-
-1. ``markers.detect_markers``: the thesis's Gaussian / Otsu / FFT template matching /
-   connected components / centroids, then a sub-voxel refinement of each centre from the
-   marker's outer edge, with the threshold lowered automatically when markers are missing.
-2. ``correspondence.match_markers``: candidates paired with the six markers of Table III by
-   the constellation's distances (debris and one missing marker tolerated).
-3. ``registration.register``: the least-squares similarity (eq. 11, with a reflection guard)
-   in PCS, residuals, FRE, FLE and the expected TRE at any target (Fitzpatrick 1998).
-
-If the matched markers do not fit (a residual above ``max_residual_mm``), the next, lower
-threshold is tried and the best calibration kept: no hand tuning.
+``calibrate(volume)`` (``pipeline``) runs the chain and returns a ``Calibration``: detection
+(``markers``), pairing with the six markers (``correspondence``), the similarity fit in PCS
+with FRE and expected TRE (``registration``). ``study`` holds the Table III/IV studies over
+simulated scans and the calibration of real ones.
 """
 
 from .correspondence import Correspondence, match_markers
