@@ -177,6 +177,13 @@ class VoxelGrid:
                 name=str(data["name"]),
             )
 
+    def plot(self, threshold: float = 0.4, ax=None, title: str = ""):
+        """Scatter of the voxel centres in RBF, colour = quality, opaque at or above
+        ``threshold`` (``figures.workspace_scatter``, as Fig. 9 and 10); returns the figure."""
+        from ..figures import workspace_scatter
+
+        return workspace_scatter(self, threshold, ax, title=title)
+
     def to_frame(self):
         """A pandas DataFrame: centre x, y, z (mm), quality, count per voxel."""
         import pandas as pd

@@ -81,6 +81,19 @@ def test_voxel_grid_mask_lookup_and_save(mc, tmp_path):
     np.testing.assert_allclose(back.quality, grid.quality)
 
 
+def test_voxel_grid_plots_opaque_above_threshold(mc):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    grid, _ = mc
+    fig = grid.plot(0.4)
+    ax = fig.axes[0]
+    faint, opaque = ax.collections[0], ax.collections[1]
+    assert len(opaque.get_offsets()) == int((grid.quality >= 0.4).sum())
+    assert len(faint.get_offsets()) == int((grid.quality < 0.4).sum())
+    assert opaque.get_alpha() > faint.get_alpha()
+
+
 def test_settings_reject_unknown_readings():
     with pytest.raises(ValueError, match="grid_origin"):
         WorkspaceSettings(grid_origin="centre")
