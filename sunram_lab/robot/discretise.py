@@ -49,7 +49,7 @@ import numpy as np
 
 from ..errors import UnreachableError
 from ..frames import check_points
-from .kinematics import _forward_unchecked, inverse
+from .kinematics import _forward_unchecked, inverse, inverse_batch
 from .model import SUNRAM7, RobotModel
 
 __all__ = [
@@ -63,6 +63,7 @@ __all__ = [
     "joint_effect_search",
     "optimal_steps",
     "admissible_pairs",
+    "yaw_pair_lower_bound_mm",
     "brute_force",
     "pareto_front",
     "error_at_angle",
@@ -78,6 +79,9 @@ __all__ = [
 
 #: Grid search offsets about the rounded steps: 10 values per joint (Table V caption).
 GRID_OFFSETS = tuple(range(-5, 5))
+#: A target whose exact pose is beyond a joint limit is still solved when some step vector
+#: within the limits comes this close (mm); beyond it ``optimal_steps`` raises.
+UNREACHABLE_MISS_MM = 1.0
 _COS_EPS = 1e-15  # cos rounding slack; far below the Pareto step of pareto_front
 
 
@@ -475,6 +479,32 @@ def admissible_pairs(
     return (s1, s2), (s3, s4)
 
 
+def yaw_pair_lower_bound_mm(tip, s1, s2, px_lo: float, px_hi: float, model: RobotModel = SUNRAM7):
+    """The pruning bound of ``optimal_steps``: no step vector with J1/J2 steps (s1, s2) can put
+    the tip closer to ``tip`` than this.
+
+    J1 and J2 turn about z, so tip = R(yaw) X + b with X the tip of the J3/J4/J5 part in the
+    frame of the J1/J2 pair; J3 and J4 turn about x and J5 slides along a needle with no x
+    component, so X_x stays within [px_lo, px_hi] (13.5 mm for the Sunram 7). Hence
+    |tip − tip(s)| ≥ dist(T'_x, [px_lo, px_hi]) with T' = R(−yaw)(tip − b).
+
+    Returns (T' (n, 3), bound (n,) mm) for the pairs (s1, s2) of shape (n,).
+    """
+    a = model.step_size
+    th1, th2 = a[0] * np.asarray(s1), a[1] * np.asarray(s2)
+    yaw = th1 + th2
+    p1, p2 = model.points_mm[0], model.points_mm[1]
+    c1, n1 = np.cos(th1), np.sin(th1)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    r = p2 - p1
+    bx = p1[0] + c1 * r[0] - n1 * r[1] - (cy * p2[0] - sy * p2[1])
+    by = p1[1] + n1 * r[0] + c1 * r[1] - (sy * p2[0] + cy * p2[1])
+    ux, uy = tip[0] - bx, tip[1] - by
+    tj = np.stack([cy * ux + sy * uy, -sy * ux + cy * uy, np.full(len(yaw), tip[2])], axis=-1)
+    bound = np.maximum(np.maximum(px_lo - tj[:, 0], tj[:, 0] - px_hi), 0.0)
+    return tj, bound
+
+
 def optimal_steps(
     tip,
     direction,
@@ -504,9 +534,11 @@ def optimal_steps(
     Raises
     ------
     UnreachableError
-        If the continuous IK of (tip, direction) fails (the target is outside the workspace
-        for that direction: ``inverse``'s message says which circle or joint), or no step
-        vector within the limits points within the tolerance.
+        If no continuous pose exists (a helper circle of the IK is missed), or the exact pose
+        is beyond a joint limit and no step vector within the limits comes within
+        ``UNREACHABLE_MISS_MM`` of the tip (``inverse``'s message names the joint), or no step
+        vector within the limits points within the tolerance. A pose just past a limit is
+        solved: the optimum over the steps inside the limits is returned.
 
     Examples
     --------
@@ -517,7 +549,9 @@ def optimal_steps(
     t0 = time.perf_counter()
     tip, d0 = _check_target(tip, direction)
     alpha = _check_angle(max_angle_deg)
-    inverse(tip, d0, model)  # an unreachable target is an error, not a far-off step vector
+    exact = inverse_batch(tip, d0, model)
+    if int(exact.reason) in (1, 2, 8):  # no continuous pose at all: a helper circle is missed
+        inverse(tip, d0, model)  # raises, naming the circle
     lo = model.step_lower if step_lower is None else np.maximum(step_lower, model.step_lower)
     hi = model.step_upper if step_upper is None else np.minimum(step_upper, model.step_upper)
     lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
@@ -542,23 +576,10 @@ def optimal_steps(
     exact_x = bool(np.all(np.abs(w_k[:, 0]) < 1e-12))
     px_lo, px_hi = p_k[:, 0].min(), p_k[:, 0].max()
 
-    # (s1, s2) part: tip = R(yaw) X + b, T' = R(−yaw)(T − b)
-    th1, th2 = a[0] * s1, a[1] * s2
-    yaw = th1 + th2
-    p1, p2 = model.points_mm[0], model.points_mm[1]
-    c1, n1 = np.cos(th1), np.sin(th1)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    r = p2 - p1
-    bx = p1[0] + c1 * r[0] - n1 * r[1] - (cy * p2[0] - sy * p2[1])
-    by = p1[1] + n1 * r[0] + c1 * r[1] - (sy * p2[0] + cy * p2[1])
-    ux, uy = tip[0] - bx, tip[1] - by
-    # J1 and J2 turn about z, so T'_z = T_z
-    tj = np.stack([cy * ux + sy * uy, -sy * ux + cy * uy, np.full(n_yaw, tip[2])], axis=-1)
-    bound = (
-        np.maximum(np.maximum(px_lo - tj[:, 0], tj[:, 0] - px_hi), 0.0)
-        if exact_x
-        else np.zeros(n_yaw)
-    )
+    yaw = a[0] * s1 + a[1] * s2
+    tj, bound = yaw_pair_lower_bound_mm(tip, s1, s2, px_lo, px_hi, model)
+    if not exact_x:
+        bound = np.zeros(n_yaw)
     order = np.argsort(bound, kind="stable")
 
     cos_p0, sin_p0 = np.cos(pitch0), np.sin(pitch0)
@@ -596,6 +617,15 @@ def optimal_steps(
             best = (float(e[m]), float(ang[m]), (js[jj[m]], kk[m], int(cand[m, pick[m]])))
     if best[2] is None:
         raise UnreachableError(none_msg, reason="orientation tolerance")
+    if not bool(exact.reachable) and best[0] > UNREACHABLE_MISS_MM:
+        try:
+            inverse(tip, d0, model)
+        except UnreachableError as exc:
+            raise UnreachableError(
+                f"{exc} The nearest step vector within the joint limits and {max_angle_deg}° "
+                f"misses the tip by {best[0]:.2f} mm.",
+                reason=exc.reason,
+            ) from None
     j, k, s5 = best[2]
     pruned_bound = float(bound[~visited].min()) if not visited.all() else np.inf
     steps = np.array([s1[j], s2[j], s3[k], s4[k], s5], dtype=np.int64)
