@@ -218,12 +218,7 @@ def _ik_pair(entry, target, direction, model, what: str):
             code = int(res.reason[n])
             detail = REASONS[code]
             if 3 <= code <= 7:
-                j = code - 3
-                v = res.q[n, j]
-                lo, hi = model.lower[j], model.upper[j]
-                if model.revolute[j]:
-                    v, lo, hi = np.degrees([v, lo, hi])
-                detail = f"J{j + 1} = {v:.2f} outside [{lo:.0f}, {hi:.0f}]"
+                detail = model.limit_violation(code - 3, res.q[n, code - 3])
             raise PlanningError(
                 f"{what}: the {name} {_fmt((entry, target)[n])} RBF cannot be reached along "
                 f"direction {_fmt(direction)} ({detail}): choose another direction, or the "

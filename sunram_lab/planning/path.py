@@ -74,15 +74,10 @@ class PathSettings:
 
     def __post_init__(self):
         if not self.stage_mm > 0 or not self.stepper_hz > 0:
-            raise ValueError("stage_mm and stepper_hz must be positive")
-
-
-def _fmt_pose_joint(q, j, model):
-    v, lo, hi = q[j], model.lower[j], model.upper[j]
-    if model.revolute[j]:
-        v, lo, hi = np.degrees([v, lo, hi])
-        return f"J{j + 1} = {v:.2f}° outside [{lo:.0f}, {hi:.0f}]°"
-    return f"J{j + 1} = {v:.2f} mm outside [{lo:.0f}, {hi:.0f}] mm"
+            raise ValueError(
+                f"stage_mm and stepper_hz must be positive, got stage_mm={self.stage_mm}, "
+                f"stepper_hz={self.stepper_hz}"
+            )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -204,7 +199,7 @@ def plan_path(
         n = int(np.argmin(ok))
         j = int(np.argmax((q[n] < model.lower - 1e-9) | (q[n] > model.upper + 1e-9)))
         raise PlanningError(
-            f"pose {n} ({labels[n]}): {_fmt_pose_joint(q[n], j, model)}: choose another "
+            f"pose {n} ({labels[n]}): {model.limit_violation(j, q[n][j])}: choose another "
             "direction or entry"
         )
     return PlannedPath(q=q, labels=tuple(labels), entry_pose=entry_pose)

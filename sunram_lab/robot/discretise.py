@@ -231,7 +231,8 @@ def evaluate_steps(
     if not _in_limits(steps, model):
         raise ValueError(
             f"steps {steps.tolist()} outside the joint limits "
-            f"[{model.step_lower.tolist()}, {model.step_upper.tolist()}]"
+            f"[{model.step_lower.tolist()}, {model.step_upper.tolist()}]: evaluate step vectors "
+            "within those bounds (RobotModel.step_lower / step_upper)"
         )
     t, u = _forward_unchecked(q, model)
     return Discretisation(
@@ -325,7 +326,9 @@ def grid_search(
     best = int(np.argmin(err))  # the first of equals, as a strict "<" loop keeps it
     if not np.isfinite(err[best]):
         raise UnreachableError(
-            "grid search: every configuration leaves the joint limits", reason="joint limits"
+            "grid search: every configuration of the 10-per-joint grid leaves the joint limits; "
+            "start from steps inside the limits or use optimal_steps",
+            reason="joint limits",
         )
     res = evaluate_steps(
         steps[best], tip, d, model, method="grid", iteration=best + 1, evaluations=len(steps)
@@ -663,7 +666,8 @@ def brute_force(
     ok = ang <= alpha + 1e-9
     if not np.any(ok):
         raise UnreachableError(
-            f"brute force: nothing in the box within {max_angle_deg}°",
+            f"brute force: no step vector in the box {lo.tolist()}..{hi.tolist()} points within "
+            f"{max_angle_deg}° of the direction; widen the box or the tolerance",
             reason="orientation tolerance",
         )
     idx = np.nonzero(ok)[0]

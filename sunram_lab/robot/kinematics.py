@@ -321,14 +321,6 @@ def inverse_batch(tip, direction, model: RobotModel = SUNRAM7) -> IKResult:
     return _solve(tip, direction, model)
 
 
-def _fmt_joint(i: int, value: float, model: RobotModel) -> str:
-    if model.revolute[i]:
-        lo, hi, v, unit = *np.degrees([model.lower[i], model.upper[i]]), np.degrees(value), "°"
-    else:
-        lo, hi, v, unit = model.lower[i], model.upper[i], value, " mm"
-    return f"J{i + 1} = {v:.2f}{unit} outside [{lo:g}, {hi:g}]{unit}"
-
-
 def inverse(tip, direction, model: RobotModel = SUNRAM7) -> np.ndarray:
     """Joint configuration that puts the needle tip at ``tip`` pointing along ``direction``.
 
@@ -374,7 +366,7 @@ def inverse(tip, direction, model: RobotModel = SUNRAM7) -> np.ndarray:
             f" ({n_bad} of {res.reachable.size} pairs unreachable)" if res.reachable.ndim else ""
         )
         if 3 <= code <= 7:
-            detail = _fmt_joint(code - 3, float(res.q[idx][code - 3]), model)
+            detail = model.limit_violation(code - 3, float(res.q[idx][code - 3]))
         else:
             detail = REASONS[code]
         raise UnreachableError(

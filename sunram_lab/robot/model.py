@@ -108,6 +108,17 @@ class RobotModel:
         q = np.asarray(q, dtype=float)
         return np.all((q >= self.lower - tol) & (q <= self.upper + tol), axis=-1)
 
+    def limit_violation(self, joint: int, value: float) -> str:
+        """'J4 = 61.10° outside [0, 50]°': a joint value (rad/mm) beside its limits, in the
+        units of Table I; the one wording of every joint-limit error."""
+        lo, hi = self.lower[joint], self.upper[joint]
+        if self.revolute[joint]:
+            value, lo, hi = np.degrees([value, lo, hi])
+            unit = "°"
+        else:
+            unit = " mm"
+        return f"J{joint + 1} = {value:.2f}{unit} outside [{lo:g}, {hi:g}]{unit}"
+
     @property
     def step_lower(self) -> np.ndarray:
         """Smallest integer step count of each joint inside the limits."""
