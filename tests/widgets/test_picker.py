@@ -221,3 +221,20 @@ def test_ipympl_click_sets_the_target():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[6.0, 9.0, 28.5]"
+
+
+def test_click_lands_where_the_dicom_formula_puts_it(oblique_volume):
+    """PCS of a click, computed by hand from the DICOM geometry (IPP + k·Δk·n + i·Δr·c +
+    j·Δc·r, n = r × c) and eq. 17 (yz plane: x_px is the column j, y_px the row i)."""
+    rot = _rotation()
+    r, c = rot[:, 0], rot[:, 1]
+    n = np.cross(r, c)
+    ipp = np.array([-20.0, 35.0, 12.0])
+    dk, di, dj = 2.5, 0.8, 1.1
+    p = TargetPicker(oblique_volume, np.eye(4), check_reach=False)
+    p.set_index(5, 9, 7)
+    k = p.views()["yz"].slice_index
+    x_px, y_px = 3.0, 11.0
+    assert p.click_pixel("yz", x_px, y_px)
+    expected = ipp + k * dk * n + y_px * di * c + x_px * dj * r
+    np.testing.assert_allclose(p.target_pcs, expected, atol=1e-9)
