@@ -14,6 +14,7 @@ import numpy as np
 
 from sunram_lab import thesis
 from sunram_lab.robot import discretise as dz
+from sunram_lab.robot import discretise_study as study
 
 
 def main(argv=None) -> int:
@@ -22,14 +23,14 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=2024)
     args = parser.parse_args(argv)
 
-    trials = dz.table_v_trials(thesis.load("table_v"))
-    extra_tips, extra_dirs = dz.random_targets(args.extra, np.random.default_rng(args.seed))
+    trials = study.table_v_trials(thesis.load("table_v"))
+    extra_tips, extra_dirs = study.random_targets(args.extra, np.random.default_rng(args.seed))
     tips = np.vstack([np.stack(trials["tip"]), extra_tips])
     dirs = np.vstack([np.stack(trials["direction"]), extra_dirs])
     starts = list(trials["steps_rounded"]) + [None] * args.extra
 
     t0 = time.perf_counter()
-    table, _ = dz.compare_methods(tips, dirs, starts)
+    table, _ = study.compare_methods(tips, dirs, starts)
     total = time.perf_counter() - t0
     by = table.set_index(["trial", "method"])
 
@@ -61,14 +62,12 @@ def main(argv=None) -> int:
         )
 
     print("\nratios, mean over targets")
-    for m in ("grid", "joint_effect"):
-        time_ratio = np.mean(col(m, "seconds") / col("optimal", "seconds"))
-        err_2 = np.mean(col("optimal", "tip_error_mm") / col(m, "tip_error_mm"))
-        err_eq = np.mean(col(f"optimal@{m}", "tip_error_mm") / col(m, "tip_error_mm"))
-        time_eq = np.mean(col(m, "seconds") / col(f"optimal@{m}", "seconds"))
+    for m, r in study.ratios(table).iterrows():
         print(
-            f"  vs {m:13s} time theirs/ours: {time_ratio:6.1f}x (2°), {time_eq:6.1f}x "
-            f"(their angle); error ours/theirs: {err_2:5.3f} (2°), {err_eq:5.3f} (their angle)"
+            f"  vs {m:13s} time theirs/ours: {r['time theirs/ours (2°)']:6.1f}x (2°), "
+            f"{r['time theirs/ours (their angle)']:6.1f}x (their angle); error ours/theirs: "
+            f"{r['error ours(2°)/theirs']:5.3f} (2°), {r['error ours(their angle)/theirs']:5.3f} "
+            "(their angle)"
         )
     thesis_ratio = thesis.value("discretise_grid_time_mean_s") / np.mean(col("optimal", "seconds"))
     print(

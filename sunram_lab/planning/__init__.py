@@ -36,6 +36,7 @@ from .path import (
     discretise_path,
     plan_from_entry,
     plan_path,
+    reproduce_table_ii,
     schedule,
     table_ii_q,
 )
@@ -68,4 +69,5 @@ __all__ = [
     "schedule",
     "table_ii_q",
     "compare_table_ii",
+    "reproduce_table_ii",
 ]

@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import PlanningError, UnreachableError
-from ..robot.kinematics import forward
+from ..robot.kinematics import forward, inverse
 from ..robot.model import SUNRAM7, RobotModel
 
 __all__ = [
@@ -48,6 +48,7 @@ __all__ = [
     "schedule",
     "table_ii_q",
     "compare_table_ii",
+    "reproduce_table_ii",
 ]
 
 _JOINTS = ("J1", "J2", "J3", "J4", "J5")
@@ -428,3 +429,41 @@ def compare_table_ii(path: PlannedPath, thesis: pd.DataFrame) -> pd.DataFrame:
     out["diff_j5_mm"] = diff[:, 4]
     out["move"] = ours["move"]
     return out.round(3)
+
+
+def reproduce_table_ii(
+    table_ii: pd.DataFrame, entry_pose: int = 4, model: RobotModel = SUNRAM7
+) -> pd.DataFrame:
+    """Table II from its own target: ``compare_table_ii`` of the path planned back from pose 8.
+
+    FK of the last pose gives the target tip and needle direction; the IK of those (eq. 8-9)
+    gives the target configuration, and the table's own depth (J5 of the last pose minus J5 of
+    the entry pose, 37.88 mm in Table II) the entry one; ``plan_path`` of the two.
+
+    Parameters
+    ----------
+    table_ii : a Table II-layout frame (``thesis.load("table_ii")``), the target pose last.
+    entry_pose : the index of its entry pose (4 in Table II).
+
+    Returns
+    -------
+    The ``compare_table_ii`` frame of that path against ``table_ii``.
+
+    Raises
+    ------
+    UnreachableError
+        If the IK cannot reach the table's target.
+
+    Examples
+    --------
+    >>> from sunram_lab import thesis
+    >>> diff = reproduce_table_ii(thesis.load("table_ii"))
+    >>> bool(diff["max_diff_deg"].max() < 0.005 and diff["diff_j5_mm"].max() < 0.005)
+    True
+    """
+    q = table_ii_q(table_ii)
+    target, direction = forward(q[-1], model)
+    q_target = inverse(target, direction, model)
+    q_entry = q_target.copy()
+    q_entry[4] -= q[-1, 4] - q[entry_pose, 4]
+    return compare_table_ii(plan_path(q_entry, q_target, model=model), table_ii)

@@ -2,7 +2,9 @@
 
 The Sunram 7's pneumatic steppers reach only a lattice of configurations ``q = steps * step_size``.
 This module holds the thesis's three ways to pick a step vector for a target tip and needle
-direction, faithful enough to rerun its Table V, and one of ours:
+direction, faithful enough to rerun its Table V, and one of ours. The rerun itself (Table V's
+targets, the benchmark tables of notebook 04 and benchmarks/bench_discretise.py) is in
+``discretise_study``; this module holds the algorithms only:
 
 ``round_steps``
     Plain rounding of the exact steps of the IK solution (Table V, "Rounded").
@@ -42,7 +44,6 @@ this on small boxes (tests/robot/test_discretise.py).
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import time
 
 import numpy as np
@@ -67,14 +68,7 @@ __all__ = [
     "brute_force",
     "pareto_front",
     "error_at_angle",
-    "direction_from_angles",
-    "random_targets",
     "GRID_OFFSETS",
-    "table_v_trials",
-    "compare_methods",
-    "iterations_to_reach",
-    "mean_error_against_tolerance",
-    "tolerance_for_mean_error",
 ]
 
 #: Grid search offsets about the rounded steps: 10 values per joint (Table V caption).
@@ -723,188 +717,3 @@ def error_at_angle(front, angle_deg_value) -> float:
     """Least tip error (mm) of a ``pareto_front`` table with the needle within an angle (°)."""
     sel = front[front["angle_deg"] <= angle_deg_value + 1e-9]
     return float(sel["tip_error_mm"].min()) if len(sel) else float("inf")
-
-
-# --------------------------------------------------------------------------------------------
-# rerunning Table V
-
-
-def direction_from_angles(steps, angles_deg, guess, model: RobotModel = SUNRAM7) -> np.ndarray:
-    """The unit direction whose angles to the needles of ``steps`` (n, 5) are ``angles_deg`` (n,).
-
-    Table V prints its directions to two decimals, too coarse to rerun its searches; the three
-    needle angles it prints per trial pin the direction it used. Least squares in (yaw, pitch)
-    from ``guess`` (3,), e.g. the printed direction.
-    """
-    from scipy.optimize import least_squares
-
-    steps = np.asarray(steps)
-    _, u = _tips(steps.astype(np.int64), model)
-    target = np.asarray(angles_deg, float)
-    y0, p0 = _yaw_pitch(_unit(guess))
-
-    def d_of(x):
-        return np.array([-np.sin(x[0]) * np.cos(x[1]), np.cos(x[0]) * np.cos(x[1]), np.sin(x[1])])
-
-    def resid(x):
-        return angle_deg(u, d_of(x)) - target
-
-    best = None
-    for dy, dp in itertools.product(np.radians([-1.0, 0.0, 1.0]), repeat=2):
-        sol = least_squares(resid, [y0 + dy, p0 + dp], xtol=1e-14, ftol=1e-14)
-        if best is None or sol.cost < best.cost:
-            best = sol
-    return d_of(best.x)
-
-
-def random_targets(
-    n: int, rng: np.random.Generator, model: RobotModel = SUNRAM7, decimals: int = 2
-):
-    """``n`` reachable targets like Table V's: FK of random configurations inside the limits.
-
-    Joints drawn uniformly in the middle 60 % of each range (d5 in [−60, −20] mm, the breast
-    depth of Table V's trials), tip and direction rounded to ``decimals`` as the thesis prints
-    them, and kept only if the rounded pair is reachable and rounds within the limits.
-
-    Returns
-    -------
-    tips : (n, 3) RBF mm; directions : (n, 3) (rounded, so not exactly unit).
-    """
-    tips, dirs = [], []
-    lo, hi = model.lower.copy(), model.upper.copy()
-    mid, half = (lo + hi) / 2, (hi - lo) / 2 * 0.6
-    lo4, hi4 = mid - half, mid + half
-    lo4[4], hi4[4] = -60.0, -20.0
-    while len(tips) < n:
-        q = rng.uniform(lo4, hi4)
-        t, u = _forward_unchecked(q, model)
-        t, u = np.round(t, decimals), np.round(u, decimals)
-        try:
-            round_steps(t, u, model)
-        except UnreachableError:
-            continue
-        tips.append(t)
-        dirs.append(u)
-    return np.array(tips), np.array(dirs)
-
-
-def table_v_trials(table, model: RobotModel = SUNRAM7):
-    """Table V's trials as targets to rerun: one row per trial.
-
-    Parameters
-    ----------
-    table : the DataFrame of ``sunram_lab.thesis.load("table_v")`` (one row per trial and method).
-
-    Returns
-    -------
-    pandas.DataFrame indexed by trial with ``tip`` (3,), ``direction_printed`` (3,),
-    ``direction`` (3,) reconstructed from the three printed needle angles
-    (``direction_from_angles``), ``angle_fit_deg`` (largest residual of that fit), and the
-    printed ``steps_<method>`` (5,) and ``iteration_<method>`` for rounded, grid, joint_effect.
-    """
-    import pandas as pd
-
-    rows = []
-    for trial, g in table.groupby("trial"):
-        first = g.iloc[0]
-        tip = first[["target_x_mm", "target_y_mm", "target_z_mm"]].to_numpy(float)
-        printed = first[["dir_x", "dir_y", "dir_z"]].to_numpy(float)
-        steps = g[["s1", "s2", "s3", "s4", "s5"]].to_numpy(np.int64)
-        d = direction_from_angles(steps, g["angle_deg"].to_numpy(float), printed, model)
-        _, u = _tips(steps, model)
-        row = {
-            "trial": int(trial),
-            "tip": tip,
-            "direction_printed": printed,
-            "direction": d,
-            "angle_fit_deg": float(np.max(np.abs(angle_deg(u, d) - g["angle_deg"].to_numpy()))),
-        }
-        for (_, r), s in zip(g.iterrows(), steps, strict=True):
-            row[f"steps_{r['method']}"] = s
-            row[f"iteration_{r['method']}"] = r["iterations"]
-        rows.append(row)
-    return pd.DataFrame(rows).set_index("trial")
-
-
-# --------------------------------------------------------------------------------------------
-# benchmark tables (notebook 04, benchmarks/bench_discretise.py)
-
-
-def iterations_to_reach(history_mm, threshold_mm: float) -> int | None:
-    """First iteration of a joint-effect ``history_mm`` with an error below ``threshold_mm``."""
-    below = np.nonzero(np.asarray(history_mm) < threshold_mm)[0]
-    return int(below[0]) if len(below) else None
-
-
-def compare_methods(
-    tips,
-    directions,
-    starts=None,
-    max_angle_deg: float = 2.0,
-    iterations: int = 1000,
-    model: RobotModel = SUNRAM7,
-):
-    """Rounding, grid, joint effect and ours for each target: Table V's columns, and ours again
-    at the needle angle of each thesis result.
-
-    Parameters
-    ----------
-    tips, directions : (n, 3) targets, RBF mm.
-    starts : optional (n, 5) int or None per trial: the rounded steps the thesis's searches
-        start from (e.g. Table V's printed ones); default ours.
-    max_angle_deg : ours' tolerance in the "optimal" rows.
-
-    Returns
-    -------
-    (table, histories): a DataFrame with one row per trial and method (``rounding``, ``grid``,
-    ``joint_effect``, ``optimal``, and ``optimal@<method>`` = ours within that result's angle)
-    and columns ``steps``, ``tip_error_mm``, ``angle_deg``, ``iteration``, ``seconds``,
-    ``evaluations``; and the joint-effect error histories, one (iterations + 1,) array each.
-    """
-    import pandas as pd
-
-    tips, directions = np.asarray(tips, float), np.asarray(directions, float)
-    rows, histories = [], []
-    for n, (tip, d) in enumerate(zip(tips, directions, strict=True)):
-        start = None if starts is None else starts[n]
-        results = {
-            "rounding": round_steps(tip, d, model),
-            "grid": grid_search(tip, d, model, start=start),
-            "joint_effect": joint_effect_search(tip, d, model, iterations, start=start),
-            "optimal": optimal_steps(tip, d, max_angle_deg, model),
-        }
-        histories.append(results["joint_effect"].history_mm)
-        for name in ("rounding", "grid", "joint_effect"):
-            ang = results[name].angle_deg * (1 + 1e-9)
-            results[f"optimal@{name}"] = optimal_steps(tip, d, ang, model)
-        for name, r in results.items():
-            rows.append(
-                {
-                    "trial": n + 1,
-                    "method": name,
-                    "steps": tuple(int(s) for s in r.steps),
-                    "tip_error_mm": r.tip_error_mm,
-                    "angle_deg": r.angle_deg,
-                    "iteration": r.iteration,
-                    "seconds": r.seconds,
-                    "evaluations": r.evaluations,
-                }
-            )
-    return pd.DataFrame(rows), histories
-
-
-def mean_error_against_tolerance(fronts, angles_deg) -> np.ndarray:
-    """Mean over targets of the least tip error within each tolerance (``pareto_front`` tables)."""
-    return np.array([np.mean([error_at_angle(f, a) for f in fronts]) for a in angles_deg])
-
-
-def tolerance_for_mean_error(fronts, target_mm: float) -> float:
-    """Smallest tolerance (°) at which the mean optimal tip error over ``fronts`` ≤ ``target_mm``.
-
-    Exact: the mean only changes at the fronts' own angles, so those are the candidates.
-    Returns ``inf`` if the fronts never reach it.
-    """
-    angles = np.unique(np.concatenate([f["angle_deg"].to_numpy() for f in fronts]))
-    means = mean_error_against_tolerance(fronts, angles)
-    ok = np.nonzero(means <= target_mm)[0]
-    return float(angles[ok[0]]) if len(ok) else float("inf")

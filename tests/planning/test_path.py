@@ -16,10 +16,11 @@ from sunram_lab.planning import (
     line_entry,
     plan_from_entry,
     plan_path,
+    reproduce_table_ii,
     schedule,
     table_ii_q,
 )
-from sunram_lab.robot import SUNRAM7, forward, inverse
+from sunram_lab.robot import SUNRAM7, forward
 
 PRINT_TOL = 0.005  # Table II prints two decimals (° and mm)
 
@@ -39,12 +40,7 @@ def test_table_ii_from_its_entry_and_target(table_ii):
 
 def test_table_ii_from_its_target_by_ik(table_ii):
     """FK of pose 8 gives the target and direction; IK and the 37.88 mm depth give the table."""
-    q = table_ii_q(table_ii)
-    target, direction = forward(q[8])
-    q_target = inverse(target, direction)
-    q_entry = q_target.copy()
-    q_entry[4] -= 37.88
-    diff = compare_table_ii(plan_path(q_entry, q_target), table_ii)
+    diff = reproduce_table_ii(table_ii)
     assert diff["max_diff_deg"].max() < PRINT_TOL
     assert diff["diff_j5_mm"].max() < PRINT_TOL
 

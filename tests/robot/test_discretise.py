@@ -10,6 +10,7 @@ from sunram_lab.cli import main
 from sunram_lab.errors import UnreachableError
 from sunram_lab.robot import SUNRAM7, forward
 from sunram_lab.robot import discretise as dz
+from sunram_lab.robot import discretise_study as study
 
 TIP_ERROR_TOL_MM = 1e-9
 ANGLE_FIT_TOL_DEG = 0.005  # Table V prints angles to two decimals
@@ -19,7 +20,7 @@ ROUNDING_REPRODUCED = (2, 3, 5)
 
 @pytest.fixture(scope="module")
 def trials():
-    return dz.table_v_trials(thesis.load("table_v"))
+    return study.table_v_trials(thesis.load("table_v"))
 
 
 # ---- rejected input -------------------------------------------------------------------------
@@ -145,7 +146,7 @@ BOX_TOLERANCES_DEG = (0.5, 1.0, 2.0, 3.0, 5.0, 1.5, 2.5, 4.0)
 def _box_cases():
     """Seeded targets, each with an off-centre box of 7 x 5 x 7 x 7 x 5 step vectors."""
     rng = np.random.default_rng(20240501)
-    tips, dirs = dz.random_targets(len(BOX_TOLERANCES_DEG), rng)
+    tips, dirs = study.random_targets(len(BOX_TOLERANCES_DEG), rng)
     cases = []
     for t, d, angle in zip(tips, dirs, BOX_TOLERANCES_DEG, strict=True):
         centre = dz.round_steps(t, d).steps

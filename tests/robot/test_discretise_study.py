@@ -1,0 +1,93 @@
+"""Discretisation studies (Table V rerun, notebook 04's and the benchmark's tables)."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sunram_lab import thesis
+from sunram_lab.robot import discretise_study as study
+
+
+def _table(errors, seconds):
+    """A compare_methods-like table: {method: per-trial values}."""
+    rows = [
+        {"trial": n + 1, "method": m, "tip_error_mm": e, "seconds": s}
+        for m in errors
+        for n, (e, s) in enumerate(zip(errors[m], seconds[m], strict=True))
+    ]
+    return pd.DataFrame(rows)
+
+
+def test_ratios_are_means_over_trials():
+    errors = {"grid": [0.2, 0.1], "optimal": [0.1, 0.1], "optimal@grid": [0.2, 0.05]}
+    seconds = {"grid": [1.0, 3.0], "optimal": [0.5, 1.0], "optimal@grid": [0.25, 1.0]}
+    r = study.ratios(_table(errors, seconds), methods=("grid",)).loc["grid"]
+    assert r["time theirs/ours (2°)"] == pytest.approx((2.0 + 3.0) / 2)
+    assert r["error ours(2°)/theirs"] == pytest.approx((0.5 + 1.0) / 2)
+    assert r["error ours(their angle)/theirs"] == pytest.approx((1.0 + 0.5) / 2)
+    assert r["time theirs/ours (their angle)"] == pytest.approx((4.0 + 3.0) / 2)
+
+
+def test_ratios_name_the_tolerance():
+    errors = {"grid": [0.2], "optimal": [0.1], "optimal@grid": [0.2]}
+    table = _table(errors, errors)
+    assert "time theirs/ours (3°)" in study.ratios(table, ("grid",), max_angle_deg=3.0).columns
+
+
+def test_iteration_statistics_drop_the_largest_as_outlier():
+    histories = [np.array([1.0, 0.25, 0.1]), np.array([1.0, 0.5, 0.4, 0.35, 0.1])]
+    table = pd.DataFrame({"method": ["joint_effect"] * 2, "iteration": [2, 4]})
+    reach, stats = study.iteration_statistics(histories, table)
+    assert reach["below_0.2_mm"].tolist() == [2, 4]
+    assert reach["below_0.3_mm"].tolist() == [1, 4]
+    assert reach["best_iteration"].tolist() == [2, 4]
+    assert stats.loc["outlier iteration", "ours"] == 4
+    assert stats.loc["below 0.2 mm w/o outlier: mean", "ours"] == 2
+    assert stats.loc["below 0.2 mm: mean", "thesis"] == thesis.value(
+        "discretise_joint_iters_below_0p2mm_mean"
+    )
+
+
+def test_iterations_to_reach():
+    assert study.iterations_to_reach([0.5, 0.3, 0.1], 0.2) == 2
+    assert study.iterations_to_reach([0.5, 0.3], 0.2) is None
+
+
+def test_tolerance_for_mean_error_is_exact():
+    fronts = [
+        pd.DataFrame({"angle_deg": [0.0, 1.0, 3.0], "tip_error_mm": [0.5, 0.2, 0.1]}),
+        pd.DataFrame({"angle_deg": [0.0, 2.0], "tip_error_mm": [0.3, 0.1]}),
+    ]
+    assert study.mean_error_against_tolerance(fronts, [0.0, 2.0]) == pytest.approx([0.4, 0.15])
+    assert study.tolerance_for_mean_error(fronts, 0.16) == 2.0
+    assert study.tolerance_for_mean_error(fronts, 0.01) == float("inf")
+
+
+@pytest.fixture(scope="module")
+def table_v():
+    return thesis.load("table_v")
+
+
+@pytest.fixture(scope="module")
+def trials(table_v):
+    return study.table_v_trials(table_v)
+
+
+def test_rerun_table_v_reproduces_the_grid(table_v, trials):
+    """Trial 2 only (fast): the grid's printed steps and iteration, rounding's steps."""
+    t2 = trials.loc[[2]]
+    ours, _ = study.compare_methods(
+        np.stack(t2["tip"]), np.stack(t2["direction"]), list(t2["steps_rounded"]), iterations=50
+    )
+    ours["trial"] = 2
+    rerun = study.rerun_table_v(table_v[table_v.trial == 2], ours)
+    assert rerun.loc[(2, "grid"), "reproduced"]
+    assert rerun.loc[(2, "grid"), "our_iter"] == rerun.loc[(2, "grid"), "thesis_iter"]
+    assert rerun.loc[(2, "rounding"), "reproduced"]
+
+
+def test_ours_at_thesis_angles_is_never_worse(trials):
+    at = study.ours_at_thesis_angles(trials.loc[[1, 2]])
+    assert len(at) == 6
+    assert (at["ours_error_mm"] <= at["thesis_error_mm"] + 1e-9).all()
+    assert at.loc[(1, "joint_effect"), "ours_steps"] == (77, 13, 43, 69, -9)
