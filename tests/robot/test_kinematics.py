@@ -87,6 +87,22 @@ def test_iii5_example_within_printed_precision():
     assert abs(q[4] - published[4]) < 0.1 * np.ptp(qs[:, 4])
 
 
+def test_iii5_printed_joints_read_as_a_discretised_configuration():
+    """The other reading of III-5's "ending up with joint configuration": the printed joints are
+    the discretised pose. The optimal step vector (any tolerance from 0.5° to 3°) rounds to the
+    printed J1-J4 with ordinary rounding, and its J5 is within 0.01 mm of the print."""
+    from sunram_lab.robot.discretise import optimal_steps
+
+    r = thesis.results()["value"]
+    tip = [r["path_target_x"], r["path_target_y"], r["path_target_z"]]
+    d = [r["path_direction_x"], r["path_direction_y"], r["path_direction_z"]]
+    published = np.array([r["path_q1"], r["path_q2"], r["path_q3"], r["path_q4"], r["path_d5"]])
+    for max_angle_deg in (0.5, 3.0):
+        q = optimal_steps(tip, d, max_angle_deg).q
+        np.testing.assert_array_equal(np.round(q[:4], 2), published[:4])
+        assert abs(q[4] - published[4]) < 0.01
+
+
 def test_forward_matches_4x4_product_path():
     rng = np.random.default_rng(1)
     q = rng.uniform(SUNRAM7.lower, SUNRAM7.upper, (500, 5))
