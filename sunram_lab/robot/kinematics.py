@@ -347,7 +347,8 @@ def inverse(tip, direction, model: RobotModel = SUNRAM7) -> np.ndarray:
 
     Examples
     --------
-    III-5's target (the thesis prints J1-J4 truncated: 0.16, 0.05, 0.20, 0.52 rad, -35.64 mm):
+    III-5's target (printed: 0.16, 0.05, 0.20, 0.52 rad, -35.64 mm, which is the discretised pose;
+    see notebook 01):
 
     >>> import numpy as np
     >>> q = inverse([33.47, 94.32, 23.93], [-0.20, 0.93, -0.32])
