@@ -28,3 +28,7 @@ class PlanningError(SunramError, ValueError):
 
 class ControllerError(SunramError, RuntimeError):
     """The pneumatic controller link failed or answered out of protocol."""
+
+
+class FeedbackError(SunramError, ValueError):
+    """A needle measurement, filter state or feedback setting that cannot be used (shape, value, mode)."""
