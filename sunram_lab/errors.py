@@ -31,4 +31,4 @@ class ControllerError(SunramError, RuntimeError):
 
 
 class FeedbackError(SunramError, ValueError):
-    """A needle measurement, filter state or feedback setting that cannot be used (shape, value, mode)."""
+    """A needle measurement, filter state or feedback setting that cannot be used."""
