@@ -32,3 +32,7 @@ class ControllerError(SunramError, RuntimeError):
 
 class FeedbackError(SunramError, ValueError):
     """A needle measurement, filter state or feedback setting that cannot be used."""
+
+
+class SegmenterError(SunramError, RuntimeError):
+    """The external needle-segmentation service timed out, closed, or answered out of format."""
