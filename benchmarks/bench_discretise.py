@@ -14,7 +14,7 @@ import numpy as np
 
 from sunram_lab import thesis
 from sunram_lab.robot import discretise as dz
-from sunram_lab.robot import discretise_study as study
+from sunram_lab.studies import discretisation as study
 
 
 def main(argv=None) -> int:

@@ -14,6 +14,7 @@ import numpy as np
 __all__ = [
     "check_points",
     "check_transform",
+    "unit",
     "make_transform",
     "invert",
     "apply",
@@ -46,6 +47,19 @@ def check_transform(transform, name: str = "transform") -> np.ndarray:
     if not np.allclose(arr[..., 3, :], [0.0, 0.0, 0.0, 1.0], atol=1e-12):
         raise ValueError(f"{name}: last row must be (0, 0, 0, 1), got {arr[..., 3, :]}")
     return arr
+
+
+def unit(vectors, name: str = "direction") -> np.ndarray:
+    """``vectors`` (..., 3) scaled to unit length; ValueError on a zero-length one.
+
+    >>> unit([0.0, 3.0, 4.0]).tolist()
+    [0.0, 0.6, 0.8]
+    """
+    v = check_points(vectors, name)
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    if np.any(norm < 1e-12):
+        raise ValueError(f"{name}: has zero length; pass a non-zero direction vector")
+    return v / norm
 
 
 def make_transform(rotation=None, translation=None) -> np.ndarray:

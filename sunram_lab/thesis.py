@@ -1,34 +1,41 @@
-"""The thesis's published numbers, read from ``datasets/thesis/*.csv`` (never typed into a cell).
+"""The thesis's published numbers, read from the shipped ``data/thesis/*.csv`` (never typed into
+a cell).
 
-Each CSV has a sibling ``<name>.md`` (or a ``source`` column) saying where in the thesis its
-numbers come from. ``load("table_v")`` returns a DataFrame; ``value("workspace_centre_share")``
-returns one number of the ``results_<topic>.csv`` files (Section III's numeric results,
-columns ``key, value, unit, source``).
+``data/thesis/README.md`` says where in the thesis each table comes from; the ``results_*.csv``
+files carry a ``source`` column per number. ``load("table_v")`` returns a DataFrame;
+``value("workspace_centre_share")`` returns one number of the ``results_<topic>.csv`` files
+(Section III's numeric results, columns ``key, value, unit, source``).
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pandas as pd
+
+from .data import data_file
 
 __all__ = ["THESIS_DIR", "load", "value", "results"]
 
-THESIS_DIR = Path(__file__).resolve().parents[1] / "datasets" / "thesis"
+#: the shipped folder of published tables (package data)
+THESIS_DIR = data_file("thesis")
 
 
 def load(name: str) -> pd.DataFrame:
     """Table ``name`` (file stem in datasets/thesis, e.g. "table_v") as a DataFrame."""
-    path = THESIS_DIR / f"{name}.csv"
-    if not path.exists():
-        known = sorted(p.stem for p in THESIS_DIR.glob("*.csv"))
-        raise KeyError(f"no thesis table {name!r} in {THESIS_DIR}; known: {known}")
-    return pd.read_csv(path)
+    path = THESIS_DIR.joinpath(f"{name}.csv")
+    if not path.is_file():
+        raise KeyError(f"no thesis table {name!r}; known: {_stems()}")
+    with path.open() as f:
+        return pd.read_csv(f)
+
+
+def _stems(prefix: str = "") -> list[str]:
+    names = (p.name for p in THESIS_DIR.iterdir())
+    return sorted(n[:-4] for n in names if n.endswith(".csv") and n.startswith(prefix))
 
 
 def results() -> pd.DataFrame:
     """Section III's numeric results from every ``results_*.csv``, indexed by ``key``."""
-    frames = [pd.read_csv(p) for p in sorted(THESIS_DIR.glob("results_*.csv"))]
+    frames = [load(stem) for stem in _stems("results_")]
     table = pd.concat(frames, ignore_index=True).set_index("key")
     duplicated = table.index[table.index.duplicated()].tolist()
     if duplicated:

@@ -6,8 +6,7 @@ import nbformat
 import pandas as pd
 import pytest
 
-from sunram_lab import reproduce
-from sunram_lab.cli import main
+from sunram_lab.cli import main, reproduce
 from sunram_lab.robot import SUNRAM7
 from sunram_lab.sim.datasets import load_recipes
 from sunram_lab.sim.scans import write_scan

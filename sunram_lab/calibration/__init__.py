@@ -2,8 +2,8 @@
 
 ``calibrate(volume)`` (``pipeline``) runs the chain and returns a ``Calibration``: detection
 (``markers``), pairing with the six markers (``correspondence``), the similarity fit in PCS
-with FRE and expected TRE (``registration``). ``study`` holds the Table III/IV studies over
-simulated scans and the calibration of real ones.
+with FRE and expected TRE (``registration``). The Table III/IV experiments are in
+``sunram_lab.studies.marker_detection`` and ``sunram_lab.studies.procrustes``.
 """
 
 from .correspondence import Correspondence, match_markers
@@ -26,19 +26,6 @@ from .registration import (
     register,
     residuals_mm,
 )
-from .study import (
-    THESIS_DETECTION,
-    ScanEvaluation,
-    calibrate_series,
-    evaluate_scan,
-    evaluate_scans,
-    found_per_case,
-    otsu_alone_study,
-    residual_anova,
-    table_iii,
-    table_iv,
-    tabulate_evaluations,
-)
 
 __all__ = [
     "Calibration",
@@ -60,15 +47,4 @@ __all__ = [
     "expected_tre_mm",
     "expected_tre_fitzpatrick_mm",
     "manual_pick_dcs_mm",
-    "evaluate_scans",
-    "evaluate_scan",
-    "tabulate_evaluations",
-    "ScanEvaluation",
-    "found_per_case",
-    "table_iii",
-    "table_iv",
-    "residual_anova",
-    "otsu_alone_study",
-    "calibrate_series",
-    "THESIS_DETECTION",
 ]

@@ -34,6 +34,8 @@ import scipy.fft
 import scipy.ndimage as ndi
 import scipy.optimize
 
+from ..directions import fibonacci_directions
+from ..imaging.filters import otsu_threshold, smooth
 from ..imaging.volume import Volume
 
 __all__ = [
@@ -168,38 +170,7 @@ class Detection:
 # steps 1-2
 
 
-def smooth(voxels, spacing_mm, sigma_mm: float) -> np.ndarray:
-    """Gaussian filter (step 1) with σ given in mm, so anisotropic voxels are handled.
-
-    Returns float32 (K, I, J).
-    """
-    sigma_vox = float(sigma_mm) / np.asarray(spacing_mm, dtype=float)
-    return ndi.gaussian_filter(np.asarray(voxels, dtype=np.float32), sigma_vox, mode="nearest")
-
-
-def otsu_threshold(values, bins: int = 256) -> float:
-    """Otsu's threshold [29]: the level maximising the between-class variance.
-
-    Parameters
-    ----------
-    values : array of intensities (any shape).
-    bins : histogram bins.
-
-    Returns the threshold (intensity units); voxels ``> threshold`` are foreground.
-    """
-    v = np.asarray(values, dtype=np.float64).ravel()
-    lo, hi = float(v.min()), float(v.max())
-    if hi <= lo:
-        return lo
-    hist, edges = np.histogram(v, bins=bins, range=(lo, hi))
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    w0 = np.cumsum(hist)
-    w1 = w0[-1] - w0
-    m0 = np.cumsum(hist * centres)
-    mean0 = m0 / np.maximum(w0, 1)
-    mean1 = (m0[-1] - m0) / np.maximum(w1, 1)
-    between = w0 * w1 * (mean0 - mean1) ** 2
-    return float(edges[1:][int(np.argmax(between[:-1]))])
+# smooth (step 1) and otsu_threshold (step 2) are generic image steps: sunram_lab.imaging.filters
 
 
 # --------------------------------------------------------------------------------------
@@ -351,15 +322,6 @@ def candidates_from_score(
 
 # --------------------------------------------------------------------------------------
 # step 5
-
-
-def fibonacci_directions(n: int) -> np.ndarray:
-    """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice)."""
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    phi = np.pi * (1.0 + 5**0.5) * i
-    rho = np.sqrt(1.0 - z**2)
-    return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
 
 
 def _edge_points(image, spacing, centre_mm, radius_mm, settings, directions):

@@ -1,6 +1,6 @@
 """DICOM volumes and their geometry (DCS, PCS), MPR and oblique reslicing."""
 
-from .dicom import SeriesSelectionWarning, read_series, write_enhanced, write_series
+from .dicom import SeriesSelectionWarning, read_series
 from .mpr import (
     PLANES,
     OrthogonalViews,
@@ -19,8 +19,6 @@ __all__ = [
     "Volume",
     "pcs_from_dcs_matrix",
     "read_series",
-    "write_series",
-    "write_enhanced",
     "SeriesSelectionWarning",
     "PLANES",
     "View",

@@ -32,13 +32,10 @@ from .path import (
     PathSettings,
     PlannedPath,
     Schedule,
-    compare_table_ii,
     discretise_path,
     plan_from_entry,
     plan_path,
-    reproduce_table_ii,
     schedule,
-    table_ii_q,
 )
 
 __all__ = [
@@ -67,7 +64,4 @@ __all__ = [
     "plan_from_entry",
     "discretise_path",
     "schedule",
-    "table_ii_q",
-    "compare_table_ii",
-    "reproduce_table_ii",
 ]

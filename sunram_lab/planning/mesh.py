@@ -37,6 +37,7 @@ import trimesh
 
 from .. import frames
 from ..errors import PlanningError
+from ..imaging.filters import otsu_threshold
 from ..imaging.volume import Volume
 
 __all__ = [
@@ -209,8 +210,6 @@ def breast_mask(
     ------
     PlanningError if no tissue is left.
     """
-    from ..calibration.markers import otsu_threshold
-
     smoothed = ndi.gaussian_filter(
         np.asarray(volume.voxels, dtype=np.float32), sigma_mm / volume.spacing_mm
     )

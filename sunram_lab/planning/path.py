@@ -34,7 +34,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import PlanningError, UnreachableError
-from ..robot.kinematics import forward, inverse
+from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
 
 __all__ = [
@@ -46,9 +46,6 @@ __all__ = [
     "plan_from_entry",
     "discretise_path",
     "schedule",
-    "table_ii_q",
-    "compare_table_ii",
-    "reproduce_table_ii",
 ]
 
 _JOINTS = ("J1", "J2", "J3", "J4", "J5")
@@ -396,74 +393,3 @@ def schedule(steps, stepper_hz: float = 10.0) -> Schedule:
         stepper_hz=float(stepper_hz),
         pose_ticks=np.array(ticks),
     )
-
-
-# ------------------------------------------------------------------------------ Table II
-
-
-def table_ii_q(frame: pd.DataFrame) -> np.ndarray:
-    """(P, 5) rad/mm of a Table II-layout frame (``thesis.load("table_ii")`` or
-    ``PlannedPath.table()``)."""
-    cols = ["j1_deg", "j2_deg", "j3_deg", "j4_deg", "j5_mm"]
-    missing = [c for c in cols if c not in frame.columns]
-    if missing:
-        raise ValueError(f"frame: missing columns {missing}; expected {cols}")
-    v = frame[cols].to_numpy(dtype=float)
-    return np.column_stack([np.radians(v[:, :4]), v[:, 4]])
-
-
-def compare_table_ii(path: PlannedPath, thesis: pd.DataFrame) -> pd.DataFrame:
-    """Ours beside the thesis's poses (``<joint>`` ours, ``<joint> thesis``), with the largest
-    J1-J4 difference (°) and the J5 difference (mm) per pose, rounded to 0.001."""
-    ours = path.table()
-    if len(ours) != len(thesis):
-        raise ValueError(f"{len(ours)} poses planned, the thesis lists {len(thesis)}")
-    cols = ["j1_deg", "j2_deg", "j3_deg", "j4_deg", "j5_mm"]
-    t = thesis.set_index("pose")[cols] if "pose" in thesis.columns else thesis[cols]
-    out = pd.DataFrame(index=ours.index)
-    for c in cols:
-        out[c] = ours[c].to_numpy()
-        out[f"{c} thesis"] = t[c].to_numpy()
-    diff = np.abs(ours[cols].to_numpy() - t.to_numpy())
-    out["max_diff_deg"] = diff[:, :4].max(axis=1)
-    out["diff_j5_mm"] = diff[:, 4]
-    out["move"] = ours["move"]
-    return out.round(3)
-
-
-def reproduce_table_ii(
-    table_ii: pd.DataFrame, entry_pose: int = 4, model: RobotModel = SUNRAM7
-) -> pd.DataFrame:
-    """Table II from its own target: ``compare_table_ii`` of the path planned back from pose 8.
-
-    FK of the last pose gives the target tip and needle direction; the IK of those (eq. 8-9)
-    gives the target configuration, and the table's own depth (J5 of the last pose minus J5 of
-    the entry pose, 37.88 mm in Table II) the entry one; ``plan_path`` of the two.
-
-    Parameters
-    ----------
-    table_ii : a Table II-layout frame (``thesis.load("table_ii")``), the target pose last.
-    entry_pose : the index of its entry pose (4 in Table II).
-
-    Returns
-    -------
-    The ``compare_table_ii`` frame of that path against ``table_ii``.
-
-    Raises
-    ------
-    UnreachableError
-        If the IK cannot reach the table's target.
-
-    Examples
-    --------
-    >>> from sunram_lab import thesis
-    >>> diff = reproduce_table_ii(thesis.load("table_ii"))
-    >>> bool(diff["max_diff_deg"].max() < 0.005 and diff["diff_j5_mm"].max() < 0.005)
-    True
-    """
-    q = table_ii_q(table_ii)
-    target, direction = forward(q[-1], model)
-    q_target = inverse(target, direction, model)
-    q_entry = q_target.copy()
-    q_entry[4] -= q[-1, 4] - q[entry_pose, 4]
-    return compare_table_ii(plan_path(q_entry, q_target, model=model), table_ii)

@@ -49,8 +49,8 @@ import time
 import numpy as np
 
 from ..errors import UnreachableError
-from ..frames import check_points
-from .kinematics import _forward_unchecked, inverse, inverse_batch
+from ..frames import check_points, unit
+from .kinematics import forward, inverse, inverse_batch
 from .model import SUNRAM7, RobotModel
 
 __all__ = [
@@ -69,6 +69,8 @@ __all__ = [
     "pareto_front",
     "error_at_angle",
     "GRID_OFFSETS",
+    "tips_from_steps",
+    "yaw_pitch",
 ]
 
 #: Grid search offsets about the rounded steps: 10 values per joint (Table V caption).
@@ -158,19 +160,11 @@ class Discretisation:
 # helpers
 
 
-def _unit(direction) -> np.ndarray:
-    d = check_points(direction, "direction")
-    n = np.linalg.norm(d, axis=-1, keepdims=True)
-    if np.any(n < 1e-12):
-        raise ValueError("direction: has zero length; pass a needle direction vector")
-    return d / n
-
-
 def _check_target(tip, direction):
     tip = check_points(tip, "tip")
     if tip.shape != (3,):
         raise ValueError(f"tip: expected shape (3,) (one target, RBF mm), got {tip.shape}")
-    d = _unit(direction)
+    d = unit(direction)
     if d.shape != (3,):
         raise ValueError(f"direction: expected shape (3,), got {d.shape}")
     return tip, d
@@ -191,16 +185,18 @@ def angle_deg(direction_a, direction_b) -> np.ndarray:
 
     Computed as atan2(|a × b|, a · b), accurate for small angles.
     """
-    a, b = _unit(direction_a), _unit(direction_b)
+    a, b = unit(direction_a), unit(direction_b)
     return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
 
 
-def _yaw_pitch(d: np.ndarray):
+def yaw_pitch(d: np.ndarray):
+    """Yaw (about z, from +y) and pitch (towards +z) of unit directions (..., 3), rad."""
     return np.arctan2(-d[..., 0], d[..., 1]), np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
 
 
-def _tips(steps: np.ndarray, model: RobotModel):
-    return _forward_unchecked(steps.astype(float) * model.step_size, model)
+def tips_from_steps(steps: np.ndarray, model: RobotModel):
+    """FK (tip RBF mm, unit direction) of integer step vectors (..., 5), unchecked."""
+    return forward(steps.astype(float) * model.step_size, model, check=False)
 
 
 def _in_limits(steps: np.ndarray, model: RobotModel) -> np.ndarray:
@@ -228,7 +224,7 @@ def evaluate_steps(
             f"[{model.step_lower.tolist()}, {model.step_upper.tolist()}]: evaluate step vectors "
             "within those bounds (RobotModel.step_lower / step_upper)"
         )
-    t, u = _forward_unchecked(q, model)
+    t, u = forward(q, model, check=False)
     return Discretisation(
         method=method,
         steps=steps,
@@ -314,7 +310,7 @@ def grid_search(
     off = np.asarray(offsets, dtype=np.int64)
     grid = np.stack(np.meshgrid(*([off] * 5), indexing="ij"), axis=-1).reshape(-1, 5)
     steps = centre + grid
-    t, _ = _tips(steps, model)
+    t, _ = tips_from_steps(steps, model)
     err = np.linalg.norm(t - tip, axis=-1)
     err[~_in_limits(steps, model)] = np.inf
     best = int(np.argmin(err))  # the first of equals, as a strict "<" loop keeps it
@@ -377,7 +373,7 @@ def joint_effect_search(
     max_k = int(np.max(hi - lo))
     for it in range(int(iterations) + 1):
         # eq. 21: the current tip and the tip after one more step of each joint, in one FK
-        t, _ = _tips(np.vstack([c, c + eye]), model)
+        t, _ = tips_from_steps(np.vstack([c, c + eye]), model)
         evaluations += 6
         tc = t[0]
         err = float(np.linalg.norm(tip - tc))
@@ -458,12 +454,12 @@ def admissible_pairs(
     -------
     ((s1, s2), (s3, s4)): int arrays of the admissible pairs within the limits (or the box).
     """
-    d0 = _unit(direction)
+    d0 = unit(direction)
     alpha = _check_angle(max_angle_deg)
     lo = model.step_lower if step_lower is None else np.maximum(step_lower, model.step_lower)
     hi = model.step_upper if step_upper is None else np.minimum(step_upper, model.step_upper)
     a = model.step_size
-    yaw0, pitch0 = _yaw_pitch(d0)
+    yaw0, pitch0 = yaw_pitch(d0)
     # pitch band: |a3 s3 − a4 s4 − pitch0| ≤ α
     s3, s4 = _pairs(lo[2], hi[2], lo[3], hi[3], a[2], a[3], pitch0, alpha, -1)
     # yaw band: |Δyaw| ≤ asin(sin α / cos pitch0), valid while α < 90° − |pitch0| (beyond it
@@ -553,7 +549,7 @@ def optimal_steps(
     hi = model.step_upper if step_upper is None else np.minimum(step_upper, model.step_upper)
     lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
     a = model.step_size
-    yaw0, pitch0 = _yaw_pitch(d0)
+    yaw0, pitch0 = yaw_pitch(d0)
     cos_alpha = np.cos(alpha)
 
     (s1, s2), (s3, s4) = admissible_pairs(d0, max_angle_deg, model, lo, hi)
@@ -569,7 +565,7 @@ def optimal_steps(
     pitch = a[2] * s3 - a[3] * s4
     q34 = np.zeros((n_pitch, 5))
     q34[:, 2], q34[:, 3] = a[2] * s3, a[3] * s4
-    p_k, w_k = _forward_unchecked(q34, model)
+    p_k, w_k = forward(q34, model, check=False)
     exact_x = bool(np.all(np.abs(w_k[:, 0]) < 1e-12))
     px_lo, px_hi = p_k[:, 0].min(), p_k[:, 0].max()
 
@@ -654,7 +650,7 @@ def brute_force(
     hi = np.minimum(np.asarray(step_upper, np.int64), model.step_upper)
     axes = [np.arange(lo[i], hi[i] + 1) for i in range(5)]
     steps = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 5)
-    t, u = _tips(steps, model)
+    t, u = tips_from_steps(steps, model)
     err = np.linalg.norm(t - tip, axis=-1)
     ang = np.radians(angle_deg(u, d0))
     ok = ang <= alpha + 1e-9

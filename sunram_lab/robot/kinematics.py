@@ -146,7 +146,7 @@ def _forward_unchecked(q: np.ndarray, model: RobotModel):
     )
 
 
-def forward(q, model: RobotModel = SUNRAM7):
+def forward(q, model: RobotModel = SUNRAM7, *, check: bool = True):
     """Needle tip and direction of joint configurations (eq. 1-7).
 
     Parameters
@@ -154,6 +154,9 @@ def forward(q, model: RobotModel = SUNRAM7):
     q : array_like (..., 5)
         (θ1, θ2, θ3, θ4) in rad and d5 in mm.
     model : RobotModel
+    check : bool
+        Validate ``q`` (shape (..., 5), finite). ``check=False`` is the hot-loop path for
+        callers that already hold a float (..., 5) array.
 
     Returns
     -------
@@ -168,7 +171,8 @@ def forward(q, model: RobotModel = SUNRAM7):
     >>> tip.round(3).tolist(), d.tolist()
     ([13.5, 127.0, 41.0], [0.0, 1.0, 0.0])
     """
-    q = _check_q(q)
+    if check:
+        q = _check_q(q)
     return _forward_unchecked(q, model)
 
 

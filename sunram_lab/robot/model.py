@@ -1,4 +1,4 @@
-"""The Sunram 7 as data (Table I, eq. 7), loaded from ``datasets/robot/sunram7.json``.
+"""The Sunram 7 as data (Table I, eq. 7), loaded from the shipped ``data/robot/sunram7.json``.
 
 ``RobotModel`` is frozen: twists, joint limits, step sizes, ``p_EE`` and the home pose.
 Joint configurations are ``q = (θ1, θ2, θ3, θ4, d5)`` in rad/mm; step vectors are integers.
@@ -15,7 +15,10 @@ import numpy as np
 
 __all__ = ["RobotModel", "load_model", "SUNRAM7", "SUNRAM7_TABLE_I", "MODEL_PATH"]
 
-MODEL_PATH = Path(__file__).resolve().parents[2] / "datasets" / "robot" / "sunram7.json"
+from ..data import data_file
+
+#: the shipped model file (package data, so an installed wheel has it)
+MODEL_PATH = data_file("robot", "sunram7.json")
 
 
 def _readonly(values) -> np.ndarray:
@@ -158,11 +161,12 @@ def load_model(path: str | Path | None = None, step_sizes: str | None = None) ->
     ``default``.
     """
     path = MODEL_PATH if path is None else Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise FileNotFoundError(
-            f"robot model {path} not found; install sunram_lab from its checkout (pip install -e .)"
+            f"robot model {path} not found; pass the path of a model JSON file "
+            "(the shipped one is sunram_lab/data/robot/sunram7.json)"
         )
-    data = json.loads(Path(path).read_text())
+    data = json.loads(path.read_text())
     joints = data["joints"]
     if len(joints) != 5:
         raise ValueError(f"{path}: expected 5 joints, found {len(joints)}")

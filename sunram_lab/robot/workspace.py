@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .kinematics import _forward_unchecked, inverse_batch
+from ..directions import fibonacci_directions
+from .kinematics import forward, inverse_batch
 from .model import SUNRAM7, RobotModel
 
 __all__ = [
@@ -29,14 +30,7 @@ __all__ = [
     "monte_carlo_map",
     "ik_quality_map",
     "cone_directions",
-    "share_in_box",
-    "grid_origin_readings",
-    "ik_cone_readings",
-    "CENTRE_REGION_MM",
 ]
-
-#: III-1's centre region p = ([−40, 40], [0, 75], [20, 75]) mm in RBF, as (3, 2) bounds.
-CENTRE_REGION_MM = np.array([[-40.0, 40.0], [0.0, 75.0], [20.0, 75.0]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,13 +171,6 @@ class VoxelGrid:
                 name=str(data["name"]),
             )
 
-    def plot(self, threshold: float = 0.4, ax=None, title: str = ""):
-        """Scatter of the voxel centres in RBF, colour = quality, opaque at or above
-        ``threshold`` (``figures.workspace_scatter``, as Fig. 9 and 10); returns the figure."""
-        from ..figures import workspace_scatter
-
-        return workspace_scatter(self, threshold, ax, title=title)
-
     def to_frame(self):
         """A pandas DataFrame: centre x, y, z (mm), quality, count per voxel."""
         import pandas as pd
@@ -227,7 +214,7 @@ def monte_carlo_map(
         The sampled tip positions, RBF mm (for the centre-region share).
     """
     q = sample_configurations(settings.n_samples, rng, model)
-    tips, dirs = _forward_unchecked(q, model)
+    tips, dirs = forward(q, model, check=False)
     origin = _grid_origin(tips, settings)
     idx = np.floor((tips - origin) / settings.voxel_mm).astype(np.int64)
     voxels, inverse, counts = np.unique(idx, axis=0, return_inverse=True, return_counts=True)
@@ -254,16 +241,8 @@ def monte_carlo_map(
 
 
 def cone_directions(n: int, half_angle_rad: float) -> np.ndarray:
-    """``n`` unit vectors (n, 3) spread evenly (Fibonacci spiral) in a cone about +y.
-
-    Equal-area spacing on the spherical cap of the given half-angle: the i-th vector sits at
-    cos α_i = 1 − (i + 0.5)/n · (1 − cos half_angle), azimuth i · golden angle.
-    """
-    i = np.arange(n)
-    cos_a = 1.0 - (i + 0.5) / n * (1.0 - np.cos(half_angle_rad))
-    sin_a = np.sqrt(1.0 - cos_a**2)
-    phi = i * np.pi * (3.0 - np.sqrt(5.0))
-    return np.stack([sin_a * np.cos(phi), cos_a, sin_a * np.sin(phi)], axis=1)
+    """``n`` unit vectors (n, 3) spread evenly in a cone about +y (``fibonacci_directions``)."""
+    return fibonacci_directions(n, half_angle_rad)
 
 
 def ik_quality_map(
@@ -290,85 +269,3 @@ def ik_quality_map(
         counts=counts,
         name="IK: share of cone directions reachable",
     )
-
-
-def share_in_box(points_mm, box_mm=CENTRE_REGION_MM) -> float:
-    """Fraction of points (n, 3) inside an axis-aligned box (3, 2) (III-1's centre region)."""
-    p = np.asarray(points_mm, float)
-    box = np.asarray(box_mm, float)
-    inside = np.all((p >= box[:, 0]) & (p <= box[:, 1]), axis=1)
-    return float(inside.mean())
-
-
-def grid_origin_readings(
-    seeds, settings: WorkspaceSettings = WorkspaceSettings(), model: RobotModel = SUNRAM7
-):
-    """Voxel count and centre-region share of the Monte Carlo map for each seed and each
-    reading of the grid origin ("rbf", "samples"): one row per (reading, seed)."""
-    import pandas as pd
-
-    rows = []
-    for seed in seeds:
-        for origin in ("rbf", "samples"):
-            grid, tips = monte_carlo_map(
-                np.random.default_rng(seed),
-                dataclasses.replace(settings, grid_origin=origin),
-                model,
-            )
-            rows.append(
-                {
-                    "grid_origin": origin,
-                    "seed": seed,
-                    "voxels": len(grid),
-                    "centre share (%)": 100 * share_in_box(tips),
-                }
-            )
-    return pd.DataFrame(rows)
-
-
-def ik_cone_readings(
-    mc_grid: VoxelGrid,
-    settings: WorkspaceSettings = WorkspaceSettings(),
-    half_angles_deg=(45.0, 90.0),
-    normalisations=("max", "n_directions"),
-    model: RobotModel = SUNRAM7,
-):
-    """The IK map under each reading of the "cone of 90°" and of its normalisation.
-
-    Returns
-    -------
-    table : pandas DataFrame, one row per reading: voxels and volume reachable from any
-        direction, the best voxel's count, voxels at or above the opaque threshold, and their
-        overlap with the Monte Carlo map's (Jaccard, and the share inside it) — IV-A's
-        "significant overlap" is the only statement the thesis makes about this map.
-    maps : dict (half_angle_deg, normalisation) -> VoxelGrid
-    """
-    import pandas as pd
-
-    mc_opaque = mc_grid.quality >= settings.opaque_threshold
-    rows, maps = [], {}
-    for half_angle_deg in half_angles_deg:
-        for norm in normalisations:
-            s = dataclasses.replace(
-                settings, cone_half_angle_rad=np.radians(half_angle_deg), ik_normalisation=norm
-            )
-            ik = ik_quality_map(mc_grid, s, model)
-            maps[(half_angle_deg, norm)] = ik
-            opaque = ik.quality >= settings.opaque_threshold
-            reachable = ik.counts > 0
-            rows.append(
-                {
-                    "cone half-angle (°)": half_angle_deg,
-                    "normalisation": norm,
-                    "voxels reachable from any direction": int(reachable.sum()),
-                    "volume reachable from any direction (L)": reachable.sum()
-                    * settings.voxel_mm**3
-                    / 1e6,
-                    f"best voxel (of {settings.n_directions})": int(ik.counts.max()),
-                    f"voxels >= {settings.opaque_threshold:g}": int(opaque.sum()),
-                    "overlap with MC (Jaccard)": (mc_opaque & opaque).sum()
-                    / max((mc_opaque | opaque).sum(), 1),
-                    "IK opaque inside MC opaque": (mc_opaque & opaque).sum() / max(opaque.sum(), 1),
-                }
-            )
-    return pd.DataFrame(rows), maps

@@ -1,4 +1,4 @@
-"""Scan recipes of ``datasets/recipes/*.json`` and the ``sunram-lab datasets`` command.
+"""Scan recipes (the shipped ``data/recipes/*.json``) and the DICOM cache they build into.
 
 A recipe file holds seeds and parameters, never voxels::
 
@@ -8,16 +8,18 @@ A recipe file holds seeds and parameters, never voxels::
 
 ``load_recipes(name)`` merges each scan over the defaults into a ``ScanRecipe``.
 ``sunram-lab datasets build`` renders them as DICOM series with a ``truth.json`` each into
-an ignored cache (default ``datasets/cache/<set>/<scan>/``); ``sunram-lab datasets list``
-shows the sets.
+a cache (default ``datasets/cache/<set>/<scan>/`` under the working directory, or
+``$SUNRAM_LAB_CACHE``); ``sunram-lab datasets list`` shows the sets.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
+from ..data import data_file
 from .scans import RENDER_VERSION, ScanRecipe, write_scan
 
 __all__ = [
@@ -27,30 +29,33 @@ __all__ = [
     "load_recipe_file",
     "load_recipes",
     "build",
-    "add_arguments",
-    "run",
+    "cache_dir",
 ]
 
-_DATASETS = Path(__file__).resolve().parents[2] / "datasets"
-#: where the recipe files live
-RECIPES_DIR = _DATASETS / "recipes"
-#: default output of ``sunram-lab datasets build`` (git-ignored)
-CACHE_DIR = _DATASETS / "cache"
+#: where the recipe files live (package data)
+RECIPES_DIR = data_file("recipes")
+#: default output of ``sunram-lab datasets build``, relative to the working directory
+CACHE_DIR = Path("datasets") / "cache"
+
+
+def cache_dir() -> Path:
+    """The cache folder: ``$SUNRAM_LAB_CACHE`` if set, else ``datasets/cache`` (git-ignored)."""
+    return Path(os.environ.get("SUNRAM_LAB_CACHE", CACHE_DIR)).resolve()
 
 
 def recipe_sets(recipes_dir: str | Path | None = None) -> list[str]:
     """Names of the recipe sets (the files' stems), sorted."""
     folder = RECIPES_DIR if recipes_dir is None else Path(recipes_dir)
-    return sorted(p.stem for p in folder.glob("*.json"))
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json"))
 
 
 def _recipe_path(name: str, recipes_dir) -> Path:
     folder = RECIPES_DIR if recipes_dir is None else Path(recipes_dir)
-    path = Path(name) if str(name).endswith(".json") else folder / f"{name}.json"
-    if not path.exists():
+    path = Path(name) if str(name).endswith(".json") else folder.joinpath(f"{name}.json")
+    if not path.is_file():
         raise FileNotFoundError(
             f"recipe set {name!r} not found at {path}; known sets: {recipe_sets(folder)} "
-            "(install sunram_lab from its checkout: pip install -e .)"
+            "(give a set name from that list or the path of a recipe .json file)"
         )
     return path
 
@@ -66,7 +71,7 @@ def load_recipes(name: str, recipes_dir: str | Path | None = None) -> list[ScanR
     Parameters
     ----------
     name : set name ("table_iv_trials", "calibration_32", "stress") or a path to a .json.
-    recipes_dir : folder of the sets; default ``datasets/recipes`` of the checkout.
+    recipes_dir : folder of the sets; default the shipped ``data/recipes``.
 
     Raises
     ------
@@ -103,7 +108,7 @@ def build(
     name is in it. Writes ``out/<set>/index.json`` (scan names, recipes). Returns the scan
     folders.
     """
-    out = CACHE_DIR if out is None else Path(out)
+    out = cache_dir() if out is None else Path(out)
     sets = recipe_sets() if not sets else list(sets)
     folders = []
     for set_name in sets:
@@ -136,33 +141,3 @@ def build(
         }
         (set_dir / "index.json").write_text(json.dumps(index, indent=1))
     return folders
-
-
-def add_arguments(parser) -> None:
-    """``sunram-lab datasets {list, build}``."""
-    sub = parser.add_subparsers(dest="action", required=True)
-    sub.add_parser("list", help="the recipe sets and their scans")
-    b = sub.add_parser("build", help="render the recipes as DICOM into the cache")
-    b.add_argument("--out", type=Path, default=None, help=f"output folder (default {CACHE_DIR})")
-    b.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        choices=recipe_sets(),
-        help="recipe set to build (repeatable; default: all)",
-    )
-    b.add_argument("--scan", dest="only", action="append", help="only this scan (repeatable)")
-    b.add_argument("--force", action="store_true", help="rebuild scans that are up to date")
-
-
-def run(args) -> int:
-    if args.action == "list":
-        for name in recipe_sets():
-            doc = load_recipe_file(name)
-            recipes = load_recipes(name)
-            print(f"{name}: {len(recipes)} scans — {doc.get('description', '')}")
-            for r in recipes:
-                print(f"  {r.name:32s} seed {r.seed:5d}  {r.description}")
-        return 0
-    build(args.sets, args.out, force=args.force, only=args.only)
-    return 0

@@ -543,7 +543,7 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
     volume : ``Volume`` with voxels (K, I, J) float32 (stored units: PVC ≈
         ``recipe.signal_scale``), ``spacing_mm = recipe.voxel_mm`` and ``pcs_from_dcs``;
         its metadata holds the recipe's name, seed and series description.
-        ``write_scan`` adds the Siemens MAGNETOM Aera tags (``imaging.dicom.write_series``).
+        ``write_scan`` adds the Siemens MAGNETOM Aera tags (``sim.dicom_writer.write_series``).
     truth : ``ScanTruth``: pose, marker and lesion centres in RBF, PCS and DCS, which markers
         are in the field of view.
 
@@ -628,7 +628,7 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
 def write_scan(recipe: ScanRecipe, folder, scene: Scene | None = None) -> tuple[Path, ScanTruth]:
     """Render ``recipe`` and write it as a DICOM MR series plus ``truth.json`` into ``folder``.
 
-    The series goes to ``folder/dicom`` through ``sunram_lab.imaging.dicom.write_series``
+    The series goes to ``folder/dicom`` through ``sunram_lab.sim.dicom_writer.write_series``
     (Siemens MAGNETOM Aera tags, uint16 with rescale slope/intercept, HFP); its UIDs are
     derived from the recipe's name and seed, so a rebuild writes identical files.
     ``truth.json`` holds ``ScanTruth.to_dict()``.
@@ -645,13 +645,13 @@ def write_scan(recipe: ScanRecipe, folder, scene: Scene | None = None) -> tuple[
     """
     import pydicom.uid
 
-    from ..imaging import dicom  # the DICOM writer lives with the reader
+    from . import dicom_writer
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     volume, truth = render_calibration_scan(recipe, scene)
     key = [f"sunram_lab.sim:{recipe.name}:{recipe.seed}"]
-    dicom.write_series(
+    dicom_writer.write_series(
         volume,
         folder / "dicom",
         series_description=volume.metadata["SeriesDescription"],

@@ -16,12 +16,8 @@ from scipy import ndimage
 
 from sunram_lab import frames
 from sunram_lab.errors import DicomError
-from sunram_lab.imaging import (
-    SeriesSelectionWarning,
-    Volume,
-    read_series,
-    write_series,
-)
+from sunram_lab.imaging import SeriesSelectionWarning, Volume, read_series
+from sunram_lab.sim.dicom_writer import write_series
 
 # ------------------------------------------------------------------------------ series choice
 

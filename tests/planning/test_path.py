@@ -11,16 +11,14 @@ from sunram_lab import thesis
 from sunram_lab.errors import PlanningError
 from sunram_lab.planning import (
     PathSettings,
-    compare_table_ii,
     discretise_path,
     line_entry,
     plan_from_entry,
     plan_path,
-    reproduce_table_ii,
     schedule,
-    table_ii_q,
 )
 from sunram_lab.robot import SUNRAM7, forward
+from sunram_lab.studies.path_planning import compare_table_ii, reproduce_table_ii, table_ii_q
 
 PRINT_TOL = 0.005  # Table II prints two decimals (° and mm)
 

@@ -10,7 +10,7 @@ from sunram_lab.cli import main
 from sunram_lab.errors import UnreachableError
 from sunram_lab.robot import SUNRAM7, forward
 from sunram_lab.robot import discretise as dz
-from sunram_lab.robot import discretise_study as study
+from sunram_lab.studies import discretisation as study
 
 TIP_ERROR_TOL_MM = 1e-9
 ANGLE_FIT_TOL_DEG = 0.005  # Table V prints angles to two decimals

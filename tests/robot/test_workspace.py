@@ -5,18 +5,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sunram_lab import thesis
+from sunram_lab import figures, thesis
 from sunram_lab.robot import SUNRAM7, inverse_batch
 from sunram_lab.robot.workspace import (
     VoxelGrid,
     WorkspaceSettings,
     cone_directions,
-    grid_origin_readings,
-    ik_cone_readings,
     ik_quality_map,
     monte_carlo_map,
-    share_in_box,
 )
+from sunram_lab.studies.workspace import grid_origin_readings, ik_cone_readings, share_in_box
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +84,7 @@ def test_voxel_grid_plots_opaque_above_threshold(mc):
 
     matplotlib.use("Agg")
     grid, _ = mc
-    fig = grid.plot(0.4)
+    fig = figures.workspace_scatter(grid, 0.4)
     ax = fig.axes[0]
     faint, opaque = ax.collections[0], ax.collections[1]
     assert len(opaque.get_offsets()) == int((grid.quality >= 0.4).sum())

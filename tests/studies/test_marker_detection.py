@@ -4,8 +4,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sunram_lab.calibration import study
 from sunram_lab.robot.model import SUNRAM7
+from sunram_lab.studies import marker_detection as study
+from sunram_lab.studies import procrustes
 
 NAMES = list(SUNRAM7.marker_names)
 MARKERS = np.asarray(SUNRAM7.markers_rbf_mm)
@@ -56,7 +57,7 @@ def test_table_iii_means_per_marker_in_marker_order():
 def test_table_iv_layout_with_aat_and_aam():
     markers = fake_markers(order=NAMES[::-1])
     printed = ["trial_01", "trial_03"]
-    t = study.table_iv(markers, printed)
+    t = procrustes.table_iv(markers, printed)
     assert list(t.columns) == ["GT (mm)", *printed, "AAT (mm)", "SD AAT (mm)"]
     assert list(t.index[:3]) == [("red", "x"), ("red", "y"), ("red", "z")]
     assert list(t.index[-2:]) == [("AAM", "error (mm)"), ("AAM", "SD (mm)")]
@@ -73,7 +74,7 @@ def test_table_iv_layout_with_aat_and_aam():
 def test_tukey_pairs_are_labelled_by_the_groups_they_compare():
     # rows not in marker_names order: groupby(sort=False) would mislabel the pairs
     markers = fake_markers(n_trials=8, order=["cyan", "blue", "red", "purple", "green", "yellow"])
-    anova, pairs = study.residual_anova(markers)
+    anova, pairs = procrustes.residual_anova(markers)
     assert anova.pvalue < 1e-6 and len(pairs) == 15
     assert list(pairs.iloc[0][["marker a", "marker b"]]) == ["red", "green"]
     significant = pairs[pairs["p (Tukey HSD)"] < 0.05]

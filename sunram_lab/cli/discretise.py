@@ -9,9 +9,12 @@ import sys
 import numpy as np
 
 from ..errors import UnreachableError
-from . import discretise as dz
+from ..robot import discretise as dz
 
-__all__ = ["add_arguments", "run", "METHODS"]
+__all__ = ["HELP", "EXIT_CODES", "add_arguments", "run", "METHODS"]
+
+HELP = "integer joint steps for a target needle tip and direction (thesis II-E)"
+EXIT_CODES = {0: "steps found", 2: "the target is unreachable or an argument is rejected"}
 
 #: --method choices -> what they run
 METHODS = ("optimal", "rounding", "grid", "joint_effect")

@@ -17,9 +17,20 @@ from pathlib import Path
 
 import pandas as pd
 
-__all__ = ["notebook_paths", "run_notebook", "collect_comparisons", "reproduce"]
+__all__ = [
+    "HELP",
+    "EXIT_CODES",
+    "notebook_paths",
+    "run_notebook",
+    "collect_comparisons",
+    "reproduce",
+]
 
-NOTEBOOKS_DIR = Path(__file__).resolve().parents[1] / "notebooks"
+HELP = "run every notebook headless and write reports/ (the thesis's results beside ours)"
+EXIT_CODES = {0: "every notebook ran", 1: "a notebook failed (the report says which and why)"}
+
+#: the checkout's notebooks (not shipped in the wheel: pass --notebooks elsewhere)
+NOTEBOOKS_DIR = Path(__file__).resolve().parents[2] / "notebooks"
 
 
 def notebook_paths(folder: Path = NOTEBOOKS_DIR, only=None) -> list[Path]:

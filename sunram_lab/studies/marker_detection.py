@@ -1,4 +1,10 @@
-"""Calibration studies over simulated scans: Table III/IV in simulation (notebooks 02, 03)."""
+"""Experiment III-2 (Table III): marker localisation over simulated scans, and live scans.
+
+``evaluate_scans`` renders and calibrates a set of recipes; ``table_iii`` tabulates the
+localisation errors beside the thesis's; ``otsu_alone_study`` reruns "Otsu worked for 27 of
+32 scans"; ``calibrate_series`` calibrates real DICOM series (the live half of notebooks 02
+and 03). Table IV and the ANOVA are in ``procrustes``.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +14,12 @@ import time
 import numpy as np
 
 from .. import frames
-from ..errors import CalibrationError
-from .markers import DetectionSettings, detect_markers
-from .pipeline import calibrate, manual_pick_dcs_mm
+from ..calibration.markers import DetectionSettings, detect_markers
+from ..calibration.pipeline import calibrate, manual_pick_dcs_mm
+from ..errors import CalibrationError, SunramError
+from ..imaging.dicom import read_series
+from ..robot.model import SUNRAM7
+from ..sim.scans import render_calibration_scan
 
 __all__ = [
     "ScanEvaluation",
@@ -19,8 +28,7 @@ __all__ = [
     "evaluate_scans",
     "found_per_case",
     "table_iii",
-    "table_iv",
-    "residual_anova",
+    "marker_names_or_default",
     "otsu_alone_study",
     "calibrate_series",
     "THESIS_DETECTION",
@@ -51,8 +59,6 @@ class ScanEvaluation:
 
 def evaluate_scan(recipe, robot=None) -> ScanEvaluation:
     """Render one ``ScanRecipe``, calibrate it with the defaults and time the calibration."""
-    from ..sim.scans import render_calibration_scan
-
     volume, truth = render_calibration_scan(recipe)
     manual = manual_pick_dcs_mm(truth.markers_dcs_mm, volume.spacing_mm)
     t0 = time.perf_counter()
@@ -194,7 +200,7 @@ def table_iii(markers, published=None, marker_names=None):
     """
     import pandas as pd
 
-    names = _names(marker_names)
+    names = marker_names_or_default(marker_names)
     cols = list(TABLE_III_COLUMNS)
     g = markers.groupby("marker")[cols]
     table = pd.concat({"mean": g.mean(), "SD": g.std()}, axis=1).reindex(names)
@@ -209,76 +215,9 @@ def table_iii(markers, published=None, marker_names=None):
     return table
 
 
-def table_iv(markers, printed_trials, markers_rbf_mm=None, marker_names=None):
-    """Table IV's layout: fitted RBF x, y, z per marker and trial, GT, AAT and AAM.
-
-    Rows (marker, axis) in ``marker_names`` order, then ("AAM", "error (mm)") and ("AAM",
-    "SD (mm)"); columns "GT (mm)", the ``printed_trials``, "AAT (mm)" and "SD AAT (mm)" (the
-    residual per marker over all trials). AAM is the residual per trial over the markers;
-    the AAM row's AAT cells hold the mean and SD over every marker and trial.
-    """
-    import pandas as pd
-
-    names = _names(marker_names)
-    if markers_rbf_mm is None:
-        from ..robot.model import SUNRAM7
-
-        markers_rbf_mm = SUNRAM7.markers_rbf_mm
-    gt = pd.DataFrame(np.asarray(markers_rbf_mm), index=names, columns=["x", "y", "z"])
-    printed = list(printed_trials)
-    index = pd.MultiIndex.from_product([names, ["x", "y", "z"]], names=["marker", "axis"])
-    by = markers.set_index(["scan", "marker"])
-    table = pd.DataFrame(index=index, columns=["GT (mm)", *printed], dtype=float)
-    table.columns.name = "scan"
-    for m, a in index:
-        table.loc[(m, a), "GT (mm)"] = gt.loc[m, a]
-        for trial in printed:
-            table.loc[(m, a), trial] = by.loc[(trial, m), f"rbf_{a}_mm"]
-    aat = markers.groupby("marker").residual_mm.agg(["mean", "std"])
-    table["AAT (mm)"] = [aat.loc[m, "mean"] for m, _ in index]
-    table["SD AAT (mm)"] = [aat.loc[m, "std"] for m, _ in index]
-    aam = markers.groupby("scan").residual_mm.agg(["mean", "std"])
-    table.loc[("AAM", "error (mm)"), printed] = aam.loc[printed, "mean"].values
-    table.loc[("AAM", "SD (mm)"), printed] = aam.loc[printed, "std"].values
-    table.loc[("AAM", "error (mm)"), ["AAT (mm)", "SD AAT (mm)"]] = [
-        markers.residual_mm.mean(),
-        markers.residual_mm.std(),
-    ]
-    return table
-
-
-def residual_anova(markers, marker_names=None):
-    """III-3's one-way ANOVA of the residuals across markers and Tukey's HSD (scipy.stats).
-
-    The groups are taken in ``marker_names`` order (default SUNRAM7's), so the pair labels
-    match the groups whatever order the rows come in; markers not found (NaN residuals)
-    are left out of their group. Returns (anova, pairs): scipy's ``F_onewayResult`` and a
-    DataFrame with columns "marker a", "marker b", "p (Tukey HSD)", one row per pair.
-    """
-    import pandas as pd
-    from scipy import stats
-
-    names = _names(marker_names)
-    groups = [
-        markers.residual_mm[(markers.marker == n) & markers.residual_mm.notna()].to_numpy()
-        for n in names
-    ]
-    anova = stats.f_oneway(*groups)
-    tukey = stats.tukey_hsd(*groups)
-    k = len(names)
-    pairs = pd.DataFrame(
-        [(names[a], names[b], tukey.pvalue[a, b]) for a in range(k) for b in range(a + 1, k)],
-        columns=["marker a", "marker b", "p (Tukey HSD)"],
-    )
-    return anova, pairs
-
-
-def _names(marker_names) -> list[str]:
-    if marker_names is None:
-        from ..robot.model import SUNRAM7
-
-        marker_names = SUNRAM7.marker_names
-    return list(marker_names)
+def marker_names_or_default(marker_names=None) -> list[str]:
+    """``marker_names`` as a list, or the Sunram 7's six (Table III order) when None."""
+    return list(SUNRAM7.marker_names if marker_names is None else marker_names)
 
 
 #: The thesis's detection as printed (II-C.1, III-2): Otsu's threshold alone, the literal
@@ -302,8 +241,6 @@ def otsu_alone_study(recipes, robot=None):
     ``ours_threshold_factor``, ``ours_error`` (the message when it failed).
     """
     import pandas as pd
-
-    from ..sim.scans import render_calibration_scan
 
     n_markers = 6 if robot is None else len(robot.marker_names)
     rows = []
@@ -342,13 +279,11 @@ def calibrate_series(paths, robot=None):
     """
     import pandas as pd
 
-    from ..imaging.dicom import read_series
-
     rows = []
     for path in paths:
         try:
             cal = calibrate(read_series(path), robot=robot)
-        except Exception as exc:  # a bad scan is a row of the table, not the end of the run
+        except (SunramError, OSError) as exc:  # a bad scan is a row, not the end of the run
             rows.append({"scan": str(path), "error": f"{type(exc).__name__}: {exc}"})
             continue
         for m in cal.markers_table():

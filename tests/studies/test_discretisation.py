@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from sunram_lab import thesis
-from sunram_lab.robot import discretise_study as study
+from sunram_lab.studies import discretisation as study
 
 
 def _table(errors, seconds):

@@ -1,6 +1,6 @@
-"""Discretisation studies: Table V rerun and the benchmark tables (notebook 04, benchmark).
+"""Experiment III-4 (Table V): the discretisation methods rerun on the thesis's targets.
 
-The algorithms are in ``discretise``; this module reconstructs Table V's targets
+The algorithms are in ``sunram_lab.robot.discretise``; this module reconstructs Table V's targets
 (``direction_from_angles``, ``table_v_trials``, ``random_targets``), runs every method on them
 (``compare_methods``) and tabulates the results against the thesis (``rerun_table_v``,
 ``ours_at_thesis_angles``, ``iteration_statistics``, ``ratios``, ``mean_error_against_tolerance``,
@@ -14,12 +14,8 @@ import itertools
 import numpy as np
 
 from ..errors import UnreachableError
-
-# the private helpers of the sibling module: the same forward kinematics of steps, unchecked
-from .discretise import (
-    _tips,
-    _unit,
-    _yaw_pitch,
+from ..frames import unit
+from ..robot.discretise import (
     angle_deg,
     error_at_angle,
     evaluate_steps,
@@ -27,9 +23,11 @@ from .discretise import (
     joint_effect_search,
     optimal_steps,
     round_steps,
+    tips_from_steps,
+    yaw_pitch,
 )
-from .kinematics import _forward_unchecked
-from .model import SUNRAM7, RobotModel
+from ..robot.kinematics import forward
+from ..robot.model import SUNRAM7, RobotModel
 
 __all__ = [
     "direction_from_angles",
@@ -71,9 +69,9 @@ def direction_from_angles(steps, angles_deg, guess, model: RobotModel = SUNRAM7)
     from scipy.optimize import least_squares
 
     steps = np.asarray(steps)
-    _, u = _tips(steps.astype(np.int64), model)
+    _, u = tips_from_steps(steps.astype(np.int64), model)
     target = np.asarray(angles_deg, float)
-    y0, p0 = _yaw_pitch(_unit(guess))
+    y0, p0 = yaw_pitch(unit(guess))
 
     def d_of(x):
         return np.array([-np.sin(x[0]) * np.cos(x[1]), np.cos(x[0]) * np.cos(x[1]), np.sin(x[1])])
@@ -109,7 +107,7 @@ def random_targets(
     lo4[4], hi4[4] = -60.0, -20.0
     while len(tips) < n:
         q = rng.uniform(lo4, hi4)
-        t, u = _forward_unchecked(q, model)
+        t, u = forward(q, model, check=False)
         t, u = np.round(t, decimals), np.round(u, decimals)
         try:
             round_steps(t, u, model)
@@ -143,7 +141,7 @@ def table_v_trials(table, model: RobotModel = SUNRAM7):
         printed = first[["dir_x", "dir_y", "dir_z"]].to_numpy(float)
         steps = g[["s1", "s2", "s3", "s4", "s5"]].to_numpy(np.int64)
         d = direction_from_angles(steps, g["angle_deg"].to_numpy(float), printed, model)
-        _, u = _tips(steps, model)
+        _, u = tips_from_steps(steps, model)
         row = {
             "trial": int(trial),
             "tip": tip,

@@ -24,7 +24,14 @@ import numpy as np
 
 from ..errors import SunramError
 
-__all__ = ["add_arguments", "run", "calibration_summary"]
+__all__ = ["HELP", "EXIT_CODES", "add_arguments", "run", "calibration_summary"]
+
+HELP = "detect the markers in a 3D calibration scan and register it to the robot"
+EXIT_CODES = {
+    0: "calibrated",
+    2: "the scan cannot be calibrated (the message says why)",
+    3: "calibrated, but a marker's residual exceeds --max-residual-mm",
+}
 
 
 def add_arguments(parser) -> None:
@@ -77,7 +84,7 @@ def _fmt(v) -> str:
 
 
 def run(args) -> int:
-    from . import calibrate
+    from ..calibration import calibrate
 
     try:
         volume = _load_volume(args.path)

@@ -1,0 +1,86 @@
+"""Experiment III-5, planning half (Table II, Fig. 8): the thesis's path rerun from its own target.
+
+``reproduce_table_ii`` plans the Table II pose sequence back from the table's last pose and
+compares it with the printed one; ``table_ii_q`` reads a Table II-layout frame as joint
+configurations; ``compare_table_ii`` puts any planned path beside the table. The planning
+methods (Algorithm 1, eq. 20, the Table II sequence) are in ``sunram_lab.planning``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from ..planning.path import PlannedPath, plan_path
+from ..robot.kinematics import forward, inverse
+from ..robot.model import SUNRAM7, RobotModel
+
+__all__ = ["table_ii_q", "compare_table_ii", "reproduce_table_ii"]
+
+
+def table_ii_q(frame: pd.DataFrame) -> np.ndarray:
+    """(P, 5) rad/mm of a Table II-layout frame (``thesis.load("table_ii")`` or
+    ``PlannedPath.table()``)."""
+    cols = ["j1_deg", "j2_deg", "j3_deg", "j4_deg", "j5_mm"]
+    missing = [c for c in cols if c not in frame.columns]
+    if missing:
+        raise ValueError(f"frame: missing columns {missing}; expected {cols}")
+    v = frame[cols].to_numpy(dtype=float)
+    return np.column_stack([np.radians(v[:, :4]), v[:, 4]])
+
+
+def compare_table_ii(path: PlannedPath, thesis: pd.DataFrame) -> pd.DataFrame:
+    """Ours beside the thesis's poses (``<joint>`` ours, ``<joint> thesis``), with the largest
+    J1-J4 difference (°) and the J5 difference (mm) per pose, rounded to 0.001."""
+    ours = path.table()
+    if len(ours) != len(thesis):
+        raise ValueError(f"{len(ours)} poses planned, the thesis lists {len(thesis)}")
+    cols = ["j1_deg", "j2_deg", "j3_deg", "j4_deg", "j5_mm"]
+    t = thesis.set_index("pose")[cols] if "pose" in thesis.columns else thesis[cols]
+    out = pd.DataFrame(index=ours.index)
+    for c in cols:
+        out[c] = ours[c].to_numpy()
+        out[f"{c} thesis"] = t[c].to_numpy()
+    diff = np.abs(ours[cols].to_numpy() - t.to_numpy())
+    out["max_diff_deg"] = diff[:, :4].max(axis=1)
+    out["diff_j5_mm"] = diff[:, 4]
+    out["move"] = ours["move"]
+    return out.round(3)
+
+
+def reproduce_table_ii(
+    table_ii: pd.DataFrame, entry_pose: int = 4, model: RobotModel = SUNRAM7
+) -> pd.DataFrame:
+    """Table II from its own target: ``compare_table_ii`` of the path planned back from pose 8.
+
+    FK of the last pose gives the target tip and needle direction; the IK of those (eq. 8-9)
+    gives the target configuration, and the table's own depth (J5 of the last pose minus J5 of
+    the entry pose, 37.88 mm in Table II) the entry one; ``plan_path`` of the two.
+
+    Parameters
+    ----------
+    table_ii : a Table II-layout frame (``thesis.load("table_ii")``), the target pose last.
+    entry_pose : the index of its entry pose (4 in Table II).
+
+    Returns
+    -------
+    The ``compare_table_ii`` frame of that path against ``table_ii``.
+
+    Raises
+    ------
+    UnreachableError
+        If the IK cannot reach the table's target.
+
+    Examples
+    --------
+    >>> from sunram_lab import thesis
+    >>> diff = reproduce_table_ii(thesis.load("table_ii"))
+    >>> bool(diff["max_diff_deg"].max() < 0.005 and diff["diff_j5_mm"].max() < 0.005)
+    True
+    """
+    q = table_ii_q(table_ii)
+    target, direction = forward(q[-1], model)
+    q_target = inverse(target, direction, model)
+    q_entry = q_target.copy()
+    q_entry[4] -= q[-1, 4] - q[entry_pose, 4]
+    return compare_table_ii(plan_path(q_entry, q_target, model=model), table_ii)
