@@ -1,5 +1,7 @@
-"""Image-based feedback (thesis II-F): the needle-state Kalman filter of eq. 24-31."""
+"""Image-based feedback (thesis II-F): the scan plane that holds the needle (eq. 23), needle
+segmentation in a real-time slice (eq. 24), the needle-state Kalman filter (eq. 25-31)."""
 
+# the needle filter (issue 10)
 from .kalman import (
     GateDecision,
     GatingSettings,
@@ -11,13 +13,24 @@ from .kalman import (
     normalised_direction,
 )
 
+# scan plane and needle segmentation (issue 9)
+from .needle import NeedleSegment, SegmenterSettings, segment_needle
+from .scanplane import PREFERRED_AXES_PCS, ScanPlane, plane_through_needle, scan_plane
+
 __all__ = [
-    "GateDecision",
-    "GatingSettings",
+    "ScanPlane",
+    "scan_plane",
+    "plane_through_needle",
+    "PREFERRED_AXES_PCS",
+    "NeedleSegment",
+    "SegmenterSettings",
+    "segment_needle",
     "KalmanSettings",
+    "GatingSettings",
+    "GateDecision",
     "KalmanUpdate",
-    "NeedleTracker",
     "kalman_step",
     "measurement_from_segment",
     "normalised_direction",
+    "NeedleTracker",
 ]

@@ -1,0 +1,412 @@
+"""The twin's real-time 2D frames: the phantom scene resliced at a ``ScanPlane`` (thesis II-F).
+
+A frame is rendered in four steps, all vectorised over the 256 × 256 pixels:
+
+1. **Tissue.** Every pixel centre goes PCS -> RBF through the *true* calibration and
+   ``scene.intensity_rbf`` gives the noise-free signal (PVC = 1, lesions, markers, air = 0);
+   a Gaussian point-spread of ``psf_sigma_px`` smooths the hard edges.
+2. **Needle.** A titanium needle gives no signal of its own; it shows as a susceptibility void
+   (a dark band a few mm wide, ``NeedleArtefact.void_radius_mm``) *where tissue surrounds it*:
+   the void multiplies the tissue signal, so in air (signal 0) it is invisible. At the tip
+   the artefact blooms into a ball (``bloom_radius_mm``). The void is computed as the
+   fraction of the slab (``ScanPlane.thickness_mm``) that each shape fills along the normal
+   through the pixel (exact chords of a cylinder per needle segment and of the ball), so a
+   needle partly out of the slice fades, as it does on the scanner. ``offset_mm`` shifts the
+   whole artefact in-plane from the physical needle (passive artefacts sit off the needle:
+   error is always measured against the physical needle, which the frame's ``truth`` keeps).
+3. **Noise.** Rician magnitude noise, σ = 1 / ``snr`` per channel (PVC = 1).
+4. **Time.** ``RealtimeSequence`` stamps the frame: acquisition every ``frame_interval_s``
+   (default 1/30 s: the thesis's "interactive imaging of a slice at up to 30 Hz", I), delivery
+   ``latency`` later, uniform in 150-350 ms by default (image-based tracking latency reported
+   for real-time MRI), never out of order.
+
+SNR: the thesis gives no figure for its real-time slices. ``REALTIME_SNR = 10`` is used as
+"the thesis's SNR" here (a low-resolution real-time FLASH/bSSFP slice of a PVC phantom); the
+segmentation study also reports 6 and 20.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from .. import frames
+from ..errors import FeedbackError
+from ..feedback.scanplane import ScanPlane
+from .scene import Scene, intensity_rbf
+
+__all__ = [
+    "REALTIME_SNR",
+    "Needle",
+    "NeedleArtefact",
+    "RealtimeSequence",
+    "RealtimeSettings",
+    "FrameTruth",
+    "RealtimeFrame",
+    "render_frame",
+    "render_frames",
+    "tissue_entry_rbf",
+]
+
+#: The SNR of the twin's real-time slices (PVC signal over per-channel noise σ), see module doc.
+REALTIME_SNR = 10.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Needle:
+    """The physical needle in RBF: a polyline from the hub side to the tip.
+
+    Attributes
+    ----------
+    points_rbf_mm : (m, 3), m ≥ 2, RBF mm; the last point is the tip.
+    """
+
+    points_rbf_mm: np.ndarray
+
+    def __post_init__(self):
+        p = frames.check_points(self.points_rbf_mm, "points_rbf_mm")
+        if p.ndim != 2 or len(p) < 2:
+            raise FeedbackError(f"points_rbf_mm: expected (m ≥ 2, 3) needle points, got {p.shape}")
+        p = p.copy()
+        p.setflags(write=False)
+        object.__setattr__(self, "points_rbf_mm", p)
+
+    @classmethod
+    def straight(cls, tip_rbf_mm, direction_rbf, length_mm: float = 150.0) -> Needle:
+        """A straight needle ending at ``tip_rbf_mm``, pointing along ``direction_rbf``."""
+        tip = np.asarray(tip_rbf_mm, dtype=float)
+        d = np.asarray(direction_rbf, dtype=float)
+        d = d / np.linalg.norm(d)
+        return cls(np.stack([tip - length_mm * d, tip]))
+
+    @property
+    def tip_rbf_mm(self) -> np.ndarray:
+        return self.points_rbf_mm[-1]
+
+    @property
+    def tip_direction_rbf(self) -> np.ndarray:
+        """(3,) unit direction of the last segment (the tip's tangent)."""
+        d = self.points_rbf_mm[-1] - self.points_rbf_mm[-2]
+        return d / np.linalg.norm(d)
+
+    def sample(self, step_mm: float = 0.25) -> np.ndarray:
+        """(k, 3) points along the polyline every ``step_mm`` (hub to tip, tip included)."""
+        out = []
+        p = self.points_rbf_mm
+        for a, b in zip(p[:-1], p[1:], strict=True):
+            n = max(1, int(np.ceil(np.linalg.norm(b - a) / step_mm)))
+            out.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
+        out.append(p[-1:])
+        return np.concatenate(out)
+
+
+def tissue_entry_rbf(scene: Scene, needle: Needle, step_mm: float = 0.1) -> np.ndarray | None:
+    """(3,) where the needle enters tissue (the last air -> tissue crossing before the tip),
+    RBF mm; None when the tip is not in tissue."""
+    pts = needle.sample(step_mm)
+    inside = intensity_rbf(scene, pts) > 0
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    if len(outside) == 0:
+        return pts[0]
+    i = outside[-1]
+    return 0.5 * (pts[i] + pts[i + 1])
+
+
+@dataclasses.dataclass(frozen=True)
+class NeedleArtefact:
+    """The needle's susceptibility artefact (a 14 G titanium needle, Ø 2.1 mm, thesis II-B).
+
+    Attributes
+    ----------
+    void_radius_mm : radius of the dark band about the needle axis (band 2·r wide).
+    bloom_radius_mm : radius of the dark ball at the tip (0: none).
+    void_signal : signal left inside the void relative to the tissue (0: black).
+    offset_mm : (along read, along phase) in-plane shift of the whole artefact from the
+        physical needle, mm.
+    """
+
+    void_radius_mm: float = 1.5
+    bloom_radius_mm: float = 3.0
+    void_signal: float = 0.05
+    offset_mm: tuple = (0.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class RealtimeSequence:
+    """Timing of the real-time sequence.
+
+    Attributes
+    ----------
+    frame_interval_s : time between frames (default 1/30 s, thesis I: up to 30 Hz).
+    latency_min_s, latency_max_s : acquisition-to-delivery latency, uniform in this range.
+    """
+
+    frame_interval_s: float = 1.0 / 30.0
+    latency_min_s: float = 0.15
+    latency_max_s: float = 0.35
+
+    def __post_init__(self):
+        if not (self.frame_interval_s > 0 and 0 <= self.latency_min_s <= self.latency_max_s):
+            raise FeedbackError(
+                "RealtimeSequence: expected frame_interval_s > 0 and 0 ≤ latency_min_s ≤ "
+                f"latency_max_s, got {self.frame_interval_s}, {self.latency_min_s}, "
+                f"{self.latency_max_s}"
+            )
+
+    def timestamps(self, n: int, rng: np.random.Generator, start_s: float = 0.0):
+        """``(acquired_s, delivered_s)`` (n,), (n,): acquisition times and delivery times
+        (acquisition + latency, kept in order: a frame never overtakes the one before)."""
+        acquired = start_s + np.arange(n) * self.frame_interval_s
+        latency = rng.uniform(self.latency_min_s, self.latency_max_s, size=n)
+        return acquired, np.maximum.accumulate(acquired + latency)
+
+
+@dataclasses.dataclass(frozen=True)
+class RealtimeSettings:
+    """How the twin's real-time frames look.
+
+    Attributes
+    ----------
+    snr : PVC signal over per-channel noise σ (None: no noise).
+    psf_sigma_px : Gaussian point-spread, pixels (partial volume of the tissue edges).
+    artefact : the needle's ``NeedleArtefact``.
+    sequence : the ``RealtimeSequence``.
+    """
+
+    snr: float | None = REALTIME_SNR
+    psf_sigma_px: float = 0.6
+    artefact: NeedleArtefact = NeedleArtefact()
+    sequence: RealtimeSequence = RealtimeSequence()
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrameTruth:
+    """What the frame shows, from the twin (never given to the segmenter).
+
+    Attributes
+    ----------
+    tip_rbf_mm : (3,) physical needle tip, RBF mm (None without a needle).
+    entry_rbf_mm : (3,) where the needle enters tissue, RBF mm (None if the tip is in air).
+    tip_px, entry_px : (2,) their projections into the plane (row, col).
+    tip_offset_mm, entry_offset_mm : their distances from the plane along its normal, mm.
+    needle_in_tissue : True when the tip is in tissue (so the void can be seen).
+    """
+
+    tip_rbf_mm: np.ndarray | None = None
+    entry_rbf_mm: np.ndarray | None = None
+    tip_px: np.ndarray | None = None
+    entry_px: np.ndarray | None = None
+    tip_offset_mm: float | None = None
+    entry_offset_mm: float | None = None
+    needle_in_tissue: bool = False
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RealtimeFrame:
+    """One real-time frame.
+
+    Attributes
+    ----------
+    pixels : (rows, cols) float32 magnitude image (PVC ≈ 1).
+    plane : the ``ScanPlane`` it was acquired at.
+    acquired_s, delivered_s : timestamps, s.
+    truth : ``FrameTruth``.
+    """
+
+    pixels: np.ndarray
+    plane: ScanPlane
+    acquired_s: float
+    delivered_s: float
+    truth: FrameTruth
+
+    @property
+    def spacing_mm(self) -> np.ndarray:
+        return self.plane.pixel_spacing_mm
+
+
+def _slab_overlap(u_lo, u_hi, half):
+    """Length of [u_lo, u_hi] ∩ [−half, half] (0 if empty)."""
+    return np.clip(np.minimum(u_hi, half) - np.maximum(u_lo, -half), 0.0, None)
+
+
+def _pixel_grid(x_from_ics, plane: ScanPlane, lo, hi) -> np.ndarray:
+    """(h, w, 3) points of pixels rows lo[0]:hi[0], cols lo[1]:hi[1] in the frame of
+    ``x_from_ics`` (4, 4): one outer sum, no per-pixel matrix product."""
+    dr, dc = plane.pixel_spacing_mm
+    rows = np.arange(lo[0], hi[0], dtype=float) * dr
+    cols = np.arange(lo[1], hi[1], dtype=float) * dc
+    m = x_from_ics
+    return (
+        m[:3, 3]
+        + rows[:, None, None] * m[:3, 1][None, None, :]
+        + cols[None, :, None] * m[:3, 0][None, None, :]
+    )
+
+
+def _void_fraction(points_pcs, normal, needle_pcs, artefact: NeedleArtefact, thickness_mm):
+    """Fraction (n,) of the slab through each pixel (points (n, 3)) that the artefact fills.
+
+    Each needle segment is a cylinder of radius r: along the normal line p + u·n the squared
+    distance to the axis is a quadratic in u; its roots bound the chord. The tip ball the same
+    way. With a zero thickness the pixel's own point decides (fraction 0 or 1).
+    """
+    half = max(thickness_mm, 1e-9) / 2.0
+    frac = np.zeros(len(points_pcs))
+    r = artefact.void_radius_mm
+    for a, b in zip(needle_pcs[:-1], needle_pcs[1:], strict=True):
+        seg = b - a
+        length = np.linalg.norm(seg)
+        if length < 1e-9:
+            continue
+        d = seg / length
+        w = points_pcs - a
+        t = w @ d
+        on = (t >= 0.0) & (t <= length)
+        if not on.any():
+            continue
+        rv = w[on] - t[on, None] * d  # radial vector
+        m = normal - (normal @ d) * d
+        mm = m @ m
+        rm = rv @ m
+        rr = np.einsum("ij,ij->i", rv, rv)
+        if mm < 1e-12:  # the needle runs along the normal: a disc in the plane
+            chord = np.where(rr <= r * r, 2 * half, 0.0)
+            frac[on] = np.maximum(frac[on], chord / (2 * half))
+            continue
+        disc = rm * rm - mm * (rr - r * r)
+        ok = disc > 0
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        u_lo, u_hi = (-rm - sq) / mm, (-rm + sq) / mm
+        ov = np.where(ok, _slab_overlap(u_lo, u_hi, half), 0.0)
+        frac[on] = np.maximum(frac[on], ov / (2 * half))
+    rb = artefact.bloom_radius_mm
+    if rb > 0:
+        w = points_pcs - needle_pcs[-1]
+        u0 = -(w @ normal)
+        perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
+        ok = perp2 < rb * rb
+        h = np.sqrt(np.where(ok, rb * rb - perp2, 0.0))
+        ov = np.where(ok, _slab_overlap(u0 - h, u0 + h, half), 0.0)
+        frac = np.maximum(frac, ov / (2 * half))
+    return np.minimum(frac, 1.0)
+
+
+def _project_truth(plane, pcs_from_rbf, needle, scene) -> FrameTruth:
+    if needle is None:
+        return FrameTruth()
+    entry = tissue_entry_rbf(scene, needle)
+    tip_px, tip_off = plane.pixel_from_pcs(frames.apply(pcs_from_rbf, needle.tip_rbf_mm))
+    entry_px = entry_off = None
+    if entry is not None:
+        entry_px, entry_off = plane.pixel_from_pcs(frames.apply(pcs_from_rbf, entry))
+        entry_off = float(entry_off)
+    return FrameTruth(
+        tip_rbf_mm=needle.tip_rbf_mm.copy(),
+        entry_rbf_mm=entry,
+        tip_px=tip_px,
+        entry_px=entry_px,
+        tip_offset_mm=float(tip_off),
+        entry_offset_mm=entry_off,
+        needle_in_tissue=entry is not None,
+    )
+
+
+def render_frame(
+    scene: Scene,
+    plane: ScanPlane,
+    rbf_from_pcs,
+    needle: Needle | None,
+    rng: np.random.Generator,
+    settings: RealtimeSettings = RealtimeSettings(),
+    *,
+    acquired_s: float = 0.0,
+    delivered_s: float | None = None,
+    with_truth: bool = True,
+) -> RealtimeFrame:
+    """A real-time frame of ``scene`` at ``plane`` with the needle's artefact and noise.
+
+    Parameters
+    ----------
+    scene : the phantom ``Scene`` (RBF).
+    plane : where the scanner images (PCS).
+    rbf_from_pcs : (4, 4) the *true* PCS -> RBF transform of the twin (not the calibration's
+        estimate).
+    needle : the physical ``Needle`` (RBF) or None.
+    rng : noise generator.
+    settings : ``RealtimeSettings``.
+    acquired_s, delivered_s : timestamps (``render_frames`` draws them from the sequence);
+        ``delivered_s`` defaults to acquisition + the mean latency.
+    with_truth : also compute the ``FrameTruth`` (tissue entry by ray sampling, ~1 ms).
+
+    Returns
+    -------
+    RealtimeFrame
+    """
+    t = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
+    rows, cols = plane.shape
+    tissue = intensity_rbf(scene, _pixel_grid(t @ plane.pcs_from_ics, plane, (0, 0), (rows, cols)))
+    if settings.psf_sigma_px > 0:
+        tissue = cv2.GaussianBlur(tissue, (0, 0), settings.psf_sigma_px)
+    signal = tissue
+    if needle is not None:
+        art = settings.artefact
+        pcs_from_rbf = frames.invert(t)
+        needle_pcs = frames.apply(pcs_from_rbf, needle.points_rbf_mm)
+        shift = art.offset_mm[0] * plane.read + art.offset_mm[1] * plane.phase
+        needle_pcs = needle_pcs + shift
+        # only pixels near the needle's projection can be touched: a bounding box in pixels
+        rc, _ = plane.pixel_from_pcs(needle_pcs)
+        reach = max(art.void_radius_mm, art.bloom_radius_mm) + plane.thickness_mm
+        pad = reach / plane.pixel_spacing_mm + 2
+        lo = np.floor(rc.min(axis=0) - pad).astype(int)
+        hi = np.ceil(rc.max(axis=0) + pad).astype(int) + 1
+        lo = np.clip(lo, 0, [rows, cols])
+        hi = np.clip(hi, 0, [rows, cols])
+        if np.all(hi > lo):
+            box = _pixel_grid(plane.pcs_from_ics, plane, lo, hi).reshape(-1, 3)
+            frac = _void_fraction(box, plane.normal, needle_pcs, art, plane.thickness_mm)
+            signal = tissue.copy()
+            sub = signal[lo[0] : hi[0], lo[1] : hi[1]]
+            sub *= 1.0 - (1.0 - art.void_signal) * frac.reshape(sub.shape)
+    if settings.snr is not None:
+        sigma = np.float32(1.0 / settings.snr)
+        noise = rng.standard_normal((2, rows, cols), dtype=np.float32)
+        noise *= sigma
+        pixels = np.hypot(signal.astype(np.float32) + noise[0], noise[1])
+    else:
+        pixels = signal
+    if delivered_s is None:
+        seq = settings.sequence
+        delivered_s = acquired_s + 0.5 * (seq.latency_min_s + seq.latency_max_s)
+    truth = _project_truth(plane, frames.invert(t), needle, scene) if with_truth else FrameTruth()
+    return RealtimeFrame(
+        pixels=pixels.astype(np.float32),
+        plane=plane,
+        acquired_s=float(acquired_s),
+        delivered_s=float(delivered_s),
+        truth=truth,
+    )
+
+
+def render_frames(
+    scene: Scene,
+    planes,
+    rbf_from_pcs,
+    needles,
+    rng: np.random.Generator,
+    settings: RealtimeSettings = RealtimeSettings(),
+    start_s: float = 0.0,
+) -> list[RealtimeFrame]:
+    """A sequence of frames, one per (plane, needle) pair, stamped by ``settings.sequence``."""
+    planes, needles = list(planes), list(needles)
+    if len(planes) != len(needles):
+        raise FeedbackError(f"{len(planes)} planes for {len(needles)} needles: pass one each")
+    acquired, delivered = settings.sequence.timestamps(len(planes), rng, start_s)
+    return [
+        render_frame(scene, p, rbf_from_pcs, n, rng, settings, acquired_s=a, delivered_s=d)
+        for p, n, a, d in zip(planes, needles, acquired, delivered, strict=True)
+    ]
