@@ -31,6 +31,7 @@ import dataclasses
 
 import numpy as np
 import scipy.fft
+import scipy.signal
 import scipy.ndimage as ndi
 import scipy.optimize
 
@@ -48,6 +49,7 @@ __all__ = [
     "match_template",
     "candidates_from_score",
     "refine_centre",
+    "fit_sphere",
     "refine_detection",
     "detect_markers",
     "fibonacci_directions",
@@ -241,11 +243,8 @@ def match_template(image, template, workers: int = -1, pad: str = "edge") -> np.
         img = np.pad(img, [(a, a) for a in h], mode="edge")
     elif pad != "zero":
         raise ValueError(f"pad: expected 'edge' or 'zero', got {pad!r}")
-    full = [n + m - 1 for n, m in zip(img.shape, tpl.shape, strict=True)]
-    fast = [scipy.fft.next_fast_len(n, real=True) for n in full]
-    spec = scipy.fft.rfftn(img, fast, workers=workers)
-    spec *= scipy.fft.rfftn(tpl, fast, workers=workers)
-    out = scipy.fft.irfftn(spec, fast, workers=workers)
+    with scipy.fft.set_workers(workers):
+        out = scipy.signal.fftconvolve(img, tpl, mode="full")
     o = [2 * a for a in h] if pad == "edge" else h
     return np.ascontiguousarray(
         out[o[0] : o[0] + shape[0], o[1] : o[1] + shape[1], o[2] : o[2] + shape[2]],
@@ -356,25 +355,38 @@ def _edge_points(image, spacing, centre_mm, radius_mm, settings, directions):
     return centre_mm + directions[ok] * r_edge[ok, None]
 
 
-def _fit_sphere(points, centre0, radius0, f_scale_mm, iterations: int = 12):
-    """Robust sphere (centre, radius) through ``points``: Gauss-Newton with Cauchy weights.
+def fit_sphere(points, centre0, radius0, f_scale_mm, radius_slack_mm: float = 1.5):
+    """Robust sphere (centre (3,), radius) through edge ``points`` (n, 3), mm (step 5).
 
-    The radius is kept within ±1.5 mm of ``radius0`` (the marker's size is known).
+    ``scipy.optimize.least_squares`` with the Cauchy loss (scale ``f_scale_mm``), so edge
+    points off the sphere (a bubble's rim, a fill line) weigh little; the radius is bounded to
+    ``radius0 ± radius_slack_mm`` (the marker's size is known).
     """
-    c, r = np.asarray(centre0, float).copy(), float(radius0)
-    for _ in range(iterations):
-        d = points - c
-        dist = np.linalg.norm(d, axis=1)
-        e = dist - r
-        w = 1.0 / (1.0 + (e / f_scale_mm) ** 2)
-        jac = np.concatenate([-d / np.maximum(dist, 1e-9)[:, None], -np.ones((len(e), 1))], 1)
-        jw = jac * w[:, None]
-        step = np.linalg.lstsq(jw.T @ jac, -jw.T @ e, rcond=None)[0]
-        c = c + step[:3]
-        r = float(np.clip(r + step[3], radius0 - 1.5, radius0 + 1.5))
-        if np.linalg.norm(step) < 1e-5:
-            break
-    return c, r
+    pts = np.asarray(points, float)
+    c0 = np.asarray(centre0, float)
+
+    def residual(x):
+        return np.linalg.norm(pts - x[:3], axis=1) - x[3]
+
+    def jacobian(x):
+        d = pts - x[:3]
+        dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        return np.concatenate([-d / dist[:, None], -np.ones((len(pts), 1))], axis=1)
+
+    lo = np.r_[np.full(3, -np.inf), radius0 - radius_slack_mm]
+    hi = np.r_[np.full(3, np.inf), radius0 + radius_slack_mm]
+    x0 = np.r_[c0, np.clip(radius0, lo[3], hi[3])]
+    fit = scipy.optimize.least_squares(
+        residual,
+        x0,
+        jac=jacobian,
+        loss="cauchy",
+        f_scale=f_scale_mm,
+        bounds=(lo, hi),
+        xtol=1e-8,
+        ftol=1e-10,
+    )
+    return fit.x[:3], float(fit.x[3])
 
 
 def refine_centre(
@@ -425,12 +437,12 @@ def refine_centre(
         pts = _edge_points(box, spacing, centre, settings.radius_mm, settings, directions)
         if len(pts) < 0.2 * len(directions):
             break
-        c, r = _fit_sphere(pts, centre, radius, f_scale_mm=0.5 * settings.inlier_mm)
+        c, r = fit_sphere(pts, centre, radius, f_scale_mm=0.5 * settings.inlier_mm)
         res = np.abs(np.linalg.norm(pts - c, axis=1) - r)
         keep = res <= settings.inlier_mm
         if keep.sum() < 0.2 * len(directions):
             break
-        c, r = _fit_sphere(pts[keep], c, r, f_scale_mm=0.5 * settings.inlier_mm)
+        c, r = fit_sphere(pts[keep], c, r, f_scale_mm=0.5 * settings.inlier_mm)
         if np.linalg.norm(c - start) > settings.radius_mm:
             break
         centre, radius, inliers = c, r, pts[keep]

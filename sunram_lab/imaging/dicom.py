@@ -12,8 +12,11 @@ to a default of 1 mm: a series whose geometry cannot be trusted raises
 Single-slice series are rejected (``DicomError``): their slice spacing cannot be derived from
 positions, and a 2D image is not a calibration volume. Read a 2D image with pydicom directly.
 
-Files without the 128-byte preamble and ``DICM`` prefix are treated as non-DICOM and skipped
-(listed in ``metadata["skipped_files"]``); a file with the prefix that does not parse is an error.
+Files without the 128-byte preamble and ``DICM`` prefix (old exporters write them) are read
+with ``force=True`` when DICOM elements parse from them; stray files that are not DICOM (a text
+file named ``.dcm``, an empty file) are skipped and listed in ``metadata["skipped_files"]``,
+with the reason in ``metadata["skipped_reasons"]``. A file with the prefix that does not parse
+is an error.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import pydicom
+import pydicom.misc
 import pydicom.uid
 from pydicom.dataset import Dataset
 
@@ -127,10 +131,23 @@ def _list_files(path, recursive: bool) -> list[Path]:
     return files
 
 
-def _has_dicm_prefix(path: Path) -> bool:
-    with open(path, "rb") as fh:
-        head = fh.read(132)
-    return len(head) == 132 and head[128:132] == b"DICM"
+def _read_header_without_preamble(path: Path) -> tuple[Dataset | None, str]:
+    """(dataset, "") of a DICOM file without the preamble, or (None, why it is not DICOM)."""
+    if path.stat().st_size == 0:
+        return None, "empty file"
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ds = pydicom.dcmread(path, stop_before_pixels=True, force=True)
+            identified = any(
+                str(ds.get(name, "") or "").strip()
+                for name in ("SOPClassUID", "SeriesInstanceUID", "SOPInstanceUID")
+            )
+    except Exception as exc:  # noqa: BLE001 - any parse failure means "not DICOM" here
+        return None, f"not DICOM: no DICM prefix and no DICOM elements ({type(exc).__name__})"
+    if not identified:
+        return None, "not DICOM: no DICM prefix and no SOP class or series UID"
+    return ds, ""
 
 
 def _read_header(path: Path) -> Dataset:
@@ -368,7 +385,18 @@ def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            ds = pydicom.dcmread(path)
+            preamble = pydicom.misc.is_dicom(path)
+            ds = pydicom.dcmread(path, force=not preamble)
+            if not preamble and "TransferSyntaxUID" not in ds.file_meta:
+                # no file meta (old exporters): the encoding the parser found is the syntax
+                implicit, little = ds.original_encoding
+                ds.file_meta.TransferSyntaxUID = (
+                    pydicom.uid.ImplicitVRLittleEndian
+                    if implicit
+                    else pydicom.uid.ExplicitVRLittleEndian
+                    if little
+                    else pydicom.uid.ExplicitVRBigEndian
+                )
     except Exception as exc:
         raise DicomError(
             f"{path.name}: cannot be read ({type(exc).__name__}: {exc}); the file is probably "
@@ -427,13 +455,8 @@ def _decode(path: Path) -> tuple[Dataset, np.ndarray]:
             f"{type(exc).__name__}: {exc}; the data may be truncated or corrupt, or "
             "BitsAllocated/Rows/Columns may be wrong — copy the file again or re-export"
         ) from exc
+    # pydicom 3 masks the bits above BitsStored (overlays) and sign-extends signed data itself
     arr = np.asarray(arr).reshape(frames, ds.Rows, ds.Columns).astype(np.int64)
-    # BitsStored < BitsAllocated: clear unused high bits (overlays) and sign-extend if signed.
-    bits_stored = int(ds.get("BitsStored", bits_alloc))
-    if 0 < bits_stored < bits_alloc:
-        arr &= (1 << bits_stored) - 1
-        if int(ds.get("PixelRepresentation", 0)) == 1:
-            arr = np.where(arr >= 1 << (bits_stored - 1), arr - (1 << bits_stored), arr)
     if ds.get("PhotometricInterpretation", "MONOCHROME2") == "MONOCHROME1":
         raise DicomError(
             f"{path.name}: PhotometricInterpretation (0028,0004) is MONOCHROME1 (inverted "
@@ -462,7 +485,7 @@ def read_series(
     ----------
     path : folder, single file, or iterable of files
         A folder is scanned for files of any name (``recursive=True`` descends into
-        sub-folders); files without the DICM prefix are skipped.
+        sub-folders); files that are not DICOM are skipped (and listed in the metadata).
     series_uid : str, optional
         SeriesInstanceUID to load; any problem with that series raises. Default: the largest
         (most images) MR series that is a valid 3D volume — every MR series is checked from
@@ -517,13 +540,18 @@ def read_series(
         )
         raise DicomError(f"{what}; expected DICOM files of an MR series")
     skipped: list[str] = []
+    skipped_reasons: dict[str, str] = {}
     series: dict[str, list[tuple[Path, Dataset]]] = {}
     non_mr: dict[str, str] = {}
     for f in files:
-        if not _has_dicm_prefix(f):
-            skipped.append(str(f))
-            continue
-        ds = _read_header(f)
+        if pydicom.misc.is_dicom(f):
+            ds = _read_header(f)
+        else:
+            ds, why = _read_header_without_preamble(f)
+            if ds is None:
+                skipped.append(str(f))
+                skipped_reasons[str(f)] = why
+                continue
         sop = str(ds.get("SOPClassUID", "") or ds.file_meta.get("MediaStorageSOPClassUID", ""))
         if not sop:
             raise DicomError(
@@ -545,11 +573,15 @@ def read_series(
             non_mr[str(ds.SeriesInstanceUID)] = str(ds.get("Modality", "?"))
         else:
             skipped.append(str(f))  # DICOMDIR, structured report, presentation state ...
+            skipped_reasons[str(f)] = f"not an image (SOP class {sop})"
     if not series:
         extra = f" (found non-MR series: {sorted(set(non_mr.values()))})" if non_mr else ""
+        listed = "; ".join(f"{Path(f).name}: {why}" for f, why in list(skipped_reasons.items())[:5])
+        more = f" and {len(skipped_reasons) - 5} more" if len(skipped_reasons) > 5 else ""
+        why_skipped = f". Skipped {len(skipped)} file(s): {listed}{more}" if skipped else ""
         raise DicomError(
             f"{path}: no MR image series among {len(files)} file(s){extra}; expected MR Image "
-            "Storage or Enhanced MR Image Storage files (Modality MR)"
+            f"Storage or Enhanced MR Image Storage files (Modality MR){why_skipped}"
         )
     sizes = {uid: sum(_n_frames(ds) for _, ds in items) for uid, items in series.items()}
     descriptions = {u: str(items[0][1].get("SeriesDescription", "")) for u, items in series.items()}
@@ -651,6 +683,7 @@ def read_series(
         "frames": [(str(fr.path), fr.frame) for fr in frames],
         "other_series": others,
         "skipped_files": skipped,
+        "skipped_reasons": skipped_reasons,
         "patient_position": str(ds0.get("PatientPosition", "")),
         "manufacturer": str(ds0.get("Manufacturer", "")),
         "model": str(ds0.get("ManufacturerModelName", "")),

@@ -113,18 +113,36 @@ class VoxelGrid:
             np.int64
         )
 
-    def _lookup(self) -> dict:
-        return {tuple(ix): n for n, ix in enumerate(self.indices.tolist())}
+    def voxel_number(self, points_mm) -> np.ndarray:
+        """Row of ``indices`` holding each RBF point (...), −1 where no occupied voxel does.
+
+        Vectorised: voxel indices are numbered in their bounding box (``np.ravel_multi_index``)
+        and found in the sorted numbers of the occupied voxels (``np.searchsorted``).
+        """
+        pts = np.asarray(points_mm, float)
+        ix = self.index_of(pts).reshape(-1, 3)
+        out = np.full(len(ix), -1, dtype=np.int64)
+        if len(self) == 0:
+            return out.reshape(pts.shape[:-1])
+        lo = self.indices.min(axis=0)
+        dims = self.indices.max(axis=0) - lo + 1
+        rel = ix - lo
+        inside = np.all((rel >= 0) & (rel < dims), axis=1)
+        keys = np.ravel_multi_index(tuple((self.indices - lo).T), dims)
+        order = np.argsort(keys)
+        query = np.ravel_multi_index(tuple(rel[inside].T), dims)
+        at = np.searchsorted(keys[order], query)
+        at = np.minimum(at, len(keys) - 1)
+        hit = keys[order][at] == query
+        found = np.full(len(query), -1, dtype=np.int64)
+        found[hit] = order[at[hit]]
+        out[inside] = found
+        return out.reshape(pts.shape[:-1])
 
     def quality_at(self, points_mm) -> np.ndarray:
         """Quality (...) of the voxel holding each RBF point; 0 outside the workspace."""
-        pts = np.asarray(points_mm, float)
-        table = self._lookup()
-        flat = self.index_of(pts).reshape(-1, 3).tolist()
-        out = np.array(
-            [self.quality[table[tuple(ix)]] if tuple(ix) in table else 0.0 for ix in flat]
-        )
-        return out.reshape(pts.shape[:-1])
+        n = self.voxel_number(points_mm)
+        return np.where(n >= 0, self.quality[np.maximum(n, 0)] if len(self) else 0.0, 0.0)
 
     def mask(self, threshold: float) -> VoxelGrid:
         """The voxels whose quality is at least ``threshold`` (Algorithm 1's workspace mask)."""
@@ -139,10 +157,7 @@ class VoxelGrid:
 
     def contains(self, points_mm) -> np.ndarray:
         """Boolean (...): the point lies in an occupied voxel of this grid."""
-        pts = np.asarray(points_mm, float)
-        table = self._lookup()
-        flat = self.index_of(pts).reshape(-1, 3).tolist()
-        return np.array([tuple(ix) in table for ix in flat], dtype=bool).reshape(pts.shape[:-1])
+        return self.voxel_number(points_mm) >= 0
 
     def save(self, path: str | Path) -> Path:
         """Write the grid to ``path`` (.npz)."""

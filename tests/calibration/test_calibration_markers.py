@@ -144,3 +144,63 @@ def test_candidate_order_and_limits():
     det = mk.detect_markers(vol, dataclasses.replace(SETTINGS, max_candidates=0))
     assert det.candidates == ()
     assert det.attempts[0][0] == 1.0
+
+
+def _gauss_newton_sphere(points, centre0, radius0, f_scale_mm, iterations=12):
+    """The hand-written Cauchy-weighted Gauss-Newton fit that ``fit_sphere`` replaced."""
+    c, r = np.asarray(centre0, float).copy(), float(radius0)
+    for _ in range(iterations):
+        d = points - c
+        dist = np.linalg.norm(d, axis=1)
+        e = dist - r
+        w = 1.0 / (1.0 + (e / f_scale_mm) ** 2)
+        jac = np.concatenate([-d / np.maximum(dist, 1e-9)[:, None], -np.ones((len(e), 1))], 1)
+        jw = jac * w[:, None]
+        step = np.linalg.lstsq(jw.T @ jac, -jw.T @ e, rcond=None)[0]
+        c = c + step[:3]
+        r = float(np.clip(r + step[3], radius0 - 1.5, radius0 + 1.5))
+        if np.linalg.norm(step) < 1e-5:
+            break
+    return c, r
+
+
+def test_fit_sphere_on_scipy_matches_the_old_gauss_newton():
+    """least_squares(loss="cauchy") gives the old fit's centre within 0.01 mm, outliers in."""
+    from sunram_lab.directions import fibonacci_directions
+
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        centre = rng.uniform(-50, 50, 3)
+        pts = centre + 5.0 * fibonacci_directions(200) + rng.normal(0, 0.15, (200, 3))
+        pts[:20] += rng.normal(0, 2.0, (20, 3))  # a bubble rim / fill line: off the sphere
+        start = centre + rng.normal(0, 0.7, 3)
+        new_c, new_r = mk.fit_sphere(pts, start, 5.0, f_scale_mm=0.375)
+        old_c, old_r = _gauss_newton_sphere(pts, start, 5.0, f_scale_mm=0.375)
+        assert np.linalg.norm(new_c - old_c) < 0.01
+        assert abs(new_r - old_r) < 0.01
+        assert np.linalg.norm(new_c - centre) < 0.1
+
+
+def _rfftn_correlation(image, template):
+    """The hand-written rfftn product that ``match_template`` (on fftconvolve) replaced."""
+    import scipy.fft
+
+    tpl = np.asarray(template, dtype=np.float32)[::-1, ::-1, ::-1]
+    h = [(m - 1) // 2 for m in tpl.shape]
+    img = np.pad(np.asarray(image, dtype=np.float32), [(a, a) for a in h], mode="edge")
+    full = [n + m - 1 for n, m in zip(img.shape, tpl.shape, strict=True)]
+    fast = [scipy.fft.next_fast_len(n, real=True) for n in full]
+    out = scipy.fft.irfftn(scipy.fft.rfftn(img, fast) * scipy.fft.rfftn(tpl, fast), fast)
+    o = [2 * a for a in h]
+    k, i, j = image.shape
+    return out[o[0] : o[0] + k, o[1] : o[1] + i, o[2] : o[2] + j]
+
+
+def test_match_template_on_fftconvolve_matches_the_old_rfftn_product():
+    rng = np.random.default_rng(3)
+    image = rng.normal(0, 1, (30, 41, 37)).astype(np.float32)
+    template = mk.sphere_template((1.5, 1.5, 1.5))
+    new = mk.match_template(image, template)
+    old = _rfftn_correlation(image, template)
+    assert new.shape == image.shape
+    np.testing.assert_allclose(new, old, atol=1e-3 * np.abs(old).max())

@@ -325,3 +325,47 @@ def test_unknown_private_transfer_syntax_cannot_be_decoded(series_dir):
         r"\(0002,0010\) " + re.escape(private) + " is a private transfer syntax",
     ):
         read_series(folder)
+
+
+# -- files without the preamble, stray files (issue: errors that keep their reason) ----------
+
+
+def _strip_preamble(path):
+    """An old exporter's file: the dataset without the 128-byte preamble, prefix or file meta."""
+    from pydicom.filebase import DicomBytesIO
+    from pydicom.filewriter import write_dataset
+
+    ds = pydicom.dcmread(path)
+    buffer = DicomBytesIO()
+    buffer.is_little_endian, buffer.is_implicit_VR = True, True
+    write_dataset(buffer, ds)
+    path.write_bytes(buffer.getvalue())
+
+
+def test_files_without_the_preamble_are_read(tmp_path, integer_volume):
+    files = write_series(integer_volume, tmp_path / "old")
+    for f in files:
+        _strip_preamble(f)
+    assert not pydicom.misc.is_dicom(files[0])
+    back = read_series(tmp_path / "old")
+    np.testing.assert_array_equal(back.voxels, integer_volume.voxels)
+    np.testing.assert_allclose(back.pcs_from_dcs, integer_volume.pcs_from_dcs, atol=1e-6)
+    assert back.metadata["skipped_files"] == []
+
+
+def test_stray_files_are_skipped_with_their_reason(tmp_path, integer_volume):
+    write_series(integer_volume, tmp_path)
+    (tmp_path / "notes.dcm").write_text("scan protocol: t1_fl3d_tra\n" * 20)
+    (tmp_path / "empty.dcm").write_bytes(b"")
+    back = read_series(tmp_path)
+    reasons = back.metadata["skipped_reasons"]
+    assert {p.split("/")[-1] for p in back.metadata["skipped_files"]} == {"notes.dcm", "empty.dcm"}
+    assert reasons[str(tmp_path / "empty.dcm")] == "empty file"
+    assert reasons[str(tmp_path / "notes.dcm")].startswith("not DICOM")
+
+
+def test_a_refused_folder_says_which_files_were_skipped_and_why(tmp_path):
+    (tmp_path / "notes.dcm").write_text("not an image\n" * 20)
+    (tmp_path / "empty.dcm").write_bytes(b"")
+    with pytest.raises(DicomError, match=r"Skipped 2 file\(s\): empty.dcm: empty file; notes.dcm"):
+        read_series(tmp_path)

@@ -126,3 +126,18 @@ def test_ik_cone_readings_keep_every_reading(mc):
         table.iloc[0]["voxels reachable from any direction"]
         >= table.iloc[2]["voxels reachable from any direction"]
     )
+
+
+def test_vectorised_lookup_matches_a_dictionary_of_voxels(mc):
+    """contains / quality_at (ravel_multi_index + searchsorted) against a plain dict lookup."""
+    grid, _ = mc
+    rng = np.random.default_rng(11)
+    points = np.concatenate([rng.uniform(-150, 250, (5000, 3)), grid.centres_mm[:500]])
+    table = {tuple(ix): n for n, ix in enumerate(grid.indices.tolist())}
+    flat = [tuple(ix) for ix in grid.index_of(points).tolist()]
+    expected_in = np.array([ix in table for ix in flat])
+    expected_q = np.array([grid.quality[table[ix]] if ix in table else 0.0 for ix in flat])
+    assert expected_in.sum() > 500
+    np.testing.assert_array_equal(grid.contains(points), expected_in)
+    np.testing.assert_array_equal(grid.quality_at(points), expected_q)
+    assert grid.contains(points.reshape(10, -1, 3)).shape == (10, len(points) // 10)
