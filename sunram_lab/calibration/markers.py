@@ -31,9 +31,9 @@ import dataclasses
 
 import numpy as np
 import scipy.fft
-import scipy.signal
 import scipy.ndimage as ndi
 import scipy.optimize
+import scipy.signal
 
 from ..directions import fibonacci_directions
 from ..imaging.filters import otsu_threshold, smooth

@@ -7,8 +7,8 @@ import pytest
 from calib_synth import calibration_scene, random_pose, render
 
 from sunram_lab import calibration, frames
-from sunram_lab.cli import calibrate as command
 from sunram_lab.calibration.correspondence import match_markers
+from sunram_lab.cli import calibrate as command
 from sunram_lab.errors import CalibrationError
 from sunram_lab.robot.model import SUNRAM7
 
