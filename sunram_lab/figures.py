@@ -26,6 +26,13 @@ MARKER_COLOURS = {
 }
 
 
+def _equal_axes(ax) -> None:
+    """Equal scaling on the three axes of a 3D plot: the box's sides in the ratio of the
+    limits actually shown (after every artist is drawn), so a millimetre is a millimetre."""
+    limits = np.array([ax.get_xlim3d(), ax.get_ylim3d(), ax.get_zlim3d()])
+    ax.set_box_aspect(np.maximum(np.diff(limits, axis=1).ravel(), 1e-9))
+
+
 def _axes3d(ax):
     if ax is None:
         fig = plt.figure(figsize=(7.5, 6))
@@ -69,11 +76,11 @@ def workspace_scatter(
         for name, p in zip(model.marker_names, model.markers_rbf_mm, strict=True):
             ax.scatter(*p, color=MARKER_COLOURS.get(name, "k"), s=60, edgecolors="k")
     fig.colorbar(sc, ax=ax, shrink=0.6, label="normalised quality")
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
-    ax.set_zlabel("z (mm)")
+    ax.set_xlabel("RBF x (mm)")
+    ax.set_ylabel("RBF y (mm)")
+    ax.set_zlabel("RBF z (mm)")
     ax.set_title(title or grid.name)
-    ax.set_box_aspect(np.ptp(c, axis=0) + 1e-9)
+    _equal_axes(ax)
     return fig
 
 
@@ -106,11 +113,11 @@ def robot_chain(
         for name, p in zip(model.marker_names, model.markers_rbf_mm, strict=True):
             ax.scatter(*p, color=MARKER_COLOURS.get(name, "k"), s=60, edgecolors="k")
             ax.text(*p, f" {name}", fontsize=7)
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
-    ax.set_zlabel("z (mm)")
+    ax.set_xlabel("RBF x (mm)")
+    ax.set_ylabel("RBF y (mm)")
+    ax.set_zlabel("RBF z (mm)")
     allp = np.vstack([chain, model.markers_rbf_mm]) if markers else chain
-    ax.set_box_aspect(np.ptp(allp, axis=0) + 1.0)
+    _equal_axes(ax)
     ax.legend(loc="upper left", fontsize=8)
     return fig
 
@@ -246,10 +253,10 @@ def fig8_entry_point(mesh, entry, ax=None, line_mm: float = 40.0, model: RobotMo
     )
     ax.scatter(*e, color="orange", s=50, edgecolors="k", label=f"entry ({entry.method})")
     ax.scatter(*t, color="red", s=50, edgecolors="k", label="target")
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
-    ax.set_zlabel("z (mm)")
-    ax.set_box_aspect(np.ptp(np.asarray(mesh.vertices), axis=0) + 1e-9)
+    ax.set_xlabel("RBF x (mm)")
+    ax.set_ylabel("RBF y (mm)")
+    ax.set_zlabel("RBF z (mm)")
+    _equal_axes(ax)
     ax.set_title("Fig. 8: entry point from the chosen orientation")
     ax.legend(loc="upper left", fontsize=7)
     return fig
@@ -286,7 +293,7 @@ def planning_scene(
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(hi - lo)
+    _equal_axes(ax)
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title("Robot, phantom and markers in RBF")
     return fig

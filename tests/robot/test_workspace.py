@@ -141,3 +141,14 @@ def test_vectorised_lookup_matches_a_dictionary_of_voxels(mc):
     np.testing.assert_array_equal(grid.contains(points), expected_in)
     np.testing.assert_array_equal(grid.quality_at(points), expected_q)
     assert grid.contains(points.reshape(10, -1, 3)).shape == (10, len(points) // 10)
+
+
+def test_workspace_figure_has_equal_axis_scaling(mc):
+    """Fig. 9/10 are drawn to scale: box sides in the ratio of the axis ranges shown."""
+    grid, _ = mc
+    fig = figures.workspace_scatter(grid, 0.4)
+    ax = fig.axes[0]
+    ranges = np.array([np.ptp(ax.get_xlim3d()), np.ptp(ax.get_ylim3d()), np.ptp(ax.get_zlim3d())])
+    box = np.asarray(ax.get_box_aspect())
+    np.testing.assert_allclose(box / box.max(), ranges / ranges.max(), rtol=1e-6)
+    assert ax.get_xlabel() == "RBF x (mm)"
