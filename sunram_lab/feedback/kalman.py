@@ -95,28 +95,32 @@ class GatingSettings:
     ----------
     enabled : apply the two checks below; False (default) gives the thesis's filter exactly.
     mahalanobis_probability : chi-square quantile of the squared Mahalanobis distance above which
-        a measurement is an outlier (0.999: d² > 22.46 for the six components).
+        a measurement is an outlier (0.999: d² > 22.46 for the six components); None turns the
+        distance test off and keeps the base-jump check (the test presumes that ``C_v``
+        describes the measurement, which a direction in mm, eq. 24 read literally, breaks).
     outlier_action : ``"reject"`` (keep the prediction) or ``"down-weight"`` (scale ``C_v`` by
         ``d² / threshold``).
     base_jump_threshold_mm : a base farther than this from the reference base drops the
-        measured direction (tip-only update). ``math.inf`` disables the check. 5 mm is four
-        times the segmentation's 1.28 mm mean error (III-5): segmentation noise alone rarely
-        moves a base that far, a mis-detected entry point does.
+        measured direction (tip-only update). ``math.inf`` disables the check. 3 mm: a base
+        segmented with the tip's error (1.28 mm mean orthogonal distance, III-5, i.e. about
+        1.0 mm per axis across the needle) stays within it of the mean of the earlier bases
+        about 95 % of the time; a mis-detected entry point several millimetres off does not.
     """
 
     enabled: bool = False
-    mahalanobis_probability: float = 0.999
+    mahalanobis_probability: float | None = 0.999
     outlier_action: Literal["reject", "down-weight"] = "reject"
-    base_jump_threshold_mm: float = 5.0
+    base_jump_threshold_mm: float = 3.0
 
     def __post_init__(self):
         if not isinstance(self.enabled, bool):
             raise FeedbackError(f"GatingSettings.enabled: expected a bool, got {self.enabled!r}")
         p = self.mahalanobis_probability
-        if not (isinstance(p, int | float) and 0.0 < p < 1.0):
+        if p is not None and not (isinstance(p, int | float) and 0.0 < p < 1.0):
             raise FeedbackError(
                 f"GatingSettings.mahalanobis_probability: expected a probability in (0, 1), "
-                f"got {p!r}; 0.999 rejects one in a thousand good measurements"
+                f"got {p!r}; 0.999 rejects one in a thousand good measurements, None turns "
+                "the test off"
             )
         if self.outlier_action not in _OUTLIER_ACTIONS:
             raise FeedbackError(
@@ -131,8 +135,8 @@ class GatingSettings:
             )
 
     def threshold_sq(self, dof: int) -> float:
-        """The chi-square quantile for ``dof`` measured components (inf when disabled)."""
-        if not self.enabled:
+        """The chi-square quantile for ``dof`` measured components (inf when turned off)."""
+        if not self.enabled or self.mahalanobis_probability is None:
             return math.inf
         return float(chi2.ppf(self.mahalanobis_probability, dof))
 

@@ -293,3 +293,13 @@ def test_rejects_zero_direction():
 def test_tracker_rejects_half_a_start():
     with pytest.raises(FeedbackError, match="give both"):
         NeedleTracker(x=PLANNED)
+
+
+def test_mahalanobis_test_can_be_turned_off_keeping_the_base_jump_check():
+    s = KalmanSettings(gating=GatingSettings(enabled=True, mahalanobis_probability=None))
+    outlier = PLANNED + np.array([30.0, 0.0, -25.0, 0.0, 0.0, 0.0])
+    up = kalman_step(
+        None, None, outlier, mode="reorientation", x_planned=PLANNED, settings=s, base_jump_mm=4.0
+    )
+    assert up.decision.action == "accepted" and up.decision.components == "position"
+    assert up.decision.threshold_sq == math.inf
