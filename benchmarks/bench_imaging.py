@@ -1,4 +1,4 @@
-"""Time the simulated calibration scan and an oblique reslice (DESIGN.md targets).
+"""Time the simulated calibration scan and an oblique reslice (the toolkit's targets).
 
 Run: python benchmarks/bench_imaging.py [--repeat N]
 Budgets: a 1.5 mm calibration scan rendered well within the 3 s of one calibration;

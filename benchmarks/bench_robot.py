@@ -1,4 +1,4 @@
-"""Time FK, IK and both workspace maps against the design targets (DESIGN.md, Targets).
+"""Time FK, IK and both workspace maps against the design targets (the toolkit's targets, README).
 
 Run: python benchmarks/bench_robot.py [--repeat N]
 Prints the best of N runs of each, with its target and the ratio target / measured.

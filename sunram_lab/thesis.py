@@ -20,7 +20,7 @@ THESIS_DIR = data_file("thesis")
 
 
 def load(name: str) -> pd.DataFrame:
-    """Table ``name`` (file stem in datasets/thesis, e.g. "table_v") as a DataFrame."""
+    """Table ``name`` (file stem in sunram_lab/data/thesis, e.g. "table_v") as a DataFrame."""
     path = THESIS_DIR.joinpath(f"{name}.csv")
     if not path.is_file():
         raise KeyError(f"no thesis table {name!r}; known: {_stems()}")

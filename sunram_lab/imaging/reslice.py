@@ -1,6 +1,6 @@
 """Sample an arbitrary oblique plane of a :class:`Volume` (the digital twin scanner's slices).
 
-Plane convention (Siemens Access-i, REFERENCES.md): a slice is given in PCS (LPS, mm) by its
+Plane convention (Siemens Access-i, as its public client package uses it): a slice is given in PCS (LPS, mm) by its
 *centre* (the slice-group centre, i.e. the centre of the field of view — not the first pixel as
 in DICOM), a read direction and a phase direction, with
 

@@ -120,7 +120,7 @@ def _forward_unchecked(q: np.ndarray, model: RobotModel):
 
     The product of eq. 1 applied right to left to the tip point p_EE and to the needle axis
     ŷ, so each joint costs one rotation of two (3, N) vectors instead of a 4x4 product
-    (DESIGN.md: FK of 100,000 configurations < 50 ms). ``forward_pose`` builds the same
+    (the target: FK of 100,000 configurations in < 50 ms). ``forward_pose`` builds the same
     product from 4x4 matrices; the tests hold the two paths to each other.
     """
     batch = q.shape[:-1]

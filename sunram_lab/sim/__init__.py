@@ -1,2 +1,2 @@
 """The simulated world: the phantom scene (``scene``), 3D calibration scans (``scans``) and
-the recipes of ``datasets/recipes`` (``datasets``, the ``sunram-lab datasets`` command)."""
+the recipes of ``sunram_lab/data/recipes`` (``datasets``, the ``sunram-lab datasets`` command)."""

@@ -18,7 +18,7 @@ from sunram_lab.planning import (
 from sunram_lab.robot import SUNRAM7, forward, inverse_batch
 
 TIP_TOL_MM = 1e-6
-#: Table II's target and direction: FK of its pose 8 (datasets/thesis/table_ii.csv).
+#: Table II's target and direction: FK of its pose 8 (sunram_lab/data/thesis/table_ii.csv).
 TABLE_II_Q8 = np.array([*np.radians([-12.37, -12.49, 16.67, 37.34]), -31.58])
 
 

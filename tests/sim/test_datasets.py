@@ -1,4 +1,4 @@
-"""Recipe sets of datasets/recipes and the ``sunram-lab datasets`` command."""
+"""Recipe sets of sunram_lab/data/recipes and the ``sunram-lab datasets`` command."""
 
 from __future__ import annotations
 
