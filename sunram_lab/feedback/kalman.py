@@ -43,6 +43,7 @@ Every step returns its ``GateDecision``; nothing is dropped silently.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Literal
 
@@ -138,7 +139,7 @@ class GatingSettings:
         """The chi-square quantile for ``dof`` measured components (inf when turned off)."""
         if not self.enabled or self.mahalanobis_probability is None:
             return math.inf
-        return float(chi2.ppf(self.mahalanobis_probability, dof))
+        return _chi2_quantile(float(self.mahalanobis_probability), int(dof))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,17 +186,31 @@ class KalmanSettings:
 
     @property
     def process_covariance(self) -> np.ndarray:
-        """``C_w`` (6, 6): diag(σ²_p, σ²_p, σ²_p, σ²_o, σ²_o, σ²_o)."""
-        return np.diag(
-            [self.process_position_variance_mm2] * 3 + [self.process_direction_variance] * 3
+        """``C_w`` (6, 6), read-only: diag(σ²_p, σ²_p, σ²_p, σ²_o, σ²_o, σ²_o)."""
+        return _diagonal(
+            (self.process_position_variance_mm2,) * 3 + (self.process_direction_variance,) * 3
         )
 
     @property
     def measurement_covariance(self) -> np.ndarray:
-        """``C_v`` (6, 6): diag(σ²_p, σ²_p, σ²_p, σ²_o, σ²_o, σ²_o)."""
-        return np.diag(
-            [self.measurement_position_variance_mm2] * 3 + [self.measurement_direction_variance] * 3
+        """``C_v`` (6, 6), read-only: diag(σ²_p, σ²_p, σ²_p, σ²_o, σ²_o, σ²_o)."""
+        return _diagonal(
+            (self.measurement_position_variance_mm2,) * 3
+            + (self.measurement_direction_variance,) * 3
         )
+
+
+@functools.lru_cache(maxsize=256)
+def _diagonal(values: tuple[float, ...]) -> np.ndarray:
+    """A read-only diagonal matrix, built once per set of variances (the settings are frozen)."""
+    matrix = np.diag(np.asarray(values, dtype=float))
+    matrix.flags.writeable = False
+    return matrix
+
+
+@functools.lru_cache(maxsize=64)
+def _chi2_quantile(probability: float, dof: int) -> float:
+    return float(chi2.ppf(probability, dof))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -269,7 +284,7 @@ def _check_vector(value, name: str, size: int) -> np.ndarray:
             f"{name}: expected shape ({size},), got {arr.shape}; pass "
             + ("(p_x, p_y, p_z, o_x, o_y, o_z)" if size == 6 else "(x, y, z) in RBF mm")
         )
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise FeedbackError(f"{name}: expected finite values, got {arr.tolist()}")
     return arr
 
@@ -292,10 +307,10 @@ def check_state(x, P=None) -> tuple[np.ndarray, np.ndarray | None]:
         raise FeedbackError(f"P: expected a (6, 6) covariance, got {P!r} ({exc})") from None
     if P.shape != (STATE_DIM, STATE_DIM):
         raise FeedbackError(f"P: expected shape (6, 6), got {P.shape}")
-    if not np.all(np.isfinite(P)):
+    if not np.isfinite(P).all():
         raise FeedbackError("P: expected finite values, got NaN or inf")
     scale = max(1.0, float(np.abs(P).max()))
-    if not np.allclose(P, P.T, rtol=0.0, atol=1e-9 * scale) or np.any(np.diag(P) < 0):
+    if float(np.abs(P - P.T).max()) > 1e-9 * scale or (P.diagonal() < 0).any():
         raise FeedbackError(
             "P: expected a symmetric covariance with a non-negative diagonal; symmetrise it "
             "with (P + P.T) / 2 or start from KalmanSettings().process_covariance"
@@ -305,8 +320,14 @@ def check_state(x, P=None) -> tuple[np.ndarray, np.ndarray | None]:
 
 def insertion_transition(advance_mm: float = 10.0) -> np.ndarray:
     """``F`` of eq. 28 (6, 6): the tip advances ``advance_mm`` along the direction."""
+    return _transition(float(advance_mm)).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _transition(advance_mm: float) -> np.ndarray:
     F = np.eye(STATE_DIM)
     F[:3, 3:] = advance_mm * np.eye(3)  # eq. 28 (10 mm in the thesis)
+    F.flags.writeable = False
     return F
 
 
@@ -462,7 +483,7 @@ def kalman_step(
             np.zeros(STATE_DIM), _I6, F=np.zeros((6, 6)), Q=C_w, u=x_planned, B=_I6
         )
     else:
-        x_prior, P_prior = kf_predict(x, P, F=insertion_transition(advance_mm), Q=C_w)
+        x_prior, P_prior = kf_predict(x, P, F=_transition(float(advance_mm)), Q=C_w)
 
     v = z - x_prior  # eq. 30, H = I
     jump = math.nan if base_jump_mm is None else float(base_jump_mm)
@@ -471,8 +492,8 @@ def kalman_step(
         H, z_used, v_used, R = _H_POSITION, z[:3], v[:3], C_v[:3, :3]
     else:
         H, z_used, v_used, R = _I6, z, v, C_v
-    S = H @ P_prior @ H.T + R  # denominator of eq. 31
-    d2 = float(v_used @ np.linalg.solve(S, v_used))
+    S_inv = np.linalg.inv(H @ P_prior @ H.T + R)  # (H P⁻ Hᵀ + C_v)⁻¹ of eq. 31
+    d2 = float(v_used @ S_inv @ v_used)
     dof = H.shape[0]
     threshold = gating.threshold_sq(dof)
     components = "position" if position_only else "full"
@@ -499,7 +520,9 @@ def kalman_step(
         R_used = R * scale
         # eq. 31, 25 and 26 (filterpy.update; Joseph form of eq. 26)
         x_post, P_post = kf_update(x_prior, P_prior, z_used, R_used, H=H)
-        K = P_prior @ H.T @ np.linalg.inv(H @ P_prior @ H.T + R_used)  # eq. 31, for the record
+        if scale != 1.0:
+            S_inv = np.linalg.inv(H @ P_prior @ H.T + R_used)
+        K = P_prior @ H.T @ S_inv  # eq. 31, for the record
         gain[:, :dof] = K
     decision = GateDecision(
         action=action,
