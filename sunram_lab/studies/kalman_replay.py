@@ -34,7 +34,7 @@ Findings (the tests pin them):
   and then *truncated* to two decimals (``table_vi_means`` shows both).
 * **Position error.** Over many seeded measurement sets the reorientation error averages
   ≈ 1.37 mm (the estimate keeps 1/11 of the plan's 8.81 mm offset plus 10/11 of the
-  segmentation's 1.28 mm error); the thesis's 1.11 mm sits at about the 15th percentile of that
+  segmentation's 1.28 mm error); the thesis's 1.11 mm sits at about the 12th percentile of that
   distribution (``replay_ensemble``): a documented deviation of one measurement set, not a bias.
 """
 
@@ -294,9 +294,10 @@ def twin_measurements(
 ) -> MeasurementSet:
     """A measurement set with III-5/III-6's statistics, from a documented statistical model.
 
-    The digital twin's robot error model is not in this tree yet, so the set is generated here
-    from the published statistics rather than rendered and segmented; ``replay`` does not care
-    where its arrays come from.
+    The set comes from a statistical model of the published statistics, not from the twin's
+    robot error model (``sim.robot_error``, whose ``thesis`` preset is fitted to the same
+    8.81 mm / 7.48° through a whole simulated procedure, was not available when this study was
+    written); a set rendered and segmented by the twin drops into ``replay`` as arrays.
 
     Model (RBF, mm):
 
