@@ -12,7 +12,8 @@ The steps, all in mm so anisotropic pixels are handled:
 2. **Darkness.** ``D = (B − I) / level`` inside the tissue (a black top-hat, normalised); its
    noise σ from the median absolute deviation over the tissue.
 3. **Candidates.** ``D > max(k·σ, min_darkness)``; connected components; each is kept when
-   it is elongated (principal length ≥ ``min_length_mm`` and ≥ 3 × its width). With a
+   it is elongated (principal length ≥ ``min_length_mm`` and ≥ 1.6 × its width: a short
+   band seen slightly off-plane is little more than its Ø 6 mm bloom). With a
    ``hint`` (the expected tip and base from the plan, as the thesis gives its segmenter) only
    components near the hinted line and within ``hint_angle_deg`` of its direction count, and
    the nearest wins; otherwise the one with the largest integrated darkness.
@@ -69,8 +70,8 @@ class SegmenterSettings:
     closing_diameter_mm: float = 11.0
     noise_k: float = 4.0
     min_darkness: float = 0.15
-    min_length_mm: float = 8.0
-    min_elongation: float = 3.0
+    min_length_mm: float = 6.0
+    min_elongation: float = 1.6
     hint_radius_mm: float = 25.0
     hint_angle_deg: float = 30.0
     band_half_width_mm: float = 5.0
@@ -203,7 +204,7 @@ def segment_needle(
     sigma = 1.4826 * float(np.median(np.abs(d_t - np.median(d_t)))) + 1e-6
     thr = max(st.noise_k * sigma, st.min_darkness)
     cand = (darkness > thr).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(cand, connectivity=8)
+    n, labels = cv2.connectedComponents(cand, connectivity=8)
     if n <= 1:
         return None
     rr, cc = np.nonzero(labels > 0)
@@ -219,9 +220,9 @@ def segment_needle(
     best, best_score = None, -np.inf
     min_px = max(4, int(st.min_length_mm / sp.max()))
     for k in range(1, n):
-        if stats[k, cv2.CC_STAT_AREA] < min_px:
-            continue
         a, b = starts[k - 1], starts[k]
+        if b - a < min_px:  # small, or dropped by the hysteresis
+            continue
         pts = np.stack([rr[a:b] * sp[0], cc[a:b] * sp[1]], axis=1).astype(float)
         w = darkness[rr[a:b], cc[a:b]].astype(float)
         c = (w[:, None] * pts).sum(0) / w.sum()
