@@ -106,7 +106,7 @@ def test_access_i_and_openigtlink_encodings_agree_through_ras_from_lps():
         group = plane.accessi_slice_group()
         m = plane.igtl_plane_transform()
 
-        def vec(k):
+        def vec(k, group=group):
             return np.array([group[k]["sag"], group[k]["cor"], group[k]["tra"]])
 
         np.testing.assert_allclose(frames.ras_from_lps(vec("position_pcs")), m[:3, 3], atol=1e-9)
