@@ -82,7 +82,7 @@ class VoxelGrid:
     origin_mm : (3,) RBF position of the corner of voxel (0, 0, 0), mm.
     voxel_mm : edge length, mm.
     indices : (M, 3) int voxel indices of the occupied voxels.
-    quality : (M,) quality in [0, 1] per occupied voxel (NaN-free).
+    quality : (M,) quality in [0, 1] per occupied voxel; finite (checked on construction).
     counts : (M,) samples (Monte Carlo) or reachable directions (IK) per voxel.
     name : what the quality measures.
     """
@@ -93,6 +93,15 @@ class VoxelGrid:
     quality: np.ndarray
     counts: np.ndarray
     name: str = ""
+
+    def __post_init__(self):
+        q = np.asarray(self.quality, dtype=float)
+        if q.shape != (len(self.indices),) or not np.all(np.isfinite(q)):
+            raise ValueError(
+                f"quality: expected {len(self.indices)} finite values (one per voxel), got "
+                f"shape {q.shape} with {int(np.sum(~np.isfinite(q)))} NaN/inf; a quality "
+                "that divides by a zero spread must define the value instead"
+            )
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -223,8 +232,10 @@ def monte_carlo_map(
     Returns
     -------
     grid : VoxelGrid
-        quality = standard deviation of the angles θ_i between each direction in a voxel and
-        the voxel's mean direction (eq. 10), normalised by its largest value (III-1).
+        quality = standard deviation (population, ``ddof=0``) of the angles θ_i between
+        each direction in a voxel and the voxel's mean direction (eq. 10), normalised by its
+        largest value over the voxels (III-1). A voxel with one sample has no spread and
+        scores 0; if no voxel has any spread, every voxel scores 0 (never 0/0 = NaN).
     tips : ndarray (n, 3)
         The sampled tip positions, RBF mm (for the centre-region share).
     """
@@ -239,11 +250,16 @@ def monte_carlo_map(
     mean /= np.linalg.norm(mean, axis=1, keepdims=True)
     # eq. 10: cos θ_i = v_i · v_m / (|v_i| |v_m|)
     theta = np.arccos(np.clip(np.sum(dirs * mean[inverse], axis=1), -1.0, 1.0))
-    s1 = np.bincount(inverse, theta, len(voxels))
-    s2 = np.bincount(inverse, theta**2, len(voxels))
-    var = np.maximum(s2 / counts - (s1 / counts) ** 2, 0.0)
-    std = np.sqrt(var)
-    quality = std / std.max()
+    # std of θ per voxel in two passes (mean, then squared deviations): the one-pass
+    # E[θ²] − E[θ]² cancels to ~1e-9 rad of noise where the spread is near 0
+    mean_theta = np.bincount(inverse, theta, len(voxels)) / counts
+    dev = theta - mean_theta[inverse]
+    std = np.sqrt(np.bincount(inverse, dev * dev, len(voxels)) / counts)
+    # III-1 normalises by the largest spread. A voxel holding one sample has std 0 (its one
+    # direction is its mean); when no voxel spreads at all (e.g. every voxel holds one
+    # sample) there is nothing to normalise by, and every voxel scores 0 instead of 0/0.
+    top = std.max()
+    quality = std / top if top > 0 else np.zeros_like(std)
     grid = VoxelGrid(
         origin_mm=origin,
         voxel_mm=settings.voxel_mm,

@@ -62,6 +62,48 @@ def test_otsu_splits_two_modes():
     assert 0.3 < mk.otsu_threshold(values) < 0.7
 
 
+def _bright_and_dim_marker(dim):
+    """Background 0, a marker of 1 and one of ``dim``: exactly three grey levels (binary
+    spheres sampled at voxel centres, no PSF)."""
+    spheres = [
+        (np.array([22.5, 22.5, 22.5]), 5.0, 1.0, "solid", (0, 0, 1.0)),
+        (np.array([22.5, 22.5, 67.5]), 5.0, dim, "solid", (0, 0, 1.0)),
+    ]
+    return render((30, 30, 60), (1.5, 1.5, 1.5), spheres, psf_sigma_mm=0, supersample=1)
+
+
+def _otsu_crossover(n0, na, n1):
+    """The dim level a* at which Otsu's split moves, by hand: with level fractions p0, pa, p1
+    the between-class variances of {0 | a, 1} and {0, a | 1} are
+    σ_A² = p0 (pa a + p1)² / (pa + p1) and σ_B² = p1 (p0 + pa − pa a)² / (p0 + pa).
+    Above a* (σ_A² > σ_B²) the dim marker is foreground; below it, it is background — the
+    thesis's dim markers that Otsu's threshold missed (III-2)."""
+    p0, pa, p1 = np.array([n0, na, n1], float) / (n0 + na + n1)
+    a = np.linspace(0.01, 0.99, 98_001)
+    diff = p0 * (pa * a + p1) ** 2 / (pa + p1) - p1 * (p0 + pa - pa * a) ** 2 / (p0 + pa)
+    return float(a[np.flatnonzero(np.diff(np.sign(diff)))[0]])
+
+
+def test_detection_follows_otsus_closed_form_split():
+    vox = _bright_and_dim_marker(0.5).voxels
+    n1, na = int((vox == 1.0).sum()), int((vox == 0.5).sum())
+    a_star = _otsu_crossover(vox.size - n1 - na, na, n1)
+    assert 0.40 < a_star < 0.43  # equal spheres: (1 + a)² = 2, a* ≈ √2 − 1
+    # no smoothing (σ → 0 leaves the levels), Otsu's level only, no refinement
+    settings = mk.DetectionSettings(
+        gaussian_sigma_mm=1e-9, threshold_factors=(1.0,), refine=False, expected_count=2
+    )
+    bin_width = 1.0 / 256
+    below = mk.detect_markers(_bright_and_dim_marker(a_star - 0.03), settings)
+    assert a_star - 0.03 <= below.otsu_threshold <= a_star - 0.03 + bin_width
+    assert len(below.candidates) == 1
+    np.testing.assert_allclose(below.candidates[0].centroid_dcs_mm, [22.5, 22.5, 22.5], atol=1e-6)
+    above = mk.detect_markers(_bright_and_dim_marker(a_star + 0.03), settings)
+    assert 0.0 <= above.otsu_threshold <= bin_width  # between background and both markers
+    assert len(above.candidates) == 2
+    assert above.threshold == above.otsu_threshold and above.threshold_factor == 1.0
+
+
 # -- no half-voxel bias --------------------------------------------------------------------
 
 

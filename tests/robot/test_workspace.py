@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sunram_lab import figures, thesis
-from sunram_lab.robot import SUNRAM7, inverse_batch
+from sunram_lab.robot import SUNRAM7, forward, inverse_batch
 from sunram_lab.robot.workspace import (
     VoxelGrid,
     WorkspaceSettings,
@@ -37,6 +37,53 @@ def test_quality_is_normalised_std(mc):
     assert grid.quality.max() == pytest.approx(1.0)
     assert np.all(grid.quality >= 0)
     assert grid.counts.sum() == 100_000
+
+
+def _hand_monte_carlo(seed, settings):
+    """eq. 10 by hand, one voxel at a time: the same draws as ``monte_carlo_map``, each
+    voxel's directions averaged, normalised, the angles to that mean taken with ``arccos``
+    and their standard deviation with ``np.std``; then divided by the largest (III-1)."""
+    q = np.random.default_rng(seed).uniform(SUNRAM7.lower, SUNRAM7.upper, (settings.n_samples, 5))
+    tips, dirs = forward(q)
+    keys = [tuple(k) for k in np.floor(tips / settings.voxel_mm).astype(int).tolist()]
+    std = {}
+    for key in set(keys):
+        d = dirs[[k == key for k in keys]]
+        mean = d.sum(axis=0) / np.linalg.norm(d.sum(axis=0))
+        std[key] = float(np.std(np.arccos(np.clip(d @ mean, -1.0, 1.0))))
+    top = max(std.values())
+    return {k: v / top for k, v in std.items()}, {k: keys.count(k) for k in std}
+
+
+@pytest.mark.parametrize("voxel_mm", [10.0, 40.0])
+def test_monte_carlo_quality_is_eq_10_by_hand(voxel_mm):
+    settings = WorkspaceSettings(n_samples=3000, voxel_mm=voxel_mm)
+    grid, _ = monte_carlo_map(np.random.default_rng(5), settings)
+    quality, counts = _hand_monte_carlo(5, settings)
+    assert len(grid) == len(quality)
+    got = {
+        tuple(k): (float(v), int(c))
+        for k, v, c in zip(grid.indices.tolist(), grid.quality, grid.counts, strict=True)
+    }
+    assert sum(c > 2 for c in counts.values()) > 20  # voxels with a spread to measure
+    for key, value in quality.items():
+        assert got[key][1] == counts[key]
+        assert got[key][0] == pytest.approx(value, abs=1e-9), key
+
+
+def test_monte_carlo_quality_is_zero_where_no_voxel_spreads():
+    """Voxels of 1 µm: every voxel holds one sample, so every spread is 0 and the III-1
+    normalisation would be 0/0; the map defines the quality as 0 there."""
+    grid, _ = monte_carlo_map(
+        np.random.default_rng(1), WorkspaceSettings(n_samples=200, voxel_mm=1e-3)
+    )
+    assert len(grid) == 200 and np.all(grid.counts == 1)
+    np.testing.assert_array_equal(grid.quality, np.zeros(200))
+
+
+def test_voxel_grid_refuses_a_nan_quality():
+    with pytest.raises(ValueError, match="quality: expected 2 finite values.*1 NaN"):
+        VoxelGrid(np.zeros(3), 10.0, np.zeros((2, 3), int), np.array([0.5, np.nan]), np.ones(2))
 
 
 def test_cone_directions_spread_in_cone():
