@@ -13,7 +13,7 @@ import pandas as pd
 
 from .data import data_file
 
-__all__ = ["THESIS_DIR", "load", "value", "results"]
+__all__ = ["THESIS_DIR", "load", "value", "results", "figure_caption"]
 
 #: the shipped folder of published tables (package data)
 THESIS_DIR = data_file("thesis")
@@ -49,3 +49,9 @@ def value(key: str) -> float:
     if key not in table.index:
         raise KeyError(f"no published result {key!r}; known: {sorted(table.index)}")
     return float(table.loc[key, "value"])
+
+
+def figure_caption(name: str) -> str:
+    """The caption of thesis figure ``name`` ("fig_9", ...), in short; "" for a figure of ours."""
+    captions = load("figures").set_index("figure")["caption"]
+    return str(captions.get(name, ""))

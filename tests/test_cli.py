@@ -2,11 +2,9 @@
 
 import json
 
-import nbformat
-import pandas as pd
 import pytest
 
-from sunram_lab.cli import main, reproduce
+from sunram_lab.cli import main
 from sunram_lab.robot import SUNRAM7
 from sunram_lab.sim.datasets import load_recipes
 from sunram_lab.sim.scans import write_scan
@@ -46,57 +44,3 @@ def test_calibrate_rejects_a_folder_without_dicom(tmp_path, capsys):
 def test_datasets_list(capsys):
     assert main(["datasets", "list"]) == 0
     assert "table_iv_trials" in capsys.readouterr().out
-
-
-def _tiny_notebook(folder):
-    nb = nbformat.v4.new_notebook()
-    nb.cells = [
-        nbformat.v4.new_code_cell(
-            "from sunram_lab.report import Report\n"
-            "r = Report('99_tiny')\n"
-            "r.compare('answer', thesis=42, ours=6 * 7, unit='', source='test')"
-        )
-    ]
-    nb.metadata["kernelspec"] = {
-        "name": "python3",
-        "display_name": "Python 3",
-        "language": "python",
-    }
-    path = folder / "99_tiny.ipynb"
-    nbformat.write(nb, path)
-    return path
-
-
-def test_run_notebook_writes_html_and_comparisons(tmp_path):
-    path = _tiny_notebook(tmp_path)
-    out = tmp_path / "reports"
-    out.mkdir()
-    html = reproduce.run_notebook(path, out)
-    assert html.exists() and (out / "99_tiny.ipynb").exists()
-    table = reproduce.collect_comparisons(out)
-    assert table.loc[0, "ours"] == 42
-    text = reproduce.format_table(table)
-    header = text.splitlines()[0]
-    assert "thesis value" in header and "our value" in header
-    assert "answer" in text
-
-
-def test_format_table_marks_missing_thesis_values():
-    table = pd.DataFrame(
-        [
-            {
-                "notebook": "01_x",
-                "quantity": "q",
-                "thesis": None,
-                "ours": 1.5,
-                "unit": "mm",
-                "source": "s",
-            }
-        ]
-    )
-    assert "—" in reproduce.format_table(table)
-
-
-def test_notebook_paths_rejects_unknown_prefix():
-    with pytest.raises(FileNotFoundError, match="no notebooks matching"):
-        reproduce.notebook_paths(only=["98"])

@@ -3,19 +3,30 @@
 Each notebook in ``notebooks/`` is executed top to bottom on the embedded defaults (nbclient),
 saved executed and as HTML; its tables (CSV), figures (PNG) and comparisons land in
 ``reports/<notebook>/`` through ``sunram_lab.report.Report``. The run ends with one table of
-"thesis value | our value" for every number reproduced, also written as
-``reports/comparisons.csv`` and ``reports/index.html``.
+"thesis value | our value | verdict" for every compared number, also written as
+``reports/comparisons.csv``, and one self-contained page ``reports/index.html``: the verdicts
+grouped by notebook, every reproduced figure inline beside its thesis caption, the run's time,
+seeds and package versions. ``--check`` exits non-zero when a number marked *reproduced* or
+*consistent by construction* left its tolerance; ``--check-only DIR`` checks a report already
+written without running anything.
 """
 
 from __future__ import annotations
 
+import base64
 import html
+import json
 import os
+import platform
 import sys
 import time
+import traceback
+from importlib import metadata
 from pathlib import Path
 
 import pandas as pd
+
+from ..report import COLUMNS, VERDICTS, out_of_tolerance
 
 __all__ = [
     "HELP",
@@ -23,19 +34,48 @@ __all__ = [
     "notebook_paths",
     "run_notebook",
     "collect_comparisons",
+    "format_table",
+    "verdict_counts",
+    "write_index",
+    "check",
     "reproduce",
 ]
 
 HELP = "run every notebook headless and write reports/ (the thesis's results beside ours)"
-EXIT_CODES = {0: "every notebook ran", 1: "a notebook failed (the report says which and why)"}
+EXIT_CODES = {
+    0: "every notebook ran (and, with --check, every checked number is within its tolerance)",
+    1: "a notebook failed (the report keeps its traceback)",
+    4: "--check: a reproduced or by-construction number left its tolerance",
+}
 
 #: the checkout's notebooks (not shipped in the wheel: pass --notebooks elsewhere)
 NOTEBOOKS_DIR = Path(__file__).resolve().parents[2] / "notebooks"
+#: where the README explains each reading of the thesis (linked from the report)
+READINGS_LINK = "../README.md#where-the-thesis-leaves-a-choice-open-or-contradicts-itself"
+#: packages whose versions the report records
+VERSIONED = (
+    "sunram_lab",
+    "numpy",
+    "scipy",
+    "pandas",
+    "pydicom",
+    "opencv-python-headless",
+    "trimesh",
+    "filterpy",
+    "matplotlib",
+    "nbclient",
+)
 
 
 def notebook_paths(folder: Path = NOTEBOOKS_DIR, only=None) -> list[Path]:
     """Numbered notebooks in ``folder``, in order; ``only`` keeps those whose name starts with
     one of the given prefixes (e.g. ["01", "04"])."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(
+            f"no notebooks folder at {folder}; run from a checkout of sunram_lab or pass "
+            "--notebooks DIR"
+        )
     paths = sorted(p for p in folder.glob("[0-9][0-9]_*.ipynb"))
     if only:
         paths = [p for p in paths if any(p.name.startswith(o) for o in only)]
@@ -45,14 +85,19 @@ def notebook_paths(folder: Path = NOTEBOOKS_DIR, only=None) -> list[Path]:
 
 
 def run_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> Path:
-    """Execute one notebook with reports going to ``out_dir``; write .ipynb and .html there."""
+    """Execute one notebook with reports going to ``out_dir``; write .ipynb and .html there.
+
+    The executed notebook is written even when a cell fails (nbclient's
+    ``CellExecutionError`` then propagates, with the cell's traceback in its message).
+    """
     import nbformat
     from nbclient import NotebookClient
     from nbconvert import HTMLExporter
 
     nb = nbformat.read(path, as_version=4)
-    env_before = os.environ.get("SUNRAM_LAB_REPORTS")
-    os.environ["SUNRAM_LAB_REPORTS"] = str(out_dir)
+    env = {"SUNRAM_LAB_REPORTS": str(out_dir), "PYDEVD_DISABLE_FILE_VALIDATION": "1"}
+    before = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
     try:
         client = NotebookClient(
             nb,
@@ -60,25 +105,31 @@ def run_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> Path:
             kernel_name="python3",
             resources={"metadata": {"path": str(path.parent)}},
         )
-        client.execute()
+        log = out_dir / f"{path.stem}.kernel.log"
+        try:
+            # the kernel's own warnings go to a log beside the notebook, not over the progress bar
+            with open(log, "w") as kernel_stderr:
+                client.execute(stderr=kernel_stderr)
+        finally:
+            nbformat.write(nb, out_dir / path.name)
+            body, _ = HTMLExporter().from_notebook_node(nb)
+            (out_dir / f"{path.stem}.html").write_text(body, encoding="utf-8")
     finally:
-        if env_before is None:
-            os.environ.pop("SUNRAM_LAB_REPORTS", None)
-        else:
-            os.environ["SUNRAM_LAB_REPORTS"] = env_before
-    nbformat.write(nb, out_dir / path.name)
-    body, _ = HTMLExporter().from_notebook_node(nb)
-    html_path = out_dir / f"{path.stem}.html"
-    html_path.write_text(body, encoding="utf-8")
-    return html_path
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return out_dir / f"{path.stem}.html"
 
 
 def collect_comparisons(out_dir: Path) -> pd.DataFrame:
-    """All notebooks' ``comparisons.csv`` in one table."""
-    frames = [pd.read_csv(p) for p in sorted(out_dir.glob("*/comparisons.csv"))]
+    """All notebooks' ``comparisons.csv`` in one table (columns ``report.COLUMNS``)."""
+    frames = [pd.read_csv(p) for p in sorted(Path(out_dir).glob("*/comparisons.csv"))]
+    frames = [f for f in frames if not f.empty]
     if not frames:
-        return pd.DataFrame(columns=["notebook", "quantity", "thesis", "ours", "unit", "source"])
-    return pd.concat(frames, ignore_index=True)
+        return pd.DataFrame(columns=COLUMNS)
+    return pd.concat(frames, ignore_index=True).reindex(columns=COLUMNS)
 
 
 def _fmt(x) -> str:
@@ -89,9 +140,13 @@ def _fmt(x) -> str:
     return f"{x:.4g}"
 
 
+def _text(x) -> str:
+    return "" if pd.isna(x) else str(x)
+
+
 def format_table(table: pd.DataFrame) -> str:
-    """The closing "thesis value | our value" table as fixed-width text."""
-    rows = [("notebook", "quantity", "thesis value", "our value", "unit", "source")]
+    """The closing "thesis value | our value | verdict" table as fixed-width text."""
+    rows = [("notebook", "quantity", "thesis value", "our value", "unit", "verdict")]
     for r in table.itertuples():
         rows.append(
             (
@@ -99,8 +154,8 @@ def format_table(table: pd.DataFrame) -> str:
                 str(r.quantity),
                 _fmt(r.thesis),
                 _fmt(r.ours),
-                "" if pd.isna(r.unit) else str(r.unit),
-                "" if pd.isna(r.source) else str(r.source),
+                _text(r.unit),
+                _text(getattr(r, "verdict", "")),
             )
         )
     widths = [max(len(row[i]) for row in rows) for i in range(6)]
@@ -109,54 +164,196 @@ def format_table(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def _write_index(out_dir: Path, table: pd.DataFrame, runs: list[tuple[str, float, str]]) -> Path:
-    links = "".join(
-        f"<li><a href='{html.escape(n)}.html'>{html.escape(n)}</a> — {secs:.0f} s, {status}</li>"
-        for n, secs, status in runs
+def verdict_counts(table: pd.DataFrame) -> pd.Series:
+    """How many compared numbers carry each verdict (every verdict listed, zeros included)."""
+    counts = table["verdict"].value_counts() if len(table) else pd.Series(dtype=int)
+    return pd.Series({v: int(counts.get(v, 0)) for v in VERDICTS})
+
+
+def check(table: pd.DataFrame) -> list[str]:
+    """One line per checked number outside its tolerance (empty: all within)."""
+    return [
+        f"{r.notebook}: {r.quantity}: ours {r.ours:g} vs thesis {_fmt(r.thesis)} "
+        f"(tolerance {r.tolerance} {_text(r.unit)})"
+        for r in out_of_tolerance(table).itertuples()
+    ]
+
+
+def _versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for name in VERSIONED:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def _figures_html(folder: Path) -> str:
+    captions = {}
+    if (folder / "figures.json").exists():
+        captions = json.loads((folder / "figures.json").read_text())
+    parts = []
+    for name, caption in captions.items():
+        png = folder / f"{name}.png"
+        if not png.exists():
+            continue
+        data = base64.b64encode(png.read_bytes()).decode("ascii")
+        label = html.escape(caption) if caption else f"{html.escape(name)} (ours; no thesis figure)"
+        parts.append(
+            "<figure><img alt='"
+            + html.escape(name)
+            + "' src='data:image/png;base64,"
+            + data
+            + "'><figcaption><b>"
+            + html.escape(name)
+            + "</b> — thesis: "
+            + label
+            + "</figcaption></figure>"
+        )
+    return "".join(parts)
+
+
+_STYLE = (
+    "body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}"
+    "table{border-collapse:collapse;font-size:13px}td,th{border:1px solid #ccc;padding:2px 6px}"
+    "tr.out td{background:#fdd}figure{display:inline-block;width:45%;vertical-align:top;margin:1%}"
+    "figure img{width:100%}figcaption{font-size:12px}"
+    ".reproduced{color:#060}.consistent{color:#046}.documented{color:#850}"
+    ".not{color:#a00}.beyond{color:#555}"
+)
+
+
+def write_index(out_dir: Path, table: pd.DataFrame, runs: list[dict], seconds: float) -> Path:
+    """The self-contained report page: verdicts by notebook, figures inline, run details."""
+    out_dir = Path(out_dir)
+    counts = verdict_counts(table)
+    bad = set(out_of_tolerance(table).index)
+    sections = []
+    for run in runs:
+        name = run["notebook"]
+        rows = table[table["notebook"] == name]
+        body = []
+        for i, r in rows.iterrows():
+            css = str(r["verdict"]).split()[0]
+            row_class = "out" if i in bad else ""
+            body.append(
+                f"<tr class='{row_class}'><td>{html.escape(str(r['quantity']))}</td>"
+                f"<td>{_fmt(r['thesis'])}</td><td>{_fmt(r['ours'])}</td>"
+                f"<td>{html.escape(_text(r['unit']))}</td>"
+                f"<td class='{css}'>{html.escape(str(r['verdict']))}</td>"
+                f"<td>{html.escape(_text(r['tolerance']))}</td>"
+                f"<td>{html.escape(_text(r['reason']))}</td></tr>"
+            )
+        folder = out_dir / name
+        settings = {}
+        if (folder / "settings.json").exists():
+            settings = json.loads((folder / "settings.json").read_text())
+        error = ""
+        if run["status"] != "ok":
+            error = f"<pre>{html.escape(run.get('traceback', ''))}</pre>"
+        sections.append(
+            f"<h2 id='{html.escape(name)}'>{html.escape(name)}</h2>"
+            f"<p>{run['seconds']:.0f} s, {html.escape(run['status'])}; settings "
+            f"{html.escape(json.dumps(settings), quote=False)}; "
+            f"<a href='{html.escape(name)}.html'>the executed notebook</a></p>"
+            + error
+            + "<table><tr><th>quantity</th><th>thesis</th><th>ours</th><th>unit</th>"
+            "<th>verdict</th><th>tolerance</th><th>reason</th></tr>"
+            + "".join(body)
+            + "</table>"
+            + _figures_html(folder)
+        )
+    legend = "".join(
+        f"<li><b>{html.escape(v)}</b> ({counts[v]}): {html.escape(m)}</li>"
+        for v, m in VERDICTS.items()
     )
+    versions = ", ".join(f"{k} {v}" for k, v in _versions().items())
     doc = (
-        "<html><head><meta charset='utf-8'><title>sunram_lab: reproduced results</title></head>"
-        "<body><h1>sunram_lab — reproduced results of Kuijper 2024</h1>"
-        f"<h2>Notebooks</h2><ul>{links}</ul>"
-        "<h2>Thesis value | our value</h2>"
-        f"{table.to_html(index=False, na_rep='—', float_format=lambda v: f'{v:.4g}')}"
-        "</body></html>"
+        "<!DOCTYPE html><html><head><meta charset='utf-8'>"
+        f"<title>sunram_lab: reproduced results</title><style>{_STYLE}</style></head><body>"
+        "<h1>sunram_lab — the results of Kuijper 2024, reproduced</h1>"
+        f"<p>{len(table)} numbers compared in {len(runs)} notebooks, run in {seconds:.0f} s "
+        f"on {time.strftime('%Y-%m-%d %H:%M')}; {versions}.</p>"
+        f"<ul>{legend}</ul><p>Each reading of the thesis is explained in the README's "
+        f"<a href='{READINGS_LINK}'>readings and inconsistencies table</a>.</p>"
+        + "".join(sections)
+        + "</body></html>"
     )
     path = out_dir / "index.html"
     path.write_text(doc, encoding="utf-8")
     return path
 
 
-def reproduce(out_dir: Path, only=None, timeout_s: int = 1800) -> int:
-    """Run the notebooks, write the reports, print the closing table; 0 when all ran."""
+def _failure_text(exc: BaseException) -> str:
+    """The whole failure: a cell's error output as nbclient reports it, or the traceback."""
+    from nbclient.exceptions import CellExecutionError
+
+    if isinstance(exc, CellExecutionError):
+        return str(exc)
+    return "".join(traceback.format_exception(exc))
+
+
+def reproduce(
+    out_dir: Path,
+    only=None,
+    timeout_s: int = 1800,
+    notebooks: Path = NOTEBOOKS_DIR,
+    check_tolerances: bool = False,
+) -> int:
+    """Run the notebooks, write the reports, print the closing table; the exit status."""
     from tqdm import tqdm
 
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = notebook_paths(only=only)
-    runs, failed = [], []
-    bar = tqdm(paths, desc="notebooks", unit="nb", file=sys.stderr)
+    paths = notebook_paths(notebooks, only=only)
+    runs = []
+    start = time.perf_counter()
+    bar = tqdm(paths, desc="notebooks", unit="nb", file=sys.stderr, dynamic_ncols=True)
     for path in bar:
         bar.set_postfix_str(path.stem)
         t0 = time.perf_counter()
+        run = {"notebook": path.stem, "status": "ok", "traceback": ""}
         try:
             run_notebook(path, out_dir, timeout_s)
-            status = "ok"
-        except Exception as exc:  # report every notebook, then fail the run
-            status = f"FAILED: {type(exc).__name__}: {str(exc).strip().splitlines()[-1][:300]}"
-            failed.append(path.name)
-        runs.append((path.stem, time.perf_counter() - t0, status))
+        except Exception as exc:  # noqa: BLE001 - every notebook is reported, then the run fails
+            lines = str(exc).strip().splitlines() or [type(exc).__name__]
+            run["status"] = f"FAILED: {type(exc).__name__}: {lines[-1]}"
+            run["traceback"] = _failure_text(exc)
+            (out_dir / path.stem).mkdir(exist_ok=True)
+            (out_dir / path.stem / "failure.txt").write_text(run["traceback"])
+        run["seconds"] = time.perf_counter() - t0
+        runs.append(run)
+    bar.close()
     table = collect_comparisons(out_dir)
+    table = table[table["notebook"].isin([r["notebook"] for r in runs])].reset_index(drop=True)
     table.to_csv(out_dir / "comparisons.csv", index=False)
-    index = _write_index(out_dir, table, runs)
+    index = write_index(out_dir, table, runs, time.perf_counter() - start)
     print()
-    for name, secs, status in runs:
-        print(f"{name}: {status} ({secs:.0f} s)")
+    for run in runs:
+        print(f"{run['notebook']}: {run['status']} ({run['seconds']:.0f} s)")
     print(f"\nreport: {index}\n")
     print(format_table(table))
+    print("\nverdicts: " + ", ".join(f"{v} {n}" for v, n in verdict_counts(table).items()))
+    failed = [r["notebook"] for r in runs if r["status"] != "ok"]
     if failed:
-        print(f"\n{len(failed)} notebook(s) failed: {', '.join(failed)}", file=sys.stderr)
+        print(
+            f"\n{len(failed)} notebook(s) failed: {', '.join(failed)} (tracebacks in the report)",
+            file=sys.stderr,
+        )
         return 1
+    if check_tolerances:
+        return _report_check(table)
+    return 0
+
+
+def _report_check(table: pd.DataFrame) -> int:
+    problems = check(table)
+    if problems:
+        print("\nout of tolerance:\n  " + "\n  ".join(problems), file=sys.stderr)
+        return 4
+    n = int(table["verdict"].isin(("reproduced", "consistent by construction")).sum())
+    print(f"\ncheck: all {n} reproduced / by-construction numbers within their tolerances")
     return 0
 
 
@@ -164,7 +361,36 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="reports", help="output folder (default: reports/)")
     parser.add_argument("--only", nargs="*", help="notebook prefixes to run, e.g. 01 04")
     parser.add_argument("--timeout", type=int, default=1800, help="seconds per notebook cell")
+    parser.add_argument(
+        "--notebooks", type=Path, default=NOTEBOOKS_DIR, help="folder of the numbered notebooks"
+    )
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="exit 4 when a reproduced or by-construction number left its tolerance",
+    )
+    parser.add_argument(
+        "--check-only",
+        type=Path,
+        metavar="DIR",
+        help="check the comparisons of a report already written in DIR; run nothing",
+    )
 
 
 def run(args) -> int:
-    return reproduce(Path(args.out), only=args.only, timeout_s=args.timeout)
+    if args.check_only is not None:
+        path = args.check_only / "comparisons.csv"
+        if not path.is_file():
+            print(
+                f"sunram-lab reproduce: no {path}; run `sunram-lab reproduce` first",
+                file=sys.stderr,
+            )
+            return 1
+        return _report_check(pd.read_csv(path))
+    return reproduce(
+        Path(args.out),
+        only=args.only,
+        timeout_s=args.timeout,
+        notebooks=args.notebooks,
+        check_tolerances=args.check,
+    )

@@ -238,7 +238,9 @@ def otsu_alone_study(recipes, robot=None):
     Returns a pandas DataFrame, one row per scan: ``thesis_candidates``, ``thesis_otsu_ok``,
     ``thesis_ok`` (Otsu and labelling),
     ``ours_calibrated``, ``ours_found``, ``ours_error_mm`` (mean localisation error vs truth),
-    ``ours_threshold_factor``, ``ours_error`` (the message when it failed).
+    ``ours_threshold_factor`` (below 1: our automatic recovery lowered Otsu's threshold),
+    ``ours_candidates`` (more than six: debris, resolved by the correspondence), ``ours_error``
+    (the message when it failed).
     """
     import pandas as pd
 
@@ -264,6 +266,7 @@ def otsu_alone_study(recipes, robot=None):
                 ours_found=int(cal.found.sum()),
                 ours_error_mm=float(np.nanmean(err)),
                 ours_threshold_factor=cal.detection.threshold_factor,
+                ours_candidates=len(cal.detection.candidates),
                 ours_error="",
             )
         rows.append(row)

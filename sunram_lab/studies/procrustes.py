@@ -14,7 +14,13 @@ from scipy import stats
 from ..robot.model import SUNRAM7
 from .marker_detection import marker_names_or_default
 
-__all__ = ["table_iv", "residual_anova"]
+__all__ = [
+    "table_iv",
+    "residual_anova",
+    "anova_from_summary",
+    "printed_table_iv_checks",
+    "tukey_p",
+]
 
 
 def table_iv(markers, printed_trials, markers_rbf_mm=None, marker_names=None):
@@ -73,3 +79,71 @@ def residual_anova(markers, marker_names=None):
         columns=["marker a", "marker b", "p (Tukey HSD)"],
     )
     return anova, pairs
+
+
+def anova_from_summary(means, sds, n: int, names=None):
+    """One-way ANOVA and Tukey HSD from per-group means, SDs and a common group size ``n``.
+
+    What III-3's tests give when recomputed from the per-marker values the thesis prints
+    (Table IV's AAT mean and SD per marker over 15 trials, or Table III's): F = MSB / MSW with
+    MSB = n Σ (m_i − m̄)² / (k − 1), MSW = Σ (n − 1) s_i² / (N − k); Tukey's q for each pair
+    |m_a − m_b| / sqrt(MSW / n) against the studentized range (k, N − k).
+
+    Returns (F, p, pairs): pairs a DataFrame "marker a", "marker b", "p (Tukey HSD)".
+    """
+    m = np.asarray(means, float)
+    s = np.asarray(sds, float)
+    k = len(m)
+    names = marker_names_or_default(names)
+    msb = n * np.sum((m - m.mean()) ** 2) / (k - 1)
+    msw = np.sum((n - 1) * s**2) / (n * k - k)
+    f = msb / msw
+    p = float(stats.f.sf(f, k - 1, n * k - k))
+    rows = []
+    for a in range(k):
+        for b in range(a + 1, k):
+            q = abs(m[a] - m[b]) / np.sqrt(msw / n)
+            rows.append((names[a], names[b], float(stats.studentized_range.sf(q, k, n * k - k))))
+    return float(f), p, pd.DataFrame(rows, columns=["marker a", "marker b", "p (Tukey HSD)"])
+
+
+def printed_table_iv_checks(table_iv_printed: pd.DataFrame) -> pd.DataFrame:
+    """Table IV's AAM rows recomputed from its own printed positions, per printed trial.
+
+    Columns: the printed AAM mean and SD; the mean of the six markers' errors |fitted − GT|
+    (matches the printed mean); their sample SD (does not match the printed SD); and the
+    population SD of the 18 signed per-axis differences, the reading that gives the printed
+    SD row within its rounding.
+    """
+    t = table_iv_printed
+    markers = t[t["marker"] != "AAM"]
+    aam = t[t["marker"] == "AAM"].set_index("axis")
+    trials = [c for c in t.columns if c.startswith("trial_")]
+    rows = []
+    for trial in trials:
+        signed = (markers[trial] - markers["gt_mm"]).to_numpy(float)
+        per_marker = np.linalg.norm(signed.reshape(-1, 3), axis=1)
+        rows.append(
+            {
+                "trial": trial,
+                "AAM mean, printed": float(aam.loc["error_mean_mm", trial]),
+                "mean of marker errors": per_marker.mean(),
+                "AAM SD, printed": float(aam.loc["error_sd_mm", trial]),
+                "SD of marker errors": per_marker.std(ddof=1),
+                "population SD of signed axis errors": signed.std(ddof=0),
+            }
+        )
+    return pd.DataFrame(rows).set_index("trial")
+
+
+def tukey_p(pairs: pd.DataFrame, a: str, b: str) -> float:
+    """Tukey HSD p of the pair (a, b) from a ``residual_anova`` / ``anova_from_summary`` table."""
+    hit = pairs[
+        ((pairs["marker a"] == a) & (pairs["marker b"] == b))
+        | ((pairs["marker a"] == b) & (pairs["marker b"] == a))
+    ]
+    if len(hit) != 1:
+        raise KeyError(
+            f"no pair ({a}, {b}) in the table; markers: {sorted(set(pairs['marker a']))}"
+        )
+    return float(hit["p (Tukey HSD)"].iloc[0])

@@ -1,0 +1,126 @@
+"""``sunram-lab reproduce``: verdicts in the report, --check that fails on a perturbed number,
+a self-contained index.html, and failures that keep their traceback."""
+
+from __future__ import annotations
+
+import nbformat
+import pandas as pd
+import pytest
+
+from sunram_lab.cli import main, reproduce
+from sunram_lab.report import Report
+
+
+def _notebook(folder, name, source):
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_code_cell(source)]
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
+    path = folder / f"{name}.ipynb"
+    nbformat.write(nb, path)
+    return path
+
+
+TINY = (
+    "import matplotlib\n"
+    "matplotlib.use('Agg')\n"
+    "import matplotlib.pyplot as plt\n"
+    "from sunram_lab.report import Report\n"
+    "r = Report('98_tiny', settings={'SEED': 3})\n"
+    "r.compare('answer', thesis=42, ours=6 * 7 + OFFSET, verdict='reproduced', tolerance=0.5)\n"
+    "r.compare('ours only', thesis=None, ours=1.0, verdict='beyond the thesis')\n"
+    "fig, ax = plt.subplots(); ax.plot([0, 1]); r.figure(fig, 'fig_9')\n"
+)
+
+
+@pytest.fixture
+def notebooks(tmp_path):
+    folder = tmp_path / "notebooks"
+    folder.mkdir()
+    return folder
+
+
+def test_a_run_writes_verdicts_an_inline_page_and_passes_its_check(notebooks, tmp_path, capsys):
+    _notebook(notebooks, "98_tiny", "OFFSET = 0\n" + TINY)
+    out = tmp_path / "reports"
+    assert main(["reproduce", "--notebooks", str(notebooks), "--out", str(out), "--check"]) == 0
+    table = pd.read_csv(out / "comparisons.csv")
+    assert list(table["verdict"]) == ["reproduced", "beyond the thesis"]
+    assert bool(table.loc[0, "within"])
+    page = (out / "index.html").read_text()
+    assert "data:image/png;base64," in page  # the figure inline: the page stands alone
+    assert "Fig. 9: the Sunram 7" in page  # beside its thesis caption
+    assert '{"SEED": 3}' in page and "numpy" in page
+    printed = capsys.readouterr().out
+    assert "verdicts: reproduced 1" in printed and "beyond the thesis 1" in printed
+
+
+def test_check_fails_when_a_reproduced_number_is_perturbed(notebooks, tmp_path, capsys):
+    _notebook(notebooks, "98_tiny", "OFFSET = 0.8\n" + TINY)  # 42.8: outside ±0.5
+    out = tmp_path / "reports"
+    assert main(["reproduce", "--notebooks", str(notebooks), "--out", str(out), "--check"]) == 4
+    assert "answer: ours 42.8 vs thesis 42" in capsys.readouterr().err
+    assert main(["reproduce", "--check-only", str(out)]) == 4
+    assert main(["reproduce", "--notebooks", str(notebooks), "--out", str(out)]) == 0
+
+
+def test_a_failing_notebook_keeps_its_traceback(notebooks, tmp_path, capsys):
+    _notebook(notebooks, "97_broken", "def inner():\n    raise KeyError('no such key')\ninner()\n")
+    out = tmp_path / "reports"
+    assert main(["reproduce", "--notebooks", str(notebooks), "--out", str(out)]) == 1
+    failure = (out / "97_broken" / "failure.txt").read_text()
+    assert "inner()" in failure and "KeyError" in failure  # the whole traceback, not its tail
+    assert "no such key" in (out / "index.html").read_text()
+    assert (out / "97_broken.ipynb").exists()  # the executed notebook, up to the failure
+
+
+def test_format_table_marks_missing_thesis_values():
+    table = pd.DataFrame(
+        [
+            {
+                "notebook": "01_x",
+                "quantity": "q",
+                "thesis": None,
+                "ours": 1.5,
+                "unit": "mm",
+                "source": "s",
+                "verdict": "beyond the thesis",
+            }
+        ]
+    )
+    assert "—" in reproduce.format_table(table)
+
+
+def test_notebook_paths_rejects_unknown_prefix():
+    with pytest.raises(FileNotFoundError, match="no notebooks matching"):
+        reproduce.notebook_paths(only=["98"])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"verdict": "roughly"}, "verdict must be one of"),
+        ({"verdict": "reproduced"}, "needs a tolerance"),
+        ({"verdict": "documented deviation"}, "needs a one-line reason"),
+        ({"verdict": "reproduced", "tolerance": -1}, "finite number >= 0"),
+    ],
+)
+def test_report_rejects_a_comparison_without_its_verdict(tmp_path, monkeypatch, kwargs, message):
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    r = Report("96_reject")
+    with pytest.raises(ValueError, match=message):
+        r.compare("q", thesis=1.0, ours=1.0, **kwargs)
+
+
+def test_report_check_names_the_number_out_of_tolerance(tmp_path, monkeypatch):
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    r = Report("95_check")
+    r.compare("fine", thesis=1.0, ours=1.2, verdict="reproduced", tolerance=0.5)
+    r.compare(
+        "drifted", thesis=None, ours=0.3, verdict="consistent by construction", tolerance=(0.0, 0.1)
+    )
+    with pytest.raises(AssertionError, match="drifted: ours 0.3"):
+        r.check()
