@@ -312,11 +312,12 @@ def test_pydicom_mr_small_transfer_syntaxes_load(tmp_path, name):
     )
 
 
-def test_pydicom_jpeg_ls_without_plugin_names_syntax_and_fix(tmp_path):
-    import importlib.util
+def test_pydicom_jpeg_ls_without_plugin_names_syntax_and_fix(tmp_path, monkeypatch):
+    """Runs whether or not a JPEG-LS plugin is installed (the test extra brings pyjpegls):
+    pydicom's JPEG-LS decoder is given no available plugin for the test."""
+    from pydicom.pixels.decoders import JPEGLSLosslessDecoder
 
-    if any(importlib.util.find_spec(m) for m in ("jpeg_ls", "pylibjpeg", "gdcm")):
-        pytest.skip("a JPEG-LS decoder plugin is installed")
+    monkeypatch.setattr(JPEGLSLosslessDecoder, "_available", {})
     stack_from_testfile("MR_small_jpeg_ls_lossless.dcm", tmp_path)
     with pytest.raises(DicomError, match=r"slice0: cannot decode .*JPEG-LS Lossless.*pip install"):
         read_series(tmp_path)
@@ -542,3 +543,34 @@ def test_same_uids_give_identical_files(tmp_path, oblique_volume):
     assert [f.read_bytes() for f in a] == [f.read_bytes() for f in b]
     sops = {pydicom.dcmread(f).SOPInstanceUID for f in a}
     assert len(sops) == len(a)
+
+
+# ------------------------------------------------------------------------------ reproducible files
+
+
+def test_write_series_twice_gives_byte_identical_files(tmp_path, oblique_volume):
+    """UIDs, dates and pixel scaling derive from the volume: the same volume, the same bytes."""
+    a = write_series(oblique_volume, tmp_path / "a")
+    b = write_series(oblique_volume, tmp_path / "b")
+    assert [f.name for f in a] == [f.name for f in b]
+    for fa, fb in zip(a, b, strict=True):
+        assert fa.read_bytes() == fb.read_bytes(), fa.name
+
+
+def test_write_enhanced_twice_gives_byte_identical_files(tmp_path, oblique_volume):
+    a = write_enhanced(oblique_volume, tmp_path / "a.dcm", per_frame_geometry=True)
+    b = write_enhanced(oblique_volume, tmp_path / "b.dcm", per_frame_geometry=True)
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_written_uids_follow_the_content(tmp_path, oblique_volume):
+    """Reproducible, not constant: a different volume gets different UIDs."""
+    other = Volume(
+        oblique_volume.voxels + 1.0, oblique_volume.spacing_mm, oblique_volume.pcs_from_dcs
+    )
+    uids = []
+    for n, vol in enumerate((oblique_volume, other)):
+        ds = pydicom.dcmread(write_enhanced(vol, tmp_path / f"e{n}.dcm"))
+        first = pydicom.dcmread(write_series(vol, tmp_path / f"s{n}")[0])
+        uids.append((ds.SOPInstanceUID, ds.SeriesInstanceUID, first.SOPInstanceUID))
+    assert all(x != y for x, y in zip(*uids, strict=True))

@@ -1,18 +1,19 @@
 """read_series: choosing among several series, rounded orientations, the missing-slice message,
-an independent check of voxel positions against DICOM's own formula, real Enhanced MR files and
-an unknown transfer syntax."""
+an independent check of voxel positions against DICOM's own formula, Enhanced MR files written by
+another tool (highdicom) and an unknown transfer syntax."""
 
 from __future__ import annotations
 
 import re
 import shutil
-import warnings
 
+import highdicom
 import numpy as np
 import pydicom
 import pytest
 from imaging_synth import edit, make_volume, oblique_rotation
 from scipy import ndimage
+from scipy.spatial.transform import Rotation
 
 from sunram_lab import frames
 from sunram_lab.errors import DicomError
@@ -280,42 +281,96 @@ def test_oblique_shuffled_anisotropic_twin_of_an_axial_series(tmp_path, rng):
 # ------------------------------------------------------------------------------ real files
 
 
-def test_pydicom_enhanced_mr_files_if_available():
-    """pydicom's emri_small*.dcm (real Enhanced MR, 10 frames) when its data package or cache
-    has them; each loads with the frames' own geometry or raises DicomError naming the file."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # "download failures" when offline
-        paths = pydicom.data.get_testdata_files("emri*")
-    if not paths:
-        pytest.skip(
-            "pydicom's Enhanced MR test files (emri_small*.dcm) are not installed and could not "
-            "be downloaded (`pip install pydicom-data` or run online once to cache them)"
-        )
-    loaded = 0
-    for path in paths:
-        name = path.rsplit("/", 1)[-1]
-        try:
-            vol = read_series(path)
-        except DicomError as exc:
-            assert name in str(exc), exc
-            continue
-        ds = pydicom.dcmread(path)
-        assert vol.shape == (int(ds.NumberOfFrames), int(ds.Rows), int(ds.Columns))
-        positions = [
-            np.array([float(v) for v in item.PlanePositionSequence[0].ImagePositionPatient], float)
-            for item in ds.PerFrameFunctionalGroupsSequence
-        ]
-        first = vol.pcs_from_dcs[:3, 3]
-        assert min(np.abs(p - first).max() for p in positions) < 1e-6
-        loaded += 1
-    print(f"{loaded} of {len(paths)} emri files loaded; the others raised a named DicomError")
+# Enhanced MR written by another tool: highdicom's Legacy Converted Enhanced MR Image, built
+# from single-frame MR datasets written here field by field with pydicom (not our writer).
+# pydicom-data's emri_small*.dcm were considered: they are Enhanced MR, but carry no
+# functional groups at all (no PlanePositionSequence, PlaneOrientationSequence or
+# PixelMeasuresSequence), so no geometry can be checked against them.
+
+_ENH_ROT = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()  # oblique
+_ENH_SPACING_MM = (2.5, 0.8, 1.1)  # slice, row, column: anisotropic
+_ENH_ORIGIN_MM = np.array([-40.0, 25.0, 12.0])
+
+
+def _legacy_mr_slices(rng, n=7, rows=9, cols=11, per_frame_rescale=False):
+    """Single-frame MR datasets (shuffled) and the expected (K, I, J) values, sorted along n."""
+    from pydicom.dataset import Dataset, FileMetaDataset
+
+    r, c = _ENH_ROT[:, 0], _ENH_ROT[:, 1]
+    normal = np.cross(r, c)
+    dk, drow, dcol = _ENH_SPACING_MM
+    stored = rng.integers(0, 4000, (n, rows, cols)).astype(np.uint16)
+    intercepts = -10.0 + 3.0 * np.arange(n) if per_frame_rescale else np.full(n, -10.0)
+    uid = "1.2.826.0.1.3680043.9.7.80"
+    out = []
+    for k in rng.permutation(n):
+        ds = Dataset()
+        ds.file_meta = FileMetaDataset()
+        ds.file_meta.TransferSyntaxUID = pydicom.uid.ExplicitVRLittleEndian
+        ds.SOPClassUID = pydicom.uid.MRImageStorage
+        ds.SOPInstanceUID = f"{uid}.4.{k + 1}"
+        ds.StudyInstanceUID, ds.SeriesInstanceUID = f"{uid}.1", f"{uid}.2"
+        ds.FrameOfReferenceUID = f"{uid}.3"
+        ds.Modality, ds.Manufacturer, ds.ImageType = "MR", "test", ["ORIGINAL", "PRIMARY"]
+        ds.PatientID, ds.PatientName, ds.PatientBirthDate, ds.PatientSex = "P", "Phantom^Q", "", "O"
+        ds.StudyDate, ds.StudyTime, ds.StudyID = "20240101", "120000", "1"
+        ds.AccessionNumber, ds.ReferringPhysicianName = "", ""
+        ds.SeriesNumber, ds.InstanceNumber = 3, int(k) + 1
+        ds.ImageOrientationPatient = [f"{v:.6f}" for v in np.r_[r, c]]
+        ds.ImagePositionPatient = [f"{v:.4f}" for v in _ENH_ORIGIN_MM + k * dk * normal]
+        ds.PixelSpacing, ds.SliceThickness = [drow, dcol], dk
+        ds.Rows, ds.Columns, ds.SamplesPerPixel = rows, cols, 1
+        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 12, 11, 0
+        ds.PhotometricInterpretation = "MONOCHROME2"
+        ds.RescaleSlope, ds.RescaleIntercept = "0.5", f"{intercepts[k]:g}"
+        ds.PixelData = stored[k].tobytes()
+        out.append(ds)
+    return out, stored * 0.5 + intercepts[:, None, None]
+
+
+@pytest.mark.parametrize(
+    "transfer_syntax",
+    [pydicom.uid.ExplicitVRLittleEndian, pydicom.uid.RLELossless, pydicom.uid.JPEGLSLossless],
+)
+@pytest.mark.parametrize("per_frame_rescale", [False, True])
+def test_enhanced_mr_written_by_highdicom(tmp_path, rng, transfer_syntax, per_frame_rescale):
+    """Geometry (per-frame PlanePositionSequence, shared orientation and pixel measures) and
+    rescaled values of a multi-frame file written by highdicom, against DICOM's own formula
+    P(k, i, j) = IPP_k + j·Δc·r + i·Δr·c on the single-frame sources."""
+    legacy, expected = _legacy_mr_slices(rng, per_frame_rescale=per_frame_rescale)
+    enhanced = highdicom.legacy.LegacyConvertedEnhancedMRImage(
+        legacy,
+        series_instance_uid="1.2.826.0.1.3680043.9.7.81",
+        series_number=4,
+        sop_instance_uid="1.2.826.0.1.3680043.9.7.82",
+        instance_number=1,
+        transfer_syntax_uid=transfer_syntax,
+        include_dimension_index=False,  # keep the shuffled frame order
+    )
+    enhanced.save_as(tmp_path / "enhanced.dcm")
+    ds = pydicom.dcmread(tmp_path / "enhanced.dcm")
+    assert ds.SOPClassUID == "1.2.840.10008.5.1.4.1.1.4.4" and int(ds.NumberOfFrames) == 7
+    assert "PlanePositionSequence" in ds.PerFrameFunctionalGroupsSequence[0]
+    vol = read_series(tmp_path / "enhanced.dcm")
+    assert vol.shape == (7, 9, 11)
+    np.testing.assert_allclose(vol.spacing_mm, _ENH_SPACING_MM, atol=1e-3)
+    np.testing.assert_array_equal(vol.voxels, expected.astype(np.float32))
+    rows, cols = np.arange(9), np.arange(11)
+    i, j = np.meshgrid(rows, cols, indexing="ij")
+    for src in legacy:
+        k = int(src.InstanceNumber) - 1  # written at origin + k·Δk·n: sorted index k
+        ipp = np.array([float(v) for v in src.ImagePositionPatient])
+        iop = np.array([float(v) for v in src.ImageOrientationPatient])
+        dicom = ipp + (j * 1.1)[..., None] * iop[:3] + (i * 0.8)[..., None] * iop[3:]
+        index = np.stack([np.full_like(i, k), i, j], axis=-1)
+        np.testing.assert_allclose(vol.pcs_from_index(index), dicom, atol=1e-3)
 
 
 # ------------------------------------------------------------------------------ decoding
 
 
 def test_unknown_private_transfer_syntax_cannot_be_decoded(series_dir):
-    """Runs everywhere (unlike the JPEG-LS test, skipped when a decoder is installed)."""
+    """A transfer syntax no plugin can know (the JPEG-LS test removes a known one's plugin)."""
     folder, files, _ = series_dir
     private = "1.2.826.0.1.3680043.9.7.999.1"
     edit(files[1], lambda ds: setattr(ds.file_meta, "TransferSyntaxUID", private))

@@ -65,7 +65,6 @@ def test_cli_list(capsys):
 
 
 def test_cli_build_one_scan_then_skip(tmp_path, capsys):
-    pytest.importorskip("sunram_lab.imaging.dicom")
     argv = ["datasets", "build", "--out", str(tmp_path), "--set", "stress", "--scan", "snr8"]
     assert cli.main(argv) == 0
     folder = tmp_path / "stress" / "snr8"

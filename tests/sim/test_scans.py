@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from sunram_lab import frames
+from sunram_lab.imaging.dicom import read_series
 from sunram_lab.sim import scans
 from sunram_lab.sim.scans import ScanRecipe, render_calibration_scan
 
@@ -174,12 +175,11 @@ def test_bad_recipe_fields_raise():
 
 
 def test_dicom_round_trip_keeps_geometry(tmp_path):
-    dicom = pytest.importorskip("sunram_lab.imaging.dicom")
     recipe = ScanRecipe(
         name="rt", seed=6, orientation="oblique", voxel_mm=(3.0, 2.0, 2.5), supersample_mm=1.0
     )
     folder, truth = scans.write_scan(recipe, tmp_path / "rt")
-    vol = dicom.read_series(folder / "dicom")
+    vol = read_series(folder / "dicom")
     ref, _ = render_calibration_scan(recipe)
     assert vol.shape == ref.shape
     np.testing.assert_allclose(vol.spacing_mm, ref.spacing_mm, atol=1e-4)

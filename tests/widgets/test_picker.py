@@ -215,7 +215,8 @@ def test_ipympl_click_sets_the_target():
     import subprocess
     import sys
 
-    pytest.importorskip("ipympl")
+    import ipympl  # noqa: F401  a dependency: a missing one is an error here, not a skip
+
     out = subprocess.run(
         [sys.executable, "-c", IPYMPL_CLICK], capture_output=True, text=True, timeout=120
     )
