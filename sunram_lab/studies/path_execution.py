@@ -28,8 +28,11 @@ Here, on the twin:
 
 What is reproduced how: the planned path's 8.81 mm and 7.48° are **consistent by construction**
 (the two free terms of the error model, J3's shortfall and the deflection, are fitted to them by
-``fit_thesis_preset``); its SD and the segmentation's 1.28 mm / 4.31° are **independent** (they
-follow from the geometry and the segmenter).
+``fit_thesis_preset``). Its SD (1.93 mm) is not fitted and comes out at about 1.57 mm: a
+**documented deviation** (the SD grows with the insertion depth, 32 mm in the twin's phantom,
+which the thesis does not print). The segmentation's 1.28 ± 0.61 mm and 4.31° are shown beside
+ours (about 0.7 mm and 1-2°), a documented deviation: the twin's artefact is ideal and its
+needle known.
 """
 
 from __future__ import annotations
@@ -398,50 +401,64 @@ def path_metrics(run: ExecutionRun) -> dict:
 
 
 def comparison_table(run: ExecutionRun) -> pd.DataFrame:
-    """III-5's four published numbers (with the SDs) beside this run's."""
+    """III-5's published numbers (with the SDs) beside this run's, each with its verdict
+    (the ``report`` vocabulary) and the reason."""
     m = path_metrics(run)
+    fitted = "the J3 shortfall and deflection terms are fitted to this number"
+    seg = (
+        "the twin's artefact is ideal (no distortion) and the physical needle is known; the "
+        "thesis's 1.28 mm / 4.31° are a YOLOv8 model on a real phantom against a hand-picked "
+        "needle"
+    )
     rows = [
         (
             "planned path: mean orthogonal distance",
             "path_planned_distance_mean",
             "planned_distance_mean_mm",
             "mm",
-            "consistent by construction (fitted)",
+            "consistent by construction",
+            fitted,
         ),
         (
             "planned path: SD of the distance",
             "path_planned_distance_sd",
             "planned_distance_sd_mm",
             "mm",
-            "independent",
+            "documented deviation",
+            "not fitted: it grows with the insertion depth, 32 mm in our phantom; the thesis's "
+            "depth is not printed",
         ),
         (
             "planned path: angle",
             "path_planned_angle",
             "planned_angle_deg",
             "deg",
-            "consistent by construction (fitted)",
+            "consistent by construction",
+            fitted,
         ),
         (
             "segmented tips: mean orthogonal distance",
             "path_segmented_distance_mean",
             "segmented_distance_mean_mm",
             "mm",
-            "independent",
+            "documented deviation",
+            seg,
         ),
         (
             "segmented tips: SD of the distance",
             "path_segmented_distance_sd",
             "segmented_distance_sd_mm",
             "mm",
-            "independent",
+            "documented deviation",
+            seg,
         ),
         (
             "segmented tips: angle of their line",
             "path_segmented_angle",
             "segmented_angle_deg",
             "deg",
-            "independent",
+            "documented deviation",
+            seg,
         ),
     ]
     return pd.DataFrame(
@@ -451,9 +468,10 @@ def comparison_table(run: ExecutionRun) -> pd.DataFrame:
                 "thesis": thesis.value(k),
                 "ours": m.get(ours, np.nan),
                 "unit": u,
-                "how": how,
+                "verdict": v,
+                "reason": r,
             }
-            for q, k, ours, u, how in rows
+            for q, k, ours, u, v, r in rows
         ]
     )
 
