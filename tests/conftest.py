@@ -1,5 +1,10 @@
-"""Shared test settings: hypothesis is seeded and bounded so CI runs are repeatable."""
+"""Shared test settings (hypothesis seeded and bounded, so CI runs are repeatable) and the
+one way transforms are compared: by their error in mm at points that matter and in degrees."""
 
+import itertools
+
+import numpy as np
+import pytest
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -10,3 +15,46 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile("sunram")
+
+
+def transform_error(a, b, points_mm):
+    """How far two 4x4 transforms ``to_from_from`` disagree, in the units that matter.
+
+    Parameters
+    ----------
+    a, b : (4, 4) rigid or similarity transforms, mm.
+    points_mm : (N, 3) points in the transforms' source frame (e.g. the corners of a scan's
+        field of view in PCS), mm.
+
+    Returns
+    -------
+    max_mm : the largest distance |a·p − b·p| over the points, mm.
+    angle_deg : the angle of the rotation between a's and b's rotations (scale removed), deg.
+    """
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    p = np.asarray(points_mm, float).reshape(-1, 3)
+    pa = p @ a[:3, :3].T + a[:3, 3]
+    pb = p @ b[:3, :3].T + b[:3, 3]
+    ra = a[:3, :3] / np.cbrt(np.linalg.det(a[:3, :3]))
+    rb = b[:3, :3] / np.cbrt(np.linalg.det(b[:3, :3]))
+    cos = np.clip((np.trace(ra.T @ rb) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.linalg.norm(pa - pb, axis=1).max()), float(np.degrees(np.arccos(cos)))
+
+
+def box_corners_mm(lo, hi):
+    """(8, 3) corners of the axis-aligned box [lo, hi] (mm)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    return np.array(
+        [[(lo, hi)[s][k] for k, s in enumerate(c)] for c in itertools.product((0, 1), repeat=3)]
+    )
+
+
+@pytest.fixture(name="transform_error")
+def _transform_error_fixture():
+    """``transform_error(a, b, points_mm) -> (max_mm, angle_deg)`` (see the function)."""
+    return transform_error
+
+
+@pytest.fixture(name="box_corners_mm")
+def _box_corners_fixture():
+    return box_corners_mm

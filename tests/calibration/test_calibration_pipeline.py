@@ -17,6 +17,10 @@ NAMES = SUNRAM7.marker_names
 CLEAN_MM = 0.1
 NOISY_MM = 0.3
 WORST_MM = 0.6
+#: a fitted rbf_from_pcs against the truth: largest error over the field of view's corners and
+#: rotation error (clean scans; noisy, cut or incomplete ones)
+FOV_CLEAN_MM, ANGLE_CLEAN_DEG = 0.1, 0.05
+FOV_NOISY_MM, ANGLE_NOISY_DEG = 0.3, 0.1
 
 
 def moved_markers(rng, noise_mm=0.3):
@@ -63,18 +67,26 @@ def test_correspondence_names_what_was_found():
 # -- the chain -----------------------------------------------------------------------------
 
 
+def fov_corners_pcs_mm(vol, box_corners_mm):
+    """(8, 3) PCS corners of the scan's field of view: the points a calibration must serve."""
+    return frames.apply(vol.pcs_from_dcs, box_corners_mm([0, 0, 0], vol.extent_dcs_mm))
+
+
 def located_errors(cal, truth):
     return np.linalg.norm(cal.markers_dcs_mm - truth["markers_dcs_mm"], axis=1)
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_clean_scan_calibrates_to_truth(seed):
+def test_clean_scan_calibrates_to_truth(seed, transform_error, box_corners_mm):
     rng = np.random.default_rng(seed)
     vol, truth = calibration_scene(rng, MARKERS)
     cal = calibration.calibrate(vol)
     err = located_errors(cal, truth)
     assert cal.found.all() and np.mean(err) < CLEAN_MM
-    np.testing.assert_allclose(cal.rbf_from_pcs, truth["rbf_from_pcs"], atol=0.05)
+    max_mm, angle_deg = transform_error(
+        cal.rbf_from_pcs, truth["rbf_from_pcs"], fov_corners_pcs_mm(vol, box_corners_mm)
+    )
+    assert max_mm < FOV_CLEAN_MM and angle_deg < ANGLE_CLEAN_DEG
     np.testing.assert_allclose(cal.rbf_from_dcs, cal.rbf_from_pcs @ vol.pcs_from_dcs)
     assert cal.fre_mm < CLEAN_MM and cal.warnings == ()
     assert 0 < cal.expected_tre_at_phantom_mm < cal.fre_mm
@@ -99,18 +111,21 @@ def test_marker_touching_phantom():
     assert np.max(err) < WORST_MM
 
 
-def test_one_marker_missing():
+def test_one_marker_missing(transform_error, box_corners_mm):
     rng = np.random.default_rng(5)
     vol, truth = calibration_scene(rng, MARKERS, drop=2, debris=2, noise=0.1)
     cal = calibration.calibrate(vol)
     assert cal.found.tolist() == [True, True, False, True, True, True]
     assert np.isnan(cal.markers_dcs_mm[2]).all()
     assert any("blue" in w for w in cal.warnings)
-    np.testing.assert_allclose(cal.rbf_from_pcs, truth["rbf_from_pcs"], atol=0.1)
+    max_mm, angle_deg = transform_error(
+        cal.rbf_from_pcs, truth["rbf_from_pcs"], fov_corners_pcs_mm(vol, box_corners_mm)
+    )
+    assert max_mm < FOV_CLEAN_MM and angle_deg < ANGLE_CLEAN_DEG
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_marker_half_outside_the_field_of_view(seed):
+def test_marker_half_outside_the_field_of_view(seed, transform_error, box_corners_mm):
     rng = np.random.default_rng(20 + seed)
     vol, truth = calibration_scene(rng, MARKERS, half_out=seed, noise=1 / 8)
     cal = calibration.calibrate(vol)
@@ -118,7 +133,10 @@ def test_marker_half_outside_the_field_of_view(seed):
     assert cal.found.sum() >= 5
     assert np.nanmax(np.delete(err, seed)) < WORST_MM
     assert np.isnan(err[seed]) or err[seed] < 1.0
-    np.testing.assert_allclose(cal.rbf_from_pcs, truth["rbf_from_pcs"], atol=0.2)
+    max_mm, angle_deg = transform_error(
+        cal.rbf_from_pcs, truth["rbf_from_pcs"], fov_corners_pcs_mm(vol, box_corners_mm)
+    )
+    assert max_mm < FOV_NOISY_MM and angle_deg < ANGLE_NOISY_DEG
 
 
 def test_dim_marker_recovered_where_the_fit_predicts_it():

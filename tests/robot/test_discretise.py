@@ -177,9 +177,17 @@ def test_pruning_bound_never_exceeds_the_true_error():
     for target, s, tip in zip(targets[:2000], steps[:2000], tips[:2000], strict=True):
         _, bound = dz.yaw_pair_lower_bound_mm(target, s[:1], s[1:2], p_x, p_x)
         assert bound[0] <= np.linalg.norm(target - tip) + 1e-9
-    # and it is tight: for some vectors the bound is nearly the whole error
+    # and it is tight: over the random vectors it reaches 99.99 % of the true error ...
     _, b = dz.yaw_pair_lower_bound_mm(targets[0], steps[:, 0], steps[:, 1], p_x, p_x)
-    assert b.max() > 0
+    ratio = b / np.linalg.norm(targets[0] - tips, axis=1)
+    assert ratio.max() == pytest.approx(0.99995, abs=1e-5)
+    # ... and equals it where the target is off along the J1/J2 frame's x axis (the only
+    # direction the J3/J4/J5 part cannot move the tip): a 2 mm miss gives a 2 mm bound
+    for s, tip in zip(steps[:50], tips[:50], strict=True):
+        yaw = SUNRAM7.step_size[0] * s[0] + SUNRAM7.step_size[1] * s[1]
+        target = tip + 2.0 * np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        _, bound = dz.yaw_pair_lower_bound_mm(target, s[:1], s[1:2], p_x, p_x)
+        assert bound[0] == pytest.approx(2.0, abs=1e-9)
 
 
 def test_optimal_solves_a_pose_just_past_a_joint_limit():

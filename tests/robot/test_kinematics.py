@@ -72,16 +72,17 @@ def test_iii5_example_within_printed_precision():
     # 0.5295 rad print as 0.20 and 0.52) ...
     np.testing.assert_array_equal(np.trunc(q[:4] * 100) / 100, published[:4])
     # ... and the direction is printed to two decimals: inside its rounding box (±0.005 per
-    # component) there are directions whose IK rounds to every printed joint value, J5 =
-    # -35.64 mm included, and J5 spreads over ±0.3 mm across the box.
+    # component, an 11³ grid) 410 of the 1,331 directions give IK that rounds to the printed
+    # J1-J4, and 8 of them also give J5 = -35.64 mm to its printed precision; J5 spreads over
+    # 0.58 mm (-35.89 to -35.31 mm) across the box.
     g = np.linspace(-0.005, 0.005, 11)
     box = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3) + d
     qs = inverse(tip, box)
-    rounds = np.all(np.isclose(np.round(qs[:, :4], 2), published[:4]), axis=1) & (
-        np.abs(qs[:, 4] - published[4]) <= 0.005
-    )
-    assert 0 < rounds.sum() < 0.2 * len(box)  # found, and only in a part of the box
-    assert qs[:, 4].min() < published[4] < qs[:, 4].max()
+    joints_round = np.all(np.isclose(np.round(qs[:, :4], 2), published[:4]), axis=1)
+    rounds = joints_round & (np.abs(qs[:, 4] - published[4]) <= 0.005)
+    assert (len(box), joints_round.sum(), rounds.sum()) == (1331, 410, 8)
+    assert qs[:, 4].min() == pytest.approx(-35.888, abs=1e-3)
+    assert qs[:, 4].max() == pytest.approx(-35.307, abs=1e-3)
     # at the printed direction itself J5 is -35.607 mm: 0.033 mm from the print, a tenth of
     # the spread the direction's rounding allows
     assert abs(q[4] - published[4]) < 0.1 * np.ptp(qs[:, 4])
