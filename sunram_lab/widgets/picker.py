@@ -281,6 +281,10 @@ class PickerWidget:
     """The ipywidgets shell of a ``TargetPicker``: three views with a crosshair, a slider per
     axis, typed coordinates with a frame, a status line.
 
+    The status (an HTML widget with the CSS class ``sunram-picker-status``) says in text what
+    the views show: the target and its reachability, each view's slice and crosshair (mm, in
+    the view's DCS axes) and the target in DCS, PCS and RBF.
+
     ``widget`` is the ipywidgets box (a notebook displays the object itself). The handlers
     (``_on_slider``, ``_on_set``, ``_on_press``) only call the picker's methods; tests drive
     them without a browser.
@@ -309,6 +313,7 @@ class PickerWidget:
         self.button = w.Button(description="Set target")
         self.button.on_click(self._on_set)
         self.status = w.HTML()
+        self.status.add_class("sunram-picker-status")
         self.interactive = interactive_backend()
         if self.interactive:  # an ipympl canvas: a pyplot figure
             with plt.ioff():
@@ -365,15 +370,29 @@ class PickerWidget:
                 s.unobserve(self._on_slider, names="value")
                 s.value = v
                 s.observe(self._on_slider, names="value")
+        views = picker.views()
         mpr_target(
-            picker.views(),
+            views,
             picker.target_dcs,
             axes=list(self.axes.values()),
             titles={p: picker.plane_name(p) for p in PLANES},
         )
         colour = "#b00" if picker.error else ("#060" if picker.reachable else "#444")
         frames_html = picker.table().to_html() if picker.target_dcs is not None else ""
-        self.status.value = f"<span style='color:{colour}'>{picker.status}</span>{frames_html}"
+        crosshairs = "".join(
+            f"<li>{picker.plane_name(p)}, slice {views[p].slice_index}: crosshair at "
+            + ", ".join(
+                f"{label.split()[0]} = {v:.2f}"
+                for label, v in zip(views[p].axis_labels, views[p].crosshair_mm, strict=True)
+            )
+            + " mm</li>"
+            for p in PLANES
+        )
+        self.status.value = (
+            f"<span style='color:{colour}'>{picker.status}</span>"
+            f"<div>crosshair voxel (k, i, j) = {picker.index}</div><ul>{crosshairs}</ul>"
+            f"{frames_html}"
+        )
         if picker.target_rbf is not None and picker.error is None:
             shown = {"RBF": picker.target_rbf, "DCS": picker.target_dcs, "PCS": picker.target_pcs}
             for c, v in zip(self.coords, shown[self.frame.value], strict=True):
