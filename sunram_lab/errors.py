@@ -36,3 +36,15 @@ class FeedbackError(SunramError, ValueError):
 
 class SegmenterError(SunramError, RuntimeError):
     """The external needle-segmentation service timed out, closed, or answered out of format."""
+
+
+class GuardError(SunramError, ValueError):
+    """A set-point the joint guard refuses (outside a limit, too fast, not finite); never sent."""
+
+
+class ScannerError(SunramError, RuntimeError):
+    """The scanner link (Access-i REST or image stream) failed, timed out or answered no."""
+
+
+class IgtlError(SunramError, RuntimeError):
+    """An OpenIGTLink peer sent an oversized, corrupt or unexpected message, or went silent."""
