@@ -41,6 +41,42 @@ def test_calibrate_rejects_a_folder_without_dicom(tmp_path, capsys):
     assert "no MR image series" in capsys.readouterr().err
 
 
+def test_calibrate_accepts_the_files_of_one_series(scan_folder, capsys):
+    assert main(["calibrate", str(scan_folder), "--json"]) == 0
+    from_folder = json.loads(capsys.readouterr().out)
+    files = sorted(str(f) for f in scan_folder.glob("*.dcm"))
+    assert len(files) > 50
+    assert main(["calibrate", *files, "--json"]) == 0
+    from_files = json.loads(capsys.readouterr().out)
+    assert from_files["rbf_from_pcs"] == from_folder["rbf_from_pcs"]
+    assert main(["calibrate", *files]) == 0
+    assert f"calibration of {len(files)} files:" in capsys.readouterr().out
+
+
+def test_calibrate_refuses_a_folder_among_several_paths(scan_folder, capsys):
+    first = sorted(scan_folder.glob("*.dcm"))[0]
+    assert main(["calibrate", str(scan_folder), str(first)]) == 2
+    err = capsys.readouterr().err
+    assert "give one folder, or the DICOM files of one series" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+#: reST that must not reach a terminal: inline literals, roles, directives, emphasis
+RAW_REST = ("``", ":class:", ":func:", ":meth:", "::", ".. ", "**")
+
+
+@pytest.mark.parametrize("command", [None, "reproduce", "datasets", "calibrate", "discretise"])
+def test_help_shows_no_raw_rest(command, capsys):
+    argv = ["--help"] if command is None else [command, "--help"]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    assert "usage: sunram-lab" in text
+    found = [mark for mark in RAW_REST if mark in text]
+    assert not found, f"raw reST {found} in:\n{text}"
+
+
 def test_datasets_list(capsys):
     assert main(["datasets", "list"]) == 0
     assert "table_iv_trials" in capsys.readouterr().out

@@ -8,7 +8,9 @@
 2. ``correspondence.match_markers``: candidates paired with the six markers of Table III by
    the constellation's distances (debris and one missing marker tolerated).
 3. ``registration.register``: the least-squares similarity (eq. 11, with a reflection guard)
-   in PCS, residuals, FRE, FLE and the expected TRE at any target (Fitzpatrick 1998).
+   in PCS, residuals, FRE, FLE and the expected TRE at any target: FLE propagated through the
+   similarity fit (scale included), with Fitzpatrick, West & Maurer's (1998) rigid formula
+   FLE²/N (1 + ⅓ Σ d_k²/f_k²) beside it.
 
 If the matched markers do not fit (a residual above ``max_residual_mm``), the next, lower
 threshold is tried and the best calibration kept: no hand tuning.
@@ -34,7 +36,7 @@ from .markers import (
 )
 from .registration import Registration, register
 
-__all__ = ["Calibration", "calibrate", "manual_pick_dcs_mm"]
+__all__ = ["Calibration", "calibrate", "check_calibration_limits", "manual_pick_dcs_mm"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -106,9 +108,18 @@ class Calibration:
 
     @property
     def expected_tre_at_phantom_mm(self) -> float:
-        """Expected RMS TRE at the phantom's centre (mm)."""
+        """Expected RMS TRE at the phantom's centre (mm): FLE propagated to first order through
+        the similarity fit, its scale included (``Registration.expected_tre_mm``)."""
         target = frames.apply(self.rbf_from_pcs, self.phantom_centre_pcs_mm)
         return float(self.registration.expected_tre_mm(target))
+
+    @property
+    def expected_tre_rigid_at_phantom_mm(self) -> float:
+        """Fitzpatrick, West & Maurer's (1998) rigid formula FLE²/N (1 + ⅓ Σ d_k²/f_k²) at the
+        phantom's centre (mm), same FLE: the reference the similarity value is compared with
+        (``Registration.expected_tre_rigid_mm``)."""
+        target = frames.apply(self.rbf_from_pcs, self.phantom_centre_pcs_mm)
+        return float(self.registration.expected_tre_rigid_mm(target))
 
     def markers_table(self) -> list[dict]:
         """One dict per marker found: name, dcs_mm, pcs_mm, rbf_mm (fitted), residual_mm."""
@@ -209,6 +220,37 @@ def _recover_missing(volume, detection, corr, reg, dcs, names, truth, settings, 
     return detection, corr, reg, dcs
 
 
+def check_calibration_limits(min_matched, max_residual_mm, n_markers: int = 6) -> None:
+    """Validate ``calibrate``'s acceptance limits once, before any detection.
+
+    ``min_matched`` must be an integer from 4 (a similarity has 7 degrees of freedom; 4 is the
+    fewest markers that still check the fit) to ``n_markers``; ``max_residual_mm`` a finite
+    positive length.
+
+    Raises
+    ------
+    CalibrationError : one message naming the limit, what is expected and what arrived.
+    """
+    if isinstance(min_matched, bool) or not isinstance(min_matched, (int, np.integer)):
+        raise CalibrationError(
+            f"min_matched: expected an integer from 4 to {n_markers}, got {min_matched!r}"
+        )
+    if not 4 <= int(min_matched) <= n_markers:
+        raise CalibrationError(
+            f"min_matched: expected 4 to {n_markers} markers (the constellation has "
+            f"{n_markers}; a similarity fit needs 4 to check itself), got {min_matched}"
+        )
+    try:
+        value = float(max_residual_mm)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0):
+        raise CalibrationError(
+            "max_residual_mm: expected a finite length > 0 mm (default 1.5), got "
+            f"{max_residual_mm!r}"
+        )
+
+
 def calibrate(
     volume: Volume,
     robot=None,
@@ -235,8 +277,8 @@ def calibrate(
 
     Raises
     ------
-    CalibrationError : fewer than ``min_matched`` markers can be matched; the message names
-        the candidates found.
+    CalibrationError : fewer than ``min_matched`` markers can be matched (the message names
+        the candidates found), or a limit is out of range (``check_calibration_limits``).
 
     Examples
     --------
@@ -250,6 +292,7 @@ def calibrate(
     names = tuple(robot.marker_names)
     truth = np.asarray(robot.markers_rbf_mm, dtype=float)
     n_markers = len(names)
+    check_calibration_limits(min_matched, max_residual_mm, n_markers)
     best = None
     errors = []
     for factor in settings.threshold_factors:

@@ -253,9 +253,23 @@ class Registration:
         return frames.apply(self.rbf_from_pcs, self.points_pcs_mm)
 
     def expected_tre_mm(self, targets_rbf_mm, fle_mm: float | None = None) -> np.ndarray:
-        """Expected RMS TRE (mm) at RBF targets (..., 3); FLE defaults to the fit's estimate."""
+        """Expected RMS TRE (mm) at RBF targets (..., 3) of this similarity fit: FLE propagated
+        to first order through the fit's 7 parameters (``expected_tre_mm`` with
+        ``scale=True``; not Fitzpatrick's rigid formula, for which see
+        ``expected_tre_rigid_mm``). FLE defaults to the fit's estimate."""
         fle = self.fle_mm if fle_mm is None else fle_mm
         return expected_tre_mm(self.points_rbf_mm, targets_rbf_mm, fle, scale=True)
+
+    def expected_tre_rigid_mm(self, targets_rbf_mm, fle_mm: float | None = None) -> np.ndarray:
+        """Fitzpatrick, West & Maurer's (1998) rigid-fit formula at RBF targets (..., 3), mm:
+        ⟨TRE²⟩ ≈ FLE²/N (1 + ⅓ Σ_k d_k²/f_k²), with the same FLE as ``expected_tre_mm``.
+
+        The fit is a similarity, so this is a reference beside ``expected_tre_mm`` (which
+        propagates FLE through the similarity, its scale included, and is never smaller):
+        it is what the same markers and FLE would give a rigid fit.
+        """
+        fle = self.fle_mm if fle_mm is None else fle_mm
+        return expected_tre_fitzpatrick_mm(self.points_rbf_mm, targets_rbf_mm, fle)
 
     def target_errors_mm(self, targets_pcs_mm, targets_rbf_true_mm) -> np.ndarray:
         """True TRE (mm) at targets whose PCS and RBF positions are both known (simulation)."""

@@ -1,6 +1,8 @@
 """Correspondence, the whole ``calibrate`` chain on synthetic scans, and the command."""
 
+import argparse
 import json
+import re
 
 import numpy as np
 import pytest
@@ -279,3 +281,102 @@ def test_command_exits_non_zero_on_a_bad_fit(scan, capsys):
     assert json.loads(capsys.readouterr().out)["ok"] is False
     assert main(argv[:2] + argv[3:]) == 3  # text output too
     assert "NOT ok" in capsys.readouterr().out
+
+
+# -- arguments refused at the edge, one message each ---------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--min-markers", "99"], r"argument --min-markers: expected 4 to 6 markers.*got 99$"),
+        (["--min-markers", "3"], r"argument --min-markers: expected 4 to 6 markers.*got 3$"),
+        (["--min-markers", "2.5"], r"argument --min-markers: expected a whole number.*'2\.5'$"),
+        (["--max-residual-mm", "nan"], r"argument --max-residual-mm: .*greater than 0.*'nan'$"),
+        (["--max-residual-mm", "-1"], r"argument --max-residual-mm: .*greater than 0.*'-1'$"),
+        (["--max-residual-mm", "0"], r"argument --max-residual-mm: .*greater than 0.*'0'$"),
+        (["--max-residual-mm", "inf"], r"argument --max-residual-mm: .*greater than 0.*'inf'$"),
+    ],
+)
+def test_command_refuses_a_bad_limit_before_reading(argv, message, monkeypatch, capsys):
+    from sunram_lab.cli import main
+
+    def never(paths):
+        raise AssertionError("the scan was read although an argument is refused")
+
+    monkeypatch.setattr(command, "_load_volume", never)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["calibrate", "scan-folder", *argv])
+    assert exit_info.value.code == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and len(errors[0]) < 200
+    assert re.search(message, errors[0]), errors[0]
+
+
+@pytest.mark.parametrize(
+    ("convert", "text", "message"),
+    [
+        (command.marker_count, "99", r"expected 4 to 6 markers"),
+        (command.marker_count, "four", r"expected a whole number of markers from 4 to 6"),
+        (command.residual_limit_mm, "nan", r"greater than 0 \(default 1\.5\), got 'nan'"),
+        (command.residual_limit_mm, "-1", r"greater than 0 \(default 1\.5\), got '-1'"),
+    ],
+)
+def test_argument_types_name_what_they_expected(convert, text, message):
+    with pytest.raises(argparse.ArgumentTypeError, match=message):
+        convert(text)
+
+
+def test_calibrate_refuses_a_bad_limit_with_one_message():
+    vol = render((20, 20, 20), (1.5, 1.5, 1.5), [])
+    with pytest.raises(CalibrationError, match=r"^min_matched: expected 4 to 6 markers.*got 99$"):
+        calibration.calibrate(vol, min_matched=99)
+    with pytest.raises(CalibrationError, match=r"^max_residual_mm: expected a finite length"):
+        calibration.calibrate(vol, max_residual_mm=float("nan"))
+    with pytest.raises(CalibrationError, match=r"^max_residual_mm: .*got -1\.0$"):
+        calibration.calibrate(vol, max_residual_mm=-1.0)
+
+
+# -- the expected TRE, named for what it is ------------------------------------------------
+
+
+def _rigid_tre_by_hand(fiducials, target, fle_mm):
+    """FLE²/N (1 + ⅓ Σ_k d_k²/f_k²): d_k the target's, f_k the fiducials' RMS distance from
+    principal axis k of the fiducials (their covariance's eigenvectors)."""
+    centred = fiducials - fiducials.mean(axis=0)
+    _, axes = np.linalg.eigh(centred.T @ centred)
+    t = (target - fiducials.mean(axis=0)) @ axes
+    q = centred @ axes
+    total = 0.0
+    for k in range(3):
+        other = [m for m in range(3) if m != k]
+        total += np.sum(t[other] ** 2) / np.mean(np.sum(q[:, other] ** 2, axis=1))
+    return float(np.sqrt(fle_mm**2 / len(fiducials) * (1 + total / 3)))
+
+
+def test_calibration_gives_both_expected_tres():
+    rng = np.random.default_rng(0)
+    vol, _ = calibration_scene(rng, MARKERS, noise=0.1)
+    cal = calibration.calibrate(vol)
+    target = frames.apply(cal.rbf_from_pcs, cal.phantom_centre_pcs_mm)
+    rigid = _rigid_tre_by_hand(cal.registration.points_rbf_mm, target, cal.registration.fle_mm)
+    assert cal.expected_tre_rigid_at_phantom_mm == pytest.approx(rigid, rel=1e-9)
+    # the scale is one parameter more: the similarity's expected TRE is never smaller
+    assert cal.expected_tre_at_phantom_mm >= cal.expected_tre_rigid_at_phantom_mm
+
+
+def test_command_labels_each_expected_tre(scan, capsys):
+    from sunram_lab.cli import main
+
+    assert main(["calibrate", "scan-folder", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert "similarity" in out["expected_tre_method"]
+    assert "Fitzpatrick" not in out["expected_tre_method"]
+    assert out["expected_tre_rigid_method"].startswith("Fitzpatrick, West & Maurer 1998, rigid")
+    assert 0 < out["expected_tre_rigid_mm"] <= out["expected_tre_mm"]
+    assert main(["calibrate", "scan-folder"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    (similarity,) = [line for line in lines if line.startswith("expected TRE")]
+    (rigid,) = [line for line in lines if "rigid-fit reference" in line]
+    assert "similarity fit (scale included)" in similarity and "Fitzpatrick" not in similarity
+    assert f"{out['expected_tre_rigid_mm']:.3f} mm (Fitzpatrick, West & Maurer 1998" in rigid
