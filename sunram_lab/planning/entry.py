@@ -40,6 +40,7 @@ from .mesh import contains, depth_along_line_mm, ray_intersections
 __all__ = [
     "Entry",
     "TargetReach",
+    "check_point",
     "check_target",
     "require_inside",
     "automatic_entry",
@@ -56,8 +57,32 @@ def _fmt(p) -> str:
     return "(" + ", ".join(f"{v:.2f}" for v in np.asarray(p, float).reshape(3)) + ")"
 
 
+def check_point(value, name: str) -> np.ndarray:
+    """One finite point or vector as a float (3,) array, or ``PlanningError``.
+
+    A planner plans one target at a time: an array of several points, the wrong length or a
+    NaN is refused here with its name and shape, not deep inside numpy.
+    """
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise PlanningError(
+            f"{name}: expected one point (x, y, z) in RBF mm, got {type(value).__name__} "
+            f"{value!r:.60}"
+        ) from None
+    if arr.size != 3 or arr.shape[-1:] != (3,):
+        raise PlanningError(
+            f"{name}: expected one point (x, y, z) in RBF mm, shape (3,), got an array of "
+            f"shape {arr.shape}; plan one target at a time (loop over several)"
+        )
+    arr = arr.reshape(3)
+    if not np.all(np.isfinite(arr)):
+        raise PlanningError(f"{name}: contains NaN or inf ({arr.tolist()}); give finite mm")
+    return arr
+
+
 def _unit(direction) -> np.ndarray:
-    d = frames.check_points(direction, "direction").reshape(3)
+    d = check_point(direction, "direction")
     n = np.linalg.norm(d)
     if n < 1e-12:
         raise PlanningError("direction: has zero length; give the needle direction as a vector")
@@ -128,7 +153,7 @@ def check_target(
         The target is outside the breast surface, or no direction reaches it (behind the
         robot, beyond J5's stroke, out of the workspace); the message says which and what to do.
     """
-    target = frames.check_points(target_rbf_mm, "target_rbf_mm").reshape(3)
+    target = check_point(target_rbf_mm, "target_rbf_mm")
     inside = None
     if mesh is not None:
         require_inside(mesh, target)
@@ -250,7 +275,7 @@ def _make_entry(method, entry, target, direction, mesh, model, what, **extra) ->
 def require_inside(mesh, target_rbf_mm) -> None:
     """Raise ``PlanningError`` when the target lies outside the breast mesh (a no-op for a
     bare vertex array, which has no inside)."""
-    target = frames.check_points(target_rbf_mm, "target_rbf_mm").reshape(3)
+    target = check_point(target_rbf_mm, "target_rbf_mm")
     if isinstance(mesh, trimesh.Trimesh) and not bool(contains(mesh, target)):
         raise PlanningError(
             f"target {_fmt(target)} RBF is outside the breast surface: pick a point inside the "
@@ -292,7 +317,7 @@ def automatic_entry(
     The loop of Algorithm 1 is evaluated for all candidates at once (``inverse_batch``) and the
     first success in distance order taken: the same vertex the loop breaks at.
     """
-    target = frames.check_points(target_rbf_mm, "target_rbf_mm").reshape(3)
+    target = check_point(target_rbf_mm, "target_rbf_mm")
     if check_inside:
         require_inside(mesh, target)
     verts = _vertices(mesh)
@@ -361,7 +386,7 @@ def manual_entry(
         Target outside the breast, fewer than ``n_vertices`` vertices on the entry side, or
         the entry or target unreachable along ``direction``.
     """
-    target = frames.check_points(target_rbf_mm, "target_rbf_mm").reshape(3)
+    target = check_point(target_rbf_mm, "target_rbf_mm")
     d = _unit(direction)
     if check_inside:
         require_inside(mesh, target)
@@ -422,7 +447,7 @@ def line_entry(
         Target outside the breast, the line does not cross the surface before the target, or
         the entry/target is unreachable along ``direction``.
     """
-    target = frames.check_points(target_rbf_mm, "target_rbf_mm").reshape(3)
+    target = check_point(target_rbf_mm, "target_rbf_mm")
     d = _unit(direction)
     if check_inside:
         require_inside(mesh, target)

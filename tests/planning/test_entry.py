@@ -38,6 +38,34 @@ def test_check_target_inside_and_reachable(breast_mesh, table_ii_target):
     assert np.array_equal(ok.reachable, reach.reachable)
 
 
+@pytest.mark.parametrize(
+    ("target", "message"),
+    [
+        (
+            [[0.0, 120.0, 40.0], [10.0, 120.0, 40.0]],
+            r"target_rbf_mm: expected one point \(x, y, z\) in RBF mm, shape \(3,\), got an "
+            r"array of shape \(2, 3\); plan one target at a time",
+        ),
+        ([0.0, 120.0], r"target_rbf_mm: expected one point .* got an array of shape \(2,\)"),
+        (5.0, r"target_rbf_mm: expected one point .* got an array of shape \(\)"),
+        ([0.0, np.nan, 40.0], r"target_rbf_mm: contains NaN or inf"),
+        ("lesion", r"target_rbf_mm: expected one point .* got str"),
+    ],
+)
+def test_check_target_refuses_anything_but_one_point(target, message):
+    with pytest.raises(PlanningError, match=message):
+        check_target(target)
+
+
+def test_entries_refuse_several_targets(breast_mesh, table_ii_target):
+    target, direction = table_ii_target
+    two = np.stack([target, target])
+    with pytest.raises(PlanningError, match=r"target_rbf_mm: .*shape \(2, 3\)"):
+        manual_entry(breast_mesh, two, direction)
+    with pytest.raises(PlanningError, match=r"direction: .*shape \(2, 3\)"):
+        manual_entry(breast_mesh, target, np.stack([direction, direction]))
+
+
 def test_check_target_outside_the_breast(breast_mesh):
     with pytest.raises(PlanningError, match=r"outside the breast surface: pick a point inside"):
         check_target([0.0, 30.0, 40.0], breast_mesh)
