@@ -7,7 +7,7 @@ that reason: a missing external tool, not a fault of the toolkit. ``SUNRAM_LAB_C
 another chromium executable (or a missing one, to see the skip).
 
 ``JupyterLab`` starts a JupyterLab server headless on loopback (a free port, a random token,
-a temporary root folder and temporary config, runtime, settings and workspace folders) and stops
+a temporary root folder and temporary Jupyter, JupyterLab and IPython folders) and stops
 it again, kernels included, leaving no process and no listening port behind.
 """
 
@@ -79,25 +79,42 @@ def port_is_open(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def group_members(pgid: int) -> list[int]:
-    """Live (not zombie) processes of process group ``pgid`` (Linux ``/proc``)."""
-    members = []
+def _proc_table() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, state) of every process (Linux ``/proc``)."""
+    table = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             text = stat.read_text()
         except OSError:  # ended meanwhile
             continue
-        fields = text.rsplit(")", 1)[1].split()  # after "pid (comm)": state ppid pgrp ...
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            members.append(int(stat.parent.name))
-    return members
+        fields = text.rsplit(")", 1)[1].split()  # after "pid (comm)": state ppid ...
+        table[int(stat.parent.name)] = (int(fields[1]), fields[0])
+    return table
+
+
+def descendants(pid: int) -> list[int]:
+    """The live (not zombie) processes started by ``pid``, children and theirs."""
+    table = _proc_table()
+    found, frontier = [], [pid]
+    while frontier:
+        parent = frontier.pop()
+        children = [p for p, (ppid, _) in table.items() if ppid == parent]
+        found += [p for p in children if table[p][1] != "Z"]
+        frontier += children
+    return found
+
+
+def alive(pids) -> list[int]:
+    """Those of ``pids`` that still run (not zombies)."""
+    table = _proc_table()
+    return [p for p in pids if p in table and table[p][1] != "Z"]
 
 
 class JupyterLab:
     """A JupyterLab server on 127.0.0.1 serving ``root``, started and stopped by the test.
 
-    The server runs in a process group of its own (its kernels inherit it), so that ``stop``
-    can make sure nothing of it survives.
+    ``stop`` shuts it down through its REST API (kernels first) and then makes sure that
+    neither the server nor any process it started survives, and that the port is closed.
     """
 
     def __init__(self, root: Path, state: Path):
@@ -111,7 +128,7 @@ class JupyterLab:
 
     def _env(self) -> dict:
         env = {k: v for k, v in os.environ.items() if not k.startswith(("JUPYTER", "MPL"))}
-        for name in ("config", "data", "runtime", "settings", "workspaces"):
+        for name in ("config", "data", "runtime", "settings", "workspaces", "ipython"):
             (self.state / name).mkdir(parents=True, exist_ok=True)
         env.update(
             JUPYTER_CONFIG_DIR=str(self.state / "config"),
@@ -119,6 +136,7 @@ class JupyterLab:
             JUPYTER_RUNTIME_DIR=str(self.state / "runtime"),
             JUPYTERLAB_SETTINGS_DIR=str(self.state / "settings"),
             JUPYTERLAB_WORKSPACES_DIR=str(self.state / "workspaces"),
+            IPYTHONDIR=str(self.state / "ipython"),  # no profile or start-up files of the user
             PYTHONUNBUFFERED="1",
         )
         # no news or update toasts over the notebook
@@ -195,7 +213,9 @@ class JupyterLab:
         the port is closed."""
         if self.proc is None:
             return
-        pgid = self.proc.pid  # start_new_session: the group id is the server's pid
+        # the server and what it started: kernels run in sessions of their own, so they are
+        # found as the server's descendants, not by its process group
+        ours = [self.proc.pid, *descendants(self.proc.pid)]
         if self.proc.poll() is None:
             try:
                 self.api("POST", "/api/shutdown")  # stops the kernels, then the server
@@ -211,12 +231,11 @@ class JupyterLab:
                     self.proc.kill()
                     self.proc.wait(timeout=10)
         deadline = time.monotonic() + 10
-        while group_members(pgid) and time.monotonic() < deadline:
+        while alive(ours) and time.monotonic() < deadline:
             time.sleep(0.2)
-        left = group_members(pgid)
-        if left:  # a kernel left behind: end it (its group is the one this test started)
-            os.killpg(pgid, signal.SIGKILL)
-            time.sleep(0.5)
+        left = alive(ours)
+        for pid in left:  # a kernel left behind: end it (this test started it)
+            os.kill(pid, signal.SIGKILL)
         self._log.close()
         self.proc = None
         assert not left, f"JupyterLab left processes {left} behind (ended with SIGKILL)"
