@@ -59,4 +59,5 @@ def page(chromium, request):
                 print(f"screenshot of the failed page: {shot}")
             except Exception as exc:  # the page may be gone; the failure itself is reported
                 print(f"no screenshot of the failed page: {exc}")
+            print("the page's last console messages:", *page.console_messages[-20:], sep="\n  ")
         context.close()
