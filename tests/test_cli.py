@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from sunram_lab.cli import main
@@ -59,6 +60,29 @@ def test_calibrate_refuses_a_folder_among_several_paths(scan_folder, capsys):
     err = capsys.readouterr().err
     assert "give one folder, or the DICOM files of one series" in err
     assert len(err.strip().splitlines()) == 1
+
+
+#: Python names that a command-line user cannot act on
+API_WORDS = ("inverse_batch", "pydicom", "series_uid=", "as a list", "pass ")
+
+
+def test_calibrate_single_slice_advice_is_for_the_command_line(tmp_path, capsys):
+    from sunram_lab.imaging import Volume
+    from sunram_lab.sim.dicom_writer import write_series
+
+    write_series(Volume(np.zeros((1, 8, 8), np.float32), (1.0, 1.0, 1.0), np.eye(4)), tmp_path)
+    assert main(["calibrate", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "single slice" in err and "Give the folder or the files of a 3D series" in err
+    assert not [w for w in API_WORDS if w in err], err
+
+
+def test_discretise_unreachable_advice_is_for_the_command_line(capsys):
+    argv = ["discretise", "--tip", "0", "400", "30", "--direction", "0", "1", "0"]
+    assert main([*argv, "--method", "rounding"]) == 2
+    err = capsys.readouterr().err
+    assert "Choose another needle direction, or a target inside the robot's workspace" in err
+    assert not [w for w in API_WORDS if w in err], err
 
 
 #: reST that must not reach a terminal: inline literals, roles, directives, emphasis

@@ -123,11 +123,13 @@ def _list_files(path, recursive: bool) -> list[Path]:
             return sorted(f for f in p.glob(pattern) if f.is_file())
         if p.is_file():
             return [p]
-        raise DicomError(f"{p}: no such file or folder; pass a folder of DICOM files or a list")
+        raise DicomError(
+            f"{p}: no such file or folder; give a folder of DICOM files or DICOM files"
+        )
     files = [Path(f) for f in path]
     for f in files:
         if not f.is_file():
-            raise DicomError(f"{f}: no such file; pass existing DICOM file paths")
+            raise DicomError(f"{f}: no such file; give the paths of existing DICOM files")
     return files
 
 
@@ -293,8 +295,8 @@ def _check_and_sort(frames: list[_Frame]) -> tuple[list[_Frame], float]:
                 f"mixed orientations: {fr.where} has {_tag('ImageOrientationPatient')} "
                 f"{np.round(np.r_[fr.row_dir, fr.col_dir], 6).tolist()} but {first.where} has "
                 f"{np.round(np.r_[first.row_dir, first.col_dir], 6).tolist()}; a volume needs one "
-                "orientation — this looks like a localiser or a multi-stack series; split it and "
-                "load one stack (pass its files as a list)"
+                "orientation — this looks like a localiser or a multi-stack series; load one "
+                "stack: give only its files (or a folder holding only them)"
             )
         if (fr.rows, fr.columns) != (first.rows, first.columns):
             raise DicomError(
@@ -311,7 +313,8 @@ def _check_and_sort(frames: list[_Frame]) -> tuple[list[_Frame], float]:
         raise DicomError(
             f"{first.where}: the series has a single slice; its slice spacing cannot be derived "
             f"from {_tag('ImagePositionPatient')} (SliceThickness is never used), so it is not a "
-            "3D volume. Load a 3D series, or read this 2D image with pydicom directly"
+            "3D volume. Give the folder or the files of a 3D series (many slices along one "
+            "normal)"
         )
     n = np.cross(first.row_dir, first.col_dir)
     n /= np.linalg.norm(n)
@@ -335,7 +338,7 @@ def _check_and_sort(frames: list[_Frame]) -> tuple[list[_Frame], float]:
                 f"{frames[a].where} and {frames[a + 1].where} have the same "
                 f"{_tag('ImagePositionPatient')} along the normal ({proj[a]:.4f} mm): the series "
                 "holds several images per position (multi-echo, dynamic or duplicate files); "
-                "pass the files of one echo/time point as a list"
+                "give only the files of one echo/time point (or a folder holding only them)"
             )
     spacing = float(np.median(gaps))
     if np.any(np.abs(gaps - spacing) > SPACING_TOLERANCE_MM):
@@ -615,7 +618,8 @@ def read_series(
                     f"{u} ({descriptions[u]!r}, {sizes[u]} images): {reasons[u]}"
                     for u in sorted(series, key=lambda u: (-sizes[u], u))
                 )
-                + ". Pass series_uid= to load one series and see only its error"
+                + ". To see one series' error alone, give only its files (or a folder holding "
+                "only them); in Python, read_series(path, series_uid=UID)"
             ) from next(iter(errors.values()))
         chosen = min(stacks, key=lambda u: (-sizes[u], u))
         frames, slice_spacing = stacks[chosen]
@@ -657,7 +661,8 @@ def read_series(
                 f"{o['n_images'] if o['n_images'] is not None else '?'} images) — {o['status']}"
                 for o in others
             )
-            + ". Pass series_uid= to choose",
+            + ". To load another, give only its files (or a folder holding only them); in "
+            "Python, read_series(path, series_uid=UID)",
             SeriesSelectionWarning,
             stacklevel=2,
         )

@@ -375,8 +375,8 @@ def inverse(tip, direction, model: RobotModel = SUNRAM7) -> np.ndarray:
         else:
             detail = REASONS[code]
         raise UnreachableError(
-            f"unreachable: {where}: {detail}{extra}. Choose another direction or target "
-            f"(inverse_batch gives a reachability mask).",
+            f"unreachable: {where}: {detail}{extra}. Choose another needle direction, or a "
+            "target inside the robot's workspace.",
             reason=REASONS[code],
         )
     return res.q

@@ -178,6 +178,16 @@ def test_unreachable_error_carries_reason():
     assert "J5" in info.value.reason
 
 
+def test_unreachable_advice_names_no_python_call():
+    """The message reaches command-line users too (``sunram-lab discretise``)."""
+    with pytest.raises(
+        UnreachableError,
+        match=r"\. Choose another needle direction, or a target inside the robot's workspace\.$",
+    ) as info:
+        inverse([13.5, 400.0, 41.0], [0, 1, 0])
+    assert "inverse_batch" not in str(info.value)
+
+
 @pytest.mark.parametrize(
     "tip, direction, match",
     [
