@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from imaging_synth import make_volume, oblique_rotation
+from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from sunram_lab import frames
@@ -112,7 +113,13 @@ def test_reslice_256_of_an_oblique_volume(rng):
     plane = Plane(vol.centre_pcs_mm, r, ph, fov_mm=(200, 200), matrix=(256, 256))
     out = reslice(vol, plane)
     assert out.image.shape == (256, 256)
-    assert np.count_nonzero(out.image) > 0
+    # each pixel inside the volume is the trilinear sample at its own PCS position
+    rc = np.stack(np.meshgrid(np.arange(0, 256, 17), np.arange(0, 256, 17), indexing="ij"), -1)
+    index = vol.index_from_dcs(frames.apply(vol.dcs_from_pcs, out.pcs_from_pixel(rc)))
+    inside = np.all((index >= 0) & (index <= np.array(vol.shape) - 1), axis=-1)
+    assert inside.sum() > 100
+    expected = ndimage.map_coordinates(vol.voxels, np.moveaxis(index[inside], -1, 0), order=1)
+    np.testing.assert_allclose(out.image[rc[inside][:, 0], rc[inside][:, 1]], expected, atol=1e-5)
 
 
 def test_rejects_non_orthogonal_read_phase():

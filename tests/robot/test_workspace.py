@@ -115,7 +115,7 @@ def test_ik_map_counts_reachable_directions(mc):
 def test_voxel_grid_mask_lookup_and_save(mc, tmp_path):
     grid, _ = mc
     masked = grid.mask(0.4)
-    assert 0 < len(masked) < len(grid)
+    assert len(masked) == int(np.sum(grid.quality >= 0.4)) and 0 < len(masked) < len(grid)
     assert np.all(masked.quality >= 0.4)
     centres = masked.centres_mm[:5]
     assert masked.contains(centres).all()
