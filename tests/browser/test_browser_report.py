@@ -3,10 +3,10 @@
 ``images_that_do_not_load(page, path)`` opens an HTML file in chromium and returns every
 ``<img>`` that did not decode (``naturalWidth`` 0): a missing file, a corrupt PNG, a bad data
 URI. It is meant for ``reports/index.html`` as ``sunram-lab reproduce`` writes it: set
-``SUNRAM_LAB_INDEX_HTML`` to that file to check a real report (``reports/index.html`` is checked
-when it exists). The function itself is tested here on small pages: a report built with the
-library's ``Report`` writer (a figure saved as PNG, shown linked and inline) and a page of
-broken images, which must all be caught.
+``SUNRAM_LAB_INDEX_HTML`` to that file to check the main job's report; without it, a real
+``reproduce`` run over a tiny notebook writes the page checked. The function itself is tested
+on small pages: a report built with the library's ``Report`` writer (a figure saved as PNG,
+shown linked and inline) and a page of broken images, which must all be caught.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ pytestmark = pytest.mark.browser
 
 IMAGES_SETTLE_MS = 30_000
 INDEX_ENV = "SUNRAM_LAB_INDEX_HTML"
-DEFAULT_INDEX = Path(__file__).resolve().parents[2] / "reports" / "index.html"
 
 
 def images_that_do_not_load(page, path) -> tuple[int, list[str]]:
@@ -115,18 +114,43 @@ def test_broken_images_are_caught(page, tmp_path):
     assert len(broken) == 4 and broken[3].startswith("data:image/png;base64,dGhpcyBpcyBub3")
 
 
-def test_the_reproduced_index_shows_every_figure(page):
-    """``reports/index.html`` of a ``sunram-lab reproduce`` run (``$SUNRAM_LAB_INDEX_HTML`` or
-    the repository's ``reports/index.html``): it shows figures, and every one loads."""
-    given = os.environ.get(INDEX_ENV)
-    index = Path(given) if given else DEFAULT_INDEX
-    if not index.is_file():
-        if given:
-            pytest.fail(f"{INDEX_ENV}={given}: no such file")
-        pytest.skip(
-            f"no report to check: run `sunram-lab reproduce` (writes {DEFAULT_INDEX}) or set "
-            f"{INDEX_ENV} to an index.html"
+def _reproduced_index(tmp_path) -> Path:
+    """A real ``sunram-lab reproduce`` run over a tiny notebook with two figures."""
+    import nbformat
+
+    from sunram_lab.cli import main
+
+    folder = tmp_path / "notebooks"
+    folder.mkdir()
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [
+        nbformat.v4.new_code_cell(
+            "import matplotlib\nmatplotlib.use('Agg')\nimport matplotlib.pyplot as plt\n"
+            "from sunram_lab.report import Report\nr = Report('97_figures')\n"
+            "for name in ('fig_9', 'ours_only'):\n"
+            "    fig, ax = plt.subplots(); ax.plot([0, 1], [1, 0]); r.figure(fig, name)\n"
+            "r.compare('q', thesis=1.0, ours=1.0, verdict='reproduced', tolerance=0.1)\n"
         )
+    ]
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
+    nbformat.write(nb, folder / "97_figures.ipynb")
+    out = tmp_path / "reports"
+    assert main(["reproduce", "--notebooks", str(folder), "--out", str(out)]) == 0
+    return out / "index.html"
+
+
+def test_the_reproduced_index_shows_every_figure(page, tmp_path):
+    """``reports/index.html`` as ``sunram-lab reproduce`` writes it: it shows figures, and every
+    one loads. ``$SUNRAM_LAB_INDEX_HTML`` checks a given report (e.g. the main job's); without
+    it, a real run of ``reproduce`` over a tiny notebook writes the page to check."""
+    given = os.environ.get(INDEX_ENV)
+    if given and not Path(given).is_file():
+        pytest.fail(f"{INDEX_ENV}={given}: no such file")
+    index = Path(given) if given else _reproduced_index(tmp_path)
     n_images, broken = images_that_do_not_load(page, index)
     assert n_images > 0, f"{index} shows no figure"
     assert broken == [], f"{len(broken)} of {n_images} figures in {index} do not load: {broken}"
