@@ -1,0 +1,257 @@
+"""hardware.accessi and sim.accessi_twin over HTTPS + WSS on loopback; the public ``accessi``
+package drives the same twin."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from sunram_lab import frames
+from sunram_lab.errors import ScannerError
+from sunram_lab.feedback.scanplane import scan_plane
+from sunram_lab.hardware.accessi import AccessiClient, AccessiSettings, check_plane
+from sunram_lab.sim.accessi_twin import PIXEL_SCALE, AccessiTwin, AccessiTwinSettings
+from sunram_lab.sim.realtime import RealtimeSettings, render_frame
+from sunram_lab.sim.scans import nominal_pcs_from_rbf
+from sunram_lab.sim.scene import default_scene
+
+RBF_FROM_PCS = frames.invert(nominal_pcs_from_rbf())
+SCENE = default_scene()
+PLANE = scan_plane([0.0, 0.0, 0.3, 0.3, -60.0], RBF_FROM_PCS, matrix=(64, 64))
+
+
+def _open_handles():
+    out = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith(("socket:", "/dev/pts", "/dev/ptmx", "pipe:")):
+            out.add((fd, target))
+    return out
+
+
+@pytest.fixture(autouse=True)
+def nothing_left_behind(monkeypatch):
+    """No socket or thread left open; no proxy between the clients and loopback."""
+    for var in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("NO_PROXY", "127.0.0.1,localhost")
+    fds, threads = _open_handles(), set(threading.enumerate())
+    yield
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        if _open_handles() <= fds and set(threading.enumerate()) <= threads:
+            break
+        time.sleep(0.02)
+    assert _open_handles() <= fds, _open_handles() - fds
+    assert set(threading.enumerate()) <= threads, set(threading.enumerate()) - threads
+
+
+def _renderer():
+    rng = np.random.default_rng(7)
+    settings = RealtimeSettings(snr=None)
+
+    def render(plane):
+        return render_frame(
+            SCENE, plane, RBF_FROM_PCS, None, rng, settings, with_truth=False
+        ).pixels
+
+    return render
+
+
+@pytest.fixture
+def twin():
+    settings = AccessiTwinSettings(port=0, ws_port=0, licence_hash="site-licence")
+    with AccessiTwin(_renderer(), settings) as t:
+        yield t
+
+
+def _client(twin, **kw):
+    licence = {**AccessiSettings().licence, "Hash": "site-licence"}
+    s = AccessiSettings(
+        port=twin.port, ws_port=twin.ws_port, verify=twin.cert_path, licence=licence
+    )
+    return AccessiClient(s.__class__(**{**s.__dict__, **kw}))
+
+
+def test_our_client_completes_the_procedure(twin):
+    with _client(twin) as mr:
+        assert twin.control == mr.session_id
+        mr.open_interactive()
+        mr.set_slice(PLANE)
+        mr.connect_images()
+        mr.start()
+        frame = mr.next_frame(timeout_s=3.0)
+        check_plane(frame, PLANE, tol_mm=1e-6, tol_rad=1e-9)
+        assert frame.pixels.shape == (64, 64)
+        # the pixels are the phantom at that plane (raw 16-bit, scale 1000)
+        expected = _renderer()(PLANE)
+        np.testing.assert_allclose(frame.pixels, np.rint(expected * PIXEL_SCALE) / PIXEL_SCALE)
+    paths = [p.rsplit("/", 2)[-2] + "/" + p.rsplit("/", 1)[-1] for _, p in twin.calls]
+    assert paths[:3] == [
+        "remote/getIsActive",
+        "authorization/register",
+        "hostControl/requestControl",
+    ]
+    assert paths[-3:] == [
+        "templateExecution/stop",
+        "hostControl/releaseControl",
+        "authorization/deregister",
+    ]
+    assert twin.sessions == {} and twin.control is None and twin.running_template is None
+
+
+def test_the_newest_frame_only(twin):
+    with _client(twin) as mr:
+        mr.open_interactive()
+        mr.set_slice(PLANE)
+        mr.connect_images()
+        mr.start()
+        first = mr.next_frame(3.0)
+        time.sleep(0.3)  # ~9 frames at 30 Hz arrive meanwhile
+        newest = mr.next_frame(3.0)
+        assert newest.number > first.number + 1
+        assert newest.dropped == newest.number - first.number - 1
+
+
+@pytest.mark.filterwarnings("ignore::urllib3.exceptions.InsecureRequestWarning")
+def test_the_accessi_package_drives_the_twin(twin):
+    accessi = pytest.importorskip("accessi")  # the public package (test extra)
+    cfg = accessi.config
+    saved = (cfg.ip_address, cfg.port, cfg.websocket_port, cfg.session_id)
+    cfg.ip_address, cfg.port, cfg.websocket_port = "127.0.0.1", twin.port, twin.ws_port
+    try:
+        assert accessi.Remote.get_is_active().value is True
+        reply = accessi.Authorization.register(hash="site-licence")
+        assert reply.result.success and cfg.session_id == reply.sessionId
+        assert accessi.HostControl.request_host_control().result.success
+        templates = accessi.TemplateExecution.get_templates().value
+        tid = next(t.id for t in templates if t.isInteractive)
+        assert accessi.TemplateModification.open(tid).result.success
+        r = accessi.ParameterStandard.set_slice_orientation_pcs(
+            PLANE.normal, PLANE.phase, PLANE.read
+        )
+        assert r.result.success
+        # the package sets positions in the scanner's device frame (identity here)
+        r = accessi.ParameterStandard.set_slice_position_dcs(*PLANE.centre_pcs_mm.tolist())
+        assert r.result.success
+        assert accessi.ParameterStandard.set_base_resolution(64).result.success
+        assert accessi.ParameterStandard.set_field_of_view_read(300.0).result.success
+        assert accessi.Image.set_image_format("raw16bit").result.success
+        assert accessi.Image.connect_to_default_web_socket().result.success
+        assert accessi.TemplateExecution.start(tid).result.success
+
+        async def one_image():
+            async with await accessi.connect_websocket() as ws:
+                while True:
+                    parts = accessi.handle_websocket_message(await asyncio.wait_for(ws.recv(), 5))
+                    if "imageStream" in parts:
+                        return parts
+
+        service, request, response, message = asyncio.run(one_image())
+        image = response["value"]["image"]
+        raw = np.frombuffer(base64.b64decode(image["data"]), dtype=np.uint16)
+        raw = raw.reshape(image["dimensions"]["columns"], image["dimensions"]["rows"])
+        assert raw.shape == (64, 64) and raw.max() > 0
+        normal = response["value"]["slice"]["normal"]
+        np.testing.assert_allclose([normal["sag"], normal["cor"], normal["tra"]], PLANE.normal)
+        assert accessi.TemplateExecution.stop().result.success
+        assert accessi.HostControl.release_host_control().result.success
+        assert accessi.Authorization.deregister().result.success
+    finally:
+        cfg.ip_address, cfg.port, cfg.websocket_port, cfg.session_id = saved
+    assert twin.sessions == {} and twin.control is None
+
+
+def test_a_stalled_stream_times_out(twin):
+    with _client(twin) as mr:
+        mr.open_interactive()
+        mr.set_slice(PLANE)
+        mr.connect_images()
+        mr.start()
+        mr.next_frame(3.0)
+        twin.stall_stream()
+        time.sleep(0.1)
+        try:
+            mr.next_frame(0.05)  # a frame may have been in flight
+        except ScannerError:
+            pass
+        with pytest.raises(ScannerError, match="no frame within 0.3 s"):
+            mr.next_frame(timeout_s=0.3)
+
+
+def test_a_frame_from_the_wrong_plane_is_detected(twin):
+    with _client(twin) as mr:
+        mr.open_interactive()
+        mr.set_slice(PLANE)
+        mr.connect_images()
+        mr.start()
+        good = mr.next_frame(3.0)
+        check_plane(good, PLANE)
+        # a stale frame checked against the next plane
+        moved = scan_plane([0.0, 0.0, 0.3, 0.3, -50.0], RBF_FROM_PCS, matrix=(64, 64))
+        with pytest.raises(ScannerError, match="wrong plane: 10.00 mm"):
+            check_plane(good, moved)
+        # the scanner imaging 5 mm off the plane commanded
+        twin.misplace_frames(5.0)
+        time.sleep(0.1)
+        frame = mr.next_frame(3.0)
+        while abs(frame.plane.centre_pcs_mm - PLANE.centre_pcs_mm).max() < 1e-9:
+            frame = mr.next_frame(3.0)
+        with pytest.raises(ScannerError, match="wrong plane: 5.00 mm"):
+            check_plane(frame, PLANE)
+
+
+def test_refusals_name_the_call_and_the_reason(twin):
+    with _client(twin) as mr:
+        with pytest.raises(ScannerError, match="setSliceOrientationPcs refused: no template open"):
+            mr.set_slice(PLANE)
+        mr.open_interactive()
+        with pytest.raises(ScannerError, match="setImageFormat refused: .* raw16bit only"):
+            mr.call("image/setImageFormat", {"value": "dicom"})
+        bad = {"sag": 1.0, "cor": 0.0, "tra": 0.0}
+        with pytest.raises(ScannerError, match="orthonormal"):
+            mr.call(
+                "parameter/standard/setSliceOrientationPcs",
+                {"normal": bad, "phase": bad, "read": bad},
+            )
+    with pytest.raises(ScannerError, match="register refused: register: invalid license"):
+        with _client(twin, licence={**AccessiSettings().licence, "Hash": "wrong"}):
+            pass
+    assert twin.sessions == {}
+
+
+def test_an_exception_still_releases_and_deregisters(twin):
+    with pytest.raises(RuntimeError, match="planner failed"):
+        with _client(twin) as mr:
+            mr.open_interactive()
+            mr.set_slice(PLANE)
+            mr.connect_images()
+            mr.start()
+            raise RuntimeError("planner failed")
+    assert twin.sessions == {} and twin.control is None and twin.running_template is None
+
+
+def test_the_certificate_is_checked(twin):
+    with pytest.raises(ScannerError, match="remote/getIsActive: .*CERTIFICATE_VERIFY_FAILED"):
+        with _client(twin, verify=True):
+            pass
+
+
+def test_a_scanner_that_does_not_answer_times_out():
+    import socket
+
+    with socket.socket() as silent:  # accepts the connection, never answers TLS
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(1)
+        s = AccessiSettings(port=silent.getsockname()[1], timeout_s=0.2)
+        with pytest.raises(ScannerError, match="remote/getIsActive: no answer within 0.2 s"):
+            AccessiClient(s).is_active()
