@@ -123,6 +123,7 @@ class SimulatedController:
         self._stall = False
         self._closed = False
         self._unplug_done: threading.Event | None = None
+        self._true_q_cache = None
         self._reader = wire.FrameReader()
 
     # ------------------------------------------------------------------ lifecycle
@@ -228,12 +229,17 @@ class SimulatedController:
         plus the home residual)."""
         with self._lock:
             history = np.array(self._history, dtype=np.int64)
+        cached = self._true_q_cache
+        if cached is not None and cached[0] == len(history):
+            return cached[1].copy()
         in_tissue = None
         if self.scene is not None:
             tips = np.array([forward(q, self.model)[0] for q in self.model.q_from_steps(history)])
             in_tissue = intensity_rbf(self.scene, tips) > 0
         q = reached_q(history, self.errors, self.draw, in_tissue, self.model)[-1]
-        return q + home_residual_q(self.model)
+        q = q + home_residual_q(self.model)
+        self._true_q_cache = (len(history), q)
+        return q.copy()
 
     def true_needle(self, scene: Scene | None = None):
         """The physical needle at ``true_q`` (``sim.realtime.Needle``, RBF)."""
