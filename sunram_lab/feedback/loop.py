@@ -1,0 +1,689 @@
+"""The closed feedback loop the thesis proposes but does not run (II-F last paragraph, IV-F).
+
+"Based on the newly acquired state estimation ... the system either retracts itself and
+reorients if the difference between planned and estimated is large or adjusts only slightly
+during insertion. Reorientation involves retraction from the breast, recalibrating to the newly
+estimated position and orientation, and moving to the planned trajectory for J1-J4 and inserting
+again along J5" (II-F). ``run_loop`` does that, with its collaborators passed in:
+
+``robot.move_to(steps) -> acknowledged steps``
+    sends one integer set-point (5,) and returns once the controller acknowledged it (the steps
+    it reports, which the loop keeps as the command history);
+``scanner.acquire(plane) -> frame | None``
+    asks for the next real-time frame at a ``ScanPlane``; a frame has ``pixels``, ``plane`` and
+    ``acquired_s`` (the scanner's acquisition time); None when no frame came in time (dropped);
+``segmenter(frame, hint) -> NeedleSegment | None``
+    the needle in the frame (``classical_segmenter`` wraps ``segment_needle``; the segmentation
+    service's client fits behind the same call);
+``clock() -> seconds``
+    the time base the frames are stamped in (the simulated twin's clock, or the scanner's
+    synchronised clock in the lab).
+
+The procedure (thesis II-D.3 and II-F):
+
+1. The poses up to the entry run as planned (in air, no feedback).
+2. **Insertion in stages**: J5 advances ``first_feedback_depth_mm`` into tissue (II-F: 10 mm for
+   a first recognition), then ``stage_mm`` (10 mm) per stage up to the target.
+3. At each stage a frame is requested at the scan plane through the needle the loop expects
+   (``scan_plane`` of the commanded pose corrected by the joint calibration, eq. 23). Frames
+   arrive late and some never arrive: a frame is used only if it was **acquired after the robot
+   acknowledged its last command** and is at the requested plane, and not older than
+   ``max_frame_age_s`` when it is used; otherwise it is discarded and the next one requested
+   (up to ``max_frame_attempts``). Without a usable frame the stage goes on with the prediction
+   alone (eq. 28-29 without the update).
+4. The segmented tip and base go through the calibration to RBF, into the filter (``NeedleTracker``
+   with gating): the first stage of an insertion in ``"reorientation"`` mode with the expected
+   state as ``x_planned`` (eq. 27), the following ones in ``"insertion"`` mode with the J5
+   advance as ``advance_mm`` (eq. 28) and the joint changes commanded since the last estimate
+   added to the prediction (the control input of eq. 27, from the command history).
+5. **Joint calibration**: the joint offset ``δ`` (true ≈ commanded + δ) is fitted to the
+   estimate (``joint_offset_from_estimate``: least squares of FK against the estimated tip and
+   direction), so the pose that puts the needle on the planned line is ``q_target − δ``.
+6. **Decision**: the estimated tip lies ``m`` from the planned needle line (the line through the
+   target). If ``m`` exceeds ``early_reinsert_tolerance_mm`` (before the target depth) or
+   ``reinsert_tolerance_mm`` (at it) and the re-insertions are not used up:
+   retract J5 ``retract_clearance_mm`` behind the entry (outside the breast), re-orient J1-J4 to
+   the re-calibrated pose, re-insert (a new stage sequence, the filter restarted in
+   re-orientation). Otherwise correct J1-J4 towards the re-calibrated pose, **each joint by at
+   most the in-tissue bound** ``correction_bound_rad(depth)``, and advance.
+7. At the target depth the loop corrects J5 along the needle (at most ``max_final_adjustments``
+   times, each within ``max_final_adjustment_mm``) until the estimated tip is within
+   ``target_tolerance_mm`` of the target, then stops.
+
+The in-tissue bound (documented rule): a change of J1-J4 with the needle inserted pushes the
+shaft sideways through tissue it has already passed, and the deeper the needle the more tissue
+it drags and the more it bends instead of turning. The bound on each joint's change per command
+therefore falls linearly with the commanded depth past the entry, from
+``max_correction_deg_at_entry`` at the skin to zero at ``no_correction_depth_mm``:
+``bound(d) = max_correction · max(0, 1 − d / no_correction_depth)``; beyond that depth only
+J5 moves, and a larger error needs a re-insertion.
+
+Every command is checked against the robot's joint limits before it is sent
+(``RobotModel.step_lower/step_upper``): a set-point outside them is clipped into the range and
+the clip is recorded; nothing outside the limits is ever sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+from filterpy.kalman import predict as kf_predict
+
+from .. import frames
+from ..errors import FeedbackError, UnreachableError
+from ..robot.discretise import optimal_steps
+from ..robot.kinematics import forward
+from ..robot.model import SUNRAM7, RobotModel
+from .kalman import (
+    GatingSettings,
+    KalmanSettings,
+    NeedleTracker,
+    insertion_transition,
+    normalised_direction,
+)
+from .needle import NeedleSegment, segment_needle
+from .scanplane import ScanPlane, scan_plane
+
+__all__ = [
+    "LoopPolicy",
+    "Robot",
+    "Scanner",
+    "Segmenter",
+    "LoopCommand",
+    "LoopStage",
+    "LoopResult",
+    "classical_segmenter",
+    "joint_offset_from_estimate",
+    "run_loop",
+    "LOOP_KALMAN",
+]
+
+#: The filter the loop uses: III-6's variances, unit directions, gating on (base jumps drop the
+#: direction, a Mahalanobis outlier at 0.999 is rejected).
+LOOP_KALMAN = KalmanSettings(gating=GatingSettings(enabled=True))
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopPolicy:
+    """How the closed loop inserts, corrects and re-inserts (module docstring, steps 2-7).
+
+    Attributes
+    ----------
+    stage_mm : J5 advance per stage, mm (II-D.3: 10 mm).
+    first_feedback_depth_mm : depth of the first stage past the entry, mm (II-F: 10 mm).
+    max_correction_deg_at_entry : in-tissue bound on each of J1-J4 per command at the skin, deg.
+    no_correction_depth_mm : depth past the entry where the bound reaches zero, mm.
+    reinsert_tolerance_mm : distance of the estimated tip from the planned line above which the
+        needle is retracted, the joints re-calibrated and the needle re-inserted, mm.
+    early_reinsert_tolerance_mm : the same before the target depth, mm: smaller errors are
+        steered out in tissue (within the bound), larger ones are not worth the drag.
+    target_tolerance_mm : the estimated tip this close to the target ends the loop, mm.
+    max_reinsertions : re-insertions allowed per procedure.
+    max_final_adjustments : J5 corrections at the target depth.
+    max_final_adjustment_mm : largest J5 correction at the target depth, mm.
+    retract_clearance_mm : J5 retracts this far behind the entry for a re-orientation, mm.
+    max_frame_age_s : staleness bound: a frame acquired longer ago than this when it is used is
+        discarded, s.
+    max_frame_attempts : frames requested per stage before the stage goes on without one.
+    orientation_tolerance_deg : needle-direction tolerance of the discretised corrected pose
+        (``robot.discretise.optimal_steps``), deg.
+    segmentation_sd_mm : one-σ error of a segmented point (tip or base) across the needle, mm.
+        The measured direction of a chord of L mm then has the variance ``2 σ² / L²`` per
+        component, which the loop gives the filter in place of III-6's fixed 0.05 (a value set
+        for its replay; IV-F asks for the variances to be tuned): a 10 mm chord is a poor
+        direction, a 40 mm one a good one. None keeps the filter's own setting.
+    approach_overshoot_steps : a re-orientation that would move a joint against the direction the
+        plan approached it from first overshoots by this many steps and comes back (a joint
+        that stops short of its set-point on the side it came from, as J3 did in III-5, then
+        stops short the same way as when the offset was measured); 0 turns it off.
+    joint_offset_prior_steps : prior SD of the joint calibration δ of J1-J4, steps
+        (``joint_offset_from_estimate``): offsets of a few steps are expected (zero offsets of
+        half a step, J4's sag of three, a joint short of its set-point by several).
+    j5_offset_prior_mm : prior SD of δ for J5, mm.
+    """
+
+    stage_mm: float = 10.0
+    first_feedback_depth_mm: float = 10.0
+    max_correction_deg_at_entry: float = 1.5
+    no_correction_depth_mm: float = 120.0
+    reinsert_tolerance_mm: float = 1.0
+    early_reinsert_tolerance_mm: float = 3.0
+    target_tolerance_mm: float = 0.6
+    max_reinsertions: int = 3
+    max_final_adjustments: int = 3
+    max_final_adjustment_mm: float = 5.0
+    retract_clearance_mm: float = 10.0
+    max_frame_age_s: float = 1.0
+    max_frame_attempts: int = 8
+    orientation_tolerance_deg: float = 1.0
+    segmentation_sd_mm: float | None = 0.5
+    approach_overshoot_steps: int = 8
+    joint_offset_prior_steps: float = 6.0
+    j5_offset_prior_mm: float = 5.0
+
+    def __post_init__(self):
+        positive = (
+            "stage_mm",
+            "first_feedback_depth_mm",
+            "no_correction_depth_mm",
+            "reinsert_tolerance_mm",
+            "early_reinsert_tolerance_mm",
+            "target_tolerance_mm",
+            "max_final_adjustment_mm",
+            "retract_clearance_mm",
+            "max_frame_age_s",
+            "orientation_tolerance_deg",
+            "joint_offset_prior_steps",
+            "j5_offset_prior_mm",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise FeedbackError(f"LoopPolicy.{name}: expected a finite value > 0, got {v!r}")
+        v = self.max_correction_deg_at_entry
+        if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise FeedbackError(
+                f"LoopPolicy.max_correction_deg_at_entry: expected a finite angle >= 0, got {v!r}"
+            )
+        v = self.segmentation_sd_mm
+        if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise FeedbackError(
+                f"LoopPolicy.segmentation_sd_mm: expected a length > 0 or None, got {v!r}"
+            )
+        for name in (
+            "max_reinsertions",
+            "max_final_adjustments",
+            "max_frame_attempts",
+            "approach_overshoot_steps",
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise FeedbackError(f"LoopPolicy.{name}: expected an integer >= 0, got {v!r}")
+
+    def direction_variance(self, chord_mm: float, default: float) -> float:
+        """The measured direction's variance for a chord of ``chord_mm`` (see
+        ``segmentation_sd_mm``), never below 1e-6; ``default`` when that is None."""
+        if self.segmentation_sd_mm is None:
+            return default
+        return max(2.0 * self.segmentation_sd_mm**2 / max(chord_mm, 1e-3) ** 2, 1e-6)
+
+    def correction_bound_rad(self, depth_mm: float) -> float:
+        """The largest change of each of J1-J4 per command at ``depth_mm`` past the entry, rad
+        (the module docstring's rule; the full bound in air, ``depth_mm <= 0``)."""
+        full = math.radians(self.max_correction_deg_at_entry)
+        if depth_mm <= 0:
+            return full
+        return full * max(0.0, 1.0 - depth_mm / self.no_correction_depth_mm)
+
+
+class Robot(Protocol):
+    """The robot as the loop sees it (the controller link or the twin)."""
+
+    def move_to(self, steps: np.ndarray) -> np.ndarray:
+        """Send one set-point (5,) int; return the acknowledged steps once reached."""
+
+
+class Scanner(Protocol):
+    """The real-time scanner as the loop sees it (Access-i, OpenIGTLink or the twin)."""
+
+    def acquire(self, plane: ScanPlane):
+        """The next frame at ``plane`` (``pixels``, ``plane``, ``acquired_s``), or None."""
+
+
+Segmenter = Callable[..., NeedleSegment | None]
+
+
+def classical_segmenter(frame, hint=None) -> NeedleSegment | None:
+    """``segment_needle`` over a frame (its pixels and the plane's spacing), with the hint."""
+    return segment_needle(frame.pixels, frame.plane.pixel_spacing_mm, hint=hint)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopCommand:
+    """One set-point the loop sent.
+
+    Attributes
+    ----------
+    steps : (5,) int, as acknowledged.
+    requested : (5,) int, before clipping into the joint limits.
+    depth_mm : commanded depth of the tip past the entry of the current insertion, mm (<= 0 in
+        air).
+    in_tissue : the needle was inserted (depth > 0) before or after this command.
+    bound_rad : the in-tissue bound that applied to J1-J4 (inf in air).
+    kind : "plan", "stage", "correction", "retract", "reorient", "final".
+    time_s : the clock when the command was acknowledged, s.
+    """
+
+    steps: np.ndarray
+    requested: np.ndarray
+    depth_mm: float
+    in_tissue: bool
+    bound_rad: float
+    kind: str
+    time_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopStage:
+    """What the loop saw and decided at one stage.
+
+    Attributes
+    ----------
+    insertion : 0 for the first insertion, 1 after the first re-insertion, ...
+    depth_mm : commanded depth past the entry, mm.
+    frames_discarded : frames discarded as stale, at another plane or too old.
+    frames_missing : requests that returned no frame.
+    measured : a needle was segmented and filtered.
+    action : the filter gate's action ("accepted", ...) or "no measurement".
+    estimate : (6,) the needle estimate after this stage (tip RBF mm, unit direction).
+    lateral_error_mm : distance of the estimated tip from the planned needle line, mm.
+    tip_error_mm : distance of the estimated tip from the target, mm.
+    decision : "advance", "correct", "reinsert", "adjust", "stop".
+    """
+
+    insertion: int
+    depth_mm: float
+    frames_discarded: int
+    frames_missing: int
+    measured: bool
+    action: str
+    estimate: np.ndarray
+    lateral_error_mm: float
+    tip_error_mm: float
+    decision: str
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LoopResult:
+    """The loop's record.
+
+    Attributes
+    ----------
+    commands : every ``LoopCommand`` in order.
+    stages : every ``LoopStage`` in order.
+    reinsertions : how many times the needle was retracted and re-inserted.
+    estimate : (6,) the last needle estimate (tip RBF mm, unit direction).
+    joint_offset : (5,) the last joint calibration δ (true ≈ commanded + δ), rad/mm.
+    trackers : one ``NeedleTracker`` per insertion (its history for notebooks).
+    seconds : clock time from the first to the last command, s.
+    """
+
+    commands: list
+    stages: list
+    reinsertions: int
+    estimate: np.ndarray
+    joint_offset: np.ndarray
+    trackers: list
+    seconds: float
+
+    @property
+    def steps(self) -> np.ndarray:
+        """(n, 5) int: every acknowledged set-point."""
+        return np.array([c.steps for c in self.commands], dtype=np.int64).reshape(-1, 5)
+
+
+def joint_offset_from_estimate(
+    q_commanded,
+    x_estimate,
+    P=None,
+    prior_sd=None,
+    q_start=None,
+    model: RobotModel = SUNRAM7,
+    iterations: int = 6,
+) -> np.ndarray:
+    """The joint calibration δ (5,) rad/mm such that FK(q_commanded + δ) fits the estimate.
+
+    A maximum a-posteriori fit: Gauss-Newton on the estimate's residual whitened by its
+    covariance, ``L⁻¹ (FK(q + δ) − x̂)`` with ``P = L Lᵀ``, plus the prior ``δ / prior_sd``
+    (joint offsets of a few steps: zero offsets, sag, a joint short of its set-point). Without
+    the prior a tip offset seen 10 mm into tissue is explained as well by a parallel shift of
+    the needle (J3 and J4 turned together) as by the pitch error that caused it; the prior picks
+    the few-steps explanation. Numerical Jacobian from one vectorised FK of six configurations.
+    Never raises for an estimate outside the workspace: it returns the best fit.
+
+    Parameters
+    ----------
+    q_commanded : (5,) the commanded configuration, rad/mm.
+    x_estimate : (6,) the needle estimate (tip RBF mm, direction; normalised here).
+    P : (6, 6) its covariance (default: 0.5 mm and 0.02 per direction component).
+    prior_sd : (5,) prior standard deviation of δ, rad/mm (default: no prior).
+    q_start : where the iteration starts (default: the commanded q).
+    """
+    qc = np.asarray(q_commanded, float)
+    x = normalised_direction(x_estimate)
+    if P is None:
+        P = np.diag([0.25] * 3 + [4e-4] * 3)
+    L_inv = np.linalg.inv(np.linalg.cholesky(np.asarray(P, float) + 1e-12 * np.eye(6)))
+    w_prior = None if prior_sd is None else 1.0 / np.asarray(prior_sd, float)
+    q = qc.copy() if q_start is None else np.asarray(q_start, float).copy()
+    h = np.array([1e-6, 1e-6, 1e-6, 1e-6, 1e-4])
+    for _ in range(iterations):
+        qs = np.vstack([q, q + np.diag(h)])
+        tips, dirs = forward(qs, model, check=False)
+        res = (np.concatenate([tips - x[:3], dirs - x[3:]], axis=1)) @ L_inv.T
+        J = ((res[1:] - res[0]) / h[:, None]).T  # (6, 5)
+        r = res[0]
+        if w_prior is not None:
+            J = np.vstack([J, np.diag(w_prior)])
+            r = np.concatenate([r, w_prior * (q - qc)])
+        dq = np.linalg.lstsq(J, -r, rcond=None)[0]
+        q = q + dq
+        if np.max(np.abs(dq[:4])) < 1e-9 and abs(dq[4]) < 1e-6:
+            break
+    return q - qc
+
+
+class _Commander:
+    """Sends set-points through the joint limits and the in-tissue bound; keeps the history."""
+
+    def __init__(self, robot, clock, model: RobotModel, policy: LoopPolicy):
+        self.robot, self.clock, self.model, self.policy = robot, clock, model, policy
+        self.commands: list[LoopCommand] = []
+        self.current: np.ndarray | None = None
+        self.settled_s = -math.inf
+        self.lo, self.hi = model.step_lower, model.step_upper
+
+    def send(self, steps, kind: str, depth_before_mm: float, depth_after_mm: float):
+        requested = np.asarray(steps, dtype=np.int64).reshape(5)
+        s = np.clip(requested, self.lo, self.hi)
+        in_tissue = max(depth_before_mm, depth_after_mm) > 0
+        bound = math.inf
+        if in_tissue and self.current is not None:
+            bound = self.policy.correction_bound_rad(max(depth_before_mm, depth_after_mm))
+            max_steps = np.floor(bound / self.model.step_size[:4] + 1e-9).astype(np.int64)
+            delta = np.clip(s[:4] - self.current[:4], -max_steps, max_steps)
+            s[:4] = self.current[:4] + delta
+        ack = np.asarray(self.robot.move_to(s.copy()), dtype=np.int64).reshape(5)
+        if not np.array_equal(ack, s):
+            raise FeedbackError(
+                f"the robot acknowledged {ack.tolist()} for the set-point {s.tolist()}; "
+                "stop and check the controller link"
+            )
+        self.settled_s = float(self.clock())
+        self.commands.append(
+            LoopCommand(
+                ack, requested, float(depth_after_mm), in_tissue, bound, kind, self.settled_s
+            )
+        )
+        self.current = ack
+        return ack
+
+
+def run_loop(
+    robot,
+    scanner,
+    segmenter,
+    path_steps,
+    entry_pose: int,
+    q_target,
+    rbf_from_pcs,
+    *,
+    clock: Callable[[], float],
+    policy: LoopPolicy = LoopPolicy(),  # noqa: B008 (frozen)
+    kalman: KalmanSettings = LOOP_KALMAN,
+    model: RobotModel = SUNRAM7,
+    plane_settings: dict | None = None,
+) -> LoopResult:
+    """Run one biopsy insertion with image feedback (module docstring, steps 1-7).
+
+    Parameters
+    ----------
+    robot, scanner, segmenter, clock : the collaborators (module docstring).
+    path_steps : (P, 5) int, the discretised planned path (``DiscretePath.steps``); pose
+        ``entry_pose`` is the entry, the last pose the target.
+    entry_pose : index of the entry pose in ``path_steps``.
+    q_target : (5,) the continuous target configuration (``PlannedPath.q_target``), rad/mm:
+        the needle line the loop steers onto, and its tip the target.
+    rbf_from_pcs : (4, 4) the calibration (PCS -> RBF), for the scan planes and to bring the
+        segmented needle into RBF.
+    policy : ``LoopPolicy``.
+    kalman : the filter's noise and gating (``LOOP_KALMAN``).
+    plane_settings : keyword arguments of ``feedback.scan_plane`` (fov_mm, matrix, prefer, ...).
+
+    Returns
+    -------
+    LoopResult
+
+    Raises
+    ------
+    FeedbackError
+        on malformed inputs or a robot that acknowledges another set-point than the one sent.
+    """
+    steps = np.asarray(path_steps)
+    if steps.ndim != 2 or steps.shape[1] != 5 or not np.issubdtype(steps.dtype, np.integer):
+        raise FeedbackError(f"path_steps: expected (P, 5) integer steps, got {steps.shape}")
+    if not 0 <= entry_pose < len(steps) - 1:
+        raise FeedbackError(f"entry_pose: expected 0..{len(steps) - 2}, got {entry_pose}")
+    q_target = np.asarray(q_target, float).reshape(5)
+    t_cal = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
+    plane_kw = dict(plane_settings or {})
+    target_tip, target_dir = forward(q_target, model)
+    j5_step = float(model.step_size[4])
+    entry_j5_plan = float(model.q_from_steps(steps[entry_pose])[4])
+    total_depth = float(q_target[4] - entry_j5_plan)
+    cmd = _Commander(robot, clock, model, policy)
+    t0 = float(clock())
+    prior_sd = np.r_[
+        policy.joint_offset_prior_steps * model.step_size[:4], policy.j5_offset_prior_mm
+    ]
+
+    # the side each joint approaches its target from in the plan (-1, 0, +1)
+    approach = np.sign(steps[-1, :4] - steps[entry_pose - 1 if entry_pose else 0, :4])
+    moved = np.sign(np.diff(steps[: entry_pose + 1, :4], axis=0))
+    for j in range(4):
+        nz = moved[:, j][moved[:, j] != 0]
+        approach[j] = nz[-1] if len(nz) else 0
+    # 1. the poses up to the entry, in air, as planned
+    for s in steps[: entry_pose + 1]:
+        cmd.send(s, "plan", 0.0, 0.0)
+
+    delta = np.zeros(5)  # joint calibration: true ≈ commanded + δ
+    stages: list[LoopStage] = []
+    trackers: list[NeedleTracker] = []
+    reinsertions = 0
+    x_est = np.concatenate([target_tip, target_dir])
+    goal_cache: dict = {}
+
+    def goal_steps(d: np.ndarray) -> np.ndarray:
+        """Steps whose pose + δ puts the needle on the target line (eq. 8-9 via FK, II-E)."""
+        key = tuple(np.round(d, 7))
+        if key not in goal_cache:
+            tip, direction = forward(q_target - d, model, check=False)
+            try:
+                res = optimal_steps(tip, direction, policy.orientation_tolerance_deg, model)
+                goal_cache[key] = np.asarray(res.steps, dtype=np.int64)
+            except UnreachableError:
+                goal_cache[key] = np.clip(
+                    model.steps_from_q(q_target - d), model.step_lower, model.step_upper
+                )
+        return goal_cache[key].copy()
+
+    def depth_of(s: np.ndarray, entry_j5: float) -> float:
+        return float(model.q_from_steps(s)[4] - entry_j5)
+
+    def measure(insertion_entry_j5: float, depth: float):
+        """Request frames until one is usable; segment it. (z tip, base) in RBF or None."""
+        q_expect = model.q_from_steps(cmd.current) + delta
+        plane = scan_plane(q_expect, t_cal, model=model, **plane_kw)
+        tip_exp, dir_exp = forward(q_expect, model)
+        base_exp = tip_exp - max(depth, 1.0) * dir_exp
+        discarded = missing = 0
+        for _ in range(policy.max_frame_attempts):
+            frame = scanner.acquire(plane)
+            if frame is None:
+                missing += 1
+                continue
+            age = float(clock()) - float(frame.acquired_s)
+            same_plane = np.allclose(
+                frame.plane.centre_pcs_mm, plane.centre_pcs_mm
+            ) and np.allclose(frame.plane.normal, plane.normal)
+            # never a frame as if it were current: acquired after the last acknowledged command,
+            # at the plane asked for, and fresh enough
+            if frame.acquired_s < cmd.settled_s or not same_plane or age > policy.max_frame_age_s:
+                discarded += 1
+                continue
+            hint_tip, _ = plane.pixel_from_rbf(tip_exp, t_cal)
+            hint_base, _ = plane.pixel_from_rbf(base_exp, t_cal)
+            seg = segmenter(frame, hint=(hint_tip, hint_base))
+            if seg is None:
+                return None, discarded, missing
+            tip, base = seg.to_rbf(frame.plane, t_cal)
+            return (tip, base), discarded, missing
+        return None, discarded, missing
+
+    while True:
+        # 2. one insertion: to the entry of this pass (in air), then in stages
+        goal = goal_steps(delta)
+        entry_steps = goal.copy()
+        entry_steps[4] = goal[4] - int(round(total_depth / j5_step))
+        pass_entry_j5 = float(model.q_from_steps(entry_steps)[4])
+        if reinsertions > 0:
+            # re-orient outside the breast: J1-J4 first (J5 stays retracted), then J5 to the entry
+            reorient = cmd.current.copy()
+            reorient[:4] = entry_steps[:4]
+            # approach every joint from the side the plan approached it from (a joint that
+            # stops short of its set-point on the side it came from then stops short the same
+            # way as when δ was measured): overshoot first when the move would reverse
+            reverse = np.sign(reorient[:4] - cmd.current[:4]) == -approach
+            if policy.approach_overshoot_steps > 0 and np.any(reverse & (approach != 0)):
+                over = reorient.copy()
+                over[:4] = np.where(
+                    reverse, reorient[:4] - approach * policy.approach_overshoot_steps, over[:4]
+                )
+                cmd.send(
+                    over, "reorient", -policy.retract_clearance_mm, -policy.retract_clearance_mm
+                )
+            cmd.send(
+                reorient, "reorient", -policy.retract_clearance_mm, -policy.retract_clearance_mm
+            )
+            cmd.send(entry_steps, "reorient", -policy.retract_clearance_mm, 0.0)
+        tracker = NeedleTracker(kalman)
+        trackers.append(tracker)
+        depth = 0.0
+        x = P = None
+        last_q = model.q_from_steps(cmd.current)
+        first = True
+        retract = False
+        final_adjustments = 0
+        while True:
+            # the next stage along J5 (with the J1-J4 correction decided at the last stage)
+            at_target = depth >= total_depth - 0.5 * j5_step
+            if not at_target:
+                step_mm = policy.first_feedback_depth_mm if first else policy.stage_mm
+                new_depth = min(depth + step_mm, total_depth)
+                nxt = cmd.current.copy()
+                nxt[4] = entry_steps[4] + int(round(new_depth / j5_step))
+                goal = goal_steps(delta)
+                nxt[:4] = goal[:4]
+                kind = "stage"
+                cmd.send(nxt, kind, depth, new_depth)
+                depth = depth_of(cmd.current, pass_entry_j5)
+            q_now = model.q_from_steps(cmd.current)
+            z, discarded, missing = measure(pass_entry_j5, depth)
+            # 4. filter (the direction's variance from the chord length)
+            if z is not None:
+                var = policy.direction_variance(
+                    float(np.linalg.norm(z[0] - z[1])), kalman.measurement_direction_variance
+                )
+                tracker.settings = dataclasses.replace(kalman, measurement_direction_variance=var)
+            x_expect = np.concatenate(forward(q_now + delta, model))
+            if first or x is None:
+                if z is not None:
+                    up = tracker.step(z[0], z[1], mode="reorientation", x_planned=x_expect)
+                    x, P, action = up.x, up.P, up.decision.action
+                else:
+                    x, P, action = x_expect, kalman.process_covariance.copy(), "no measurement"
+            else:
+                advance = float(q_now[4] - last_q[4])
+                # the command history as control input: what the J1-J4 change does to the needle
+                t_old, d_old = forward(last_q + delta, model)
+                t_new, d_new = forward(q_now + delta, model)
+                shift = np.concatenate([t_new - t_old - advance * d_new, d_new - d_old])
+                tracker.x = x + shift
+                tracker.P = P
+                if z is not None:
+                    up = tracker.step(z[0], z[1], mode="insertion", advance_mm=advance)
+                    x, P, action = up.x, up.P, up.decision.action
+                else:
+                    x, P = kf_predict(
+                        x + shift, P, F=insertion_transition(advance), Q=kalman.process_covariance
+                    )
+                    action = "no measurement"
+            first = False
+            last_q = q_now
+            x_est = normalised_direction(x)
+            # 5. joint calibration to the estimate
+            delta = joint_offset_from_estimate(
+                q_now, x_est, P, prior_sd, q_start=q_now + delta, model=model
+            )
+            # 6. decision
+            rel = target_tip - x_est[:3]
+            along = float(rel @ x_est[3:])
+            off = x_est[:3] - target_tip
+            miss = float(np.linalg.norm(off - (off @ target_dir) * target_dir))
+            tip_error = float(np.linalg.norm(target_tip - x_est[:3]))
+            at_target = depth >= total_depth - 0.5 * j5_step
+            tolerance = (
+                policy.reinsert_tolerance_mm if at_target else policy.early_reinsert_tolerance_mm
+            )
+            if miss > tolerance and reinsertions < policy.max_reinsertions:
+                decision = "reinsert"
+            elif at_target and tip_error <= policy.target_tolerance_mm:
+                decision = "stop"
+            elif at_target and final_adjustments < policy.max_final_adjustments:
+                decision = "adjust"
+            elif at_target:
+                decision = "stop"
+            else:
+                decision = "advance"
+            stages.append(
+                LoopStage(
+                    reinsertions,
+                    depth,
+                    discarded,
+                    missing,
+                    z is not None,
+                    action,
+                    x_est.copy(),
+                    miss,
+                    tip_error,
+                    decision,
+                )
+            )
+            if decision == "stop":
+                break
+            if decision == "reinsert":
+                retract = True
+                break
+            if decision == "adjust":
+                final_adjustments += 1
+                move = float(
+                    np.clip(along, -policy.max_final_adjustment_mm, policy.max_final_adjustment_mm)
+                )
+                n = int(round(move / j5_step))
+                if n == 0:
+                    break
+                nxt = cmd.current.copy()
+                nxt[4] += n
+                cmd.send(nxt, "final", depth, depth + n * j5_step)
+                depth = depth_of(cmd.current, pass_entry_j5)
+        if not retract:
+            break
+        # retract behind the entry (outside the breast), re-calibrated, for a re-insertion
+        reinsertions += 1
+        back = cmd.current.copy()
+        back[4] = int(math.floor((pass_entry_j5 - policy.retract_clearance_mm) / j5_step))
+        cmd.send(back, "retract", depth, -policy.retract_clearance_mm)
+    return LoopResult(
+        commands=cmd.commands,
+        stages=stages,
+        reinsertions=reinsertions,
+        estimate=x_est,
+        joint_offset=delta,
+        trackers=trackers,
+        seconds=float(clock()) - t0,
+    )
