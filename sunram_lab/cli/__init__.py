@@ -16,7 +16,7 @@ import sys
 __all__ = ["COMMANDS", "main", "build_parser"]
 
 #: the subcommands, in ``--help`` order; each is the module ``sunram_lab.cli.<name>``
-COMMANDS = ("reproduce", "datasets", "calibrate", "discretise", "twin", "move")
+COMMANDS = ("reproduce", "datasets", "calibrate", "discretise", "twin", "move", "simulate")
 
 
 def _epilog(module) -> str:

@@ -1,0 +1,90 @@
+"""``sunram-lab simulate``: whole simulated biopsy procedures on the twin, open or closed loop.
+
+Each procedure (``studies.closed_loop.run_procedure``): calibration scan -> automatic
+calibration -> a lesion as target -> plan -> discretise -> execute. With ``--json`` it prints::
+
+    {"procedures": [{"seed", "final_tip_error_mm", "path_error_mm", "reinsertions",
+                     "seconds"}, ...],
+     "summary": {"median_mm", "p95_mm", "max_mm"}}
+
+``seconds`` is the simulated procedure time (the robot's 10 Hz moves and the frames' latency),
+so the same seeds give the same numbers whatever ``--workers`` or ``--scheduler``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from ..errors import SunramError
+
+__all__ = ["HELP", "EXIT_CODES", "add_arguments", "run"]
+
+HELP = "simulated biopsy procedures on the digital twin, open loop or with the loop closed"
+EXIT_CODES = {0: "done", 2: "an argument is rejected or a procedure failed"}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the ``simulate`` options on ``parser``."""
+    from ..studies.closed_loop import LOOPS, PRESETS
+
+    parser.add_argument("--procedures", type=int, default=10, help="how many (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="first seed; procedure i has seed+i")
+    parser.add_argument("--loop", choices=LOOPS, default="closed", help="default closed")
+    parser.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="thesis",
+        help="robot error preset (default thesis)",
+    )
+    parser.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
+    parser.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="a Dask scheduler, e.g. tcp://host:8786 (needs .[cluster])",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the procedures and print them; 0 on success, 2 on a rejected argument or failure."""
+    from ..studies.closed_loop import ProcedureSettings, run_procedures, summary
+    from ..studies.sweep import executor_for
+
+    if args.procedures < 1 or args.workers < 1:
+        print("sunram-lab simulate: --procedures and --workers must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        executor = executor_for(args.workers, args.scheduler)
+        seeds = range(args.seed, args.seed + args.procedures)
+        table = run_procedures(
+            seeds, args.loop, ProcedureSettings(preset=args.preset), executor=executor
+        )
+    except (SunramError, ValueError, ImportError, OSError) as exc:
+        print(f"sunram-lab simulate: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if "executor" in locals() and hasattr(executor, "close"):
+            executor.close()
+    keys = ["seed", "final_tip_error_mm", "path_error_mm", "reinsertions", "seconds"]
+    procedures = [{k: row[k] for k in keys} for row in table[keys].to_dict("records")]
+    for p in procedures:
+        p["seed"], p["reinsertions"] = int(p["seed"]), int(p["reinsertions"])
+    out = {"procedures": procedures, "summary": summary(table)}
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{'seed':>6} {'tip error mm':>13} {'path error mm':>14} {'reinsert':>9} {'s':>7}")
+    for p in procedures:
+        print(
+            f"{p['seed']:>6} {p['final_tip_error_mm']:>13.2f} {p['path_error_mm']:>14.2f} "
+            f"{p['reinsertions']:>9d} {p['seconds']:>7.1f}"
+        )
+    s = out["summary"]
+    print(
+        f"final tip error ({args.loop} loop): median {s['median_mm']:.2f} mm, "
+        f"95th percentile {s['p95_mm']:.2f} mm, max {s['max_mm']:.2f} mm"
+    )
+    return 0

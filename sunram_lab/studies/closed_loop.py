@@ -1,0 +1,317 @@
+"""Whole simulated biopsy procedures, open loop and with the loop closed (II-F, IV-F).
+
+The thesis ran its path open loop and replayed the filter afterwards (III-5, III-6); it proposes
+closing the loop and does not (II-F, last paragraph; IV-F). Here each procedure runs on the twin
+from start to end, seeded by one integer:
+
+1. **Calibration scan** (``sim.scans.render_calibration_scan``, a random scanner pose, the
+   thesis's 1.5 mm voxels) and **automatic calibration** (``calibration.calibrate``).
+2. **Target**: one of the phantom's lesions (drawn by the seed), picked at its centre in the scan
+   (PCS) and taken to RBF through the calibration.
+3. **Plan**: the breast surface from the scan (``planning.breast_mesh_from_scan``), the entry by
+   Algorithm 1 inside the IK workspace mask (computed once per process, ``workspace_map``), the
+   Table II pose sequence, **discretised** (``planning.discretise_path``, exact optimiser).
+4. **Execute** on the twin's robot (``sim.procedure.SimulatedRobot``, error model preset
+   ``thesis`` by default): open loop (every pose of the plan as commanded) or closed
+   (``feedback.run_loop`` with the twin's scanner: late frames, dropped frames, the classical
+   segmenter).
+
+The system's calibration is the automatic one, perturbed by the error model's term (f): the
+twin's scans are cleaner than the thesis's (the calibration's own error here is about 0.1 mm
+against III-5's 0.47 mm), so (f) puts the thesis's calibration error back.
+
+Per procedure: ``final_tip_error_mm`` (the physical tip to the lesion centre, true frame),
+``target_error_mm`` (the physical tip, seen through the system's calibration, to the planned
+target), ``path_error_mm`` (the feed-forward path error: mean orthogonal distance of the planned
+insertion tips from the needle of the open-loop run, II-G.5's measure; the same for both loops
+of one seed), ``reinsertions``, ``seconds`` (simulated procedure time: the robot's 10 Hz moves
+and the frames' latency, so it does not depend on the machine) and ``compute_s`` (wall time, not
+part of the reproducible numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import numpy as np
+import pandas as pd
+
+from .. import frames
+from ..calibration.pipeline import calibrate
+from ..feedback.loop import LOOP_KALMAN, LoopPolicy, classical_segmenter, run_loop
+from ..planning.entry import automatic_entry
+from ..planning.mesh import breast_mesh_from_scan
+from ..planning.path import discretise_path, plan_from_entry
+from ..robot.kinematics import forward
+from ..robot.model import SUNRAM7
+from ..robot.workspace import WorkspaceSettings, ik_quality_map, monte_carlo_map
+from ..sim.procedure import SimClock, SimulatedRobot, SimulatedScanner
+from ..sim.realtime import Needle, RealtimeSettings, tissue_entry_rbf
+from ..sim.robot_error import RobotErrorModel, draw_errors, estimated_calibration
+from ..sim.scans import ScanRecipe, render_calibration_scan
+from ..sim.scene import default_scene
+
+__all__ = [
+    "PRESETS",
+    "LOOPS",
+    "ProcedureSettings",
+    "workspace_map",
+    "run_procedure",
+    "run_procedures",
+    "summary",
+    "paired_table",
+    "share_below",
+]
+
+#: the robot error presets by name (``sunram-lab simulate --preset``)
+PRESETS = {
+    "thesis": RobotErrorModel.thesis,
+    "ideal": RobotErrorModel,
+}
+LOOPS = ("open", "closed")
+
+
+@dataclasses.dataclass(frozen=True)
+class ProcedureSettings:
+    """One simulated procedure's settings (defaults: the thesis's set-up).
+
+    Attributes
+    ----------
+    preset : robot error preset (``PRESETS``).
+    voxel_mm : calibration scan voxels, mm (thesis: 1.5 mm isotropic).
+    workspace_threshold : IK quality mask of Algorithm 1 (IV-A: 0.4).
+    max_angle_deg : orientation tolerance of the discretised target pose (II-E).
+    policy : the closed loop's ``LoopPolicy``.
+    drop_rate : probability that a real-time frame is lost.
+    fov_mm, matrix, prefer : the real-time slice (``feedback.scan_plane``).
+    realtime : the twin's ``RealtimeSettings`` (SNR, artefact, 30 Hz, 150-350 ms latency).
+    stepper_hz : the controller's set-point rate (II-D.3: 10 Hz).
+    """
+
+    preset: str = "thesis"
+    voxel_mm: tuple = (1.5, 1.5, 1.5)
+    workspace_threshold: float = 0.4
+    max_angle_deg: float = 2.0
+    policy: LoopPolicy = LoopPolicy()
+    drop_rate: float = 0.1
+    fov_mm: tuple = (300.0, 300.0)
+    matrix: tuple = (256, 256)
+    prefer: str = "sagittal"
+    realtime: RealtimeSettings = RealtimeSettings()
+    stepper_hz: float = 10.0
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
+        if not 0.0 <= self.drop_rate < 1.0:
+            raise ValueError(f"drop_rate: expected a probability in [0, 1), got {self.drop_rate}")
+
+
+@functools.lru_cache(maxsize=1)
+def workspace_map(seed: int = 0):
+    """The IK workspace quality map (II-B.3) of Algorithm 1, computed once per process."""
+    settings = WorkspaceSettings()
+    mc = monte_carlo_map(np.random.default_rng(seed), settings)[0]
+    return ik_quality_map(mc, settings)
+
+
+def _evaluation_line(needle: Needle, scene, to_system) -> tuple[np.ndarray, np.ndarray]:
+    """The needle's part in tissue as the evaluation scan sees it (system RBF): LS line."""
+    entry = tissue_entry_rbf(scene, needle)
+    pts = needle.sample(0.5)
+    if entry is not None:
+        along = (pts - entry) @ needle.tip_direction_rbf
+        inside = pts[along >= 0]
+        if len(inside) >= 2:
+            pts = inside
+    pts = frames.apply(to_system, pts)
+    c = pts.mean(axis=0)
+    d = np.linalg.svd(pts - c)[2][0]
+    if (pts[-1] - pts[0]) @ d < 0:
+        d = -d
+    return c, d
+
+
+def run_procedure(
+    seed: int,
+    loop: str = "closed",
+    settings: ProcedureSettings = ProcedureSettings(),  # noqa: B008 (frozen)
+    *,
+    frame_drop=None,
+    keep: bool = False,
+) -> dict:
+    """One whole simulated procedure (module docstring), seeded by ``seed``.
+
+    Parameters
+    ----------
+    seed : the procedure's only source of randomness (scan, lesion, robot errors, images).
+    loop : "open" or "closed".
+    settings : ``ProcedureSettings``.
+    frame_drop : overrides ``settings.drop_rate``: a probability or a callable ``index -> bool``.
+    keep : also return the twin's objects (``"run"``: robot, scanner, loop result, plan, ...).
+
+    Returns
+    -------
+    dict with ``seed, loop, lesion, final_tip_error_mm, target_error_mm, path_error_mm,
+    reinsertions, seconds, compute_s`` (and ``run`` with ``keep``).
+    """
+    if loop not in LOOPS:
+        raise ValueError(f"loop: expected one of {LOOPS}, got {loop!r}")
+    wall = time.perf_counter()
+    model = SUNRAM7
+    ss = np.random.SeedSequence(int(seed))
+    s_scan, s_lesion, s_err, s_image = ss.spawn(4)
+    scene = default_scene()
+    recipe = ScanRecipe(
+        name=f"procedure-{seed}",
+        seed=int(s_scan.generate_state(1)[0]),
+        voxel_mm=settings.voxel_mm,
+    )
+    volume, truth = render_calibration_scan(recipe, scene)
+    cal = calibrate(volume, workers=1)
+    errors = PRESETS[settings.preset]()
+    draw = draw_errors(np.random.default_rng(s_err))
+    lesion = int(np.random.default_rng(s_lesion).integers(len(truth.lesion_radii_mm)))
+    t_true = truth.rbf_from_pcs
+    # the system's calibration: the automatic one, perturbed by term (f) about the target
+    target_cal = frames.apply(cal.rbf_from_pcs, truth.lesions_pcs_mm[lesion])
+    t_sys = estimated_calibration(cal.rbf_from_pcs, errors, draw, target_cal)
+    to_system = t_sys @ frames.invert(t_true)
+    # the target the system aims at: the lesion picked in the scan, through its calibration
+    target_sys = frames.apply(t_sys, truth.lesions_pcs_mm[lesion])
+    mesh = breast_mesh_from_scan(volume, t_sys @ volume.pcs_from_dcs)
+    entry = automatic_entry(mesh, target_sys, workspace_map(), settings.workspace_threshold)
+    path = plan_from_entry(entry)
+    discrete = discretise_path(path, "optimal", settings.max_angle_deg, model=model)
+
+    # the feed-forward run (open loop): its path error is II-G.5's measure for this seed
+    clock_ff = SimClock()
+    robot_ff = SimulatedRobot(scene, errors, draw, clock_ff, model, stepper_hz=settings.stepper_hz)
+    for s in discrete.steps:
+        robot_ff.move_to(np.asarray(s, dtype=np.int64))
+    needle_ff = robot_ff.needle_at(clock_ff())
+    point, direction = _evaluation_line(needle_ff, scene, to_system)
+    planned_tips = forward(discrete.q[path.entry_pose :], model)[0]
+    rel = planned_tips - point
+    path_error = float(np.linalg.norm(rel - np.outer(rel @ direction, direction), axis=1).mean())
+
+    result = None
+    if loop == "open":
+        robot, clock, needle = robot_ff, clock_ff, needle_ff
+        reinsertions = 0
+    else:
+        clock = SimClock()
+        robot = SimulatedRobot(scene, errors, draw, clock, model, stepper_hz=settings.stepper_hz)
+        drop = settings.drop_rate if frame_drop is None else frame_drop
+        scanner = SimulatedScanner(
+            scene, t_true, robot, clock, np.random.default_rng(s_image), settings.realtime, drop
+        )
+        result = run_loop(
+            robot,
+            scanner,
+            classical_segmenter,
+            discrete.steps,
+            path.entry_pose,
+            path.q_target,
+            t_sys,
+            clock=clock,
+            policy=settings.policy,
+            kalman=LOOP_KALMAN,
+            model=model,
+            plane_settings={
+                "fov_mm": settings.fov_mm,
+                "matrix": settings.matrix,
+                "prefer": settings.prefer,
+            },
+        )
+        needle = robot.needle_at(clock())
+        reinsertions = result.reinsertions
+    tip_true = needle.tip_rbf_mm
+    out = {
+        "seed": int(seed),
+        "loop": loop,
+        "lesion": lesion,
+        "final_tip_error_mm": float(np.linalg.norm(tip_true - truth.lesions_rbf_mm[lesion])),
+        "target_error_mm": float(np.linalg.norm(frames.apply(to_system, tip_true) - target_sys)),
+        "path_error_mm": path_error,
+        "reinsertions": int(reinsertions),
+        "seconds": float(clock()),
+        "compute_s": time.perf_counter() - wall,
+    }
+    if keep:
+        out["run"] = {
+            "robot": robot,
+            "loop_result": result,
+            "path": path,
+            "discrete": discrete,
+            "entry": entry,
+            "calibration": cal,
+            "truth": truth,
+            "rbf_from_pcs_system": t_sys,
+            "target_system_rbf_mm": target_sys,
+        }
+    return out
+
+
+def _task(args):
+    seed, loop, settings = args
+    return run_procedure(seed, loop, settings)
+
+
+def run_procedures(
+    seeds,
+    loop: str = "closed",
+    settings: ProcedureSettings = ProcedureSettings(),  # noqa: B008 (frozen)
+    *,
+    executor=None,
+) -> pd.DataFrame:
+    """``run_procedure`` for every seed, through an executor (``studies.sweep``; default: in
+    this process). One row per seed, in the order of ``seeds``."""
+    from .sweep import LocalExecutor
+
+    executor = LocalExecutor(workers=1) if executor is None else executor
+    rows = executor.map(_task, [(int(s), loop, settings) for s in seeds])
+    return pd.DataFrame(rows)
+
+
+def share_below(errors_mm, threshold_mm: float) -> float:
+    """Share (0-1) of the errors below ``threshold_mm``."""
+    e = np.asarray(errors_mm, float)
+    return float(np.mean(e < threshold_mm)) if len(e) else float("nan")
+
+
+def summary(table: pd.DataFrame, column: str = "final_tip_error_mm") -> dict:
+    """``{"median_mm", "p95_mm", "max_mm"}`` of a column of ``run_procedures``' table."""
+    e = table[column].to_numpy(float)
+    return {
+        "median_mm": float(np.median(e)),
+        "p95_mm": float(np.percentile(e, 95)),
+        "max_mm": float(np.max(e)),
+    }
+
+
+def paired_table(open_table: pd.DataFrame, closed_table: pd.DataFrame) -> pd.DataFrame:
+    """Open and closed loop side by side: per loop the median, 95th percentile and largest
+    final tip error, the shares under 1.5 mm and 3 mm, the mean feed-forward path error and the
+    re-insertions per procedure (mean, max)."""
+    rows = []
+    for name, t in (("open", open_table), ("closed", closed_table)):
+        s = summary(t)
+        rows.append(
+            {
+                "loop": name,
+                "procedures": len(t),
+                "median_mm": s["median_mm"],
+                "p95_mm": s["p95_mm"],
+                "max_mm": s["max_mm"],
+                "share_below_1.5mm": share_below(t["final_tip_error_mm"], 1.5),
+                "share_below_3mm": share_below(t["final_tip_error_mm"], 3.0),
+                "path_error_mm": float(t["path_error_mm"].mean()),
+                "reinsertions_mean": float(t["reinsertions"].mean()),
+                "reinsertions_max": int(t["reinsertions"].max()),
+                "seconds_mean": float(t["seconds"].mean()),
+            }
+        )
+    return pd.DataFrame(rows).set_index("loop")

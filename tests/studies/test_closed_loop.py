@@ -1,0 +1,70 @@
+"""Whole simulated procedures (studies.closed_loop)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sunram_lab.studies.closed_loop import (
+    ProcedureSettings,
+    paired_table,
+    run_procedure,
+    share_below,
+    summary,
+)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return run_procedure(5, "open"), run_procedure(5, "closed")
+
+
+def test_same_seed_same_numbers():
+    a, b = run_procedure(6, "open"), run_procedure(6, "open")
+    keys = ["final_tip_error_mm", "target_error_mm", "path_error_mm", "seconds", "lesion"]
+    assert [a[k] for k in keys] == [b[k] for k in keys]
+
+
+def test_open_and_closed_share_the_seed_set_up(pair):
+    op, cl = pair
+    assert op["lesion"] == cl["lesion"]
+    assert op["path_error_mm"] == cl["path_error_mm"]
+    assert op["reinsertions"] == 0
+    assert 0 <= cl["reinsertions"] <= ProcedureSettings().policy.max_reinsertions
+    assert cl["seconds"] > op["seconds"] > 0
+
+
+def test_open_loop_has_the_thesis_preset_error_scale(pair):
+    op, _ = pair
+    # the thesis preset gives III-5's 8.81 mm on its path; other lesions' paths scatter
+    assert 3.0 < op["path_error_mm"] < 20.0
+    assert op["final_tip_error_mm"] > 2.0
+
+
+def test_ideal_robot_closed_loop_hits_the_lesion():
+    r = run_procedure(2, "closed", ProcedureSettings(preset="ideal", drop_rate=0.0))
+    assert r["final_tip_error_mm"] < 1.5
+
+
+def test_summary_and_shares():
+    t = pd.DataFrame(
+        {
+            "final_tip_error_mm": [0.5, 1.0, 2.0, 4.0],
+            "path_error_mm": [8.0] * 4,
+            "reinsertions": [0, 1, 1, 2],
+            "seconds": [40.0] * 4,
+        }
+    )
+    s = summary(t)
+    assert s["median_mm"] == 1.5 and s["max_mm"] == 4.0
+    assert share_below(t["final_tip_error_mm"], 1.5) == 0.5
+    table = paired_table(t, t)
+    assert np.isclose(table.loc["closed", "share_below_3mm"], 0.75)
+
+
+def test_rejects_unknown_preset_and_loop():
+    with pytest.raises(ValueError, match="preset"):
+        ProcedureSettings(preset="nope")
+    with pytest.raises(ValueError, match="loop"):
+        run_procedure(0, "sideways")
