@@ -6,7 +6,12 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-__all__ = ["fig12_realtime_frame", "fig13_path_vs_needle"]
+__all__ = [
+    "fig12_realtime_frame",
+    "fig13_path_vs_needle",
+    "fig14_kalman_replay",
+    "final_tip_error_distribution",
+]
 
 
 def fig12_realtime_frame(frame, planned_px, segment=None, true_tip_px=None, ax=None, crop_mm=80.0):
@@ -80,5 +85,81 @@ def fig13_path_vs_needle(data: dict, ax=None):
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")
     ax.set_title("Fig. 13: planned path vs segmented tips vs the needle (RBF)")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def fig14_kalman_replay(mset, result, axes=None):
+    """Fig. 14 (a: re-orientation, b: insertion): measured states (red), estimates (blue),
+    predictions (black), lighter to darker by iteration, with the planned path (green) and the
+    evaluation-scan needle (purple), in RBF (mm).
+
+    ``mset`` is a ``studies.kalman_replay.MeasurementSet``, ``result`` its ``ReplayResult``.
+    """
+    from matplotlib import cm
+
+    if axes is None:
+        fig = plt.figure(figsize=(12, 5.5))
+        axes = [fig.add_subplot(1, 2, i + 1, projection="3d") for i in range(2)]
+    fig = axes[0].figure
+    n = len(mset.planned)
+    shades = np.linspace(0.4, 1.0, n)
+    point, direction = mset.needle
+    for ax, strategy, letter in zip(axes, ("reorientation", "insertion"), "ab", strict=True):
+        plan = mset.planned[:, :3]
+        ax.plot(*plan.T, "-", color="tab:green", lw=1.5, label="planned path")
+        s = np.linspace(-5.0, 50.0, 2)
+        needle = point + s[:, None] * direction
+        ax.plot(*needle.T, "-", color="tab:purple", lw=2, label="needle (evaluation scan)")
+        z = result.measurements
+        x = result.estimates[strategy]
+        pr = result.predictions[strategy]
+        for i in range(n):
+            for state, cmap, length, lab in (
+                (z[i], cm.Reds, 10.0, "measured"),
+                (x[i], cm.Blues, 10.0, "estimated"),
+                (pr[i], cm.Greys, 5.0, "predicted"),
+            ):
+                c = cmap(shades[i])
+                o = state[3:] / np.linalg.norm(state[3:])
+                seg = np.stack([state[:3] - length * o, state[:3]])
+                ax.plot(*seg.T, "-", color=c, lw=1.2)
+                ax.scatter(*state[:3], color=c, s=14, label=lab if i == n - 1 else None)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_zlabel("z (mm)")
+        ax.set_title(f"Fig. 14{letter}: {strategy}")
+    axes[0].legend(fontsize=7, loc="upper left")
+    return fig
+
+
+def final_tip_error_distribution(open_table, closed_table, ax=None, thresholds_mm=(1.5, 3.0)):
+    """The final tip error of seeded procedures, open loop against closed (beyond the thesis):
+    empirical distribution functions with the 1.5 mm and 3 mm marks.
+
+    ``open_table`` and ``closed_table`` are ``studies.closed_loop.run_procedures`` tables.
+    """
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+    else:
+        fig = ax.figure
+    for table, label, color in (
+        (open_table, "open loop (feed-forward)", "tab:red"),
+        (closed_table, "closed loop", "tab:blue"),
+    ):
+        e = np.sort(table["final_tip_error_mm"].to_numpy(float))
+        ax.step(
+            e,
+            np.arange(1, len(e) + 1) / len(e),
+            where="post",
+            color=color,
+            label=f"{label}, n = {len(e)}",
+        )
+    for t in thresholds_mm:
+        ax.axvline(t, color="grey", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_xlabel("final tip error to the lesion centre (mm)")
+    ax.set_ylabel("share of procedures")
+    ax.set_title("Final tip error of simulated procedures")
     ax.legend(fontsize=8)
     return fig
