@@ -82,6 +82,21 @@ class DetectionSettings:
     edge_window_mm : edge points are searched within ± this of the expected edge radius.
     inlier_mm : edge points further than this from the fitted sphere are rejected.
     refine_iterations : rays are recast from the updated centre this many times.
+    local_level : (off by default: it moves clean markers cut by the field of view) each
+        ray's edge is the crossing of the half level between *its own*
+        inside (just within the expected edge) and outside, not one level for the whole
+        marker: a gradient of contrast across the ball, or a dim side, then keeps its edge
+        where the wall is (one global level moves the dim side's crossing inwards).
+    min_ray_contrast : with ``local_level``, rays whose own contrast is below this fraction
+        of the marker's (a dark cap, a bubble at the wall) give no edge point.
+    level_depth_mm : a ray's inside and outside levels are its medians over this depth,
+        starting 0.75 mm from the expected edge on either side.
+    level_neighbours : each ray's inside and outside levels are averaged over this many
+        nearest rays (of ``n_rays``: 15 of 400 is a cone of about 20°).
+    inner_mm : after the robust fit, edge points more than this inside the sphere are
+        dropped and the sphere refitted (inner boundaries never lie outside the wall);
+        ``None`` keeps the symmetric rejection only.
+    radius_slack_mm : the fitted radius stays within the marker's ± this.
     """
 
     marker_diameter_mm: float = 10.0
@@ -99,6 +114,12 @@ class DetectionSettings:
     edge_window_mm: float = 2.5
     inlier_mm: float = 0.6
     refine_iterations: int = 3
+    local_level: bool = False
+    min_ray_contrast: float = 0.3
+    level_neighbours: int = 15
+    level_depth_mm: float = 1.75
+    radius_slack_mm: float = 1.5
+    inner_mm: float | None = 0.3
 
     @property
     def radius_mm(self) -> float:
@@ -323,6 +344,12 @@ def candidates_from_score(
 # step 5
 
 
+def _ray_neighbours(directions, k: int) -> np.ndarray:
+    """(D, k) indices of each ray's ``k`` nearest directions (itself included)."""
+    k = int(min(max(k, 1), len(directions)))
+    return np.argsort(-(directions @ directions.T), axis=1)[:, :k]
+
+
 def _edge_points(image, spacing, centre_mm, radius_mm, settings, directions):
     """Outer-edge points (M, 3) DCS mm around ``centre_mm``: one per ray at most."""
     w = settings.edge_window_mm
@@ -340,6 +367,24 @@ def _edge_points(image, spacing, centre_mm, radius_mm, settings, directions):
     if not np.isfinite(fg) or not np.isfinite(bg) or fg <= bg:
         return np.zeros((0, 3))
     level = 0.5 * (fg + bg)
+    if settings.local_level:
+        near_in = (radii >= radius_mm - settings.level_depth_mm - 0.75) & (
+            radii <= radius_mm - 0.75
+        )
+        near_out = (radii >= radius_mm + 0.75) & (
+            radii <= radius_mm + settings.level_depth_mm + 0.75
+        )
+        with np.errstate(invalid="ignore"):
+            fg_ray = np.nanmedian(prof[:, near_in], axis=1)
+            bg_ray = np.nanmedian(prof[:, near_out], axis=1)
+        # average over the neighbouring rays (within ~20°): the fill varies smoothly over
+        # the ball, the noise does not
+        nb = _ray_neighbours(directions, settings.level_neighbours)
+        with np.errstate(invalid="ignore"):
+            fg_ray = np.nanmean(fg_ray[nb], axis=1)
+            bg_ray = np.nanmean(bg_ray[nb], axis=1)
+        weak = ~(fg_ray - bg_ray >= settings.min_ray_contrast * (fg - bg))
+        level = np.where(weak, np.inf, 0.5 * (fg_ray + bg_ray))[:, None]
     above = prof >= level
     falling = above[:, :-1] & ~above[:, 1:] & np.isfinite(prof[:, 1:])  # (D, S-1)
     # position of each falling crossing, linearly interpolated
@@ -437,12 +482,21 @@ def refine_centre(
         pts = _edge_points(box, spacing, centre, settings.radius_mm, settings, directions)
         if len(pts) < 0.2 * len(directions):
             break
-        c, r = fit_sphere(pts, centre, radius, f_scale_mm=0.5 * settings.inlier_mm)
-        res = np.abs(np.linalg.norm(pts - c, axis=1) - r)
-        keep = res <= settings.inlier_mm
+        slack = settings.radius_slack_mm
+        c, r = fit_sphere(pts, centre, radius, 0.5 * settings.inlier_mm, slack)
+        res = np.linalg.norm(pts - c, axis=1) - r
+        keep = np.abs(res) <= settings.inlier_mm
         if keep.sum() < 0.2 * len(directions):
             break
-        c, r = fit_sphere(pts[keep], c, r, f_scale_mm=0.5 * settings.inlier_mm)
+        c, r = fit_sphere(pts[keep], c, r, 0.5 * settings.inlier_mm, slack)
+        if settings.inner_mm is not None:
+            # inner boundaries (a meniscus, a cap, a bubble at the wall) lie inside the
+            # wall, never outside: drop the points inside the fit by more than inner_mm
+            res = np.linalg.norm(pts - c, axis=1) - r
+            inner = keep & (res >= -settings.inner_mm)
+            if inner.sum() >= 0.2 * len(directions):
+                keep = inner
+                c, r = fit_sphere(pts[keep], c, r, 0.5 * settings.inlier_mm, slack)
         if np.linalg.norm(c - start) > settings.radius_mm:
             break
         centre, radius, inliers = c, r, pts[keep]

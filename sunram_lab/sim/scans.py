@@ -46,7 +46,12 @@ __all__ = [
     "scene_for_recipe",
     "render_calibration_scan",
     "write_scan",
+    "holder_draws",
+    "marker_air_fractions",
+    "distortion_pcs_mm",
     "ORIENTATIONS",
+    "SCANNER_UP_PCS",
+    "DISTORTION_SHAPE",
     "RENDER_VERSION",
 ]
 
@@ -61,6 +66,15 @@ RENDER_VERSION = 1
 #: prone, her back up). A proper rotation (det +1).
 NOMINAL_PCS_FROM_RBF_ROTATION = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 NOMINAL_PCS_FROM_RBF_ROTATION.setflags(write=False)
+#: "Up" in the scanner room, PCS (LPS): the patient lies prone (HFP), her back (+y, posterior)
+#: up. Air in a partly filled marker rises this way, whatever the holder's pose.
+SCANNER_UP_PCS = np.array([0.0, 1.0, 0.0])
+SCANNER_UP_PCS.setflags(write=False)
+#: Relative strength of the gradient non-linearity along PCS x, y, z (``distortion_pcs_mm``):
+#: an illustrative third-order shape, barrel-like across the bore (x, y) and half as strong,
+#: pincushion-like, along it (z, the bore axis).
+DISTORTION_SHAPE = np.array([1.0, 1.0, -0.5])
+DISTORTION_SHAPE.setflags(write=False)
 #: The RBF point placed at the isocentre by the nominal pose (centre of markers + breast).
 SCENE_CENTRE_RBF_MM = np.array([0.0, 100.0, 45.0])
 SCENE_CENTRE_RBF_MM.setflags(write=False)
@@ -100,6 +114,21 @@ class ScanRecipe:
     psf_sigma_mm : Gaussian point-spread function (blur) applied before the bias field and
         noise, σ in mm (0: none; box partial volume only).
     signal_scale : stored value of the PVC signal (float voxels before any DICOM scaling).
+    holder_seed : seed of the marker holder's as-built draws (``holder_draws``): scans with
+        the same holder seed show the same physical holder (the same offsets and fills).
+    asbuilt_sd_mm : per-axis SD of each marker's as-built offset from its nominal RBF position
+        (manufacturing and assembly tolerance), mm; fixed per holder.
+    air_fraction_mean : mean volume fraction of air in a marker (partial fill; 0 = full). The
+        air rises to the top in the scanner frame (``SCANNER_UP_PCS``), above a flat fluid
+        level, whatever the holder's pose.
+    air_fraction_spread : each marker's air fraction is ``air_fraction_mean`` plus this times
+        a holder draw uniform in [−1, 1] (clipped to [0, 0.9]).
+    distortion_mm_at_150mm : gradient non-linearity: the displacement of the image at 150 mm
+        from the isocentre, mm; it grows with the cube of the distance
+        (``distortion_pcs_mm``).
+    chemical_shift_px : shift of the markers' jelly (a lipid) against the PVC phantom along the
+        readout (the row direction of the scan), in pixels (fat-water shift / bandwidth per
+        pixel); 0 = none.
     description : one line for humans.
     """
 
@@ -125,6 +154,12 @@ class ScanRecipe:
     supersample_mm: float = 0.4
     psf_sigma_mm: float = 0.0
     signal_scale: float = 1000.0
+    holder_seed: int = 0
+    asbuilt_sd_mm: float = 0.0
+    air_fraction_mean: float = 0.0
+    air_fraction_spread: float = 0.0
+    distortion_mm_at_150mm: float = 0.0
+    chemical_shift_px: float = 0.0
     description: str = ""
 
     def __post_init__(self):
@@ -172,6 +207,12 @@ class ScanRecipe:
                 )
         if self.psf_sigma_mm < 0:
             raise ValueError(f"{self.name}: psf_sigma_mm must be >= 0, got {self.psf_sigma_mm}")
+        if self.asbuilt_sd_mm < 0 or self.air_fraction_spread < 0:
+            raise ValueError(f"{self.name}: asbuilt_sd_mm and air_fraction_spread must be >= 0")
+        if not 0 <= self.air_fraction_mean < 0.9:
+            raise ValueError(
+                f"{self.name}: air_fraction_mean must be in [0, 0.9), got {self.air_fraction_mean}"
+            )
         if self.debris_count < 0 or self.supersample_mm <= 0 or self.marker_contrast <= 0:
             raise ValueError(
                 f"{self.name}: debris_count >= 0, supersample_mm > 0, marker_contrast > 0"
@@ -215,6 +256,11 @@ class ScanTruth:
     lesion_radii_mm : (L,).
     debris_rbf_mm : (D, 3) debris centres.
     noise_sigma : per-channel Gaussian σ in stored units (0 without noise).
+    markers_nominal_rbf_mm : (6, 3) the markers' nominal centres (what the robot model
+        knows); ``markers_rbf_mm`` are the as-built ones (equal without ``asbuilt_sd_mm``).
+    markers_seen_pcs_mm : (6, 3) where each sphere's centre appears in the image, PCS mm:
+        the true centre moved by the gradient non-linearity and the chemical shift.
+    lesions_seen_pcs_mm : (L, 3) where each lesion appears in the image (distortion only).
     """
 
     recipe: ScanRecipe
@@ -236,6 +282,9 @@ class ScanTruth:
     lesion_radii_mm: np.ndarray
     debris_rbf_mm: np.ndarray
     noise_sigma: float
+    markers_nominal_rbf_mm: np.ndarray | None = None
+    markers_seen_pcs_mm: np.ndarray | None = None
+    lesions_seen_pcs_mm: np.ndarray | None = None
 
     @property
     def rbf_from_pcs(self) -> np.ndarray:
@@ -339,10 +388,50 @@ def _scan_axes(orientation: str, rng: np.random.Generator, oblique_max_deg: floa
 # --------------------------------------------------------------------------- scene
 
 
-def scene_for_recipe(recipe: ScanRecipe, scene: Scene | None = None) -> Scene:
+def holder_draws(holder_seed: int, n: int = 6):
+    """The as-built holder's standardised draws: offsets (n, 3) ~ N(0, 1) and fills (n,) ~ U(−1, 1).
+
+    One holder seed is one physical holder: ``ScanRecipe.asbuilt_sd_mm`` scales the offsets
+    and ``air_fraction_spread`` the fills, so changing those sizes (as the lab preset's fit
+    does) keeps every marker's direction and rank (common random numbers).
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([int(holder_seed), 13]))
+    return rng.standard_normal((n, 3)), rng.uniform(-1.0, 1.0, size=n)
+
+
+def marker_air_fractions(recipe: ScanRecipe, n: int = 6) -> np.ndarray:
+    """(n,) each marker's air volume fraction under ``recipe`` (0 = full), fixed per holder."""
+    _, u = holder_draws(recipe.holder_seed, n)
+    return np.clip(recipe.air_fraction_mean + recipe.air_fraction_spread * u, 0.0, 0.9)
+
+
+def distortion_pcs_mm(points_pcs_mm, mm_at_150mm: float) -> np.ndarray:
+    """Gradient non-linearity: displacement (..., 3) mm of the image of PCS points (..., 3).
+
+    ``d(p) = D · (|p| / 150 mm)² · (a ⊙ p) / 150 mm`` about the isocentre (the PCS origin),
+    with ``a = DISTORTION_SHAPE``: zero at the isocentre, ``D = mm_at_150mm`` at 150 mm along
+    x or y, growing with the cube of the distance. Residual non-linearity after a vendor's
+    correction is of the order of a millimetre at 150-200 mm; the shape is illustrative
+    (the scanner's spherical-harmonic coefficients are not published).
+    """
+    p = np.asarray(points_pcs_mm, dtype=float)
+    r2 = np.sum(p * p, axis=-1, keepdims=True) / 150.0**2
+    return mm_at_150mm * r2 * (p * DISTORTION_SHAPE) / 150.0
+
+
+def _pose(recipe: ScanRecipe) -> np.ndarray:
+    streams = np.random.SeedSequence(recipe.seed).spawn(6)
+    return random_pose(np.random.default_rng(streams[0]), recipe.tilt_max_deg, recipe.shift_max_mm)
+
+
+def scene_for_recipe(
+    recipe: ScanRecipe, scene: Scene | None = None, pcs_from_rbf: np.ndarray | None = None
+) -> Scene:
     """The scene a recipe renders: ``scene`` (default ``default_scene()``) with the recipe's
-    marker looks and contrast, breast contact and debris (hidden markers are kept here;
-    ``render_calibration_scan`` leaves them out of the image)."""
+    marker looks and contrast, the holder's as-built offsets and partial fills (air up in the
+    scanner frame of the pose ``pcs_from_rbf``, default the recipe's), breast contact and
+    debris (hidden markers are kept here; ``render_calibration_scan`` leaves them out of the
+    image)."""
     scene = scene_mod.default_scene() if scene is None else scene
     streams = np.random.SeedSequence(recipe.seed).spawn(6)
     rng_markers = np.random.default_rng(streams[2])
@@ -355,8 +444,24 @@ def scene_for_recipe(recipe: ScanRecipe, scene: Scene | None = None) -> Scene:
     )
     for name, feature in recipe.marker_features:
         looks[mk.index(name)] = scene_mod.marker_look_feature(feature, rng_markers, mk.radius_mm)
+    centres = mk.centres_rbf_mm
+    if recipe.asbuilt_sd_mm > 0:
+        z, _ = holder_draws(recipe.holder_seed, len(mk.names))
+        centres = centres + recipe.asbuilt_sd_mm * z
+    if recipe.air_fraction_mean > 0 or recipe.air_fraction_spread > 0:
+        pose = _pose(recipe) if pcs_from_rbf is None else np.asarray(pcs_from_rbf, float)
+        up_rbf = pose[:3, :3].T @ SCANNER_UP_PCS  # the pose is rigid: R⁻¹ = Rᵀ
+        up = tuple(float(x) for x in up_rbf / np.linalg.norm(up_rbf))
+        air = marker_air_fractions(recipe, len(mk.names))
+        looks = [
+            dataclasses.replace(look, fill_fraction=float(1.0 - a), fill_up_rbf=up)
+            if a > 0
+            else look
+            for look, a in zip(looks, air, strict=True)
+        ]
     markers = dataclasses.replace(
         mk,
+        centres_rbf_mm=centres,
         looks=tuple(looks),
         signal=recipe.marker_contrast * (scene.breast.signal if scene.breast else 1.0),
     )
@@ -450,11 +555,16 @@ def _object_blocks(scene, rbf_from_dcs, spacing, matrix, pad_vox: int = 1) -> li
     return blocks
 
 
-def _render_signal(scene, rbf_from_dcs, spacing, matrix, supersample_mm, chunk=200_000):
+def _render_signal(
+    scene, rbf_from_dcs, spacing, matrix, supersample_mm, chunk=200_000, warp=None, pad_vox=1
+):
     """Noise-free partial-volume signal (K, I, J) float64 of ``scene`` on the scan grid.
 
     Works block by block (``_object_blocks``); blocks may overlap (a marker touching the
-    breast), and then write the same values twice.
+    breast), and then write the same values twice. ``warp`` (optional) maps the RBF points
+    of voxel centres (n, 3) to the RBF points whose signal they show (the inverse of the
+    scanner's distortion); sub-voxel samples keep their offsets (the warp's Jacobian is the
+    identity to 1e-3). ``pad_vox`` widens the blocks by the largest displacement.
     """
     lin = rbf_from_dcs[:3, :3] * spacing  # columns: RBF step per k, i, j index
     origin = rbf_from_dcs[:3, 3]
@@ -464,7 +574,7 @@ def _render_signal(scene, rbf_from_dcs, spacing, matrix, supersample_mm, chunk=2
     sub = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, 3) @ lin.T  # (s, 3)
     step = max(1, chunk // len(sub))
     signal = np.zeros(matrix)
-    for block in _object_blocks(scene, rbf_from_dcs, spacing, matrix):
+    for block in _object_blocks(scene, rbf_from_dcs, spacing, matrix, pad_vox=pad_vox):
         k, i, j = (np.arange(sl.start, sl.stop, dtype=float) for sl in block)
         pts = (
             origin
@@ -472,6 +582,8 @@ def _render_signal(scene, rbf_from_dcs, spacing, matrix, supersample_mm, chunk=2
             + i[None, :, None, None] * lin[:, 1]
             + j[None, None, :, None] * lin[:, 2]
         ).reshape(-1, 3)
+        if warp is not None:
+            pts = warp(pts)
         out = np.empty(len(pts))
         near = scene_mod.edge_distance_bound_rbf(scene, pts) < half_diag
         # voxels holding one constant signal: their centre value is exact
@@ -555,19 +667,48 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
     """
     streams = np.random.SeedSequence(recipe.seed).spawn(6)
     rng_pose, rng_orient, _, _, rng_bias, rng_noise = (np.random.default_rng(s) for s in streams)
-    full_scene = scene_for_recipe(recipe, scene)
     pcs_from_rbf = random_pose(rng_pose, recipe.tilt_max_deg, recipe.shift_max_mm)
+    full_scene = scene_for_recipe(recipe, scene, pcs_from_rbf)
     row_dir, col_dir, p0, matrix = _plan_grid(recipe, full_scene, pcs_from_rbf, rng_orient)
     spacing = np.asarray(recipe.voxel_mm, dtype=float)
     pcs_from_dcs = pcs_from_dcs_matrix(row_dir, col_dir, p0, spacing)
     rbf_from_dcs = frames.invert(pcs_from_rbf) @ pcs_from_dcs
     dcs_from_pcs = frames.invert(pcs_from_dcs)
 
+    rbf_from_pcs = frames.invert(pcs_from_rbf)
+    # chemical shift: the jelly's image moves along the readout (the row direction)
+    shift_pcs = recipe.chemical_shift_px * spacing[2] * np.asarray(row_dir, float)
+    shift_rbf = rbf_from_pcs[:3, :3] @ shift_pcs
     seen = full_scene
+    if recipe.chemical_shift_px:
+        seen = seen.replace(
+            markers=dataclasses.replace(
+                seen.markers, centres_rbf_mm=seen.markers.centres_rbf_mm + shift_rbf
+            )
+        )
     if recipe.hidden_markers:
-        seen = scene_mod.without_markers(full_scene, recipe.hidden_markers)
+        seen = scene_mod.without_markers(seen, recipe.hidden_markers)
+    warp, pad_vox = None, 1
+    if recipe.distortion_mm_at_150mm:
+        dist = recipe.distortion_mm_at_150mm
+
+        def warp(pts_rbf):  # the image at q shows the object at p with p + d(p) = q
+            q = frames.apply(pcs_from_rbf, pts_rbf)
+            p = q - distortion_pcs_mm(q, dist)
+            p = q - distortion_pcs_mm(p, dist)  # one fixed-point step: error ~ |d|·|∇d|
+            return frames.apply(rbf_from_pcs, p)
+
+        corners = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], float) * (
+            (np.asarray(matrix) - 1) * spacing
+        )
+        reach = np.linalg.norm(
+            distortion_pcs_mm(frames.apply(pcs_from_dcs, corners), dist), axis=-1
+        ).max()
+        pad_vox = 1 + int(np.ceil(reach / spacing.min()))
     breast_signal = full_scene.breast.signal if full_scene.breast is not None else 1.0
-    signal = _render_signal(seen, rbf_from_dcs, spacing, matrix, recipe.supersample_mm)
+    signal = _render_signal(
+        seen, rbf_from_dcs, spacing, matrix, recipe.supersample_mm, warp=warp, pad_vox=pad_vox
+    )
     signal *= recipe.signal_scale / breast_signal
     if recipe.psf_sigma_mm > 0:
         from scipy import ndimage
@@ -614,6 +755,14 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
         lesion_radii_mm=np.array(les.radii_mm),
         debris_rbf_mm=debris,
         noise_sigma=float(sigma),
+        markers_nominal_rbf_mm=np.array(scene_mod.default_scene().markers.centres_rbf_mm)
+        if scene is None
+        else np.array(scene.markers.centres_rbf_mm),
+        markers_seen_pcs_mm=markers_pcs
+        + distortion_pcs_mm(markers_pcs, recipe.distortion_mm_at_150mm)
+        + shift_pcs,
+        lesions_seen_pcs_mm=lesions_pcs
+        + distortion_pcs_mm(lesions_pcs, recipe.distortion_mm_at_150mm),
     )
     metadata = {
         "source": "sunram_lab.sim.scans",

@@ -94,6 +94,10 @@ class MarkerLook:
     cap_gain : signal inside the cap relative to the jelly.
     bubble_radius_mm : radius of an air bubble inside the jelly (0: none).
     bubble_offset_mm : (3,) bubble centre relative to the marker centre, RBF mm.
+    gradient_gain : a linear gradient of contrast across the ball: the signal is multiplied
+        by ``1 + gradient_gain · (rel · gradient_direction_rbf) / radius`` (clipped at 0), so
+        0.6 makes one pole 60 % brighter and the other 60 % darker (an unevenly mixed jelly).
+    gradient_direction_rbf : (3,) direction in which the signal grows.
     """
 
     rim_gain: float = 0.0
@@ -110,6 +114,8 @@ class MarkerLook:
     cap_gain: float = 0.3
     bubble_radius_mm: float = 0.0
     bubble_offset_mm: tuple = (0.0, 0.0, 0.0)
+    gradient_gain: float = 0.0
+    gradient_direction_rbf: tuple = (0.0, 0.0, 1.0)
 
     @property
     def is_even(self) -> bool:
@@ -351,6 +357,9 @@ def _marker_signal(d, rel, radius_mm, look: MarkerLook, base: float) -> np.ndarr
         gains = np.asarray(look.patch_gains, dtype=float)
         d2 = np.sum((rel[:, None, :] - offsets[None]) ** 2, axis=-1)
         s = s * np.clip(1.0 + np.exp(-d2 / (2 * look.patch_sigma_mm**2)) @ gains, 0.0, None)
+    if look.gradient_gain:
+        g = (rel @ np.asarray(look.gradient_direction_rbf)) / radius_mm
+        s = s * np.clip(1.0 + look.gradient_gain * g, 0.0, None)
     if look.fill_fraction < 1.0:
         h = _fill_level_mm(radius_mm, look.fill_fraction)
         s = np.where(rel @ np.asarray(look.fill_up_rbf) > h, 0.0, s)
@@ -495,7 +504,17 @@ def roi_box_rbf_mm(scene: Scene, margin_mm: float = 10.0) -> np.ndarray:
 # --------------------------------------------------------------------------- variations
 
 #: marker features a recipe can ask for by name (stress set of the calibration issue)
-MARKER_FEATURES = ("even", "fig11", "hollow_shell", "dark_cap", "bubble", "partial_fill")
+MARKER_FEATURES = (
+    "even",
+    "fig11",
+    "hollow_shell",
+    "dark_cap",
+    "bubble",
+    "partial_fill",
+    "contrast_gradient",
+    "meniscus",
+    "side_bubble",
+)
 #: levels of random unevenness applied to all markers
 UNEVENNESS_LEVELS = ("even", "fig11", "strong")
 
@@ -528,6 +547,12 @@ def marker_look_feature(feature: str, rng: np.random.Generator, radius_mm: float
     - ``dark_cap``: a cap 3–4 mm high at 25 % signal on a random side.
     - ``bubble``: an air bubble of radius 1.5–2.5 mm off-centre.
     - ``partial_fill``: 75–90 % filled, air pocket on a random side.
+    - ``contrast_gradient``: the jelly's signal grows linearly across the ball, ±50–80 % at
+      the poles, along a random direction.
+    - ``meniscus``: 55–75 % filled below a flat fluid level, air above, on a random side
+      (the partial fill of an upright marker, deeper than ``partial_fill``).
+    - ``side_bubble``: an air bubble of radius 2–3 mm touching the wall on a random side
+      (it removes part of the outer edge, not only of the inside).
     """
     if feature not in MARKER_FEATURES:
         raise ValueError(f"unknown marker feature {feature!r}; choose one of {MARKER_FEATURES}")
@@ -551,6 +576,20 @@ def marker_look_feature(feature: str, rng: np.random.Generator, radius_mm: float
             fill_fraction=float(rng.uniform(0.75, 0.9)),
             fill_up_rbf=_unit(_random_direction(rng)),
         )
+    elif feature == "contrast_gradient":
+        base.update(
+            gradient_gain=float(rng.uniform(0.5, 0.8)),
+            gradient_direction_rbf=_unit(_random_direction(rng)),
+        )
+    elif feature == "meniscus":
+        base.update(
+            fill_fraction=float(rng.uniform(0.55, 0.75)),
+            fill_up_rbf=_unit(_random_direction(rng)),
+        )
+    elif feature == "side_bubble":
+        rb = float(rng.uniform(2.0, 3.0))
+        off = _random_direction(rng) * (radius_mm - rb)
+        base.update(bubble_radius_mm=rb, bubble_offset_mm=tuple(float(x) for x in off))
     return MarkerLook(**base)
 
 
