@@ -58,3 +58,56 @@ def _transform_error_fixture():
 @pytest.fixture(name="box_corners_mm")
 def _box_corners_fixture():
     return box_corners_mm
+
+
+def open_handles() -> set:
+    """This process's open sockets, ptys and pipes, as (fd, target) pairs (Linux /proc)."""
+    import os
+
+    out = set()
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            target = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith(("socket:", "/dev/pts", "/dev/ptmx", "pipe:")):
+            out.add((fd, target))
+    return out
+
+
+def child_processes() -> set:
+    """The pids of this process's children (every thread's, from /proc)."""
+    import os
+    from pathlib import Path
+
+    out = set()
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        try:
+            out |= set((task / "children").read_text().split())
+        except OSError:
+            continue
+    return out
+
+
+@pytest.fixture
+def nothing_left_behind():
+    """Every test that uses it stops what it starts: after it, no socket, pty, pipe, thread or
+    child process is open that was not open before (waits up to 2 s for them to close).
+    Device and twin tests use it with ``pytestmark = pytest.mark.usefixtures(...)``."""
+    import threading
+    import time
+
+    fds, threads, kids = open_handles(), set(threading.enumerate()), child_processes()
+    yield
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        if (
+            open_handles() <= fds
+            and set(threading.enumerate()) <= threads
+            and child_processes() <= kids
+        ):
+            break
+        time.sleep(0.02)
+    assert open_handles() <= fds, f"left open: {open_handles() - fds}"
+    assert set(threading.enumerate()) <= threads, "threads left running"
+    assert child_processes() <= kids, f"child processes left: {child_processes() - kids}"

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import os
-import threading
 import time
 
 import numpy as np
@@ -26,33 +24,14 @@ SCENE = default_scene()
 PLANE = scan_plane([0.0, 0.0, 0.3, 0.3, -60.0], RBF_FROM_PCS, matrix=(64, 64))
 
 
-def _open_handles():
-    out = set()
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            target = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith(("socket:", "/dev/pts", "/dev/ptmx", "pipe:")):
-            out.add((fd, target))
-    return out
+pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
 
 @pytest.fixture(autouse=True)
-def nothing_left_behind(monkeypatch):
-    """No socket or thread left open; no proxy between the clients and loopback."""
+def no_proxy(monkeypatch):
+    """No proxy between the clients and loopback."""
     for var in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy"):
         monkeypatch.delenv(var, raising=False)
-    monkeypatch.setenv("NO_PROXY", "127.0.0.1,localhost")
-    fds, threads = _open_handles(), set(threading.enumerate())
-    yield
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline:
-        if _open_handles() <= fds and set(threading.enumerate()) <= threads:
-            break
-        time.sleep(0.02)
-    assert _open_handles() <= fds, _open_handles() - fds
-    assert set(threading.enumerate()) <= threads, set(threading.enumerate()) - threads
 
 
 def _renderer():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 
@@ -31,30 +30,7 @@ SIM = SimControllerSettings(stepper_hz=1000.0)
 TARGET = np.array([10, -5, 20, 20, -150])
 
 
-def _open_handles():
-    out = set()
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            target = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith(("socket:", "/dev/pts", "/dev/ptmx", "pipe:")):
-            out.add((fd, target))
-    return out
-
-
-@pytest.fixture(autouse=True)
-def nothing_left_behind():
-    """Every test stops what it starts: no pty, pipe, socket or thread left open."""
-    fds, threads = _open_handles(), set(threading.enumerate())
-    yield
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline:
-        if _open_handles() <= fds and set(threading.enumerate()) <= threads:
-            break
-        time.sleep(0.02)
-    assert _open_handles() <= fds, _open_handles() - fds
-    assert set(threading.enumerate()) <= threads
+pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
 
 @pytest.fixture

@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
 import socket
 import struct
 import subprocess
 import sys
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pyigtl
@@ -45,41 +42,7 @@ POS_TOL_MM = 1e-3  # float32 on the wire
 DIR_TOL = 1e-6
 
 
-def _children():
-    out = set()
-    for task in Path("/proc/self/task").iterdir():
-        try:
-            out |= set((task / "children").read_text().split())
-        except OSError:
-            pass
-    return out
-
-
-def _open_handles():
-    out = set()
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            target = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith(("socket:", "/dev/pts", "/dev/ptmx", "pipe:")):
-            out.add((fd, target))
-    return out
-
-
-@pytest.fixture(autouse=True)
-def nothing_left_behind():
-    """No socket, thread or child process left behind."""
-    fds, threads, kids = _open_handles(), set(threading.enumerate()), _children()
-    yield
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline:
-        if _open_handles() <= fds and set(threading.enumerate()) <= threads:
-            break
-        time.sleep(0.02)
-    assert _open_handles() <= fds, _open_handles() - fds
-    assert set(threading.enumerate()) <= threads
-    assert _children() <= kids
+pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
 
 def _render(plane):

@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import threading
-import time
-
 import numpy as np
 import pytest
 
@@ -17,32 +13,14 @@ from sunram_lab.hardware.igtl import IgtlClient, plane_from_image, plane_message
 from sunram_lab.sim.realtime import RealtimeSettings
 from sunram_lab.sim.twin import DigitalLab, LabSettings
 
-
-def _open_handles():
-    out = set()
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            target = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith(("socket:", "/dev/pts", "/dev/ptmx", "pipe:")):
-            out.add((fd, target))
-    return out
+pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
 
 @pytest.fixture(autouse=True)
-def nothing_left_behind(monkeypatch):
-    for var in ("HTTPS_PROXY", "https_proxy", "ALL_PROXY", "all_proxy"):
+def no_proxy(monkeypatch):
+    """No proxy between the clients and loopback."""
+    for var in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY", "all_proxy"):
         monkeypatch.delenv(var, raising=False)
-    fds, threads = _open_handles(), set(threading.enumerate())
-    yield
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline:
-        if _open_handles() <= fds and set(threading.enumerate()) <= threads:
-            break
-        time.sleep(0.02)
-    assert _open_handles() <= fds, _open_handles() - fds
-    assert set(threading.enumerate()) <= threads
 
 
 def _settings(tmp_path, preset="perfect"):
