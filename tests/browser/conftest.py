@@ -21,9 +21,12 @@ def pytest_runtest_makereport(item, call):
     setattr(item, f"report_{report.when}", report)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def chromium():
-    """A headless chromium (Debian's) driven by Playwright, for the whole session."""
+    """A headless chromium (Debian's) driven by Playwright, for one test module.
+
+    Not for the session: Playwright's sync API keeps an asyncio loop running in the main thread
+    while it is open, and later tests that run their own loop (``asyncio.run``) would fail."""
     executable = browser_support.require_chromium()
     from playwright.sync_api import sync_playwright
 
