@@ -48,3 +48,7 @@ class ScannerError(SunramError, RuntimeError):
 
 class IgtlError(SunramError, RuntimeError):
     """An OpenIGTLink peer sent an oversized, corrupt or unexpected message, or went silent."""
+
+
+class SessionError(SunramError, RuntimeError):
+    """A session phase cannot start (an input missing) or stopped safely (a device failed)."""

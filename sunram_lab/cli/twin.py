@@ -32,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--igtl-port", type=int, default=18944, help="OpenIGTLink (18944)")
     parser.add_argument("--preset", choices=PRESETS, default="thesis", help="robot error preset")
     parser.add_argument("--seed", type=int, default=0, help="the lab's one seed (default 0)")
+    parser.add_argument(
+        "--stepper-hz",
+        type=float,
+        default=10.0,
+        help="the board's steps per second (10, the lab's; more runs the twin's robot faster)",
+    )
 
 
 def run(args) -> int:
@@ -47,6 +53,7 @@ def run(args) -> int:
         igtl_port=args.igtl_port,
         preset=args.preset,
         seed=args.seed,
+        stepper_hz=args.stepper_hz,
     )
     try:
         lab = DigitalLab(settings).start()

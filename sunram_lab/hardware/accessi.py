@@ -54,6 +54,7 @@ __all__ = [
     "plane_mismatch",
     "check_plane",
     "parse_image_message",
+    "acquisition_time",
     "DEFAULT_LICENCE",
 ]
 
@@ -110,6 +111,8 @@ class ImageFrame:
     number : the frame's number in the stream.
     received_s : ``time.monotonic()`` at arrival.
     dropped : frames that arrived after the previous one returned and were skipped.
+    acquired_wall_s : the scanner's acquisition time (``acquisitionTime``, seconds since the
+        epoch on the scanner's synchronised clock), or None when the message carries none.
     """
 
     pixels: np.ndarray
@@ -118,6 +121,7 @@ class ImageFrame:
     number: int
     received_s: float
     dropped: int = 0
+    acquired_wall_s: float | None = None
 
 
 def _sct(d) -> np.ndarray:
@@ -158,6 +162,25 @@ def parse_image_message(text) -> tuple[np.ndarray, float, ScanPlane | None, int]
             f"and a slice geometry, got an unreadable message: {err}"
         ) from err
     return raw, scale, plane, int(value.get("frameNumber", 0))
+
+
+def acquisition_time(text) -> float | None:
+    """The ``acquisitionTime`` (s since the epoch) of an image message, or None without one.
+    Found by its key (base64 pixel data holds no quotes), so the message is not parsed twice."""
+    key = '"acquisitionTime":'
+    i = str(text).rfind(key)
+    if i < 0:
+        return None
+    tail = str(text)[i + len(key) :].lstrip()
+    number = ""
+    for ch in tail:
+        if ch not in "0123456789.eE+-":
+            break
+        number += ch
+    try:
+        return float(number)
+    except ValueError:
+        return None
 
 
 def plane_mismatch(a: ScanPlane, b: ScanPlane) -> tuple[float, float]:
@@ -435,6 +458,7 @@ class AccessiClient:
                 number,
                 received,
                 dropped,
+                acquisition_time(text),
             )
 
     def close_images(self) -> None:

@@ -65,14 +65,18 @@ class EventLog:
         self._seq = existing[-1]["seq"] + 1 if existing else 0
         self._fh = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - held for the session
 
-    def append(self, kind: str, **fields) -> dict:
-        """Write one event and make it durable; returns the event as written."""
+    def append(self, kind: str, *, sync: bool = True, **fields) -> dict:
+        """Write one event and make it durable; returns the event as written.
+
+        ``sync=False`` flushes the line to the operating system without the fsync (it survives
+        the process being killed, not a power cut); the next synced line makes it durable too.
+        The wire's frames and clock readings go this way, every command synced."""
         event = {"seq": self._seq, "t_mono_s": time.monotonic(), "t_wall": time.time()}
         event["kind"] = kind
         event.update(_jsonable(fields))
         self._fh.write(json.dumps(event, allow_nan=False) + "\n")
         self._fh.flush()
-        if self.fsync:
+        if self.fsync and sync:
             os.fsync(self._fh.fileno())
         self._seq += 1
         return event

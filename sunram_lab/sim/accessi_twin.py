@@ -30,7 +30,9 @@ live): ``parameter/standard/setSlicePositionPcs`` / ``getSlicePositionPcs`` (``{
 
 Faults: ``stall_stream()`` (frames stop, the socket stays open), ``misplace_frames(mm)`` (frames
 acquired, and labelled, this far along the commanded plane's normal: the scanner imaging
-somewhere other than commanded, as after a slice update it did not take).
+somewhere other than commanded, as after a slice update it did not take), ``backdate_frames(s)``
+(frames stamped ``s`` seconds before they are sent: a reconstruction that lags, or a scanner
+clock behind the host's).
 """
 
 from __future__ import annotations
@@ -207,6 +209,7 @@ class AccessiTwin:
         self._ws: dict[str, object] = {}
         self._stall = False
         self._misplace_mm = 0.0
+        self._backdate_s = 0.0
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._tmp = None
@@ -297,6 +300,10 @@ class AccessiTwin:
     def misplace_frames(self, offset_mm: float) -> None:
         """Acquire (and label) frames ``offset_mm`` along the commanded plane's normal."""
         self._misplace_mm = float(offset_mm)
+
+    def backdate_frames(self, seconds: float) -> None:
+        """Stamp frames ``seconds`` before they are sent (their ``acquisitionTime``)."""
+        self._backdate_s = float(seconds)
 
     # ------------------------------------------------------------------ state
 
@@ -563,7 +570,7 @@ class AccessiTwin:
                 "thickness": plane.thickness_mm,
             },
             "frameNumber": number,
-            "acquisitionTime": time.time(),
+            "acquisitionTime": time.time() - self._backdate_s,
         }
         msg = {"service": "imageStream", "request": "image", "response": _ok(value=value)}
         return json.dumps(msg)

@@ -1,0 +1,333 @@
+"""Where a session's devices come from: the lab's addresses, or the twin as its own process.
+
+``LabConfig`` holds the addresses (``--config FILE``: a JSON object of its fields), as
+``sunram-lab twin`` prints them for the twin or as ``environment.md`` lists them for the lab.
+``open_devices(config, log, pace)`` builds the clients: ``hardware.Controller`` on the serial
+port (its frames tapped into the log), ``hardware.AccessiClient`` (registered, in control,
+the certificate pinned when one is given), and the segmenter (the classical one in this
+process, or the segmentation service's client when an address is given).
+
+``TwinProcess`` starts ``sunram-lab twin`` as a process of its own (a new process group, its
+output in files of the log folder, not a pipe): like the lab's devices it outlives a crash of
+the session (the board holds its position), and ``--resume`` reconnects to the endpoints the
+log recorded. ``pace``: "fast" runs the twin's board 200 times the lab's step rate and the
+link's cycle as short; "realtime" keeps 10 Hz and 100 ms cycles, and the calibration scan's
+acquisition time (III-5: 1:32 min).
+
+On the twin only: ``twin_calibration_scan`` writes the twin's calibration scan (the phantom at
+the twin's pose, DICOM through ``sim.scans.write_scan``) and ``twin_truth`` the physical
+needle tip, rebuilt from the log's wire frames (every DONE is one set-point the twin's board
+reached) through the twin's error model drawn from its seed, as ``sim.twin.DigitalLab`` does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import SessionError
+from ..feedback.loop import classical_segmenter
+from ..hardware.accessi import AccessiClient, AccessiSettings
+from ..hardware.controller import (
+    Controller,
+    ControllerSettings,
+    home_residual_q,
+    home_steps,
+    steps_from_wire,
+)
+from ..hardware.segmenter_client import SegmenterClient
+from ..robot.kinematics import forward
+from ..robot.model import SUNRAM7
+from ..sim.robot_error import ErrorDraw, RobotErrorModel, draw_errors, reached_q, true_needle
+from ..sim.scans import ScanRecipe, write_scan
+from ..sim.scene import default_scene, intensity_rbf
+from .devices import tapped_serial
+
+__all__ = [
+    "PACES",
+    "LabConfig",
+    "controller_settings",
+    "open_devices",
+    "Devices",
+    "TwinProcess",
+    "twin_calibration_scan",
+    "twin_truth",
+]
+
+PACES = ("realtime", "fast")
+#: the twin's board and the link at "fast" pace: this many times the lab's rates
+FAST_FACTOR = 200.0
+
+
+@dataclasses.dataclass(frozen=True)
+class LabConfig:
+    """The devices' addresses.
+
+    Attributes
+    ----------
+    serial : the controller's tty (the lab: /dev/serial/by-id/...; the twin: its symlink).
+    accessi : the scanner's Access-i base URL (``https://host:7787``).
+    accessi_ws : the image websocket URL (``wss://host:7788``).
+    accessi_certificate : the scanner's certificate (PEM) to pin, or "" for none.
+    segmenter : ``host:port`` of the segmentation service, or "" for the classical one.
+    twin : the twin's settings when the devices are the twin (``seed``, ``preset``, ``pid``).
+    """
+
+    serial: str
+    accessi: str
+    accessi_ws: str
+    accessi_certificate: str = ""
+    segmenter: str = ""
+    igtl: str = ""
+    twin: dict | None = None
+
+    @classmethod
+    def from_dict(cls, d: dict) -> LabConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        missing = [n for n in ("serial", "accessi", "accessi_ws") if n not in d]
+        if missing:
+            raise SessionError(
+                f"lab config: missing {missing}; expected a JSON object with serial, accessi, "
+                "accessi_ws (and optionally accessi_certificate, segmenter)"
+            )
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    @classmethod
+    def load(cls, path) -> LabConfig:
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except (OSError, json.JSONDecodeError) as err:
+            raise SessionError(f"lab config {path}: {err}; expected a JSON object") from err
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _host_port(url: str) -> tuple[str, int]:
+    rest = url.split("//", 1)[-1].split("/", 1)[0]
+    host, port = rest.rsplit(":", 1)
+    return host, int(port)
+
+
+def controller_settings(pace: str) -> ControllerSettings:
+    """The link's timing at ``pace`` (``PACES``)."""
+    if pace not in PACES:
+        raise SessionError(f"pace: expected one of {PACES}, got {pace!r}")
+    if pace == "realtime":
+        return ControllerSettings()
+    return ControllerSettings(
+        cycle_s=0.1 / FAST_FACTOR, stepper_hz=10.0 * FAST_FACTOR, ack_timeout_s=0.1
+    )
+
+
+@dataclasses.dataclass
+class Devices:
+    """The clients ``open_devices`` built; ``close()`` closes what is open."""
+
+    controller: Controller
+    scanner: AccessiClient
+    segmenter: object
+    segmenter_client: SegmenterClient | None = None
+
+    def close(self) -> None:
+        try:
+            self.scanner.close()
+        except Exception:  # noqa: BLE001 - best effort at the end
+            pass
+        self.controller.close()
+        if self.segmenter_client is not None:
+            self.segmenter_client.close()
+
+
+def open_devices(config: LabConfig, log, pace: str = "realtime") -> Devices:
+    """The controller (not yet opened: the intra-operative phase resyncs it), the Access-i
+    client (registered, in control) and the segmenter for ``config``."""
+    controller = Controller(
+        config.serial, controller_settings(pace), serial_factory=tapped_serial(log)
+    )
+    host, port = _host_port(config.accessi)
+    _, ws_port = _host_port(config.accessi_ws)
+    verify = config.accessi_certificate or False
+    scanner = AccessiClient(
+        AccessiSettings(host=host, port=port, ws_port=ws_port, verify=verify, timeout_s=5.0)
+    )
+    scanner.__enter__()
+    client = None
+    segmenter = classical_segmenter
+    if config.segmenter:
+        shost, sport = _host_port(config.segmenter)
+        client = SegmenterClient(shost, sport).connect()
+
+        def segmenter(frame, hint=None):
+            return client.segment(frame.pixels, frame.plane.pixel_spacing_mm, hint=hint)
+
+    return Devices(controller, scanner, segmenter, client)
+
+
+# ---------------------------------------------------------------------------- the twin
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:  # a zombie (its parent died and nobody reaped it yet) is gone
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        return state != "Z"
+    except OSError:
+        return False
+
+
+class TwinProcess:
+    """``sunram-lab twin`` in its own process (module docstring).
+
+    Parameters
+    ----------
+    folder : where its tty symlink and output files go (the session's log folder).
+    seed, preset : the twin's.
+    pace : "fast" or "realtime" (the board's step rate).
+    """
+
+    def __init__(self, folder, seed: int = 0, preset: str = "thesis", pace: str = "fast"):
+        self.folder = Path(folder)
+        self.seed, self.preset, self.pace = int(seed), preset, pace
+        self.proc: subprocess.Popen | None = None
+        self.pid: int | None = None
+        self.endpoints: dict | None = None
+
+    def start(self, timeout_s: float = 60.0) -> dict:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        out, err = self.folder / "twin.out", self.folder / "twin.err"
+        hz = 10.0 * (FAST_FACTOR if self.pace == "fast" else 1.0)
+        cmd = [
+            sys.executable,
+            "-c",
+            "import sys; from sunram_lab.cli import main; sys.exit(main())",
+        ]
+        cmd += ["twin", "--serial-link", str(self.folder / "sunram-tty")]
+        cmd += ["--accessi-port", "0", "--accessi-ws-port", "0", "--igtl-port", "0"]
+        cmd += ["--preset", self.preset, "--seed", str(self.seed), "--stepper-hz", str(hz)]
+        env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
+        with open(out, "w") as fo, open(err, "w") as fe:
+            self.proc = subprocess.Popen(
+                cmd,
+                stdout=fo,
+                stderr=fe,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,
+            )
+        self.pid = self.proc.pid
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            text = out.read_text()
+            if text.endswith("\n"):
+                self.endpoints = json.loads(text.splitlines()[0])
+                return self.endpoints
+            if self.proc.poll() is not None:
+                raise SessionError(f"the twin did not start: {err.read_text()[-2000:]}")
+            time.sleep(0.05)
+        self.stop()
+        raise SessionError(f"the twin printed no endpoints within {timeout_s} s")
+
+    def config(self) -> LabConfig:
+        e = self.endpoints
+        twin = {"seed": self.seed, "preset": self.preset, "pid": self.pid, "pace": self.pace}
+        return LabConfig(
+            e["serial"],
+            e["accessi"],
+            e["accessi_ws"],
+            e["accessi_certificate"],
+            "",
+            e.get("igtl", ""),
+            twin,
+        )
+
+    @staticmethod
+    def stop_pid(pid: int, timeout_s: float = 10.0, proc=None) -> None:
+        """SIGTERM the twin ``pid`` (it closes every port) and wait until it is gone."""
+        if pid is None:
+            return
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            return
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if proc is not None:
+                if proc.poll() is not None:
+                    return
+            elif not _alive(pid):
+                return
+            time.sleep(0.05)
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        if proc is not None:
+            proc.wait(timeout=5)
+
+    def stop(self) -> None:
+        self.stop_pid(self.pid, proc=self.proc)
+
+
+def twin_calibration_scan(folder, seed: int = 0, *, pace: str = "fast") -> Path:
+    """The twin's calibration scan as a DICOM series in ``folder`` (the phantom at the twin's
+    nominal pose); at "realtime" pace it takes the thesis's 1:32 min (III-5). The series
+    folder."""
+    from ..thesis import value
+
+    t0 = time.monotonic()
+    recipe = ScanRecipe(name=f"session-{seed}", seed=int(seed), tilt_max_deg=0.0, shift_max_mm=0.0)
+    out, _ = write_scan(recipe, Path(folder))
+    if pace == "realtime":
+        left = value("path_calibration_scan_time") - (time.monotonic() - t0)
+        if left > 0:
+            time.sleep(left)
+    return out / "dicom"
+
+
+def twin_lesion_pcs_mm(seed: int = 0) -> np.ndarray:
+    """(3,) a lesion of the twin's phantom (drawn by ``seed``) at the twin's pose, PCS mm: the
+    target a radiologist would pick in the twin's scan."""
+    from .. import frames
+    from ..sim.scans import nominal_pcs_from_rbf
+
+    scene = default_scene()
+    lesions = np.asarray(scene.lesions.centres_rbf_mm, float)
+    k = int(np.random.default_rng([int(seed), 7]).integers(len(lesions)))
+    return frames.apply(nominal_pcs_from_rbf(), lesions[k])
+
+
+def twin_truth(events, seed: int, preset: str = "thesis") -> np.ndarray:
+    """(3,) the twin's physical needle tip (RBF mm, true frame) after the logged session.
+
+    Every DONE on the wire is one set-point the twin's board reached (its history); the
+    twin's error model is drawn from its seed as the digital lab draws it."""
+    model = SUNRAM7
+    rows = [home_steps(model)]
+    for e in events:
+        if e["kind"] == "wire" and e.get("direction") == "rx" and e.get("frame") == "DONE":
+            rows.append(steps_from_wire(e["values"], model))
+    history = np.array(rows, dtype=np.int64)
+    if preset == "thesis":
+        rng = np.random.default_rng(seed)  # the lab's first draw from its seed
+        errors, draw = RobotErrorModel.thesis(), draw_errors(rng)
+    else:
+        errors, draw = RobotErrorModel(), ErrorDraw.nominal()
+    scene = default_scene()
+    tips = forward(model.q_from_steps(history), model, check=False)[0]
+    in_tissue = intensity_rbf(scene, tips) > 0
+    q = reached_q(history, errors, draw, in_tissue, model)[-1] + home_residual_q(model)
+    return true_needle(q, scene, errors, model).tip_rbf_mm

@@ -1,0 +1,626 @@
+"""One biopsy session over the devices: pre-operative, intra-operative, post-operative (Fig. 3,
+II-A's envisioned procedure, II-D, II-F).
+
+``Session(controller, scanner, segmenter, log)`` is given its devices (the lab's clients from
+``hardware``, or the same clients pointed at the twin); it never builds them itself.
+
+Pre-operative (``preop``)
+    the calibration scan (a ``Volume`` or its DICOM folder) → automatic calibration
+    (``calibration.calibrate``; a residual above ``max_residual_mm`` refuses the scan) → the
+    target (RBF, or PCS as the MPR picker gives it) checked for reach (``planning.check_target``
+    with the breast surface) → the entry (``planning.line_entry`` along a given direction, else
+    Algorithm 1, ``planning.automatic_entry``) → the Table II path (``plan_from_entry``) →
+    its integer steps (``discretise_path``).
+Intra-operative (``intraop``)
+    the path over the controller and the closed loop over the scanner link and the segmenter
+    (``feedback.run_loop`` with ``session.devices``' adapters).
+Post-operative (``postop``)
+    fire the biopsy gun or hold (a logged decision: the gun is the clinician's), retract J5 to
+    the home stroke (straight back along the needle), bring J1-J4 home, release the scanner.
+
+A phase whose inputs are missing is refused with a ``SessionError`` naming them (no calibration,
+target unreachable, a link not connected). A device that fails mid-procedure ends in a **safe
+stop**: the robot holds (a lost link: the board holds its position) or, when the link still
+works and the scanner failed, retracts J5 out of the breast; the scanner is released; the log
+gets an ``abort`` event with the message, which says what happened and what to do.
+
+Every step is in the ``EventLog``: ``phase`` start/end with both clocks, the calibration and
+the plan (so a resumed session does not scan again), every command and its ``done``, the wire
+frames, every frame's geometry and timestamps, every segmentation, clock reading, estimate and
+decision. ``Session.replay(log)`` plays the intra-operative phase back through the loop and
+rebuilds its estimates offline; ``Session.resume(log, ...)`` continues a session whose process
+died: it re-synchronises the controller, plays the logged part of the phase back (no
+acknowledged move is sent again; an interrupted one is completed from the position read) and
+goes live where the log ends.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import frames
+from ..calibration.pipeline import calibrate
+from ..errors import (
+    CalibrationError,
+    PlanningError,
+    ScannerError,
+    SessionError,
+    UnreachableError,
+)
+from ..feedback.loop import LOOP_KALMAN, LoopPolicy, run_loop
+from ..hardware.controller import home_steps
+from ..imaging.dicom import read_series
+from ..imaging.volume import Volume
+from ..planning.entry import automatic_entry, check_target, line_entry
+from ..planning.mesh import breast_mesh_from_scan
+from ..planning.path import discretise_path, plan_from_entry
+from ..robot.kinematics import forward
+from ..robot.model import SUNRAM7
+from .devices import (
+    AccessiScanner,
+    ControllerRobot,
+    DeviceFault,
+    LoggedClock,
+    LoggedSegmenter,
+    Replayer,
+)
+from .log import EventLog, read_events
+
+__all__ = ["PHASES", "SessionSettings", "Plan", "Session", "Replay", "phase_times"]
+
+PHASES = ("preop", "intraop", "postop")
+
+
+@dataclasses.dataclass(frozen=True)
+class SessionSettings:
+    """What a session does (defaults: the thesis's set-up, the loop's defaults).
+
+    Attributes
+    ----------
+    policy : the closed loop's ``LoopPolicy``.
+    max_residual_mm : a calibration with a larger marker residual is refused, mm.
+    workspace_threshold : Algorithm 1's IK quality mask (IV-A: 0.4).
+    max_angle_deg : orientation tolerance of the discretised path (II-E), deg.
+    fov_mm, matrix, prefer : the real-time slice (``feedback.scan_plane``; square for Access-i).
+    frame_timeout_s, max_bad_frames : the scanner adapter's stall bound and fault count.
+    fire : post-operative decision: fire the biopsy gun (True) or hold (False).
+    save_pixels : keep frame pixels in the log (replay needs them only to re-segment).
+    """
+
+    policy: LoopPolicy = LoopPolicy()
+    max_residual_mm: float = 1.5
+    workspace_threshold: float = 0.4
+    max_angle_deg: float = 2.0
+    fov_mm: tuple = (300.0, 300.0)
+    matrix: tuple = (256, 256)
+    prefer: str = "sagittal"
+    frame_timeout_s: float = 0.5
+    max_bad_frames: int = 6
+    fire: bool = False
+    save_pixels: bool = True
+
+    def plane_settings(self) -> dict:
+        return {"fov_mm": tuple(self.fov_mm), "matrix": tuple(self.matrix), "prefer": self.prefer}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Plan:
+    """The pre-operative result the intra-operative phase needs.
+
+    Attributes
+    ----------
+    rbf_from_pcs : (4, 4) the calibration.
+    target_rbf_mm : (3,) RBF mm.
+    entry_rbf_mm, direction : the entry and the unit needle direction, RBF.
+    path_steps : (P, 5) int, the discretised path; ``entry_pose`` its entry.
+    q_target : (5,) rad/mm, the continuous target configuration.
+    calibration_residual_mm : the largest marker residual of the calibration, mm.
+    """
+
+    rbf_from_pcs: np.ndarray
+    target_rbf_mm: np.ndarray
+    entry_rbf_mm: np.ndarray
+    direction: np.ndarray
+    path_steps: np.ndarray
+    entry_pose: int
+    q_target: np.ndarray
+    calibration_residual_mm: float
+
+    def fields(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_event(cls, e: dict) -> Plan:
+        return cls(
+            np.array(e["rbf_from_pcs"], float),
+            np.array(e["target_rbf_mm"], float),
+            np.array(e["entry_rbf_mm"], float),
+            np.array(e["direction"], float),
+            np.array(e["path_steps"], dtype=np.int64),
+            int(e["entry_pose"]),
+            np.array(e["q_target"], float),
+            float(e["calibration_residual_mm"]),
+        )
+
+
+def phase_times(events) -> dict:
+    """``{phase: wall seconds}`` from a log's ``phase`` events (a phase run twice, before and
+    after a crash, counts both runs; a phase still open counts up to the last event)."""
+    out: dict[str, float] = {}
+    open_at: dict[str, float] = {}
+    for e in events:
+        if e["kind"] == "phase":
+            if e["state"] == "start":
+                open_at[e["phase"]] = e["t_mono_s"]
+            elif e["phase"] in open_at:
+                t0 = open_at.pop(e["phase"])
+                out[e["phase"]] = out.get(e["phase"], 0.0) + e["t_mono_s"] - t0
+    if events:
+        last = events[-1]["t_mono_s"]
+        for name, t0 in open_at.items():
+            out[name] = out.get(name, 0.0) + max(0.0, last - t0)
+    return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Replay:
+    """An intra-operative phase played back from its log (``Session.replay``).
+
+    Attributes
+    ----------
+    plan : the logged ``Plan``.
+    loop : the rebuilt ``LoopResult`` (stages with estimates and decisions, commands).
+    logged_estimates : (S, 6) the estimates the live session logged (empty when it died
+        before the loop ended).
+    events : the log's events.
+    """
+
+    plan: Plan
+    loop: object
+    logged_estimates: np.ndarray
+    events: list
+
+    @property
+    def estimates(self) -> np.ndarray:
+        """(S, 6) the rebuilt estimates, one per stage (tip RBF mm, unit direction)."""
+        return np.array([s.estimate for s in self.loop.stages])
+
+
+class Session:
+    """One biopsy over the given devices (module docstring).
+
+    Parameters
+    ----------
+    controller : ``hardware.Controller`` (its port is opened by the intra-operative phase),
+        or None (pre-operative work only).
+    scanner : ``hardware.AccessiClient``, registered and in control, or None.
+    segmenter : ``segment(frame, hint=...) -> NeedleSegment | None``
+        (``feedback.classical_segmenter``, or the segmentation service's client wrapped).
+    log : an ``EventLog`` or the folder to log to.
+    settings : ``SessionSettings``.
+    workspace : the IK workspace map of Algorithm 1 (``robot.workspace``), needed only when
+        no needle direction is given.
+    """
+
+    def __init__(
+        self,
+        controller,
+        scanner,
+        segmenter,
+        log,
+        settings: SessionSettings = SessionSettings(),  # noqa: B008 (frozen)
+        *,
+        workspace=None,
+    ):
+        self.controller, self.scanner, self.segmenter = controller, scanner, segmenter
+        self.log = log if isinstance(log, EventLog) else EventLog(log)
+        self.settings = settings
+        self.workspace = workspace
+        self.plan: Plan | None = None
+        self.calibration = None
+        self.volume = None
+        self.mesh = None
+        self.loop = None
+        self.completed: list[str] = []
+        self.stopped: str | None = None
+        self._replayer: Replayer | None = None
+        self._postop_done = 0
+
+    # ------------------------------------------------------------------ helpers
+
+    def _phase(self, name: str, state: str, **fields) -> None:
+        self.log.append("phase", phase=name, state=state, **fields)
+        if state == "end":
+            self.completed.append(name)
+
+    def _refuse(self, phase: str, message: str):
+        self.log.append("refused", phase=phase, message=message)
+        raise SessionError(f"{phase}: {message}")
+
+    # ------------------------------------------------------------------ pre-operative
+
+    def preop(self, scan=None, *, target_rbf_mm=None, target_pcs_mm=None, direction=None) -> Plan:
+        """Calibrate from ``scan``, check the target, plan the entry and path, discretise.
+
+        Parameters
+        ----------
+        scan : the calibration scan, a ``Volume`` or its DICOM folder.
+        target_rbf_mm, target_pcs_mm : (3,) the target, in RBF or in PCS (the picker's).
+        direction : (3,) needle direction in RBF, or None for the planner's (Algorithm 1).
+
+        Raises
+        ------
+        SessionError
+            no scan, no target, a calibration that fails or whose residual is too large, a
+            target outside the breast or unreachable, no entry: nothing has moved.
+        """
+        s = self.settings
+        missing = [
+            name
+            for name, v in (("the calibration scan", scan), ("a target", target_rbf_mm))
+            if v is None and not (name == "a target" and target_pcs_mm is not None)
+        ]
+        if missing:
+            self._refuse("preop", f"missing {' and '.join(missing)}; give them to preop()")
+        self._phase("preop", "start")
+        volume = scan if isinstance(scan, Volume) else read_series(Path(scan))
+        self.log.append(
+            "scan",
+            shape=list(volume.voxels.shape),
+            spacing_mm=volume.spacing_mm,
+            source=str(scan) if not isinstance(scan, Volume) else "volume",
+        )
+        try:
+            cal = calibrate(volume, max_residual_mm=s.max_residual_mm, workers=1)
+        except CalibrationError as err:
+            self._refuse("preop", f"the calibration failed: {err}")
+        residual = cal.max_residual_found_mm
+        self.log.append(
+            "calibration",
+            rbf_from_pcs=cal.rbf_from_pcs,
+            fre_mm=float(cal.registration.fre_mm),
+            max_residual_mm=residual,
+            ok=bool(cal.ok),
+            warnings=list(cal.warnings),
+        )
+        if not cal.ok:
+            self._refuse(
+                "preop",
+                f"the calibration's largest marker residual is {residual:.2f} mm, above the "
+                f"{s.max_residual_mm} mm accepted: the markers or the scan cannot be trusted; "
+                "check the marker fills and that the robot did not move during the scan, then "
+                "scan again",
+            )
+        self.volume, self.calibration = volume, cal
+        t = cal.rbf_from_pcs
+        target = (
+            np.asarray(target_rbf_mm, float)
+            if target_rbf_mm is not None
+            else frames.apply(t, np.asarray(target_pcs_mm, float))
+        )
+        self.mesh = breast_mesh_from_scan(volume, t @ volume.pcs_from_dcs)
+        try:
+            check_target(target, self.mesh)
+            if direction is not None:
+                entry = line_entry(self.mesh, target, direction)
+            else:
+                if self.workspace is None:
+                    self._refuse(
+                        "preop",
+                        "no needle direction and no workspace map for Algorithm 1: give a "
+                        "direction or the workspace (studies.closed_loop.workspace_map())",
+                    )
+                entry = automatic_entry(self.mesh, target, self.workspace, s.workspace_threshold)
+            path = plan_from_entry(entry)
+            discrete = discretise_path(path, "optimal", s.max_angle_deg)
+        except (PlanningError, UnreachableError) as err:
+            self._refuse("preop", f"target {np.round(target, 2).tolist()} RBF mm refused: {err}")
+        self.plan = Plan(
+            rbf_from_pcs=t,
+            target_rbf_mm=target,
+            entry_rbf_mm=np.asarray(entry.entry_rbf_mm, float),
+            direction=np.asarray(entry.direction, float),
+            path_steps=np.asarray(discrete.steps, dtype=np.int64),
+            entry_pose=int(path.entry_pose),
+            q_target=np.asarray(path.q_target, float),
+            calibration_residual_mm=residual,
+        )
+        self.log.append("plan", **self.plan.fields())
+        self._phase("preop", "end")
+        return self.plan
+
+    # ------------------------------------------------------------------ intra-operative
+
+    def _require_links(self, phase: str) -> None:
+        missing = []
+        if self.controller is None:
+            missing.append("the controller (no link given)")
+        if self.scanner is None and phase == "intraop":
+            missing.append("the scanner (no Access-i client given)")
+        if self.segmenter is None and phase == "intraop":
+            missing.append("the needle segmenter")
+        if missing:
+            self._refuse(phase, f"missing {', '.join(missing)}")
+
+    def _safe_stop(self, robot: ControllerRobot | None, fault: DeviceFault, phase: str) -> None:
+        """The robot holds (a lost link) or retracts J5 out of the breast (a scanner fault);
+        the scanner is released; an ``abort`` event with the message."""
+        action = "hold"
+        if robot is not None:
+            if fault.device == "scanner" and self.controller.synchronised:
+                try:
+                    here = self.controller.position_steps
+                    back = here.copy()
+                    back[4] = min(int(here[4]), int(home_steps()[4]))
+                    if back[4] != here[4]:
+                        robot.phase = "abort"
+                        robot.move_to(back)
+                        action = "retract"
+                except (DeviceFault, SessionError):
+                    action = "hold"
+            if action == "hold":
+                robot.stop()
+        released = self.release_scanner()
+        position = self.controller.position_steps if self.controller is not None else None
+        self.stopped = str(fault)
+        self.log.append(
+            "abort",
+            phase=phase,
+            device=fault.device,
+            reason=fault.reason,
+            action=action,
+            scanner_released=released,
+            position_steps=position,
+            message=str(fault),
+        )
+
+    def release_scanner(self) -> bool:
+        """Stop the template, close the stream, release control, deregister (best effort)."""
+        if self.scanner is None:
+            return True
+        try:
+            self.scanner.close()
+            ok = True
+        except (ScannerError, OSError) as err:
+            self.log.append("scanner", action="release failed", message=str(err))
+            ok = False
+        self.log.append("scanner", action="released")
+        return ok
+
+    def intraop(self):
+        """Run the path and the closed loop; the ``LoopResult``.
+
+        Raises
+        ------
+        SessionError
+            no plan, a link missing (refused before anything moves), or a device fault (after
+            the safe stop; ``DeviceFault``, a ``SessionError``).
+        """
+        if self.plan is None:
+            self._refuse("intraop", "no plan: run the pre-operative phase (preop) first")
+        self._require_links("intraop")
+        s = self.settings
+        p = self.plan
+        self._phase("intraop", "start", resumed=self._replayer is not None)
+        robot = ControllerRobot(self.controller, self.log, "intraop")
+        try:
+            robot.connect()
+            scanner = AccessiScanner(
+                self.scanner,
+                self.log,
+                frame_timeout_s=s.frame_timeout_s,
+                max_frame_age_s=s.policy.max_frame_age_s,
+                max_bad_frames=s.max_bad_frames,
+                save_pixels=s.save_pixels,
+            )
+            try:
+                scanner.start()
+            except ScannerError as err:
+                raise DeviceFault("scanner", "stalled", f"{err}; check the scanner link") from err
+            segmenter = LoggedSegmenter(self.segmenter, self.log)
+            clock = LoggedClock(self.log)
+            if self._replayer is not None:
+                self._replayer.live = (robot, scanner, segmenter, clock)
+                feed = self._replayer
+                calls = (feed, feed, feed.segment, feed.clock)
+            else:
+                calls = (robot, scanner, segmenter, clock)
+            result = run_loop(
+                calls[0],
+                calls[1],
+                calls[2],
+                p.path_steps,
+                p.entry_pose,
+                p.q_target,
+                p.rbf_from_pcs,
+                clock=calls[3],
+                policy=s.policy,
+                kalman=LOOP_KALMAN,
+                plane_settings=s.plane_settings(),
+            )
+        except DeviceFault as fault:
+            self._safe_stop(robot, fault, "intraop")
+            raise
+        self.loop = result
+        for k, st in enumerate(result.stages):
+            self.log.append(
+                "estimate",
+                sync=k == len(result.stages) - 1,
+                stage=k,
+                insertion=st.insertion,
+                depth_mm=st.depth_mm,
+                measured=st.measured,
+                action=st.action,
+                estimate=st.estimate,
+                lateral_error_mm=st.lateral_error_mm,
+                tip_error_mm=st.tip_error_mm,
+                decision=st.decision,
+                frames_discarded=st.frames_discarded,
+                frames_missing=st.frames_missing,
+            )
+        self.log.append(
+            "loop",
+            reinsertions=result.reinsertions,
+            estimate=result.estimate,
+            joint_offset=result.joint_offset,
+            commands=len(result.commands),
+            estimated_tip_error_mm=self.estimated_tip_error_mm,
+        )
+        self._phase("intraop", "end")
+        return result
+
+    @property
+    def estimated_tip_error_mm(self) -> float | None:
+        """The last estimated tip's distance from the target, mm (None before the loop)."""
+        if self.loop is None or self.plan is None:
+            return None
+        return float(np.linalg.norm(self.loop.estimate[:3] - self.plan.target_rbf_mm))
+
+    # ------------------------------------------------------------------ post-operative
+
+    def postop(self, fire: bool | None = None) -> None:
+        """Fire or hold (logged), retract J5 to the home stroke, J1-J4 home, release."""
+        self._require_links("postop")
+        fire = self.settings.fire if fire is None else bool(fire)
+        self._phase("postop", "start")
+        robot = ControllerRobot(self.controller, self.log, "postop")
+        try:
+            position = robot.connect()
+            self.log.append("decision", decision="fire" if fire else "hold")
+            home = home_steps()
+            back = position.copy()
+            back[4] = min(int(position[4]), int(home[4]))
+            for target in (back, home):
+                if not np.array_equal(self.controller.position_steps, target):
+                    robot.move_to(target)
+        except DeviceFault as fault:
+            self._safe_stop(robot, fault, "postop")
+            raise
+        self.release_scanner()
+        self._phase("postop", "end")
+
+    # ------------------------------------------------------------------ whole
+
+    def run(self, scan=None, **target) -> dict:
+        """All three phases (``preop`` keywords: ``target_rbf_mm`` / ``target_pcs_mm``,
+        ``direction``); the ``summary``."""
+        if "preop" not in self.completed:
+            self.preop(scan, **target)
+        if "intraop" not in self.completed:
+            self.intraop()
+        if "postop" not in self.completed:
+            self.postop()
+        return self.summary()
+
+    def summary(self) -> dict:
+        """``{"estimated_tip_error_mm", "reinsertions", "phases", "log", "events",
+        "completed", "stopped"}``."""
+        events = read_events(self.log.folder)
+        return {
+            "estimated_tip_error_mm": self.estimated_tip_error_mm,
+            "reinsertions": None if self.loop is None else int(self.loop.reinsertions),
+            "phases": phase_times(events),
+            "log": str(self.log.folder),
+            "events": len(events),
+            "completed": list(self.completed),
+            "stopped": self.stopped,
+        }
+
+    def close(self) -> None:
+        self.log.close()
+
+    # ------------------------------------------------------------------ replay, resume
+
+    @staticmethod
+    def _logged(folder):
+        events = read_events(folder)
+        plans = [e for e in events if e["kind"] == "plan"]
+        if not plans:
+            raise SessionError(
+                f"the log in {folder} holds no plan: the session died in its pre-operative "
+                "phase; start it again (nothing had moved)"
+            )
+        return events, Plan.from_event(plans[-1])
+
+    @classmethod
+    def replay(
+        cls,
+        log,
+        settings: SessionSettings = SessionSettings(),  # noqa: B008 (frozen)
+    ) -> Replay:
+        """The intra-operative phase of the log in ``log`` (a folder) played back through the
+        loop, offline: the estimates and decisions rebuilt (``Replay``).
+
+        Raises ``SessionError`` when the log holds no plan, ends mid-phase (resume it), or
+        the loop takes another decision than the logged one (a log of another loop version).
+        """
+        folder = log.folder if isinstance(log, EventLog) else Path(log)
+        events, plan = cls._logged(folder)
+        feed = Replayer(events, folder, live=None)
+        try:
+            result = run_loop(
+                feed,
+                feed,
+                feed.segment,
+                plan.path_steps,
+                plan.entry_pose,
+                plan.q_target,
+                plan.rbf_from_pcs,
+                clock=feed.clock,
+                policy=settings.policy,
+                kalman=LOOP_KALMAN,
+                plane_settings=settings.plane_settings(),
+            )
+        except SessionError as err:
+            raise SessionError(
+                f"replay of {folder}: {err}; if the session died, resume it first"
+            ) from err
+        logged = np.array([e["estimate"] for e in events if e["kind"] == "estimate"])
+        return Replay(plan, result, logged.reshape(-1, 6), events)
+
+    @classmethod
+    def resume(
+        cls,
+        log,
+        controller,
+        scanner,
+        segmenter,
+        settings: SessionSettings = SessionSettings(),  # noqa: B008 (frozen)
+    ) -> Session:
+        """The session logged in ``log`` (a folder), ready to continue where it died.
+
+        The plan comes from the log (no new scan). ``run()`` then skips the completed phases;
+        the intra-operative phase re-synchronises the controller and plays the logged part
+        back (no acknowledged move sent again) before it goes live.
+        """
+        folder = log.folder if isinstance(log, EventLog) else Path(log)
+        events, plan = cls._logged(folder)
+        done = [e["phase"] for e in events if e["kind"] == "phase" and e["state"] == "end"]
+        session = cls(controller, scanner, segmenter, EventLog(folder), settings)
+        session.plan = plan
+        session.completed = [p for p in PHASES if p in done]
+        session.log.append("resume", completed=session.completed, events=len(events))
+        if "intraop" not in session.completed:
+            # the intra-operative events of every earlier attempt, in order
+            session._replayer = Replayer(events, folder, live=None)
+        else:
+            session.loop = cls.replay(folder, settings).loop
+        return session
+
+
+def tip_error_to_target(tip_rbf_mm, plan: Plan) -> float:
+    """Distance of a tip (RBF mm) from the plan's target, mm."""
+    return float(np.linalg.norm(np.asarray(tip_rbf_mm, float) - plan.target_rbf_mm))
+
+
+def planned_tip(plan: Plan) -> np.ndarray:
+    """(3,) the planned target configuration's tip (RBF mm)."""
+    return forward(plan.q_target, SUNRAM7)[0]
+
+
+def wall_time() -> float:
+    return time.time()
