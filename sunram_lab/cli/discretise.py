@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"method      {res.method}")
     print(f"steps       {res.steps.tolist()}")
     print(f"q           {np.round(res.q, 6).tolist()} (rad, mm)")
-    print(f"tip         {np.round(res.tip_mm, 3).tolist()} mm")
+    print(f"tip         {np.round(res.tip_rbf_mm, 3).tolist()} mm")
     print(f"tip error   {res.tip_error_mm:.4f} mm")
     print(f"angle       {res.angle_deg:.3f} deg")
     print(f"time        {res.seconds:.3f} s")

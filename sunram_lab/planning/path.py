@@ -220,15 +220,15 @@ class DiscretePath:
     steps : (P, 5) int, one row per pose of the ``PlannedPath``.
     q : (P, 5) the configurations they realise, rad/mm.
     target : the ``robot.discretise.Discretisation`` of the target pose.
-    tips_mm : (P, 3) FK of each row, RBF mm.
-    planned_tips_mm : (P, 3) FK of the continuous poses, RBF mm.
+    tips_rbf_mm : (P, 3) FK of each row, RBF mm.
+    planned_tips_rbf_mm : (P, 3) FK of the continuous poses, RBF mm.
     """
 
     steps: np.ndarray
     q: np.ndarray
     target: object
-    tips_mm: np.ndarray
-    planned_tips_mm: np.ndarray
+    tips_rbf_mm: np.ndarray
+    planned_tips_rbf_mm: np.ndarray
 
     @property
     def tip_error_mm(self) -> float:
@@ -243,7 +243,7 @@ class DiscretePath:
         """Steps per pose (s1..s5) and the tip deviation from the continuous pose, mm."""
         frame = pd.DataFrame(self.steps, columns=[f"s{i + 1}" for i in range(5)])
         frame.index.name = "pose"
-        frame["tip_dev_mm"] = np.linalg.norm(self.tips_mm - self.planned_tips_mm, axis=1)
+        frame["tip_dev_mm"] = np.linalg.norm(self.tips_rbf_mm - self.planned_tips_rbf_mm, axis=1)
         return frame.round(3)
 
 
@@ -302,8 +302,8 @@ def discretise_path(
         steps=steps,
         q=q,
         target=res,
-        tips_mm=forward(q, model)[0],
-        planned_tips_mm=tips,
+        tips_rbf_mm=forward(q, model)[0],
+        planned_tips_rbf_mm=tips,
     )
 
 

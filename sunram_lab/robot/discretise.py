@@ -114,7 +114,7 @@ class Discretisation:
     method : "rounding", "grid", "joint_effect", "optimal" or "brute_force".
     steps : (5,) int step vector.
     q : (5,) its configuration, rad/mm.
-    tip_mm : (3,) its needle tip, RBF mm.
+    tip_rbf_mm : (3,) its needle tip, RBF mm.
     tip_error_mm : distance from the target tip, mm.
     angle_deg : angle between its needle and the asked direction, degrees.
     iteration : the thesis's "Iter." column: 1-based index of the best evaluation (grid), the
@@ -129,7 +129,7 @@ class Discretisation:
     method: str
     steps: np.ndarray
     q: np.ndarray
-    tip_mm: np.ndarray
+    tip_rbf_mm: np.ndarray
     tip_error_mm: float
     angle_deg: float
     iteration: int | None = None
@@ -144,7 +144,7 @@ class Discretisation:
             "method": self.method,
             "steps": [int(s) for s in self.steps],
             "q": [float(v) for v in self.q],
-            "tip_mm": [float(v) for v in self.tip_mm],
+            "tip_rbf_mm": [float(v) for v in self.tip_rbf_mm],
             "tip_error_mm": float(self.tip_error_mm),
             "angle_deg": float(self.angle_deg),
             "seconds": float(self.seconds),
@@ -229,7 +229,7 @@ def evaluate_steps(
         method=method,
         steps=steps,
         q=q,
-        tip_mm=t,
+        tip_rbf_mm=t,
         tip_error_mm=float(np.linalg.norm(t - tip)),
         angle_deg=float(angle_deg(u, d)),
         **extra,
