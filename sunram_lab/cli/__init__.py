@@ -16,7 +16,16 @@ import sys
 __all__ = ["COMMANDS", "main", "build_parser"]
 
 #: the subcommands, in ``--help`` order; each is the module ``sunram_lab.cli.<name>``
-COMMANDS = ("reproduce", "datasets", "calibrate", "discretise", "twin", "move", "simulate")
+COMMANDS = (
+    "reproduce",
+    "datasets",
+    "calibrate",
+    "discretise",
+    "twin",
+    "move",
+    "simulate",
+    "session",
+)
 
 
 def _epilog(module) -> str:

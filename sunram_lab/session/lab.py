@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import SessionError
+from ..errors import ScannerError, SessionError
 from ..feedback.loop import classical_segmenter
 from ..hardware.accessi import AccessiClient, AccessiSettings
 from ..hardware.controller import (
@@ -147,9 +147,14 @@ class Devices:
             self.segmenter_client.close()
 
 
-def open_devices(config: LabConfig, log, pace: str = "realtime") -> Devices:
+def open_devices(
+    config: LabConfig, log, pace: str = "realtime", previous_scanner_session: str | None = None
+) -> Devices:
     """The controller (not yet opened: the intra-operative phase resyncs it), the Access-i
-    client (registered, in control) and the segmenter for ``config``."""
+    client (registered, in control; a ``scanner`` event with its session id) and the segmenter
+    for ``config``. ``previous_scanner_session``: the Access-i session of a session process
+    that died (its log has it): it still holds host control, so it is stopped, released and
+    deregistered first."""
     controller = Controller(
         config.serial, controller_settings(pace), serial_factory=tapped_serial(log)
     )
@@ -159,7 +164,20 @@ def open_devices(config: LabConfig, log, pace: str = "realtime") -> Devices:
     scanner = AccessiClient(
         AccessiSettings(host=host, port=port, ws_port=ws_port, verify=verify, timeout_s=5.0)
     )
+    if previous_scanner_session:
+        scanner.session_id = previous_scanner_session
+        for call in ("templateExecution/stop", "hostControl/releaseControl"):
+            try:
+                scanner.call(call)
+            except ScannerError:
+                pass
+        try:
+            scanner.deregister()
+        except ScannerError:
+            scanner.session_id = None
+        log.append("scanner", action="released the dead session's", session_id=None)
     scanner.__enter__()
+    log.append("scanner", action="registered", session_id=scanner.session_id)
     client = None
     segmenter = classical_segmenter
     if config.segmenter:

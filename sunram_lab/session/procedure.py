@@ -153,6 +153,11 @@ def phase_times(events) -> dict:
     out: dict[str, float] = {}
     open_at: dict[str, float] = {}
     for e in events:
+        if e["kind"] == "resume":  # the process died: its open phases end at its last event
+            died = e.get("previous_last_mono_s", e["t_mono_s"])
+            for name, t0 in open_at.items():
+                out[name] = out.get(name, 0.0) + max(0.0, died - t0)
+            open_at = {}
         if e["kind"] == "phase":
             if e["state"] == "start":
                 open_at[e["phase"]] = e["t_mono_s"]
@@ -600,10 +605,18 @@ class Session:
         folder = log.folder if isinstance(log, EventLog) else Path(log)
         events, plan = cls._logged(folder)
         done = [e["phase"] for e in events if e["kind"] == "phase" and e["state"] == "end"]
-        session = cls(controller, scanner, segmenter, EventLog(folder), settings)
+        session = cls(
+            controller, scanner, segmenter, log if isinstance(log, EventLog) else folder, settings
+        )
         session.plan = plan
         session.completed = [p for p in PHASES if p in done]
-        session.log.append("resume", completed=session.completed, events=len(events))
+        before = [e for e in events if e["kind"] != "scanner"]  # this process's registration
+        session.log.append(
+            "resume",
+            completed=session.completed,
+            events=len(events),
+            previous_last_mono_s=before[-1]["t_mono_s"] if before else None,
+        )
         if "intraop" not in session.completed:
             # the intra-operative events of every earlier attempt, in order
             session._replayer = Replayer(events, folder, live=None)

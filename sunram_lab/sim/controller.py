@@ -234,7 +234,7 @@ class SimulatedController:
             return cached[1].copy()
         in_tissue = None
         if self.scene is not None:
-            tips = np.array([forward(q, self.model)[0] for q in self.model.q_from_steps(history)])
+            tips = forward(self.model.q_from_steps(history), self.model, check=False)[0]
             in_tissue = intensity_rbf(self.scene, tips) > 0
         q = reached_q(history, self.errors, self.draw, in_tissue, self.model)[-1]
         q = q + home_residual_q(self.model)
