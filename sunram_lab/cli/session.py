@@ -189,14 +189,17 @@ def run(args) -> int:  # noqa: C901 - one procedure, its branches are its exits
             return 2
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         folder = args.log or Path(f"sunram-session-{stamp}")
+        try:
+            config = None if args.twin else LabConfig.load(args.config)
+        except SunramError as err:
+            print(f"sunram-lab session: {err}", file=sys.stderr)
+            return 2
         log = EventLog(folder)
         try:
             if args.twin:
                 twin_proc = TwinProcess(Path(folder) / "twin", args.seed, "thesis", pace)
                 twin_proc.start()
                 config = twin_proc.config()
-            else:
-                config = LabConfig.load(args.config)
         except SunramError as err:
             print(f"sunram-lab session: {err}", file=sys.stderr)
             return 2
