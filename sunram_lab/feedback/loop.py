@@ -86,7 +86,7 @@ from .kalman import (
     normalised_direction,
 )
 from .needle import NeedleSegment, segment_needle
-from .scanplane import ScanPlane, scan_plane
+from .scanplane import ScanPlane, plane_through_needle
 
 __all__ = [
     "LoopPolicy",
@@ -98,6 +98,8 @@ __all__ = [
     "LoopResult",
     "classical_segmenter",
     "joint_offset_from_estimate",
+    "tip_jacobian",
+    "in_tissue_correction",
     "run_loop",
     "LOOP_KALMAN",
 ]
@@ -164,6 +166,15 @@ class LoopPolicy:
     approach_overshoot_steps: int = 8
     joint_offset_prior_steps: float = 6.0
     j5_offset_prior_mm: float = 5.0
+    one_sided_joints: tuple = (2,)
+    final_frames: int = 4
+    static_process_variance_mm2: float = 0.01
+    first_insertion_abort_mm: float = 20.0
+    learning_gain: float = 1.0
+    cross_plane: bool = True
+    plane_orientation: str = "pitch"
+    aim_tip_tolerance_mm: float = 0.25
+    max_aim_angle_deg: float = 8.0
 
     def __post_init__(self):
         positive = (
@@ -179,6 +190,11 @@ class LoopPolicy:
             "orientation_tolerance_deg",
             "joint_offset_prior_steps",
             "j5_offset_prior_mm",
+            "static_process_variance_mm2",
+            "first_insertion_abort_mm",
+            "learning_gain",
+            "max_aim_angle_deg",
+            "aim_tip_tolerance_mm",
         )
         for name in positive:
             v = getattr(self, name)
@@ -199,10 +215,27 @@ class LoopPolicy:
             "max_final_adjustments",
             "max_frame_attempts",
             "approach_overshoot_steps",
+            "final_frames",
         ):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise FeedbackError(f"LoopPolicy.{name}: expected an integer >= 0, got {v!r}")
+
+        if self.plane_orientation not in ("pitch", "scanner"):
+            raise FeedbackError(
+                "LoopPolicy.plane_orientation: expected 'pitch' or 'scanner', "
+                f"got {self.plane_orientation!r}"
+            )
+        if self.final_frames < 1:
+            raise FeedbackError(f"LoopPolicy.final_frames: expected >= 1, got {self.final_frames}")
+        joints = self.one_sided_joints
+        if not (
+            isinstance(joints, tuple) and all(isinstance(j, int) and 0 <= j <= 3 for j in joints)
+        ):
+            raise FeedbackError(
+                f"LoopPolicy.one_sided_joints: expected a tuple of joint indices 0-3 (J1-J4), "
+                f"got {joints!r}"
+            )
 
     def direction_variance(self, chord_mm: float, default: float) -> float:
         """The measured direction's variance for a chord of ``chord_mm`` (see
@@ -413,6 +446,68 @@ class _Commander:
         return ack
 
 
+def _lateral(v: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The part of ``v`` (3,) across the unit direction ``d``."""
+    return v - float(v @ d) * d
+
+
+def tip_jacobian(steps, model: RobotModel = SUNRAM7) -> np.ndarray:
+    """(3, 5) the tip's displacement per step of each joint at the step vector ``steps``, mm
+    (central differences of FK over one step)."""
+    q = model.q_from_steps(np.asarray(steps))
+    h = np.diag(model.step_size)
+    tips = forward(np.vstack([q + h, q - h]), model, check=False)[0]
+    return ((tips[:5] - tips[5:]) / 2.0).T
+
+
+def in_tissue_correction(
+    steps,
+    error_rbf_mm,
+    bound_steps,
+    one_sided_sign,
+    *,
+    max_j5_steps: int,
+    model: RobotModel = SUNRAM7,
+    j1_j4_range_steps: int = 8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The integer step change that best moves the tip by ``error_rbf_mm`` within the bound.
+
+    Exhaustive over J1-J4 changes of at most ``bound_steps`` (4,) each (and at most
+    ``j1_j4_range_steps``), a joint with ``one_sided_sign`` (4,) of +1 / -1 only that way and
+    with 0 not at all (NaN: both ways); J5 for each candidate rounded to the remaining
+    along-needle error, within ``max_j5_steps``. The tip moves by ``tip_jacobian`` · change
+    (linear over a few steps); the cost is the squared remaining error plus 1e-3 mm² per step
+    moved (the smaller move among equals).
+
+    Returns
+    -------
+    (change (5,) int, predicted remaining error (3,) mm).
+    """
+    J = tip_jacobian(steps, model)
+    e = np.asarray(error_rbf_mm, float)
+    axes = []
+    for j in range(4):
+        b = int(min(max(bound_steps[j], 0), j1_j4_range_steps))
+        s = one_sided_sign[j]
+        if np.isnan(s):
+            axes.append(np.arange(-b, b + 1))
+        elif s > 0:
+            axes.append(np.arange(0, b + 1))
+        elif s < 0:
+            axes.append(np.arange(-b, 1))
+        else:
+            axes.append(np.zeros(1, dtype=np.int64))
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 4)
+    r = e[None, :] - grid @ J[:, :4].T  # (n, 3)
+    j5 = J[:, 4]
+    n5 = np.clip(np.rint(r @ j5 / float(j5 @ j5)), -max_j5_steps, max_j5_steps)
+    r = r - n5[:, None] * j5[None, :]
+    cost = np.einsum("ij,ij->i", r, r) + 1e-3 * (np.abs(grid).sum(axis=1) + np.abs(n5))
+    k = int(np.argmin(cost))
+    change = np.concatenate([grid[k], [n5[k]]]).astype(np.int64)
+    return change, r[k]
+
+
 def run_loop(
     robot,
     scanner,
@@ -428,7 +523,7 @@ def run_loop(
     model: RobotModel = SUNRAM7,
     plane_settings: dict | None = None,
 ) -> LoopResult:
-    """Run one biopsy insertion with image feedback (module docstring, steps 1-7).
+    """Run one biopsy insertion with image feedback (module docstring, steps 1-8).
 
     Parameters
     ----------
@@ -460,56 +555,101 @@ def run_loop(
         raise FeedbackError(f"entry_pose: expected 0..{len(steps) - 2}, got {entry_pose}")
     q_target = np.asarray(q_target, float).reshape(5)
     t_cal = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
+    pcs_from_rbf = frames.invert(t_cal)
     plane_kw = dict(plane_settings or {})
+    plane_kw.pop("model", None)
     target_tip, target_dir = forward(q_target, model)
     j5_step = float(model.step_size[4])
+    steps = steps.astype(np.int64)
     entry_j5_plan = float(model.q_from_steps(steps[entry_pose])[4])
     total_depth = float(q_target[4] - entry_j5_plan)
+    depth_steps = max(int(round(total_depth / j5_step)), 1)
     cmd = _Commander(robot, clock, model, policy)
     t0 = float(clock())
     prior_sd = np.r_[
         policy.joint_offset_prior_steps * model.step_size[:4], policy.j5_offset_prior_mm
     ]
+    one_sided = set(policy.one_sided_joints) if policy.approach_overshoot_steps > 0 else set()
 
-    # the side each joint approaches its target from in the plan (-1, 0, +1)
-    approach = np.sign(steps[-1, :4] - steps[entry_pose - 1 if entry_pose else 0, :4])
+    # the side each joint approaches its target from in the plan (-1, 0, +1): the side of the
+    # last move of each joint up to the entry
+    approach = np.zeros(4)
     moved = np.sign(np.diff(steps[: entry_pose + 1, :4], axis=0))
     for j in range(4):
         nz = moved[:, j][moved[:, j] != 0]
         approach[j] = nz[-1] if len(nz) else 0
+    # in tissue a one-sided joint only moves the way it approached (it cannot overshoot there)
+    tissue_sign = np.array([approach[j] if j in one_sided else np.nan for j in range(4)])
     # 1. the poses up to the entry, in air, as planned
     for s in steps[: entry_pose + 1]:
         cmd.send(s, "plan", 0.0, 0.0)
 
-    delta = np.zeros(5)  # joint calibration: true ≈ commanded + δ
     stages: list[LoopStage] = []
     trackers: list[NeedleTracker] = []
     reinsertions = 0
     x_est = np.concatenate([target_tip, target_dir])
-    goal_cache: dict = {}
+    P_est = kalman.process_covariance.copy()
+    static_kalman = dataclasses.replace(
+        kalman,
+        process_position_variance_mm2=policy.static_process_variance_mm2,
+        process_direction_variance=max(policy.static_process_variance_mm2 * 1e-4, 1e-9),
+    )
 
-    def goal_steps(d: np.ndarray) -> np.ndarray:
-        """Steps whose pose + δ puts the needle on the target line (eq. 8-9 via FK, II-E)."""
-        key = tuple(np.round(d, 7))
-        if key not in goal_cache:
-            tip, direction = forward(q_target - d, model, check=False)
+    def nominal(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tip, d = forward(model.q_from_steps(s), model, check=False)
+        return tip, d
+
+    def aim(tip_rbf_mm: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+        """The step vector whose nominal tip is nearest ``tip_rbf_mm`` with the needle within
+        the orientation tolerance of the plan's (II-E's optimal discretisation)."""
+        best = None
+        angle = policy.orientation_tolerance_deg
+        while True:
             try:
-                res = optimal_steps(tip, direction, policy.orientation_tolerance_deg, model)
-                goal_cache[key] = np.asarray(res.steps, dtype=np.int64)
+                res = optimal_steps(tip_rbf_mm, target_dir, angle, model)
+                if best is None or res.tip_error_mm < best.tip_error_mm - 1e-9:
+                    best = res
             except UnreachableError:
-                goal_cache[key] = np.clip(
-                    model.steps_from_q(q_target - d), model.step_lower, model.step_upper
-                )
-        return goal_cache[key].copy()
+                pass
+            if (best is not None and best.tip_error_mm <= policy.aim_tip_tolerance_mm) or (
+                angle >= policy.max_aim_angle_deg
+            ):
+                break
+            angle = min(2.0 * angle, policy.max_aim_angle_deg)
+        if best is None:
+            return np.clip(fallback, model.step_lower, model.step_upper)
+        return np.asarray(best.steps, dtype=np.int64)
 
-    def depth_of(s: np.ndarray, entry_j5: float) -> float:
-        return float(model.q_from_steps(s)[4] - entry_j5)
-
-    def measure(insertion_entry_j5: float, depth: float):
-        """Request frames until one is usable; segment it. (z tip, base) in RBF or None."""
-        q_expect = model.q_from_steps(cmd.current) + delta
-        plane = scan_plane(q_expect, t_cal, model=model, **plane_kw)
-        tip_exp, dir_exp = forward(q_expect, model)
+    def measure(depth: float, bias: np.ndarray, plane: ScanPlane | None = None):
+        """Request frames until one is usable; segment it. ((tip, base) in RBF or None,
+        discarded, missing, plane). The plane goes through the needle the loop expects (the
+        nominal pose's needle moved by ``bias``, the tip offset measured at this depth so far)
+        unless ``plane`` is given."""
+        tip_nom, dir_exp = nominal(cmd.current)
+        tip_exp = tip_nom + bias
+        if plane is None:
+            plane = plane_through_needle(
+                frames.apply(pcs_from_rbf, tip_exp),
+                frames.apply_direction(pcs_from_rbf, dir_exp),
+                **plane_kw,
+            )
+            if policy.plane_orientation == "pitch":
+                # turned about the needle to hold the direction J3 moves the tip
+                t3 = tip_jacobian(cmd.current, model)[:, 2]
+                n = np.cross(dir_exp, t3)
+                if np.linalg.norm(n) > 1e-9:
+                    n = frames.apply_direction(pcs_from_rbf, n / np.linalg.norm(n))
+                    n = n - (n @ plane.read) * plane.read
+                    n /= np.linalg.norm(n)
+                    plane = ScanPlane(
+                        plane.centre_pcs_mm,
+                        plane.read,
+                        np.cross(n, plane.read),
+                        n,
+                        plane.pixel_spacing_mm,
+                        plane.shape,
+                        plane.thickness_mm,
+                    )
         base_exp = tip_exp - max(depth, 1.0) * dir_exp
         discarded = missing = 0
         for _ in range(policy.max_frame_attempts):
@@ -530,26 +670,90 @@ def run_loop(
             hint_base, _ = plane.pixel_from_rbf(base_exp, t_cal)
             seg = segmenter(frame, hint=(hint_tip, hint_base))
             if seg is None:
-                return None, discarded, missing
+                return None, discarded, missing, plane
             tip, base = seg.to_rbf(frame.plane, t_cal)
-            return (tip, base), discarded, missing
-        return None, discarded, missing
+            return (tip, base), discarded, missing, plane
+        return None, discarded, missing, plane
 
+    def cross_plane(plane: ScanPlane, tip_rbf_mm: np.ndarray) -> ScanPlane:
+        """The slice through the needle at right angles to ``plane``, centred on the measured
+        tip: it sees the needle's offset across ``plane``, which ``plane`` cannot."""
+        return ScanPlane(
+            frames.apply(pcs_from_rbf, tip_rbf_mm),
+            plane.read,
+            -plane.normal,
+            plane.phase,
+            plane.pixel_spacing_mm,
+            plane.shape,
+            plane.thickness_mm,
+        )
+
+    def still_estimate(found: list, plane_a: ScanPlane, x: np.ndarray) -> np.ndarray:
+        """The needle standing still, from frames in ``plane_a`` and its cross plane: each
+        component across the needle from the plane that holds it, along the needle from all
+        (medians); the direction likewise from the bases. ``x`` fills what none saw."""
+        r = frames.apply_direction(t_cal, plane_a.read)
+        n_a = frames.apply_direction(t_cal, plane_a.normal)
+        p_a = frames.apply_direction(t_cal, plane_a.phase)
+        tip, base = x[:3].copy(), x[:3] - 20.0 * x[3:]
+        out = []
+        for k, ref in ((0, tip), (1, base)):
+            a = [z[k] for z, in_a in found if in_a]
+            b = [z[k] for z, in_a in found if not in_a]
+            v = ref.copy()
+            pts = np.array(a + b)
+            if len(pts):
+                v = v + np.median((pts - ref) @ r) * r
+            if a:
+                v = v + np.median((np.array(a) - ref) @ p_a) * p_a
+            if b:
+                v = v + np.median((np.array(b) - ref) @ n_a) * n_a
+            out.append(v)
+        return np.concatenate([out[0], normalised_direction(np.r_[out[0], out[0] - out[1]])[3:]])
+
+    def filter_step(tracker, z, x_expect, *, mode, advance=0.0, shift=None, settings=None):
+        """One filter step (eq. 25-31) with the chord's direction variance; the prediction alone
+        without a measurement. Returns (x, P, action)."""
+        base = kalman if settings is None else settings
+        if z is not None:
+            var = policy.direction_variance(
+                float(np.linalg.norm(z[0] - z[1])), base.measurement_direction_variance
+            )
+            tracker.settings = dataclasses.replace(base, measurement_direction_variance=var)
+        if mode == "reorientation":
+            if z is not None:
+                up = tracker.step(z[0], z[1], mode="reorientation", x_planned=x_expect)
+                return up.x, up.P, up.decision.action
+            return x_expect.copy(), base.process_covariance.copy(), "no measurement"
+        x0 = tracker.x + (0.0 if shift is None else shift)
+        if z is not None:
+            tracker.x = x0
+            up = tracker.step(z[0], z[1], mode="insertion", advance_mm=advance)
+            return up.x, up.P, up.decision.action
+        x, P = kf_predict(x0, tracker.P, F=insertion_transition(advance), Q=base.process_covariance)
+        tracker.x, tracker.P = x, P
+        return x, P, "no measurement"
+
+    goal = steps[-1].copy()  # the pose of this insertion at the target depth
+    goal_entry_j5 = int(steps[entry_pose][4])
+    previous_bias: dict[int, np.ndarray] = {}  # stage -> tip offset seen in the last insertion
+    final_bias = np.zeros(3)
+    q_now = model.q_from_steps(cmd.current)
     while True:
         # 2. one insertion: to the entry of this pass (in air), then in stages
-        goal = goal_steps(delta)
         entry_steps = goal.copy()
-        entry_steps[4] = goal[4] - int(round(total_depth / j5_step))
+        entry_steps[4] = goal_entry_j5
         pass_entry_j5 = float(model.q_from_steps(entry_steps)[4])
         if reinsertions > 0:
-            # re-orient outside the breast: J1-J4 first (J5 stays retracted), then J5 to the entry
+            # re-orient outside the breast: J1-J4 first (J5 stays retracted), then J5 to the
+            # entry; every joint ends its move the way the plan approached it (II-D.3's
+            # pneumatic steppers' rule: one side for every set-point), so a joint that stops
+            # short on the side it came from stops short by the same amount every time
             reorient = cmd.current.copy()
             reorient[:4] = entry_steps[:4]
-            # approach every joint from the side the plan approached it from (a joint that
-            # stops short of its set-point on the side it came from then stops short the same
-            # way as when δ was measured): overshoot first when the move would reverse
-            reverse = np.sign(reorient[:4] - cmd.current[:4]) == -approach
-            if policy.approach_overshoot_steps > 0 and np.any(reverse & (approach != 0)):
+            move = np.sign(reorient[:4] - cmd.current[:4])
+            reverse = (move == -approach) & (approach != 0)
+            if policy.approach_overshoot_steps > 0 and np.any(reverse):
                 over = reorient.copy()
                 over[:4] = np.where(
                     reverse, reorient[:4] - approach * policy.approach_overshoot_steps, over[:4]
@@ -564,82 +768,130 @@ def run_loop(
         tracker = NeedleTracker(kalman)
         trackers.append(tracker)
         depth = 0.0
-        x = P = None
-        last_q = model.q_from_steps(cmd.current)
-        first = True
+        stage = 0
+        bias = previous_bias.get(0, np.zeros(3)).copy()
+        seen_bias: dict[int, np.ndarray] = {}
         retract = False
-        final_adjustments = 0
+        adjustments = 0
+        last_steps = cmd.current.copy()
         while True:
-            # the next stage along J5 (with the J1-J4 correction decided at the last stage)
-            at_target = depth >= total_depth - 0.5 * j5_step
-            if not at_target:
-                step_mm = policy.first_feedback_depth_mm if first else policy.stage_mm
-                new_depth = min(depth + step_mm, total_depth)
+            # 3. the next stage along J5 (J1-J4 stay where the insertion aimed them)
+            if int(cmd.current[4]) < int(goal[4]):
+                step_mm = policy.first_feedback_depth_mm if stage == 0 else policy.stage_mm
+                pass_depth = float((goal[4] - entry_steps[4]) * j5_step)
+                new_depth = min(depth + step_mm, pass_depth)
                 nxt = cmd.current.copy()
                 nxt[4] = entry_steps[4] + int(round(new_depth / j5_step))
-                goal = goal_steps(delta)
-                nxt[:4] = goal[:4]
-                kind = "stage"
-                cmd.send(nxt, kind, depth, new_depth)
-                depth = depth_of(cmd.current, pass_entry_j5)
+                if new_depth >= pass_depth - 0.5 * j5_step:
+                    nxt[4] = goal[4]
+                cmd.send(nxt, "stage", depth, new_depth)
+                depth = float(model.q_from_steps(cmd.current)[4] - pass_entry_j5)
             q_now = model.q_from_steps(cmd.current)
-            z, discarded, missing = measure(pass_entry_j5, depth)
-            # 4. filter (the direction's variance from the chord length)
-            if z is not None:
-                var = policy.direction_variance(
-                    float(np.linalg.norm(z[0] - z[1])), kalman.measurement_direction_variance
+            at_target = int(cmd.current[4]) >= int(goal[4])
+            # the offset expected here: after a correction the one just seen; else the last
+            # insertion's at this stage, moved by how this insertion's differs from it so far
+            guess = previous_bias.get(stage)
+            if adjustments > 0 or guess is None:
+                guess = bias
+            elif (stage - 1) in previous_bias and (stage - 1) in seen_bias:
+                guess = guess + seen_bias[stage - 1] - previous_bias[stage - 1]
+            z, discarded, missing, plane_a = measure(depth, guess)
+            if z is None and policy.cross_plane:
+                # nothing in the first plane: the needle may be off it; look across it
+                z_b, d_b, m_b, _ = measure(
+                    depth, guess, cross_plane(plane_a, nominal(cmd.current)[0] + guess)
                 )
-                tracker.settings = dataclasses.replace(kalman, measurement_direction_variance=var)
-            x_expect = np.concatenate(forward(q_now + delta, model))
-            if first or x is None:
-                if z is not None:
-                    up = tracker.step(z[0], z[1], mode="reorientation", x_planned=x_expect)
-                    x, P, action = up.x, up.P, up.decision.action
-                else:
-                    x, P, action = x_expect, kalman.process_covariance.copy(), "no measurement"
+                discarded, missing = discarded + d_b, missing + m_b
+                if z_b is not None:
+                    # its offset across the first plane is seen; the rest is the expectation
+                    z = z_b
+            tip_nom, dir_nom = nominal(cmd.current)
+            x_expect = np.concatenate([tip_nom + guess, dir_nom])
+            if tracker.x is None:
+                x, P, action = filter_step(tracker, z, x_expect, mode="reorientation")
+                if z is None:
+                    tracker.x, tracker.P = x, P
             else:
-                advance = float(q_now[4] - last_q[4])
-                # the command history as control input: what the J1-J4 change does to the needle
-                t_old, d_old = forward(last_q + delta, model)
-                t_new, d_new = forward(q_now + delta, model)
-                shift = np.concatenate([t_new - t_old - advance * d_new, d_new - d_old])
-                tracker.x = x + shift
-                tracker.P = P
-                if z is not None:
-                    up = tracker.step(z[0], z[1], mode="insertion", advance_mm=advance)
-                    x, P, action = up.x, up.P, up.decision.action
-                else:
-                    x, P = kf_predict(
-                        x + shift, P, F=insertion_transition(advance), Q=kalman.process_covariance
+                # the command history as control input: what the commanded change since the
+                # last estimate does to the needle, beyond the J5 advance of eq. 28
+                t_old, d_old = nominal(last_steps)
+                advance = float(q_now[4] - model.q_from_steps(last_steps)[4])
+                shift = np.concatenate([tip_nom - t_old - advance * dir_nom, dir_nom - d_old])
+                x, P, action = filter_step(
+                    tracker, z, x_expect, mode="insertion", advance=advance, shift=shift
+                )
+            last_steps = cmd.current.copy()
+            if at_target:
+                # 4. still needle at the target depth: more frames, alternately in the cross
+                # plane and the first plane, filtered as a still state; the estimate takes each
+                # component from the plane that sees it
+                found = [] if z is None else [(z, True)]
+                x_first = normalised_direction(x)
+                for i in range(policy.final_frames - 1):
+                    in_a = i % 2 == 1 or not policy.cross_plane
+                    ref = still_estimate(found, plane_a, x_first) if found else x_first
+                    pl = plane_a if in_a else cross_plane(plane_a, ref[:3])
+                    z2, d2, m2, _ = measure(depth, ref[:3] - tip_nom, pl)
+                    discarded, missing = discarded + d2, missing + m2
+                    if z2 is not None:
+                        found.append((z2, in_a))
+                    x, P, a2 = filter_step(tracker, z2, x, mode="insertion", settings=static_kalman)
+                    action = a2 if action == "no measurement" else action
+                    z = z if z is not None else z2
+                if found:
+                    x = still_estimate(found, plane_a, x_first)
+            x_est, P_est = normalised_direction(x), P
+            bias = x_est[:3] - tip_nom
+            if z is not None:
+                seen_bias[stage] = bias.copy()
+            err = target_tip - x_est[:3]
+            miss = float(np.linalg.norm(_lateral(-err, target_dir)))
+            tip_error = float(np.linalg.norm(err))
+            decision = "advance"
+            if not at_target:
+                # 6. early: the tip away from where this insertion should have it by more than
+                # the tolerance (the first insertion: the planned line) -> re-insert now
+                # (a stage of no measurement, here or in the last insertion, compares nothing)
+                expected = previous_bias.get(stage, np.zeros(3))
+                deviation = float(np.linalg.norm(_lateral(bias - expected, target_dir)))
+                if z is None or (previous_bias and stage not in previous_bias):
+                    deviation = 0.0
+                tol = (
+                    policy.early_reinsert_tolerance_mm
+                    if previous_bias
+                    else policy.first_insertion_abort_mm
+                )
+                if deviation > tol and reinsertions < policy.max_reinsertions:
+                    decision = "reinsert"
+                    # the offset at the target depth predicted from this one
+                    final_bias = previous_bias.get(-1, np.zeros(3)) + bias - expected
+            else:
+                final_bias = bias
+                # 7. at the target: bounded corrections in tissue, or re-insert when they cannot
+                # bring the tip within the tolerance
+                left = policy.max_final_adjustments - adjustments
+                residual = err.copy()
+                for _ in range(left):
+                    b_steps = _bound_steps(policy, model, depth + policy.max_final_adjustment_mm)
+                    ch, residual = in_tissue_correction(
+                        cmd.current,
+                        residual,
+                        b_steps,
+                        tissue_sign,
+                        max_j5_steps=int(policy.max_final_adjustment_mm / j5_step),
+                        model=model,
                     )
-                    action = "no measurement"
-            first = False
-            last_q = q_now
-            x_est = normalised_direction(x)
-            # 5. joint calibration to the estimate
-            delta = joint_offset_from_estimate(
-                q_now, x_est, P, prior_sd, q_start=q_now + delta, model=model
-            )
-            # 6. decision
-            rel = target_tip - x_est[:3]
-            along = float(rel @ x_est[3:])
-            off = x_est[:3] - target_tip
-            miss = float(np.linalg.norm(off - (off @ target_dir) * target_dir))
-            tip_error = float(np.linalg.norm(target_tip - x_est[:3]))
-            at_target = depth >= total_depth - 0.5 * j5_step
-            tolerance = (
-                policy.reinsert_tolerance_mm if at_target else policy.early_reinsert_tolerance_mm
-            )
-            if miss > tolerance and reinsertions < policy.max_reinsertions:
-                decision = "reinsert"
-            elif at_target and tip_error <= policy.target_tolerance_mm:
-                decision = "stop"
-            elif at_target and final_adjustments < policy.max_final_adjustments:
-                decision = "adjust"
-            elif at_target:
-                decision = "stop"
-            else:
-                decision = "advance"
+                reach = float(np.linalg.norm(_lateral(residual, target_dir)))
+                if tip_error <= policy.target_tolerance_mm:
+                    decision = "stop"
+                elif (
+                    reach > policy.reinsert_tolerance_mm and reinsertions < policy.max_reinsertions
+                ):
+                    decision = "reinsert"
+                elif left > 0:
+                    decision = "adjust"
+                else:
+                    decision = "stop"
             stages.append(
                 LoopStage(
                     reinsertions,
@@ -660,24 +912,47 @@ def run_loop(
                 retract = True
                 break
             if decision == "adjust":
-                final_adjustments += 1
-                move = float(
-                    np.clip(along, -policy.max_final_adjustment_mm, policy.max_final_adjustment_mm)
+                # 8. one bounded correction of J1-J5 in tissue towards the target
+                b_steps = _bound_steps(policy, model, depth + policy.max_final_adjustment_mm)
+                ch, _ = in_tissue_correction(
+                    cmd.current,
+                    err,
+                    b_steps,
+                    tissue_sign,
+                    max_j5_steps=int(policy.max_final_adjustment_mm / j5_step),
+                    model=model,
                 )
-                n = int(round(move / j5_step))
-                if n == 0:
+                adjustments += 1
+                if not np.any(ch):
                     break
-                nxt = cmd.current.copy()
-                nxt[4] += n
-                cmd.send(nxt, "final", depth, depth + n * j5_step)
-                depth = depth_of(cmd.current, pass_entry_j5)
+                before = cmd.current.copy()
+                nxt = before + ch
+                new_depth = depth + ch[4] * j5_step
+                cmd.send(nxt, "final", depth, new_depth)
+                depth = float(model.q_from_steps(cmd.current)[4] - pass_entry_j5)
+                goal = cmd.current.copy()
+                # at the target depth again: the loop re-measures there
+                continue
+            stage += 1
         if not retract:
             break
-        # retract behind the entry (outside the breast), re-calibrated, for a re-insertion
+        # 5. learn: the next insertion aims the nominal tip where the target minus the offset
+        # seen at the target depth puts the physical tip (eq. 8-9 via II-E's discretisation)
+        previous_bias = dict(seen_bias)
+        previous_bias[-1] = final_bias.copy()
+        goal_j5_nominal = goal.copy()
+        goal_j5_nominal[4] = entry_steps[4] + depth_steps
+        aim_tip = nominal(goal_j5_nominal)[0] + policy.learning_gain * (
+            target_tip - nominal(goal_j5_nominal)[0] - final_bias
+        )
+        new_goal = aim(aim_tip, goal)
+        goal_entry_j5 = int(new_goal[4] - depth_steps)
+        goal = new_goal
         reinsertions += 1
         back = cmd.current.copy()
         back[4] = int(math.floor((pass_entry_j5 - policy.retract_clearance_mm) / j5_step))
         cmd.send(back, "retract", depth, -policy.retract_clearance_mm)
+    delta = joint_offset_from_estimate(q_now, x_est, P_est, prior_sd, q_start=q_now, model=model)
     return LoopResult(
         commands=cmd.commands,
         stages=stages,
@@ -687,3 +962,9 @@ def run_loop(
         trackers=trackers,
         seconds=float(clock()) - t0,
     )
+
+
+def _bound_steps(policy: LoopPolicy, model: RobotModel, depth_mm: float) -> np.ndarray:
+    """(4,) int: the in-tissue bound at ``depth_mm`` in whole steps of J1-J4."""
+    bound = policy.correction_bound_rad(depth_mm)
+    return np.floor(bound / model.step_size[:4] + 1e-9).astype(np.int64)
