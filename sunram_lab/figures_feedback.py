@@ -11,6 +11,8 @@ __all__ = [
     "fig13_path_vs_needle",
     "fig14_kalman_replay",
     "final_tip_error_distribution",
+    "session_needle_vs_plan",
+    "session_phase_times",
 ]
 
 
@@ -162,4 +164,90 @@ def final_tip_error_distribution(open_table, closed_table, ax=None, thresholds_m
     ax.set_ylabel("share of procedures")
     ax.set_title("Final tip error of simulated procedures")
     ax.legend(fontsize=8)
+    return fig
+
+
+def session_needle_vs_plan(track: dict, ax=None):
+    """A session's needle against its plan: depth along the planned needle line from the entry
+    (mm) against the distance from that line (mm), for the commanded tip (grey, the forward
+    kinematics of every acknowledged set-point), the segmented tips (red, each frame's needle
+    through the calibration) and the filter's estimates (blue, one per stage); the target at
+    the end of the line (green). Drawn live while a session runs (call again with the events
+    so far) and at its end.
+
+    Parameters
+    ----------
+    track : ``{"entry_rbf_mm", "direction", "target_rbf_mm"}`` (3,) each, and (N, 3) RBF mm
+        arrays ``"commanded_tips"``, ``"measured_tips"``, ``"estimated_tips"`` (any may be
+        empty), as ``session.procedure.needle_track`` gives them.
+    """
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(8, 3.6))
+    else:
+        fig = ax.figure
+        ax.clear()
+    entry = np.asarray(track["entry_rbf_mm"], float)
+    d = np.asarray(track["direction"], float)
+    d = d / np.linalg.norm(d)
+
+    def along_off(points):
+        p = np.asarray(points, float).reshape(-1, 3) - entry
+        a = p @ d
+        return a, np.linalg.norm(p - np.outer(a, d), axis=1)
+
+    depth = float((np.asarray(track["target_rbf_mm"], float) - entry) @ d)
+    ax.plot([0.0, depth], [0.0, 0.0], "-", color="lime", lw=2, label="planned line")
+    ax.plot(depth, 0.0, "*", color="green", ms=12, label="target")
+    a, o = along_off(track["commanded_tips"])
+    ax.plot(a, o, ".-", color="0.6", lw=0.8, ms=3, label="commanded tip")
+    a, o = along_off(track["measured_tips"])
+    ax.plot(a, o, "x", color="tab:red", label="segmented tip")
+    a, o = along_off(track["estimated_tips"])
+    ax.plot(a, o, "o", mfc="none", color="tab:blue", label="estimate (filter)")
+    ax.set_xlim(-0.25 * depth, 1.15 * depth)
+    ax.set_ylim(bottom=-1.0)
+    ax.set_xlabel("depth along the planned needle line from the entry (mm)")
+    ax.set_ylabel("distance from the line (mm)")
+    ax.set_title("needle against the plan")
+    ax.legend(loc="upper left", fontsize=8, ncol=2)
+    return fig
+
+
+def session_phase_times(runs: dict, thesis_total_s: float, thesis_scan_s: float, ax=None):
+    """Phase wall times of sessions beside the thesis's operation time (III-5: 10:32 min, of
+    it the calibration scan 1:32 min): one stacked bar per run.
+
+    Parameters
+    ----------
+    runs : ``{label: {phase: seconds}}`` (``session.procedure.phase_times``).
+    thesis_total_s, thesis_scan_s : the thesis's operation and calibration-scan times, s.
+    """
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(8, 2.8))
+    else:
+        fig = ax.figure
+    rows = {"thesis III-5": {"scan": thesis_scan_s, "rest": thesis_total_s - thesis_scan_s}}
+    rows.update(runs)
+    colours = {"scan": "tab:purple", "preop": "tab:blue", "intraop": "tab:orange"}
+    colours.update({"postop": "tab:green", "rest": "0.7"})
+    labelled = set()
+    for y, phases in enumerate(rows.values()):
+        left = 0.0
+        for name, seconds in phases.items():
+            ax.barh(
+                y,
+                seconds / 60.0,
+                left=left,
+                color=colours.get(name, "0.4"),
+                label=None if name in labelled else name,
+            )
+            labelled.add(name)
+            left += seconds / 60.0
+        m, sec = divmod(int(round(left * 60.0)), 60)
+        ax.text(left, y, f" {m}:{sec:02d} min", va="center", fontsize=8)
+    ax.set_yticks(range(len(rows)), list(rows))
+    ax.invert_yaxis()
+    ax.set_xlabel("wall time (min)")
+    ax.set_title("phase times beside the thesis's operation time")
+    ax.legend(loc="lower right", fontsize=8, ncol=5)
     return fig

@@ -56,6 +56,7 @@ class EventLog:
         (self.folder / "frames").mkdir(exist_ok=True)
         self.path = self.folder / LOG_NAME
         self.fsync = fsync
+        self._observers: list = []
         if self.path.exists():
             data = self.path.read_bytes()
             if data and not data.endswith(b"\n"):  # a line cut by a crash never happened
@@ -79,7 +80,13 @@ class EventLog:
         if self.fsync and sync:
             os.fsync(self._fh.fileno())
         self._seq += 1
+        for callback in self._observers:
+            callback(event)
         return event
+
+    def observe(self, callback) -> None:
+        """Call ``callback(event)`` after every event written (a live plot, a drill's trigger)."""
+        self._observers.append(callback)
 
     def save_frame(self, pixels, **fields) -> dict:
         """Log a frame's geometry and timestamp, its pixels in ``frames/<seq>.npz``."""

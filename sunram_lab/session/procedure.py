@@ -70,7 +70,7 @@ from .devices import (
 )
 from .log import EventLog, read_events
 
-__all__ = ["PHASES", "SessionSettings", "Plan", "Session", "Replay", "phase_times"]
+__all__ = ["PHASES", "SessionSettings", "Plan", "Session", "Replay", "phase_times", "needle_track"]
 
 PHASES = ("preop", "intraop", "postop")
 
@@ -249,7 +249,8 @@ class Session:
     # ------------------------------------------------------------------ pre-operative
 
     def preop(self, scan=None, *, target_rbf_mm=None, target_pcs_mm=None, direction=None) -> Plan:
-        """Calibrate from ``scan``, check the target, plan the entry and path, discretise.
+        """Calibrate from ``scan``, check the target, plan the entry and path, discretise
+        (``calibrate`` then ``plan_target``; the picker goes between them).
 
         Parameters
         ----------
@@ -263,21 +264,31 @@ class Session:
             no scan, no target, a calibration that fails or whose residual is too large, a
             target outside the breast or unreachable, no entry: nothing has moved.
         """
-        s = self.settings
-        missing = [
-            name
-            for name, v in (("the calibration scan", scan), ("a target", target_rbf_mm))
-            if v is None and not (name == "a target" and target_pcs_mm is not None)
-        ]
+        missing = []
+        if scan is None and self.calibration is None:
+            missing.append("the calibration scan")
+        if target_rbf_mm is None and target_pcs_mm is None:
+            missing.append("a target")
         if missing:
             self._refuse("preop", f"missing {' and '.join(missing)}; give them to preop()")
+        if scan is not None:
+            self.calibrate(scan)
+        return self.plan_target(
+            target_rbf_mm=target_rbf_mm, target_pcs_mm=target_pcs_mm, direction=direction
+        )
+
+    def calibrate(self, scan):
+        """The pre-operative phase's first half: read the scan, calibrate, and refuse a
+        calibration whose largest marker residual exceeds ``max_residual_mm``; the
+        ``Calibration`` (``self.volume``, ``self.mesh`` the breast surface in RBF)."""
+        s = self.settings
+        if scan is None:
+            self._refuse("preop", "missing the calibration scan (a Volume or its DICOM folder)")
         self._phase("preop", "start")
         volume = scan if isinstance(scan, Volume) else read_series(Path(scan))
+        source = "volume" if isinstance(scan, Volume) else str(scan)
         self.log.append(
-            "scan",
-            shape=list(volume.voxels.shape),
-            spacing_mm=volume.spacing_mm,
-            source=str(scan) if not isinstance(scan, Volume) else "volume",
+            "scan", shape=list(volume.voxels.shape), spacing_mm=volume.spacing_mm, source=source
         )
         try:
             cal = calibrate(volume, max_residual_mm=s.max_residual_mm, workers=1)
@@ -301,13 +312,23 @@ class Session:
                 "scan again",
             )
         self.volume, self.calibration = volume, cal
-        t = cal.rbf_from_pcs
+        self.mesh = breast_mesh_from_scan(volume, cal.rbf_from_pcs @ volume.pcs_from_dcs)
+        return cal
+
+    def plan_target(self, *, target_rbf_mm=None, target_pcs_mm=None, direction=None) -> Plan:
+        """The pre-operative phase's second half: the target checked for reach (inside the
+        breast, reachable), the entry, the path and its steps; the ``Plan``."""
+        s = self.settings
+        if self.calibration is None:
+            self._refuse("preop", "no calibration: calibrate from the calibration scan first")
+        if target_rbf_mm is None and target_pcs_mm is None:
+            self._refuse("preop", "missing a target (RBF, or PCS as the picker gives it)")
+        t = self.calibration.rbf_from_pcs
         target = (
             np.asarray(target_rbf_mm, float)
             if target_rbf_mm is not None
             else frames.apply(t, np.asarray(target_pcs_mm, float))
         )
-        self.mesh = breast_mesh_from_scan(volume, t @ volume.pcs_from_dcs)
         try:
             check_target(target, self.mesh)
             if direction is not None:
@@ -332,7 +353,7 @@ class Session:
             path_steps=np.asarray(discrete.steps, dtype=np.int64),
             entry_pose=int(path.entry_pose),
             q_target=np.asarray(path.q_target, float),
-            calibration_residual_mm=residual,
+            calibration_residual_mm=self.calibration.max_residual_found_mm,
         )
         self.log.append("plan", **self.plan.fields())
         self._phase("preop", "end")
@@ -637,3 +658,39 @@ def planned_tip(plan: Plan) -> np.ndarray:
 
 def wall_time() -> float:
     return time.time()
+
+
+def needle_track(events) -> dict:
+    """The needle of a logged session against its plan, for ``figures_feedback``'s
+    ``session_needle_vs_plan``: ``entry_rbf_mm``, ``direction``, ``target_rbf_mm`` (3,) and
+    (N, 3) RBF mm ``commanded_tips`` (FK of every acknowledged intra-operative set-point),
+    ``measured_tips`` (every segmented tip, through its frame's plane and the calibration) and
+    ``estimated_tips`` (the filter's, one per stage, once the loop has ended)."""
+    from .devices import plane_from_fields, segment_from_fields
+
+    plan = next((e for e in reversed(events) if e["kind"] == "plan"), None)
+    if plan is None:
+        raise SessionError("the log holds no plan yet: nothing to draw")
+    p = Plan.from_event(plan)
+    done = [e["steps"] for e in events if e["kind"] == "done" and e.get("phase") == "intraop"]
+    commanded = (
+        forward(SUNRAM7.q_from_steps(np.array(done, dtype=np.int64)), SUNRAM7)[0]
+        if done
+        else np.zeros((0, 3))
+    )
+    measured, frame = [], None
+    for e in events:
+        if e["kind"] == "frame":
+            frame = e
+        elif e["kind"] == "segment" and e.get("found") and frame is not None:
+            seg = segment_from_fields(e)
+            measured.append(seg.to_rbf(plane_from_fields(frame), p.rbf_from_pcs)[0])
+    estimates = [e["estimate"][:3] for e in events if e["kind"] == "estimate"]
+    return {
+        "entry_rbf_mm": p.entry_rbf_mm,
+        "direction": p.direction,
+        "target_rbf_mm": p.target_rbf_mm,
+        "commanded_tips": commanded,
+        "measured_tips": np.array(measured).reshape(-1, 3),
+        "estimated_tips": np.array(estimates).reshape(-1, 3),
+    }
