@@ -100,6 +100,7 @@ __all__ = [
     "joint_offset_from_estimate",
     "tip_jacobian",
     "in_tissue_correction",
+    "aim_by_jacobian",
     "run_loop",
     "LOOP_KALMAN",
 ]
@@ -454,10 +455,7 @@ def _lateral(v: np.ndarray, d: np.ndarray) -> np.ndarray:
 def tip_jacobian(steps, model: RobotModel = SUNRAM7) -> np.ndarray:
     """(3, 5) the tip's displacement per step of each joint at the step vector ``steps``, mm
     (central differences of FK over one step)."""
-    q = model.q_from_steps(np.asarray(steps))
-    h = np.diag(model.step_size)
-    tips = forward(np.vstack([q + h, q - h]), model, check=False)[0]
-    return ((tips[:5] - tips[5:]) / 2.0).T
+    return _tip_jacobian_f(np.asarray(steps, float), model)
 
 
 def in_tissue_correction(
@@ -506,6 +504,45 @@ def in_tissue_correction(
     k = int(np.argmin(cost))
     change = np.concatenate([grid[k], [n5[k]]]).astype(np.int64)
     return change, r[k]
+
+
+def aim_by_jacobian(
+    steps, tip_rbf_mm, model: RobotModel = SUNRAM7, iterations: int = 8
+) -> np.ndarray:
+    """A step vector near ``steps`` whose nominal tip is nearest ``tip_rbf_mm``.
+
+    Damped least squares in steps (the smallest change of J1-J5 that moves the tip there,
+    ``tip_jacobian`` re-evaluated each iteration, inside the joint limits), rounded, then the
+    best of the J1-J4 roundings one step either way (J5 along the rest).
+    """
+    lo, hi = model.step_lower.astype(float), model.step_upper.astype(float)
+    target = np.asarray(tip_rbf_mm, float)
+    x = np.asarray(steps, float).copy()
+    for _ in range(iterations):
+        tip = forward(x * model.step_size, model, check=False)[0]
+        r = target - tip
+        if np.linalg.norm(r) < 1e-3:
+            break
+        J = _tip_jacobian_f(x, model)
+        dx = J.T @ np.linalg.solve(J @ J.T + 1e-3 * np.eye(3), r)
+        x = np.clip(x + dx, lo, hi)
+    base = np.clip(np.rint(x), lo, hi).astype(np.int64)
+    grid = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 4, indexing="ij"), -1).reshape(-1, 4)
+    cand = np.repeat(base[None], len(grid), axis=0)
+    cand[:, :4] = np.clip(cand[:, :4] + grid, model.step_lower[:4], model.step_upper[:4])
+    tips, dirs = forward(model.q_from_steps(cand), model, check=False)
+    n5 = np.rint(np.einsum("ij,ij->i", target - tips, dirs) / model.step_size[4])
+    cand[:, 4] = np.clip(cand[:, 4] + n5.astype(np.int64), model.step_lower[4], model.step_upper[4])
+    tips = forward(model.q_from_steps(cand), model, check=False)[0]
+    return cand[int(np.argmin(np.linalg.norm(tips - target, axis=1)))].copy()
+
+
+def _tip_jacobian_f(x, model: RobotModel) -> np.ndarray:
+    """``tip_jacobian`` at fractional steps ``x`` (5,)."""
+    q = np.asarray(x, float) * model.step_size
+    h = np.diag(model.step_size)
+    tips = forward(np.vstack([q + h, q - h]), model, check=False)[0]
+    return ((tips[:5] - tips[5:]) / 2.0).T
 
 
 def run_loop(
@@ -616,9 +653,15 @@ def run_loop(
             ):
                 break
             angle = min(2.0 * angle, policy.max_aim_angle_deg)
+        if best is not None and best.tip_error_mm <= policy.aim_tip_tolerance_mm:
+            return np.asarray(best.steps, dtype=np.int64)
+        # no pose along a direction near the plan's (the offset line misses a helper circle
+        # of the IK, or a joint limit): turn the needle as little as the tip needs
+        near = aim_by_jacobian(fallback, tip_rbf_mm, model)
         if best is None:
-            return np.clip(fallback, model.step_lower, model.step_upper)
-        return np.asarray(best.steps, dtype=np.int64)
+            return near
+        near_err = float(np.linalg.norm(nominal(near)[0] - tip_rbf_mm))
+        return near if near_err < best.tip_error_mm else np.asarray(best.steps, dtype=np.int64)
 
     def measure(depth: float, bias: np.ndarray, plane: ScanPlane | None = None):
         """Request frames until one is usable; segment it. ((tip, base) in RBF or None,
