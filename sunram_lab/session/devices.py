@@ -43,7 +43,7 @@ import time
 import numpy as np
 import serial
 
-from ..errors import ScannerError, SegmenterError, SessionError
+from ..errors import ControllerError, ScannerError, SegmenterError, SessionError
 from ..feedback.needle import NeedleSegment
 from ..feedback.scanplane import ScanPlane
 from ..hardware import wire
@@ -185,9 +185,7 @@ class ControllerRobot:
             position = self.controller.resync()
         except LinkError as err:
             raise self._fault(err) from err
-        except SessionError:
-            raise
-        except Exception as err:  # ControllerError: no port
+        except ControllerError as err:  # the port cannot be opened
             self.log.append("link_error", reason="unplugged", message=str(err))
             raise DeviceFault("controller", "unplugged", f"{err}; {ADVICE['unplugged']}") from err
         self.log.append("resync", steps=position)
