@@ -38,7 +38,6 @@ __all__ = [
     "manual_picks",
     "LabPreset",
     "LAB_PRESET",
-    "CLEAN_PICK",
     "lab_recipe",
     "clean_recipe",
 ]
@@ -72,10 +71,6 @@ class ManualPickModel:
     cycles: int = 2
     eye_sigma_mm: float = 0.75
     index_offset_vox: tuple = (0, 0, 0)
-
-
-#: The clean twin's reference: the seen centre snapped to a voxel (no eye, no hand).
-CLEAN_PICK = None
 
 
 def _blob_centroid_2d(image, level, near):
