@@ -41,18 +41,22 @@ def iteration_ms(n: int = 30) -> float:
     return 1000 * float(np.median(times))
 
 
-def procedure_s(n: int = 3) -> float:
+def procedure_s(n: int = 3) -> tuple[float, float]:
+    """Median wall and CPU seconds of one closed-loop procedure (the CPU time is what one core
+    spends whatever else runs on the machine)."""
     workspace_map()
-    times = []
+    wall, cpu = [], []
     for seed in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run_procedure(seed, "closed")
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
 if __name__ == "__main__":
     it = iteration_ms()
     print(f"loop iteration compute: {it:.2f} ms (target 10 ms, ratio {it / 10:.2f})")
-    pr = procedure_s()
-    print(f"whole closed-loop procedure: {pr:.2f} s (target 2 s, ratio {pr / 2:.2f})")
+    wall, cpu = procedure_s()
+    print(f"whole closed-loop procedure: {wall:.2f} s wall (target 2 s, ratio {wall / 2:.2f})")
+    print(f"whole closed-loop procedure: {cpu:.2f} s CPU (target 2 s, ratio {cpu / 2:.2f})")

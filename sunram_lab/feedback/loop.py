@@ -23,32 +23,64 @@ The procedure (thesis II-D.3 and II-F):
 
 1. The poses up to the entry run as planned (in air, no feedback).
 2. **Insertion in stages**: J5 advances ``first_feedback_depth_mm`` into tissue (II-F: 10 mm for
-   a first recognition), then ``stage_mm`` (10 mm) per stage up to the target.
-3. At each stage a frame is requested at the scan plane through the needle the loop expects
-   (``scan_plane`` of the commanded pose corrected by the joint calibration, eq. 23). Frames
-   arrive late and some never arrive: a frame is used only if it was **acquired after the robot
-   acknowledged its last command** and is at the requested plane, and not older than
-   ``max_frame_age_s`` when it is used; otherwise it is discarded and the next one requested
-   (up to ``max_frame_attempts``). Without a usable frame the stage goes on with the prediction
-   alone (eq. 28-29 without the update).
-4. The segmented tip and base go through the calibration to RBF, into the filter (``NeedleTracker``
-   with gating): the first stage of an insertion in ``"reorientation"`` mode with the expected
-   state as ``x_planned`` (eq. 27), the following ones in ``"insertion"`` mode with the J5
-   advance as ``advance_mm`` (eq. 28) and the joint changes commanded since the last estimate
-   added to the prediction (the control input of eq. 27, from the command history).
-5. **Joint calibration**: the joint offset ``δ`` (true ≈ commanded + δ) is fitted to the
-   estimate (``joint_offset_from_estimate``: least squares of FK against the estimated tip and
-   direction), so the pose that puts the needle on the planned line is ``q_target − δ``.
-6. **Decision**: the estimated tip lies ``m`` from the planned needle line (the line through the
-   target). If ``m`` exceeds ``early_reinsert_tolerance_mm`` (before the target depth) or
-   ``reinsert_tolerance_mm`` (at it) and the re-insertions are not used up:
-   retract J5 ``retract_clearance_mm`` behind the entry (outside the breast), re-orient J1-J4 to
-   the re-calibrated pose, re-insert (a new stage sequence, the filter restarted in
-   re-orientation). Otherwise correct J1-J4 towards the re-calibrated pose, **each joint by at
-   most the in-tissue bound** ``correction_bound_rad(depth)``, and advance.
-7. At the target depth the loop corrects J5 along the needle (at most ``max_final_adjustments``
-   times, each within ``max_final_adjustment_mm``) until the estimated tip is within
-   ``target_tolerance_mm`` of the target, then stops.
+   a first recognition), then ``stage_mm`` (10 mm) per stage up to the target depth; J1-J4
+   stay where the insertion aimed them.
+3. At each stage a frame is requested at a slice through the needle the loop expects: the
+   nominal pose's needle moved by the tip offset seen so far at that depth. The slice holds the
+   needle and is turned about it to hold the direction J3 moves the tip (``plane_orientation
+   = "pitch"``): J3's shortfall, J4's sag and a needle bending under its load lie mostly in
+   that plane, and a slice only measures the needle *in* it (its offset across the slice is
+   the slice's own position). Frames arrive late and some never arrive: a frame is used only if
+   it was **acquired after the robot acknowledged its last command**, is at the requested
+   plane, and is not older than ``max_frame_age_s`` when it is used; otherwise it is discarded
+   and the next one requested (up to ``max_frame_attempts``). When the slice shows no needle
+   the cross slice (below) is tried; without a usable frame the stage goes on with the
+   prediction alone (eq. 28-29 without the update).
+4. The segmented tip and base go through the calibration to RBF, into the filter
+   (``NeedleTracker`` with gating): the first stage of an insertion in ``"reorientation"`` mode
+   with the expected state as ``x_planned`` (eq. 27), the following ones in ``"insertion"``
+   mode with the J5 advance as ``advance_mm`` (eq. 28) and the joint changes commanded since the
+   last estimate added to the prediction (the control input, from the command history). **At
+   the target depth** the needle stands still and ``final_frames`` frames are taken,
+   alternately in the cross slice (at right angles to the first, through the measured tip: it
+   sees the offset across the first slice) and the first; they go through the filter as a
+   still state (process noise ``static_process_variance_mm2``), and the estimate takes each
+   component across the needle from the slice that holds it, along the needle from all
+   (medians).
+5. **Learning the offset instead of the joints.** A fit of joint offsets to one shallow
+   measurement cannot tell a parallel shift from a tilt, and no joint offset represents a
+   needle that bends more the deeper it goes (∝ depth²). What the next insertion needs is only
+   where the physical tip ends up at the target depth relative to where the nominal pose puts
+   it: the offset ``b = x̂ − FK(q)`` measured there. The re-insertion aims the *nominal* tip at
+   ``target − learning_gain · b``, along the plan's direction, by II-E's optimal discretisation
+   (``optimal_steps``, the orientation tolerance widened step by step up to
+   ``max_aim_angle_deg`` when the tip needs it; ``aim_by_jacobian`` when no pose along that
+   direction exists). Zero offsets, J4's sag, J3's shortfall (made constant by 6) and the
+   bending at that depth all sit in ``b``; the offset J5's missed steps leave behind as well
+   (they accumulate). The estimate's joint calibration δ (``joint_offset_from_estimate``) is
+   still fitted at the end and reported (``LoopResult.joint_offset``).
+6. **One side for every set-point.** The plan approaches each joint from one side; every
+   re-orientation (in air) ends each joint's move from that side, overshooting by
+   ``approach_overshoot_steps`` first when it would come from the other (the rule of the
+   pneumatic steppers' firmware of the Sunram family). A joint that stops short of its
+   set-point on the side it came from (J3 in III-5) then stops short by the same amount every
+   time, and that constant is part of ``b``. In tissue no overshoot is possible, so the
+   ``one_sided_joints`` (default J3) only move the way they approached.
+7. **Decision.** Before the target depth: the tip's offset across the needle differs from the
+   one the last insertion saw at this stage (the first insertion: from the planned line) by
+   more than ``early_reinsert_tolerance_mm`` (first insertion ``first_insertion_abort_mm``) ->
+   retract and re-insert now (the target-depth offset predicted from this stage's change). At
+   the target depth: the estimated tip within ``target_tolerance_mm`` of the target -> stop;
+   else if the bounded in-tissue corrections left (``max_final_adjustments``) cannot bring
+   the tip within ``reinsert_tolerance_mm`` across the needle (predicted through the tip's
+   Jacobian) and re-insertions are left (``max_reinsertions``) -> retract J5
+   ``retract_clearance_mm`` behind the entry (outside the breast), re-aim (5, 6), re-insert;
+   else one in-tissue correction.
+8. **In-tissue correction at the target** (``in_tissue_correction``): the integer change of
+   J1-J4, **each joint within the in-tissue bound** ``correction_bound_rad(depth)`` (J3 one-
+   sided), and of J5 (within ``max_final_adjustment_mm``) that brings the estimated tip
+   nearest the target through the tip's Jacobian; then the frames of 4 again. Combinations of
+   joints place the tip finer than any one joint's step.
 
 The in-tissue bound (documented rule): a change of J1-J4 with the needle inserted pushes the
 shaft sideways through tissue it has already passed, and the deeper the needle the more tissue
@@ -112,7 +144,7 @@ LOOP_KALMAN = KalmanSettings(gating=GatingSettings(enabled=True))
 
 @dataclasses.dataclass(frozen=True)
 class LoopPolicy:
-    """How the closed loop inserts, corrects and re-inserts (module docstring, steps 2-7).
+    """How the closed loop inserts, corrects and re-inserts (module docstring, steps 2-8).
 
     Attributes
     ----------
@@ -120,14 +152,16 @@ class LoopPolicy:
     first_feedback_depth_mm : depth of the first stage past the entry, mm (II-F: 10 mm).
     max_correction_deg_at_entry : in-tissue bound on each of J1-J4 per command at the skin, deg.
     no_correction_depth_mm : depth past the entry where the bound reaches zero, mm.
-    reinsert_tolerance_mm : distance of the estimated tip from the planned line above which the
-        needle is retracted, the joints re-calibrated and the needle re-inserted, mm.
-    early_reinsert_tolerance_mm : the same before the target depth, mm: smaller errors are
-        steered out in tissue (within the bound), larger ones are not worth the drag.
+    reinsert_tolerance_mm : at the target depth, the needle is retracted, re-aimed and
+        re-inserted when the bounded in-tissue corrections left cannot bring the estimated tip
+        within this distance of the target across the needle, mm.
+    early_reinsert_tolerance_mm : before the target depth, a re-insertion's tip offset across
+        the needle differing from the last insertion's at the same stage by more than this
+        re-inserts at once (something changed), mm.
     target_tolerance_mm : the estimated tip this close to the target ends the loop, mm.
     max_reinsertions : re-insertions allowed per procedure.
-    max_final_adjustments : J5 corrections at the target depth.
-    max_final_adjustment_mm : largest J5 correction at the target depth, mm.
+    max_final_adjustments : in-tissue corrections (J1-J5) at the target depth per insertion.
+    max_final_adjustment_mm : largest J5 change of one such correction, mm.
     retract_clearance_mm : J5 retracts this far behind the entry for a re-orientation, mm.
     max_frame_age_s : staleness bound: a frame acquired longer ago than this when it is used is
         discarded, s.
@@ -143,10 +177,27 @@ class LoopPolicy:
         plan approached it from first overshoots by this many steps and comes back (a joint
         that stops short of its set-point on the side it came from, as J3 did in III-5, then
         stops short the same way as when the offset was measured); 0 turns it off.
-    joint_offset_prior_steps : prior SD of the joint calibration δ of J1-J4, steps
+    joint_offset_prior_steps : prior SD of the reported joint calibration δ of J1-J4, steps
         (``joint_offset_from_estimate``): offsets of a few steps are expected (zero offsets of
         half a step, J4's sag of three, a joint short of its set-point by several).
     j5_offset_prior_mm : prior SD of δ for J5, mm.
+    one_sided_joints : joints (0-3 for J1-J4) that move in tissue only the way the plan
+        approached them (they cannot overshoot there; default J3, short of its set-point on the
+        side it came from in III-5). Ignored when ``approach_overshoot_steps`` is 0.
+    final_frames : frames taken of the still needle at the target depth (alternately in the
+        cross slice and the first one), >= 1.
+    static_process_variance_mm2 : the filter's process noise between frames of the still
+        needle, mm² (the needle does not move; a little for the tissue relaxing).
+    first_insertion_abort_mm : the first insertion goes to the target depth (the offset there
+        is what the re-insertion needs) unless the tip leaves the planned line by more than
+        this, mm.
+    learning_gain : share of the measured target-depth offset the re-insertion compensates.
+    cross_plane : take the cross slice (module docstring, 3-4).
+    plane_orientation : "pitch" (the slice holds the needle and the direction J3 moves the
+        tip) or "scanner" (the slice nearest ``plane_settings``' preferred scanner plane).
+    aim_tip_tolerance_mm : the re-aimed nominal tip this close to its aim point is good enough:
+        the orientation tolerance is widened until it is, mm.
+    max_aim_angle_deg : the widest orientation tolerance a re-aimed insertion may use, deg.
     """
 
     stage_mm: float = 10.0

@@ -12,9 +12,12 @@ from hypothesis import strategies as st
 from sunram_lab.errors import ControllerError, FeedbackError
 from sunram_lab.feedback.loop import (
     LoopPolicy,
+    aim_by_jacobian,
     classical_segmenter,
+    in_tissue_correction,
     joint_offset_from_estimate,
     run_loop,
+    tip_jacobian,
 )
 from sunram_lab.robot.kinematics import forward
 from sunram_lab.robot.model import SUNRAM7
@@ -141,9 +144,75 @@ def test_joint_offset_recovers_a_planted_offset():
     np.testing.assert_allclose(forward(q + delta)[0], x[:3], atol=1e-4)
 
 
+def _approach(discrete, entry_pose):
+    moved = np.sign(np.diff(discrete.steps[: entry_pose + 1, :4], axis=0))
+    return [next((m for m in moved[::-1, j] if m != 0), 0) for j in range(4)]
+
+
+def test_thesis_preset_converges_with_one_side_for_every_setpoint():
+    path, discrete = PLAN
+    errors = RobotErrorModel.thesis()
+    result, robot, _, clock = _run(errors, draw_errors(np.random.default_rng(3)), seed=3, drop=0.1)
+    # open loop this path misses by about the thesis's 8.8 mm; closed, well under 1.5 mm
+    assert _true_tip_error(robot, clock) < 1.5
+    assert 1 <= result.reinsertions <= 2
+    approach = _approach(discrete, path.entry_pose)
+    prev = None
+    last_move = list(approach)
+    for c in result.commands:
+        if prev is not None:
+            move = np.sign(c.steps[:4] - prev[:4])
+            if c.in_tissue:
+                # J3 never turns back in tissue (its shortfall would flip)
+                assert move[2] in (0, approach[2]), c
+                # and every insertion starts with each joint's last move from the plan's side
+                assert all(last_move[j] in (0, approach[j]) for j in range(4)), (c, last_move)
+            for j in range(4):
+                if move[j] != 0:
+                    last_move[j] = move[j]
+        prev = c.steps
+
+
+def test_in_tissue_correction_keeps_the_bound_and_the_side():
+    steps = PLAN[1].steps[-1]
+    J = tip_jacobian(steps)
+    planted = np.array([3, -1, 1, -1, 2])
+    error = J @ planted
+    bound = np.array([4, 2, 1, 1])
+    change, residual = in_tissue_correction(
+        steps, error, bound, np.array([np.nan, np.nan, 1.0, np.nan]), max_j5_steps=8
+    )
+    assert np.all(np.abs(change[:4]) <= bound) and change[2] >= 0
+    np.testing.assert_array_equal(change, planted)
+    assert np.linalg.norm(residual) < 1e-9
+    # J3 may not turn back: the same error asked with J3 only negative gets no J3 at all
+    change, residual = in_tissue_correction(
+        steps, error, bound, np.array([np.nan, np.nan, -1.0, np.nan]), max_j5_steps=8
+    )
+    assert change[2] <= 0 and np.all(np.abs(change[:4]) <= bound)
+    assert np.linalg.norm(residual) < np.linalg.norm(error)
+
+
+def test_aim_by_jacobian_reaches_a_shifted_tip():
+    steps = PLAN[1].steps[-1]
+    tip = forward(SUNRAM7.q_from_steps(steps))[0]
+    aim = tip + np.array([0.0, 0.0, 6.0])
+    found = aim_by_jacobian(steps, aim)
+    assert np.all(found >= SUNRAM7.step_lower) and np.all(found <= SUNRAM7.step_upper)
+    assert np.linalg.norm(forward(SUNRAM7.q_from_steps(found))[0] - aim) < 1.0
+
+
 @pytest.mark.parametrize(
     "field, value",
-    [("stage_mm", 0.0), ("max_reinsertions", -1), ("max_correction_deg_at_entry", -1.0)],
+    [
+        ("stage_mm", 0.0),
+        ("max_reinsertions", -1),
+        ("max_correction_deg_at_entry", -1.0),
+        ("final_frames", 0),
+        ("one_sided_joints", (4,)),
+        ("plane_orientation", "oblique"),
+        ("learning_gain", 0.0),
+    ],
 )
 def test_policy_rejects(field, value):
     with pytest.raises(FeedbackError, match=field):

@@ -10,6 +10,7 @@ from sunram_lab.studies.closed_loop import (
     ProcedureSettings,
     paired_table,
     run_procedure,
+    run_procedures,
     share_below,
     summary,
 )
@@ -45,6 +46,18 @@ def test_open_loop_has_the_thesis_preset_error_scale(pair):
 def test_ideal_robot_closed_loop_hits_the_lesion():
     r = run_procedure(2, "closed", ProcedureSettings(preset="ideal", drop_rate=0.0))
     assert r["final_tip_error_mm"] < 1.5
+
+
+def test_closed_loop_quality_on_twenty_seeded_procedures():
+    # pins the loop's quality on the thesis preset (issue 10's target: 95 % under 1.5 mm);
+    # measured: 20 of 20 under 1.5 mm, median about 0.5 mm, about 1.3 re-insertions each
+    # (the loop fitting joint offsets to each stage managed 3 of 20)
+    table = run_procedures(range(20), "closed")
+    errors = table["final_tip_error_mm"]
+    assert int((errors < 1.5).sum()) >= 18
+    assert float(errors.max()) < 3.0
+    assert float(np.median(errors)) < 1.0
+    assert float(table["reinsertions"].mean()) <= 2.0
 
 
 def test_summary_and_shares():
