@@ -34,6 +34,7 @@ import scipy.fft
 import scipy.ndimage as ndi
 import scipy.optimize
 import scipy.signal
+import scipy.special
 
 from ..directions import fibonacci_directions
 from ..imaging.filters import otsu_threshold, smooth
@@ -97,6 +98,24 @@ class DetectionSettings:
         dropped and the sphere refitted (inner boundaries never lie outside the wall);
         ``None`` keeps the symmetric rejection only.
     radius_slack_mm : the fitted radius stays within the marker's ± this.
+    edge_fit : how a ray's edge is found. ``"crossing"`` (default): the falling crossing of
+        the half level (one for the marker, or per ray with ``local_level``). ``"step"``:
+        each ray's profile is fitted by a blurred step whose inside may slope,
+        ``b + (a + s·(r − e))`` inside ``e``, Gaussian-blurred (σ² = the voxel's box
+        variance along the ray + ``refine_sigma_mm``²); ``b, a, s`` come from the profile
+        averaged over the ``level_neighbours`` nearest rays (the fill varies smoothly, the
+        noise does not) and ``e`` from the ray's own profile. A linear gradient of contrast
+        then keeps its edge at the wall on the dim side (the half level of the inside's
+        value *at the wall*, corrected for the slope), and each point is weighted by its
+        step's contrast squared (its inverse variance). Measured on the ``uneven`` recipe
+        set, not yet the default (see ``tests/calibration/test_uneven_markers.py``).
+    step_inner_mm, step_outer_mm : the step model is fitted over ``e − step_inner_mm`` to
+        ``e + step_outer_mm``.
+    step_slope_mm : the inside's slope is accepted up to ``a / step_slope_mm`` (a slope that
+        drops the inside to zero within this length is a ramp, not a step: rejected).
+    min_edge_snr : with ``edge_fit="step"``, rays whose step contrast is below this many
+        times the profiles' median residual RMS (air at the wall: a meniscus, a bubble, the
+        phantom touching) give no point.
     """
 
     marker_diameter_mm: float = 10.0
@@ -120,6 +139,11 @@ class DetectionSettings:
     level_depth_mm: float = 1.75
     radius_slack_mm: float = 1.5
     inner_mm: float | None = 0.3
+    edge_fit: str = "crossing"
+    step_inner_mm: float = 2.0
+    step_outer_mm: float = 2.0
+    step_slope_mm: float = 0.75
+    min_edge_snr: float = 3.0
 
     @property
     def radius_mm(self) -> float:
@@ -400,23 +424,88 @@ def _edge_points(image, spacing, centre_mm, radius_mm, settings, directions):
     return centre_mm + directions[ok] * r_edge[ok, None]
 
 
-def fit_sphere(points, centre0, radius0, f_scale_mm, radius_slack_mm: float = 1.5):
+def _step_edges(image, spacing, centre_mm, radius_mm, settings, directions, neighbours):
+    """Edge radius per ray by a blurred sloped step (``edge_fit="step"``).
+
+    Returns (points (M, 3) mm, weights (M,)): one point per ray whose step is found, with
+    weight (a / median a)² (its inverse variance).
+    """
+    w, w_in, w_out = settings.edge_window_mm, settings.step_inner_mm, settings.step_outer_mm
+    step = settings.ray_step_mm
+    radii = np.arange(max(radius_mm - w - w_in, 0.0), radius_mm + w + w_out + 1e-9, step)
+    pts = centre_mm + directions[:, None, :] * radii[None, :, None]
+    prof = ndi.map_coordinates(image, (pts / spacing).reshape(-1, 3).T, order=1, mode="constant",
+                               cval=np.nan).reshape(len(directions), len(radii))  # fmt: skip
+    valid = np.isfinite(prof)
+    y = np.where(valid, prof, 0.0).astype(float)
+    with np.errstate(invalid="ignore"):
+        y_nb = np.nanmean(np.where(valid, prof, np.nan)[neighbours], axis=1)
+    y_nb = np.where(valid, np.nan_to_num(y_nb), 0.0)
+    edges = np.arange(radius_mm - w, radius_mm + w + 1e-9, 0.5 * step)  # (E,) candidate e
+    # one blur for the marker: the voxel's box variance (mean over directions) + the smoothing
+    sigma = float(np.sqrt(np.mean(directions**2 @ spacing**2) / 12.0 + settings.refine_sigma_mm**2))
+    x = radii[None, :] - edges[:, None]  # (E, S) distance beyond the edge
+    win = (x >= -w_in) & (x <= w_out)
+    z = x / sigma
+    inside = 0.5 * scipy.special.erfc(z / np.sqrt(2.0))  # blurred step
+    ramp = x * inside - sigma * np.exp(-0.5 * z * z) / np.sqrt(2.0 * np.pi)  # blurred slope
+    basis = np.stack([np.ones_like(x), inside, ramp], axis=-1) * win[..., None]  # (E, S, 3)
+    m = win[None] & valid[:, None, :]  # (D, E, S)
+    bm = basis[None] * m[..., None]  # (D, E, S, 3)
+    gram = np.einsum("desi,desj->deij", bm, bm) + 1e-9 * np.eye(3)
+    h_nb = np.einsum("desi,ds->dei", bm, y_nb)
+    coef = np.linalg.solve(gram, h_nb[..., None])[..., 0]  # (D, E, 3): b, a, s
+    n = m.sum(-1)
+    full = n >= 0.9 * win.sum(-1)[None]
+    sse_nb = np.einsum("des,ds->de", m, y_nb * y_nb) - np.einsum("dei,dei->de", coef, h_nb)
+    ok = full & (coef[..., 1] > 0) & (np.abs(coef[..., 2]) * settings.step_slope_mm <= coef[..., 1])
+    rays = np.arange(len(directions))
+    k_nb = np.argmin(np.where(ok, sse_nb, np.inf), axis=1)
+    found = ok[rays, k_nb]
+    c = coef[rays, k_nb]  # (D, 3): the neighbourhood's background, contrast and slope
+    # the ray's own edge with those: least squares over the candidate edges
+    pred = np.einsum("esi,di->des", basis, c)
+    sse = np.einsum("des->de", (pred - y[:, None, :]) ** 2 * m)
+    sse = np.where(full, sse, np.inf)
+    k = np.argmin(sse, axis=1)
+    kk = np.clip(k, 1, len(edges) - 2)
+    s0, s1, s2 = sse[rays, kk - 1], sse[rays, kk], sse[rays, kk + 1]
+    den = s0 - 2.0 * s1 + s2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        off = np.where(np.isfinite(den) & (den > 0), 0.5 * (s0 - s2) / den, 0.0)
+    e = edges[kk] + np.clip(off, -0.5, 0.5) * (edges[1] - edges[0])
+    rms = np.sqrt(np.maximum(s1, 0.0) / np.maximum(n[rays, kk] - 1, 1))
+    found &= np.isfinite(s1) & (k > 0) & (k < len(edges) - 1)
+    if found.sum() < 3:
+        return np.zeros((0, 3)), np.zeros(0)
+    a = c[:, 1]
+    noise = np.median(rms[found])
+    found &= a >= settings.min_edge_snr * noise
+    if not found.any():
+        return np.zeros((0, 3)), np.zeros(0)
+    weight = np.clip(a[found] / np.median(a[found]), 0.0, 1.5) ** 2
+    return centre_mm + directions[found] * e[found, None], weight / weight.mean()
+
+
+def fit_sphere(points, centre0, radius0, f_scale_mm, radius_slack_mm: float = 1.5, weights=None):
     """Robust sphere (centre (3,), radius) through edge ``points`` (n, 3), mm (step 5).
 
     ``scipy.optimize.least_squares`` with the Cauchy loss (scale ``f_scale_mm``), so edge
     points off the sphere (a bubble's rim, a fill line) weigh little; the radius is bounded to
-    ``radius0 ± radius_slack_mm`` (the marker's size is known).
+    ``radius0 ± radius_slack_mm`` (the marker's size is known). ``weights`` (n,) scale each
+    point's squared residual (default: all 1).
     """
     pts = np.asarray(points, float)
     c0 = np.asarray(centre0, float)
+    sw = np.ones(len(pts)) if weights is None else np.sqrt(np.asarray(weights, float))
 
     def residual(x):
-        return np.linalg.norm(pts - x[:3], axis=1) - x[3]
+        return (np.linalg.norm(pts - x[:3], axis=1) - x[3]) * sw
 
     def jacobian(x):
         d = pts - x[:3]
         dist = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-        return np.concatenate([-d / dist[:, None], -np.ones((len(pts), 1))], axis=1)
+        return np.concatenate([-d / dist[:, None], -np.ones((len(pts), 1))], axis=1) * sw[:, None]
 
     lo = np.r_[np.full(3, -np.inf), radius0 - radius_slack_mm]
     hi = np.r_[np.full(3, np.inf), radius0 + radius_slack_mm]
@@ -478,17 +567,27 @@ def refine_centre(
     centre, radius = centre0 - origin, settings.radius_mm
     start = centre.copy()
     inliers = np.zeros((0, 3))
+    if settings.edge_fit not in ("crossing", "step"):
+        raise ValueError(f"edge_fit: expected 'crossing' or 'step', got {settings.edge_fit!r}")
+    step_fit = settings.edge_fit == "step"
+    neighbours = _ray_neighbours(directions, settings.level_neighbours) if step_fit else None
     for _ in range(settings.refine_iterations):
-        pts = _edge_points(box, spacing, centre, settings.radius_mm, settings, directions)
+        if step_fit:
+            pts, wts = _step_edges(
+                box, spacing, centre, settings.radius_mm, settings, directions, neighbours
+            )
+        else:
+            pts = _edge_points(box, spacing, centre, settings.radius_mm, settings, directions)
+            wts = np.ones(len(pts))
         if len(pts) < 0.2 * len(directions):
             break
-        slack = settings.radius_slack_mm
-        c, r = fit_sphere(pts, centre, radius, 0.5 * settings.inlier_mm, slack)
+        slack, scale = settings.radius_slack_mm, 0.5 * settings.inlier_mm
+        c, r = fit_sphere(pts, centre, radius, scale, slack, wts)
         res = np.linalg.norm(pts - c, axis=1) - r
         keep = np.abs(res) <= settings.inlier_mm
         if keep.sum() < 0.2 * len(directions):
             break
-        c, r = fit_sphere(pts[keep], c, r, 0.5 * settings.inlier_mm, slack)
+        c, r = fit_sphere(pts[keep], c, r, scale, slack, wts[keep])
         if settings.inner_mm is not None:
             # inner boundaries (a meniscus, a cap, a bubble at the wall) lie inside the
             # wall, never outside: drop the points inside the fit by more than inner_mm
@@ -496,7 +595,7 @@ def refine_centre(
             inner = keep & (res >= -settings.inner_mm)
             if inner.sum() >= 0.2 * len(directions):
                 keep = inner
-                c, r = fit_sphere(pts[keep], c, r, 0.5 * settings.inlier_mm, slack)
+                c, r = fit_sphere(pts[keep], c, r, scale, slack, wts[keep])
         if np.linalg.norm(c - start) > settings.radius_mm:
             break
         centre, radius, inliers = c, r, pts[keep]

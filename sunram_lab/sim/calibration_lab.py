@@ -163,6 +163,16 @@ class LabPreset:
     pick : the ``ManualPickModel``.
     holder_seed : the one holder of the 15 trials.
     provenance : how each value was set.
+
+    Notes
+    -----
+    All of Table IV's 0.67 mm sits on the fixed as-built offsets, so the predicted per-marker
+    SD (0.20 mm; thesis 0.43) is small and the markers differ every trial (ANOVA p ~ 1e-19;
+    printed 0.0193, Table IV's printed per-marker values recomputed 0.164). No scan-to-scan
+    term is added: the thesis's printed trials 1, 2, 3 and 14 agree per coordinate to
+    0.1-0.3 mm and trial 15 alone moves by up to 2 mm (Green z 26.3-26.6 then 24.38), an
+    occasional re-seating of the holder rather than a per-scan jitter, and its size is not
+    documented; setting it would fit it to the SD or the ANOVA, which must stay predictions.
     """
 
     asbuilt_sd_mm: float = 0.35

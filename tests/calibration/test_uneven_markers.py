@@ -1,9 +1,23 @@
 """Uneven markers at SNR 8, 1.5 mm voxels, random poses (the ``uneven`` recipe set).
 
 The issue's target is every marker within 0.3 mm of the sphere's centre and a mean under
-0.1 mm. Met for a meniscus, a bubble at the wall and a dark cap (these tests); not yet for a
-gradient of contrast across the ball (the strict xfail below records it: a single half level
-for the whole marker moves the dim side's edge inwards).
+0.1 mm. Measured (12 scans, 72 markers; mean / worst, mm):
+
+=================  ========================  ==========================
+feature            ``edge_fit="crossing"``   ``edge_fit="step"``
+                   (the default)             (blurred sloped step)
+=================  ========================  ==========================
+contrast gradient  0.64 / 0.98               0.14 / 0.21
+meniscus           0.16 / 0.30               0.17 / 0.36
+side bubble        0.07 / 0.14               0.10 / 0.17
+dark cap           0.17 / 0.28               0.12 / 0.21
+=================  ========================  ==========================
+
+A single half level for the whole marker moves the dim side's edge of a gradient inwards;
+the step fit takes the level from the inside's value at the wall and corrects for its
+slope, which removes that bias (noise-free: 0.04 mm), but at SNR 8 its per-ray edges are
+noisier than the crossings and it is about ten times slower, so it is not the default. The
+target is not met by either (the strict xfail below records it).
 """
 
 from __future__ import annotations
@@ -11,25 +25,39 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sunram_lab.calibration import calibrate
+from sunram_lab.calibration import DetectionSettings, calibrate
 from sunram_lab.sim.datasets import load_recipes
 from sunram_lab.sim.scans import render_calibration_scan
 
 RECIPES = load_recipes("uneven")
+STEP = DetectionSettings(edge_fit="step")
 
 
 @pytest.fixture(scope="module")
-def errors_by_feature():
+def scans():
+    return [(recipe, *render_calibration_scan(recipe)) for recipe in RECIPES]
+
+
+def _errors_by_feature(scans, settings):
     out: dict[str, list[float]] = {}
-    for recipe in RECIPES:
-        volume, truth = render_calibration_scan(recipe)
-        cal = calibrate(volume)
+    for recipe, volume, truth in scans:
+        cal = calibrate(volume, settings=settings)
         assert cal.found.all(), recipe.name
         err = np.linalg.norm(cal.markers_dcs_mm - truth.markers_dcs_mm, axis=1)
         for (name, feature), e in zip(dict(recipe.marker_features).items(), err, strict=True):
             assert truth.marker_names.index(name) >= 0
             out.setdefault(feature, []).append(float(e))
     return {f: np.array(v) for f, v in out.items()}
+
+
+@pytest.fixture(scope="module")
+def errors_by_feature(scans):
+    return _errors_by_feature(scans, None)
+
+
+@pytest.fixture(scope="module")
+def step_errors_by_feature(scans):
+    return _errors_by_feature(scans, STEP)
 
 
 def test_every_recipe_marker_is_uneven():
@@ -49,12 +77,27 @@ def test_meniscus_bubble_and_cap_within_0p3_mm(errors_by_feature, feature):
 
 
 def test_contrast_gradient_is_bounded(errors_by_feature):
-    """Where we are: under 1 mm, about 0.65 mm mean (the thesis's centroid does no better)."""
+    """The default: under 1 mm, about 0.65 mm mean (the thesis's centroid does no better)."""
     err = errors_by_feature["contrast_gradient"]
     assert err.max() < 1.0 and err.mean() < 0.7
 
 
-@pytest.mark.xfail(strict=True, reason="contrast gradient: 0.64 mm mean, 0.98 mm worst (issue 13)")
-def test_issue_target_every_uneven_marker_within_0p3_mm(errors_by_feature):
-    err = np.concatenate(list(errors_by_feature.values()))
+def test_step_fit_keeps_the_dim_side_of_a_gradient(step_errors_by_feature):
+    """The step fit: a gradient of contrast within 0.3 mm (the default: up to 0.98 mm)."""
+    err = step_errors_by_feature["contrast_gradient"]
+    assert err.max() < 0.3 and err.mean() < 0.2, (err.mean(), err.max())
+
+
+def test_step_fit_is_bounded_on_every_uneven_marker(step_errors_by_feature):
+    err = np.concatenate(list(step_errors_by_feature.values()))
+    assert err.max() < 0.45 and err.mean() < 0.15, (err.mean(), err.max())
+
+
+@pytest.mark.xfail(strict=True, reason="worst 0.98 mm (default) / 0.36 mm (step fit) (issue 13)")
+@pytest.mark.parametrize("which", ["default", "step"])
+def test_issue_target_every_uneven_marker_within_0p3_mm(
+    errors_by_feature, step_errors_by_feature, which
+):
+    errors = errors_by_feature if which == "default" else step_errors_by_feature
+    err = np.concatenate(list(errors.values()))
     assert err.max() < 0.3 and err.mean() < 0.1
