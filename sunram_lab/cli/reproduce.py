@@ -33,6 +33,8 @@ __all__ = [
     "EXIT_CODES",
     "notebook_paths",
     "run_notebook",
+    "execute_notebook",
+    "NotebookFailed",
     "collect_comparisons",
     "format_table",
     "verdict_counts",
@@ -84,8 +86,12 @@ def notebook_paths(folder: Path = NOTEBOOKS_DIR, only=None) -> list[Path]:
     return paths
 
 
-def run_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> Path:
-    """Execute one notebook with reports going to ``out_dir``; write .ipynb and .html there.
+class NotebookFailed(RuntimeError):
+    """A notebook's cell failed (or its run died); the message is the whole failure."""
+
+
+def execute_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> None:
+    """Execute one notebook in this process (nbclient); write .ipynb and .html to ``out_dir``.
 
     The executed notebook is written even when a cell fails (nbclient's
     ``CellExecutionError`` then propagates, with the cell's traceback in its message).
@@ -95,31 +101,64 @@ def run_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> Path:
     from nbconvert import HTMLExporter
 
     nb = nbformat.read(path, as_version=4)
-    env = {"SUNRAM_LAB_REPORTS": str(out_dir), "PYDEVD_DISABLE_FILE_VALIDATION": "1"}
-    before = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
+    os.environ.update({"SUNRAM_LAB_REPORTS": str(out_dir), "PYDEVD_DISABLE_FILE_VALIDATION": "1"})
+    client = NotebookClient(
+        nb,
+        timeout=timeout_s,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(path.parent)}},
+    )
     try:
-        client = NotebookClient(
-            nb,
-            timeout=timeout_s,
-            kernel_name="python3",
-            resources={"metadata": {"path": str(path.parent)}},
-        )
-        log = out_dir / f"{path.stem}.kernel.log"
-        try:
-            # the kernel's own warnings go to a log beside the notebook, not over the progress bar
-            with open(log, "w") as kernel_stderr:
-                client.execute(stderr=kernel_stderr)
-        finally:
-            nbformat.write(nb, out_dir / path.name)
-            body, _ = HTMLExporter().from_notebook_node(nb)
-            (out_dir / f"{path.stem}.html").write_text(body, encoding="utf-8")
+        # the kernel's own warnings go to a log beside the notebook, not over the progress bar
+        with open(out_dir / f"{path.stem}.kernel.log", "w") as kernel_stderr:
+            client.execute(stderr=kernel_stderr)
     finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        nbformat.write(nb, out_dir / path.name)
+        body, _ = HTMLExporter().from_notebook_node(nb)
+        (out_dir / f"{path.stem}.html").write_text(body, encoding="utf-8")
+
+
+def run_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> Path:
+    """Execute one notebook in a process of its own; the path of its HTML.
+
+    Each notebook gets a fresh Python process (and kernel client), so nothing one notebook's run
+    leaves behind in the client — event loops, sockets, threads — can stall the next: in one
+    process, nbclient was seen waiting forever on a finished kernel after a few notebooks.
+
+    Raises
+    ------
+    NotebookFailed
+        A cell failed or the run died; the message holds the whole traceback.
+    """
+    import subprocess
+
+    path, out_dir = Path(path).resolve(), Path(out_dir).resolve()
+    failure = out_dir / f"{path.stem}.failure.txt"
+    failure.unlink(missing_ok=True)
+    code = (
+        "import sys, traceback\n"
+        "from pathlib import Path\n"
+        "from sunram_lab.cli.reproduce import execute_notebook\n"
+        "try:\n"
+        "    execute_notebook(Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]))\n"
+        "except BaseException as exc:\n"
+        "    Path(sys.argv[4]).write_text(str(exc) or ''.join(traceback.format_exception(exc)))\n"
+        "    sys.exit(1)\n"
+    )
+    # a whole notebook may take its cells' time and a margin; never longer
+    budget_s = timeout_s * 4 + 600
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", code, str(path), str(out_dir), str(timeout_s), str(failure)],
+            timeout=budget_s,
+            capture_output=True,
+            text=True,
+        )
+    except subprocess.TimeoutExpired:
+        raise NotebookFailed(f"{path.name}: still running after {budget_s} s; stopped") from None
+    if done.returncode != 0:
+        text = failure.read_text() if failure.exists() else (done.stderr or "")[-20000:]
+        raise NotebookFailed(text.strip() or f"{path.name}: exit status {done.returncode}")
     return out_dir / f"{path.stem}.html"
 
 
@@ -287,9 +326,7 @@ def write_index(out_dir: Path, table: pd.DataFrame, runs: list[dict], seconds: f
 
 def _failure_text(exc: BaseException) -> str:
     """The whole failure: a cell's error output as nbclient reports it, or the traceback."""
-    from nbclient.exceptions import CellExecutionError
-
-    if isinstance(exc, CellExecutionError):
+    if isinstance(exc, NotebookFailed):
         return str(exc)
     return "".join(traceback.format_exception(exc))
 
