@@ -157,7 +157,10 @@ class LoopPolicy:
         within this distance of the target across the needle, mm.
     early_reinsert_tolerance_mm : before the target depth, a re-insertion's tip offset across
         the needle differing from the last insertion's at the same stage by more than this
-        re-inserts at once (something changed), mm.
+        re-inserts at once (something changed), mm. Wide on purpose: the offset is learnt at the
+        target depth, and a re-aim that turns the needle changes the offset 10-20 mm into
+        tissue by several millimetres (at 3 mm, 6 of the first 20 thesis-preset procedures
+        re-inserted a second time for that alone, and ended no better).
     target_tolerance_mm : the estimated tip this close to the target ends the loop, mm.
     max_reinsertions : re-insertions allowed per procedure.
     max_final_adjustments : in-tissue corrections (J1-J5) at the target depth per insertion.
@@ -205,7 +208,7 @@ class LoopPolicy:
     max_correction_deg_at_entry: float = 1.5
     no_correction_depth_mm: float = 120.0
     reinsert_tolerance_mm: float = 1.0
-    early_reinsert_tolerance_mm: float = 3.0
+    early_reinsert_tolerance_mm: float = 10.0
     target_tolerance_mm: float = 0.6
     max_reinsertions: int = 3
     max_final_adjustments: int = 3

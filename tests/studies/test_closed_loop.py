@@ -50,7 +50,7 @@ def test_ideal_robot_closed_loop_hits_the_lesion():
 
 def test_closed_loop_quality_on_twenty_seeded_procedures():
     # pins the loop's quality on the thesis preset (issue 10's target: 95 % under 1.5 mm);
-    # measured: 20 of 20 under 1.5 mm, median about 0.5 mm, about 1.3 re-insertions each
+    # measured: 20 of 20 under 1.5 mm, median about 0.5 mm, about 1.1 re-insertions each
     # (the loop fitting joint offsets to each stage managed 3 of 20)
     table = run_procedures(range(20), "closed")
     errors = table["final_tip_error_mm"]
