@@ -342,7 +342,8 @@ class LoopCommand:
         air).
     in_tissue : the needle was inserted (depth > 0) before or after this command.
     bound_rad : the in-tissue bound that applied to J1-J4 (inf in air).
-    kind : "plan", "stage", "correction", "retract", "reorient", "final".
+    kind : "plan", "stage", "retract", "reorient", "final" (an in-tissue correction at the
+        target depth).
     time_s : the clock when the command was acknowledged, s.
     """
 
@@ -370,7 +371,7 @@ class LoopStage:
     estimate : (6,) the needle estimate after this stage (tip RBF mm, unit direction).
     lateral_error_mm : distance of the estimated tip from the planned needle line, mm.
     tip_error_mm : distance of the estimated tip from the target, mm.
-    decision : "advance", "correct", "reinsert", "adjust", "stop".
+    decision : "advance", "reinsert", "adjust" (one in-tissue correction), "stop".
     """
 
     insertion: int
@@ -395,7 +396,8 @@ class LoopResult:
     stages : every ``LoopStage`` in order.
     reinsertions : how many times the needle was retracted and re-inserted.
     estimate : (6,) the last needle estimate (tip RBF mm, unit direction).
-    joint_offset : (5,) the last joint calibration δ (true ≈ commanded + δ), rad/mm.
+    joint_offset : (5,) the joint calibration δ fitted to the last estimate (true ≈ commanded +
+        δ), rad/mm: reported; the loop steers by the offset it learns at the target depth.
     trackers : one ``NeedleTracker`` per insertion (its history for notebooks).
     seconds : clock time from the first to the last command, s.
     """
@@ -628,7 +630,8 @@ def run_loop(
         segmented needle into RBF.
     policy : ``LoopPolicy``.
     kalman : the filter's noise and gating (``LOOP_KALMAN``).
-    plane_settings : keyword arguments of ``feedback.scan_plane`` (fov_mm, matrix, prefer, ...).
+    plane_settings : keyword arguments of ``feedback.plane_through_needle`` (fov_mm, matrix,
+        prefer, thickness_mm, ...; ``prefer`` counts with ``plane_orientation="scanner"``).
 
     Returns
     -------
