@@ -8,7 +8,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 
 import pytest
@@ -20,26 +19,7 @@ from sunram_lab.sim.controller import SimulatedController
 CLI = [sys.executable, "-c", "import sys; from sunram_lab.cli import main; sys.exit(main())"]
 
 
-def _children():
-    out = set()
-    for task in os.listdir("/proc/self/task"):
-        try:
-            with open(f"/proc/self/task/{task}/children") as f:
-                out |= set(f.read().split())
-        except OSError:
-            pass
-    return out
-
-
-@pytest.fixture(autouse=True)
-def no_child_left():
-    kids, threads = _children(), set(threading.enumerate())
-    yield
-    assert _children() <= kids
-    deadline = time.monotonic() + 3
-    while time.monotonic() < deadline and not set(threading.enumerate()) <= threads:
-        time.sleep(0.02)
-    assert set(threading.enumerate()) <= threads
+pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
 
 @pytest.fixture

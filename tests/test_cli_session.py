@@ -20,17 +20,6 @@ CLI = [sys.executable, "-c", "import sys; from sunram_lab.cli import main; sys.e
 ENV = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
 
 
-def _children() -> set:
-    out = set()
-    for task in os.listdir("/proc/self/task"):
-        try:
-            with open(f"/proc/self/task/{task}/children") as f:
-                out |= set(f.read().split())
-        except OSError:
-            pass
-    return out
-
-
 def _gone(pid: int) -> bool:
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
@@ -39,11 +28,7 @@ def _gone(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] == "Z"
 
 
-@pytest.fixture(autouse=True)
-def no_child_left():
-    kids = _children()
-    yield
-    assert _children() <= kids
+pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
 
 def _twin_pid(folder: Path) -> int:
