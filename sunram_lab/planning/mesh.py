@@ -235,7 +235,8 @@ def breast_mask(
     if n == 0:
         raise PlanningError(
             f"no tissue above the threshold {level:.4g} in the scan: check the scan holds the "
-            "phantom, or pass a lower threshold"
+            "phantom (the breast in the field of view, not an empty or marker-only scan), or "
+            "give a lower tissue threshold (threshold=... in breast_mask / breast_mesh_from_scan)"
         )
     sizes = np.bincount(labels.ravel())[1:]
     mask = ndi.binary_fill_holes(labels == (1 + int(np.argmax(sizes))))

@@ -270,7 +270,8 @@ def round_steps(tip, direction, model: RobotModel = SUNRAM7) -> Discretisation:
     if not _in_limits(steps, model):
         raise UnreachableError(
             f"rounded steps {steps.tolist()} leave the joint limits "
-            f"[{model.step_lower.tolist()}, {model.step_upper.tolist()}]; use optimal_steps",
+            f"[{model.step_lower.tolist()}, {model.step_upper.tolist()}]; use the exact optimiser "
+            "instead (`sunram-lab discretise --method optimal`, or optimal_steps in Python)",
             reason="rounding leaves the joint limits",
         )
     res = evaluate_steps(steps, tip, direction, model, method="rounding")
@@ -317,7 +318,8 @@ def grid_search(
     if not np.isfinite(err[best]):
         raise UnreachableError(
             "grid search: every configuration of the 10-per-joint grid leaves the joint limits; "
-            "start from steps inside the limits or use optimal_steps",
+            "start from steps inside the limits, or use the exact optimiser "
+            "(`sunram-lab discretise --method optimal`, or optimal_steps in Python)",
             reason="joint limits",
         )
     res = evaluate_steps(
