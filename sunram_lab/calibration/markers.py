@@ -16,7 +16,11 @@ Beyond the thesis:
    where the sphere is, whatever its inside looks like: a hollow shell, a bubble or a dark cap
    (Fig. 11) moves the intensity centroid but not the outer edge; the points that do not lie
    on the outer edge (a dark cap's inner boundary, the side where the phantom touches) are
-   rejected by a robust fit with the radius known.
+   rejected by a robust fit with the radius known. The centre is then polished by fitting
+   a model of the marker's image to its voxels near the wall (``fit_marker_model``): a
+   sphere of the known radius whose fill varies linearly across the ball, cut by a flat
+   fluid surface or holding a bubble when that fits better; a gradient of contrast, a
+   meniscus or a dark cap then no longer pull the centre.
 6. ``detect_markers`` lowers the threshold automatically when fewer candidates than markers
    come out (the thesis lowered Otsu's threshold by hand in 5 of 32 scans); extra candidates
    (debris) are left for the correspondence step, which knows the constellation's geometry.
@@ -51,6 +55,7 @@ __all__ = [
     "candidates_from_score",
     "refine_centre",
     "fit_sphere",
+    "fit_marker_model",
     "refine_detection",
     "detect_markers",
     "fibonacci_directions",
@@ -113,6 +118,13 @@ class DetectionSettings:
         ``e + step_outer_mm``.
     step_slope_mm : the inside's slope is accepted up to ``a / step_slope_mm`` (a slope that
         drops the inside to zero within this length is a ramp, not a step: rejected).
+    model_fit : (default) after the edge fit, the marker's voxels within ``model_shell_mm``
+        of the wall are fitted by a model of the scan (``fit_marker_model``): a sphere of
+        the known radius whose fill varies linearly across the ball, blurred by the voxel,
+        optionally cut by a flat fluid surface (a meniscus, a dark cap) or holding a bubble
+        at the wall; the model with the least robust cost gives the centre. On the
+        ``uneven`` recipe set: 0.096 mm mean, 0.225 mm worst (edge fit alone: 0.26 / 0.98).
+    model_shell_mm : voxels within ± this of the wall enter the model fit.
     min_edge_snr : with ``edge_fit="step"``, rays whose step contrast is below this many
         times the profiles' median residual RMS (air at the wall: a meniscus, a bubble, the
         phantom touching) give no point.
@@ -144,6 +156,8 @@ class DetectionSettings:
     step_outer_mm: float = 2.0
     step_slope_mm: float = 0.75
     min_edge_snr: float = 3.0
+    model_fit: bool = True
+    model_shell_mm: float = 2.5
 
     @property
     def radius_mm(self) -> float:
@@ -523,6 +537,105 @@ def fit_sphere(points, centre0, radius0, f_scale_mm, radius_slack_mm: float = 1.
     return fit.x[:3], float(fit.x[3])
 
 
+def _cdf(z):
+    return 0.5 * scipy.special.erfc(-z / np.sqrt(2.0))
+
+
+def fit_marker_model(
+    voxels, spacing_mm, centre_dcs_mm, radius_mm: float = 5.0, shell_mm: float = 2.5
+):
+    """Centre (3,) DCS mm of one marker by fitting a model of its voxels (step 5, last).
+
+    The voxels within ``shell_mm`` of the wall of a sphere of the known ``radius_mm`` around
+    ``centre_dcs_mm`` (a centre good to ~1 mm) are fitted by the image of the marker:
+
+    ``b + A(x) · Φ((R − |x − c|) / σ) · F(x)``
+
+    with ``b`` the background, ``A(x) = a + g·(x − c)/R`` the fill's signal, varying
+    linearly across the ball (a gradient of contrast), Φ the normal CDF, σ the blur (the
+    voxel's box, fitted) and ``F`` a cut of the fill, one of three models: none (``F = 1``);
+    a flat fluid surface, ``F = 1 − (1 − k) Φ((n·(x − c) − h)/σ)`` (a meniscus, air above:
+    ``k ≈ 0``; a dark cap: ``k ≈ 0.25``); a bubble, ``F = 1 − (1 − k) Φ((ρ − |x − p|)/σ)``.
+    The cut models start on the dim side of the first fit's gradient (a meniscus or a cap
+    first shows as a gradient). Each is fitted by ``scipy.optimize.least_squares`` with the
+    soft-L1 loss (scale 10 % of the contrast); the one with the least cost gives ``c``.
+    Since the radius is fixed, a missing part of the fill cannot shrink the sphere; since
+    the surface is modelled, its blurred corner with the wall does not pull the centre.
+
+    Returns the centre (3,) DCS mm, or ``None`` when the box is cut by the field of view
+    or holds no contrast.
+    """
+    spacing = np.asarray(spacing_mm, dtype=float)
+    c0 = np.asarray(centre_dcs_mm, dtype=float)
+    big_r = float(radius_mm)
+    reach = big_r + shell_mm + 2.0
+    shape = np.asarray(voxels.shape)
+    lo = np.clip(np.floor((c0 - reach) / spacing).astype(int), 0, shape)
+    hi = np.clip(np.ceil((c0 + reach) / spacing).astype(int) + 1, 0, shape)
+    box = np.asarray(voxels[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], dtype=float)
+    x = (np.indices(box.shape).reshape(3, -1).T + lo) * spacing
+    y = box.ravel()
+    d0 = np.linalg.norm(x - c0, axis=1) - big_r
+    sel = np.abs(d0) <= shell_mm
+    outer, inner = sel & (d0 > 1.5), sel & (d0 < -1.0)
+    if outer.sum() < 20 or inner.sum() < 20:
+        return None
+    xs, ys = x[sel], y[sel]
+    b0 = float(np.median(y[outer]))
+    a0 = float(np.percentile(y[inner], 75)) - b0
+    if not a0 > 0:
+        return None
+    sigma0 = float(np.sqrt(np.mean(spacing**2) / 12.0))
+    scale = 0.1 * a0
+
+    def filled(q):  # background, signal, blurred sphere, offsets, blur
+        v = xs - q[:3]
+        dist = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
+        s = abs(q[8])
+        return q[3], q[4] + (v / big_r) @ q[5:8], _cdf((big_r - dist) / s), v, s
+
+    def plain(q):
+        b, a, sph, _, _ = filled(q)
+        return b + a * sph - ys
+
+    def surface(q):  # eq. of the flat fluid surface: n·(x − c) = h
+        b, a, sph, v, s = filled(q)
+        n = q[9:12] / np.linalg.norm(q[9:12])
+        return b + a * sph * (1 - (1 - q[13]) * _cdf((v @ n - q[12]) / s)) - ys
+
+    def bubble(q):
+        b, a, sph, _, s = filled(q)
+        rho = np.linalg.norm(xs - q[9:12], axis=1) - q[12]
+        return b + a * sph * (1 - (1 - q[13]) * _cdf(-rho / s)) - ys
+
+    def solve(fun, q0, lo_b=None, hi_b=None):
+        bounds = (-np.inf, np.inf) if lo_b is None else (lo_b, hi_b)
+        return scipy.optimize.least_squares(
+            fun, q0, loss="soft_l1", f_scale=scale, x_scale="jac", bounds=bounds
+        )
+
+    first = solve(plain, np.r_[c0, b0, a0, 0.0, 0.0, 0.0, sigma0])
+    p = first.x
+    best_cost, best = first.cost, p[:3]
+    g = p[5:8]
+    n0 = -g / max(float(np.linalg.norm(g)), 1e-9)  # the dim side
+    free = np.full(12, np.inf)
+    start = np.r_[p[:4], a0, 0.0, 0.0, 0.0, p[8]]
+    fits = [
+        (surface, np.r_[start, n0, h, 0.2], np.r_[-free, -big_r, -0.5], np.r_[free, big_r, 1.0])
+        for h in (0.0, 2.0)
+    ]
+    fits.append(
+        (bubble, np.r_[start, p[:3] + n0 * (big_r - 2.5), 2.5, 0.1],
+         np.r_[-free, 1.0, -0.5], np.r_[free, 4.0, 1.0])
+    )  # fmt: skip
+    for fun, q0, lo_b, hi_b in fits:
+        fit = solve(fun, q0, lo_b, hi_b)
+        if fit.cost < best_cost:
+            best_cost, best = fit.cost, fit.x[:3]
+    return np.asarray(best, dtype=float)
+
+
 def refine_centre(
     voxels, spacing_mm, centre_dcs_mm, settings: DetectionSettings | None = None, directions=None
 ):
@@ -536,7 +649,9 @@ def refine_centre(
     ``settings.inlier_mm`` are dropped, it is refitted, and the rays recast from the new
     centre (``settings.refine_iterations`` times). Since only the outer edge is used, a
     hollow, capped or bubbled marker is centred where the sphere is, and the side where the
-    phantom touches (no falling edge there) simply gives no points.
+    phantom touches (no falling edge there) simply gives no points. With
+    ``settings.model_fit`` (default) the centre is then polished by ``fit_marker_model`` on
+    the raw voxels (kept unless it fails or moves the centre by more than 1.5 mm).
 
     Parameters
     ----------
@@ -602,7 +717,15 @@ def refine_centre(
     if len(inliers) == 0:
         return centre0, float("nan"), 0, float("nan"), False
     rms = float(np.sqrt(np.mean((np.linalg.norm(inliers - centre, axis=1) - radius) ** 2)))
-    return centre + origin, radius, len(inliers), rms, True
+    centre = centre + origin
+    if settings.model_fit:
+        model = fit_marker_model(
+            voxels, spacing, centre, settings.radius_mm, settings.model_shell_mm
+        )
+        # the model refines a centre good to a voxel; a larger move is a failed fit
+        if model is not None and np.linalg.norm(model - centre) <= 1.5:
+            centre = model
+    return centre, radius, len(inliers), rms, True
 
 
 def refine_detection(

@@ -3,21 +3,23 @@
 The issue's target is every marker within 0.3 mm of the sphere's centre and a mean under
 0.1 mm. Measured (12 scans, 72 markers; mean / worst, mm):
 
-=================  ========================  ==========================
-feature            ``edge_fit="crossing"``   ``edge_fit="step"``
-                   (the default)             (blurred sloped step)
-=================  ========================  ==========================
-contrast gradient  0.64 / 0.98               0.14 / 0.21
-meniscus           0.16 / 0.30               0.17 / 0.36
-side bubble        0.07 / 0.14               0.10 / 0.17
-dark cap           0.17 / 0.28               0.12 / 0.21
-=================  ========================  ==========================
+=================  ===============  ========================  =====================
+feature            model fit        edge fit alone            ``edge_fit="step"``
+                   (the default)    (``model_fit=False``)     (``model_fit=False``)
+=================  ===============  ========================  =====================
+contrast gradient  0.08 / 0.16      0.64 / 0.98               0.14 / 0.21
+meniscus           0.13 / 0.23      0.16 / 0.30               0.17 / 0.36
+side bubble        0.07 / 0.11      0.07 / 0.14               0.10 / 0.17
+dark cap           0.11 / 0.21      0.17 / 0.28               0.12 / 0.21
+all                0.096 / 0.225    0.26 / 0.98               0.13 / 0.36
+=================  ===============  ========================  =====================
 
 A single half level for the whole marker moves the dim side's edge of a gradient inwards;
 the step fit takes the level from the inside's value at the wall and corrects for its
-slope, which removes that bias (noise-free: 0.04 mm), but at SNR 8 its per-ray edges are
-noisier than the crossings and it is about ten times slower, so it is not the default. The
-target is not met by either (the strict xfail below records it).
+slope, but at SNR 8 its per-ray edges are noisy, and the blurred corner where a flat fluid
+surface meets the wall pulls both. The model fit (``fit_marker_model``, the default) fits
+the voxels near the wall by a sphere of the known radius whose fill varies linearly, cut
+by a flat surface or holding a bubble when that costs less: it meets the target.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ from sunram_lab.sim.datasets import load_recipes
 from sunram_lab.sim.scans import render_calibration_scan
 
 RECIPES = load_recipes("uneven")
-STEP = DetectionSettings(edge_fit="step")
+STEP = DetectionSettings(edge_fit="step", model_fit=False)
+EDGE = DetectionSettings(model_fit=False)
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +59,11 @@ def errors_by_feature(scans):
 
 
 @pytest.fixture(scope="module")
+def edge_errors_by_feature(scans):
+    return _errors_by_feature(scans, EDGE)
+
+
+@pytest.fixture(scope="module")
 def step_errors_by_feature(scans):
     return _errors_by_feature(scans, STEP)
 
@@ -72,13 +80,14 @@ def test_every_recipe_marker_is_uneven():
 def test_meniscus_bubble_and_cap_within_0p3_mm(errors_by_feature, feature):
     err = errors_by_feature[feature]
     assert len(err) >= 12
-    assert err.max() < 0.31, err.max()
-    assert err.mean() < 0.2, err.mean()
+    assert err.max() < 0.3, err.max()
+    assert err.mean() < 0.15, err.mean()
 
 
-def test_contrast_gradient_is_bounded(errors_by_feature):
-    """The default: under 1 mm, about 0.65 mm mean (the thesis's centroid does no better)."""
-    err = errors_by_feature["contrast_gradient"]
+def test_edge_fit_alone_moves_a_gradient_towards_its_bright_side(edge_errors_by_feature):
+    """Without the model fit: under 1 mm, about 0.65 mm mean (the thesis's centroid does no
+    better)."""
+    err = edge_errors_by_feature["contrast_gradient"]
     assert err.max() < 1.0 and err.mean() < 0.7
 
 
@@ -93,11 +102,8 @@ def test_step_fit_is_bounded_on_every_uneven_marker(step_errors_by_feature):
     assert err.max() < 0.45 and err.mean() < 0.15, (err.mean(), err.max())
 
 
-@pytest.mark.xfail(strict=True, reason="worst 0.98 mm (default) / 0.36 mm (step fit) (issue 13)")
-@pytest.mark.parametrize("which", ["default", "step"])
-def test_issue_target_every_uneven_marker_within_0p3_mm(
-    errors_by_feature, step_errors_by_feature, which
-):
-    errors = errors_by_feature if which == "default" else step_errors_by_feature
-    err = np.concatenate(list(errors.values()))
-    assert err.max() < 0.3 and err.mean() < 0.1
+def test_issue_target_every_uneven_marker_within_0p3_mm(errors_by_feature):
+    """The issue's target, with the defaults (no setting per case)."""
+    err = np.concatenate(list(errors_by_feature.values()))
+    assert len(err) == 72
+    assert err.max() < 0.3 and err.mean() < 0.1, (err.mean(), err.max())
