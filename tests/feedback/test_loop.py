@@ -10,15 +10,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from sunram_lab.errors import ControllerError, FeedbackError
-from sunram_lab.feedback.loop import (
-    LoopPolicy,
+from sunram_lab.feedback.aim import (
     aim_by_jacobian,
-    classical_segmenter,
     in_tissue_correction,
     joint_offset_from_estimate,
-    run_loop,
     tip_jacobian,
 )
+from sunram_lab.feedback.loop import LoopPolicy, classical_segmenter, run_loop
 from sunram_lab.robot.kinematics import forward
 from sunram_lab.robot.model import SUNRAM7
 from sunram_lab.sim.procedure import SimClock, SimulatedRobot, SimulatedScanner
