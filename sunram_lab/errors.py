@@ -46,6 +46,15 @@ class ScannerError(SunramError, RuntimeError):
     """The scanner link (Access-i REST or image stream) failed, timed out or answered no."""
 
 
+class ImageMessageError(ScannerError):
+    """An image-stream message that cannot be read (not JSON or cut short, pixel data that is
+    not base64 or does not fill rows × columns); ``number`` is its frame number, if readable."""
+
+    def __init__(self, message: str, number: int | None = None):
+        super().__init__(message)
+        self.number = number
+
+
 class IgtlError(SunramError, RuntimeError):
     """An OpenIGTLink peer sent an oversized, corrupt or unexpected message, or went silent."""
 

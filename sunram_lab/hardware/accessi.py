@@ -16,7 +16,9 @@ Images: a reader thread keeps only the **newest** frame (the backlog is dropped 
 slice. ``next_frame(timeout_s)`` waits for a frame newer than the last one returned and raises
 ``ScannerError`` when the stream stalls. A frame carries the geometry it was acquired at
 (``slice``: centre, normal, phase, read in PCS, pixel spacing); ``check_plane`` compares it
-with the plane commanded, so a frame from a stale or wrong plane is caught, not used.
+with the plane commanded, so a frame from a stale or wrong plane is caught, not used. A damaged
+image message (cut short, pixel data that is not base64 or does not fill rows × columns) is
+refused with ``ImageMessageError`` (``parse_image_message``): never a garbage frame.
 
 Position frames: Access-i calls the scanner's device frame "DCS" (``scanner_device`` here,
 not the thesis's DCS). The public client sets positions there only; this client sets them in
@@ -32,6 +34,7 @@ network only.
 from __future__ import annotations
 
 import base64
+import binascii
 import dataclasses
 import json
 import ssl
@@ -44,7 +47,7 @@ from websockets.exceptions import WebSocketException
 from websockets.sync.client import connect as ws_connect
 
 from .. import frames
-from ..errors import FeedbackError, ScannerError
+from ..errors import FeedbackError, ImageMessageError, ScannerError
 from ..feedback.scanplane import ScanPlane
 
 __all__ = [
@@ -54,6 +57,7 @@ __all__ = [
     "plane_mismatch",
     "check_plane",
     "parse_image_message",
+    "ImageMessageError",
     "acquisition_time",
     "DEFAULT_LICENCE",
 ]
@@ -128,20 +132,67 @@ def _sct(d) -> np.ndarray:
     return np.array([float(d["sag"]), float(d["cor"]), float(d["tra"])])
 
 
+def _frame_number(text) -> int | None:
+    """The ``frameNumber`` of a message found by its key (it survives damage to the pixels)."""
+    text = str(text)
+    i = text.rfind('"frameNumber":')
+    if i < 0:
+        return None
+    digits = ""
+    for ch in text[i + len('"frameNumber":') :].lstrip():
+        if not ch.isdigit():
+            break
+        digits += ch
+    return int(digits) if digits else None
+
+
 def parse_image_message(text) -> tuple[np.ndarray, float, ScanPlane | None, int] | None:
     """``(raw uint16 (rows, cols), scale, plane or None, number)`` of an image message, or None
-    for a message that is not an image (``imageStream`` as its service or request)."""
+    for a message that is not an image (``imageStream`` as its service or request).
+
+    Raises ``ImageMessageError`` (a ``ScannerError``; ``number`` the frame number when it can
+    be read) for a message that is not JSON (cut short), pixel data that is not strict base64
+    (characters outside the alphabet are refused, not skipped, so damage cannot shorten the
+    data unseen) or whose length is not ``rows × columns`` 16-bit values, or a missing field:
+    such a message is never turned into a frame.
+    """
     try:
         msg = json.loads(text)
     except (TypeError, json.JSONDecodeError) as err:
-        raise ScannerError(f"image stream: expected JSON, got {str(text)[:80]!r}") from err
+        n = _frame_number(text)
+        raise ImageMessageError(
+            f"image stream: an unreadable message, expected JSON, got {len(str(text))} "
+            f"characters that do not parse ({err.__class__.__name__}: {err}; cut short or "
+            f"damaged by the sender; frame number {n if n is not None else 'lost'}): "
+            "discarded",
+            n,
+        ) from err
+    if not isinstance(msg, dict):
+        raise ImageMessageError(f"image stream: expected a JSON object, got {str(text)[:80]!r}")
     if "imageStream" not in (msg.get("service"), msg.get("request")):
         return None
+    number = _frame_number(text)
+    name = f"image message {number}" if number is not None else "an image message"
     try:
         value = msg["response"]["value"]
         image = value["image"]
         rows, cols = int(image["dimensions"]["rows"]), int(image["dimensions"]["columns"])
-        raw = np.frombuffer(base64.b64decode(image["data"]), dtype="<u2").reshape(rows, cols)
+        try:
+            data = base64.b64decode(image["data"], validate=True)
+        except (binascii.Error, ValueError) as err:
+            raise ImageMessageError(
+                f"image stream: {name} is unreadable: its pixel data is not base64 ({err}): "
+                "discarded",
+                number,
+            ) from err
+        if rows <= 0 or cols <= 0 or len(data) != 2 * rows * cols:
+            raise ImageMessageError(
+                f"image stream: {name} is unreadable: its pixel data holds {len(data)} bytes, "
+                f"rows × columns = {rows} × {cols} 16-bit values need {2 * rows * cols}: "
+                "discarded",
+                number,
+            )
+        raw = np.frombuffer(data, dtype="<u2").reshape(rows, cols)
         scale = float(image.get("scale", 1.0))
         plane = None
         if "slice" in value:
@@ -157,9 +208,10 @@ def parse_image_message(text) -> tuple[np.ndarray, float, ScanPlane | None, int]
                 float(sl.get("thickness", 5.0)),
             )
     except (KeyError, TypeError, ValueError, FeedbackError) as err:
-        raise ScannerError(
+        raise ImageMessageError(
             "image stream: expected response.value.image {data, dimensions {rows, columns}} "
-            f"and a slice geometry, got an unreadable message: {err}"
+            f"and a slice geometry, got an unreadable message ({name}): {err}",
+            number,
         ) from err
     return raw, scale, plane, int(value.get("frameNumber", 0))
 
@@ -423,7 +475,8 @@ class AccessiClient:
         """The newest image frame newer than the last one returned (older ones dropped).
 
         Raises ``ScannerError`` if none arrives within ``timeout_s`` (a stalled stream) or the
-        websocket closed.
+        websocket closed, and ``ImageMessageError`` when the newest message is damaged (it is
+        consumed: the next call waits for a newer one).
         """
         if self._ws is None:
             raise ScannerError("next_frame: connect_images() first")

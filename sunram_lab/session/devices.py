@@ -20,7 +20,9 @@ the twin's, which speak the same protocols) and into the ``EventLog``:
     frame from another plane than commanded (``hardware.accessi.check_plane``), one older than
     ``max_frame_age_s``, an unreadable one and a stalled stream are ``frame_rejected`` events;
     the loop discards such frames itself (it checks plane and age), and after
-    ``max_bad_frames`` of them in a row the scanner is faulty: ``DeviceFault``.
+    ``max_bad_frames`` of them in a row the scanner is faulty: ``DeviceFault``. An unreadable
+    one (a corrupted image message, ``ImageMessageError``) never reaches the loop: the request
+    returns no frame (``frame_missing``), and the fault's message names the frames of the run.
 ``LoggedSegmenter``
     the segmenter (``feedback.classical_segmenter`` or the segmentation service's client);
     each result is a ``segment`` event.
@@ -43,7 +45,13 @@ import time
 import numpy as np
 import serial
 
-from ..errors import ControllerError, ScannerError, SegmenterError, SessionError
+from ..errors import (
+    ControllerError,
+    ImageMessageError,
+    ScannerError,
+    SegmenterError,
+    SessionError,
+)
 from ..feedback.needle import NeedleSegment
 from ..feedback.scanplane import ScanPlane
 from ..hardware import wire
@@ -79,8 +87,10 @@ ADVICE = {
     "console (a slice update it did not take), then resume",
     "stale": "the frames are older than the bound when they arrive: check the scanner's "
     "reconstruction load and that its clock is synchronised with the host's, then resume",
-    "unreadable": "the image stream delivers damaged messages: check the network between "
-    "scanner and host, then resume",
+    "unreadable": "the image stream delivers corrupted image messages (cut short, or pixel "
+    "data that is not base64 or does not fill rows × columns), each discarded; TLS would have "
+    "refused damage on the wire, so the scanner's image sender made them: check the image "
+    "format is raw 16-bit and restart the real-time template at the console, then resume",
     "stalled": "the image stream stopped: check the real-time template still runs at the "
     "console, then resume",
 }
@@ -311,6 +321,7 @@ class AccessiScanner:
         self.save_pixels = save_pixels
         self._plane: ScanPlane | None = None
         self._bad_run = 0
+        self._bad_numbers: list = []  # the frame numbers of the run (None: not readable)
         self.frames = 0
         self.rejected = 0
 
@@ -327,12 +338,18 @@ class AccessiScanner:
 
     def _reject(self, reason: str, message: str, number=None) -> None:
         self._bad_run += 1
+        self._bad_numbers.append(number)
         self.rejected += 1
         self.log.append("frame_rejected", sync=False, reason=reason, message=message, number=number)
         if self._bad_run >= self.max_bad_frames:
+            known = [str(n) for n in self._bad_numbers if n is not None]
+            lost = len(self._bad_numbers) - len(known)
+            parts = [f"frames {', '.join(known)}"] if known else []
+            parts += [f"{lost} without a readable number"] if lost else []
+            which = f"; {' and '.join(parts)}" if parts else ""
             text = (
-                f"scanner: {self._bad_run} frames in a row unusable ({reason}): {message}. "
-                f"{ADVICE[reason]}"
+                f"scanner: {self._bad_run} frames in a row unusable ({reason}{which}): "
+                f"{message}. {ADVICE[reason]}"
             )
             raise DeviceFault("scanner", reason, text)
 
@@ -347,9 +364,12 @@ class AccessiScanner:
         try:
             self._ensure_running()
             f = self.client.next_frame(self.frame_timeout_s)
+        except ImageMessageError as err:  # a corrupted message: discarded, never a frame
+            self._reject("unreadable", str(err), err.number)
+            self.log.append("frame_missing", sync=False)
+            return None
         except ScannerError as err:
-            reason = "unreadable" if "unreadable" in str(err) or "JSON" in str(err) else "stalled"
-            self._reject(reason, str(err))
+            self._reject("stalled", str(err))
             self.log.append("frame_missing", sync=False)
             return None
         now_mono, now_wall = self.clock(), time.time()
@@ -385,7 +405,7 @@ class AccessiScanner:
                     f.number,
                 )
             else:
-                self._bad_run = 0
+                self._bad_run, self._bad_numbers = 0, []
         return LiveFrame(f.pixels, f.plane, acquired, f.number)
 
 

@@ -32,7 +32,23 @@ Faults: ``stall_stream()`` (frames stop, the socket stays open), ``misplace_fram
 acquired, and labelled, this far along the commanded plane's normal: the scanner imaging
 somewhere other than commanded, as after a slice update it did not take), ``backdate_frames(s)``
 (frames stamped ``s`` seconds before they are sent: a reconstruction that lags, or a scanner
-clock behind the host's).
+clock behind the host's), ``corrupt_images(count, kinds)`` (the next ``count`` image messages, or
+every one, damaged as in ``CORRUPTIONS``).
+
+The image corruptions are those that can reach a client at all: TLS authenticates every record,
+so bytes damaged on the wire never arrive (the connection drops: a closed stream, not a corrupt
+message); what arrives corrupted was sent corrupted, by the scanner's image sender:
+
+``"truncated"``
+    the JSON text cut short (half of it sent: a sender that flushes a partly written buffer,
+    or a message cut at a gateway's size limit); it does not parse.
+``"length"``
+    pixel data whose length does not fill ``rows × columns`` (a quarter of it missing: the
+    dimensions of one reconstruction sent with the data of another, or a buffer cut short);
+    the JSON and the base64 are valid, the rest of the message too, frame number included.
+``"base64"``
+    pixel data with characters outside the base64 alphabet (a span of it replaced by U+FFFD,
+    as a text layer that decodes the payload with replacement does); the frame number survives.
 """
 
 from __future__ import annotations
@@ -60,10 +76,37 @@ from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
 from .realtime import RealtimeSequence
 
-__all__ = ["AccessiTwinSettings", "AccessiTwin", "make_self_signed_certificate", "PIXEL_SCALE"]
+__all__ = [
+    "AccessiTwinSettings",
+    "AccessiTwin",
+    "make_self_signed_certificate",
+    "PIXEL_SCALE",
+    "CORRUPTIONS",
+    "corrupt_message",
+]
 
 #: raw 16-bit value of signal 1 (PVC)
 PIXEL_SCALE = 1000.0
+
+#: the ways ``AccessiTwin.corrupt_images`` damages an image message (module docstring)
+CORRUPTIONS = ("truncated", "length", "base64")
+
+
+def corrupt_message(value: dict, kind: str) -> str:
+    """The image message of ``value`` (its ``response.value``) as JSON text, damaged as
+    ``kind`` (one of ``CORRUPTIONS``, module docstring)."""
+    value = {**value, "image": dict(value["image"])}
+    data = value["image"]["data"]
+    if kind == "length":  # valid base64 of three quarters of the pixel bytes
+        raw = base64.b64decode(data)
+        value["image"]["data"] = base64.b64encode(raw[: (3 * len(raw) // 4) & ~1]).decode()
+    elif kind == "base64":  # a span of the text replaced, as a decode with replacement does
+        i = len(data) // 3
+        value["image"]["data"] = data[:i] + "\ufffd" * 16 + data[i + 16 :]
+    elif kind != "truncated":
+        raise ValueError(f"corruption {kind!r}: expected one of {CORRUPTIONS}")
+    text = json.dumps({"service": "imageStream", "request": "image", "response": _ok(value=value)})
+    return text[: len(text) // 2] if kind == "truncated" else text
 
 
 def make_self_signed_certificate(folder, host: str = "127.0.0.1") -> tuple[Path, Path]:
@@ -210,6 +253,9 @@ class AccessiTwin:
         self._stall = False
         self._misplace_mm = 0.0
         self._backdate_s = 0.0
+        self._corrupt_left: int | None = 0  # image messages still to damage (None: all)
+        self._corrupt_kinds: tuple = CORRUPTIONS
+        self.images_corrupted = 0
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._tmp = None
@@ -304,6 +350,20 @@ class AccessiTwin:
     def backdate_frames(self, seconds: float) -> None:
         """Stamp frames ``seconds`` before they are sent (their ``acquisitionTime``)."""
         self._backdate_s = float(seconds)
+
+    def corrupt_images(self, count: int | None = None, kinds=CORRUPTIONS) -> None:
+        """Damage the next ``count`` image messages (None: every one until
+        ``corrupt_images(0)``), taking the corruptions of ``kinds`` (``CORRUPTIONS``, module
+        docstring) in turn. ``images_corrupted`` counts the messages damaged so far."""
+        kinds = tuple(kinds)
+        unknown = [k for k in kinds if k not in CORRUPTIONS]
+        if not kinds or unknown:
+            raise ValueError(f"corruptions {kinds!r}: expected some of {CORRUPTIONS}")
+        if count is not None and int(count) < 0:
+            raise ValueError(f"corrupt_images: count {count} < 0; give a count >= 0 or None")
+        with self._lock:
+            self._corrupt_kinds = kinds
+            self._corrupt_left = None if count is None else int(count)
 
     # ------------------------------------------------------------------ state
 
@@ -572,6 +632,15 @@ class AccessiTwin:
             "frameNumber": number,
             "acquisitionTime": time.time() - self._backdate_s,
         }
+        with self._lock:
+            damage = self._corrupt_left is None or self._corrupt_left > 0
+            if damage:
+                kind = self._corrupt_kinds[self.images_corrupted % len(self._corrupt_kinds)]
+                self.images_corrupted += 1
+                if self._corrupt_left is not None:
+                    self._corrupt_left -= 1
+        if damage:
+            return corrupt_message(value, kind)
         msg = {"service": "imageStream", "request": "image", "response": _ok(value=value)}
         return json.dumps(msg)
 

@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import re
 import time
 
 import numpy as np
 import pytest
 
 from sunram_lab import frames
-from sunram_lab.errors import ScannerError
+from sunram_lab.errors import ImageMessageError, ScannerError
 from sunram_lab.feedback.scanplane import scan_plane
 from sunram_lab.hardware.accessi import AccessiClient, AccessiSettings, check_plane
 from sunram_lab.sim.accessi_twin import PIXEL_SCALE, AccessiTwin, AccessiTwinSettings
@@ -187,6 +188,51 @@ def test_a_frame_from_the_wrong_plane_is_detected(twin):
             frame = mr.next_frame(3.0)
         with pytest.raises(ScannerError, match="wrong plane: 5.00 mm"):
             check_plane(frame, PLANE)
+
+
+@pytest.mark.parametrize(
+    ("kind", "reason"),
+    [
+        ("truncated", r"do not parse .*frame number lost"),
+        ("length", r"holds 6144 bytes, rows × columns = 64 × 64 16-bit values need 8192"),
+        ("base64", r"pixel data is not base64"),
+    ],
+)
+def test_a_corrupted_image_message_is_refused_never_a_frame(twin, kind, reason):
+    with _client(twin) as mr:
+        mr.open_interactive()
+        mr.set_slice(PLANE)
+        mr.connect_images()
+        mr.start()
+        good = mr.next_frame(3.0)
+        twin.corrupt_images(None, kinds=(kind,))
+        refused = None
+        for _ in range(10):  # a good frame or two may have been in flight
+            try:
+                mr.next_frame(3.0)
+            except ImageMessageError as err:
+                refused = err
+                break
+        assert refused is not None, "a corrupted message was handed out as a frame"
+        assert isinstance(refused, ScannerError)
+        assert refused.args[0].startswith("image stream:") and "discarded" in str(refused)
+        assert re.search(reason, str(refused)), str(refused)
+        if kind == "truncated":
+            assert refused.number is None  # cut off with the rest of the message
+        else:
+            assert refused.number > good.number  # named: it survives the damage
+        # the stream goes on: the scanner's next good message is a frame again
+        twin.corrupt_images(0)
+        frame = None
+        for _ in range(10):
+            try:
+                frame = mr.next_frame(3.0)
+                break
+            except ImageMessageError:
+                continue
+        assert frame is not None and frame.pixels.shape == (64, 64)
+        check_plane(frame, PLANE)
+    assert twin.images_corrupted >= 1
 
 
 def test_refusals_name_the_call_and_the_reason(twin):

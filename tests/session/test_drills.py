@@ -156,6 +156,79 @@ def test_scanner_faults_retract_the_needle_and_release_the_scanner(
     assert {e["reason"] for e in rejected[-session.settings.max_bad_frames :]} == {reason}
 
 
+def test_one_corrupted_image_message_is_discarded_and_the_procedure_ends_at_the_target(
+    lab, session_on, tmp_path
+):
+    # from the first stage on, the twin damages its next image message each time the session
+    # sets a slice, until the session has read one (the client keeps only the newest message,
+    # so one sent while it is busy may be overtaken by the next, as at the scanner)
+    seen = {"armed": False, "unreadable": 0}
+
+    def when(e):
+        if e["kind"] == "frame_rejected" and e["reason"] == "unreadable":
+            seen["unreadable"] += 1
+        seen["armed"] |= nth_command(FIRST_STAGE)(e)
+        return seen["armed"] and e["kind"] == "slice" and not seen["unreadable"]
+
+    def damage():
+        log.fired = False  # armed again until one damaged message has been read
+        lab.accessi.corrupt_images(1)
+
+    log = FaultLog(tmp_path / "log", when, damage)
+    session, _ = session_on(lab, log)
+    plan = session.preop(lab_scan(), target_pcs_mm=target_pcs())
+    loop = session.intraop()
+    tip_error_mm = float(np.linalg.norm(lab.needle().tip_rbf_mm - plan.target_rbf_mm))
+    session.postop()
+    assert session.completed == ["preop", "intraop", "postop"] and session.stopped is None
+    events = read_events(tmp_path / "log")
+    rejected = [e for e in events if e["kind"] == "frame_rejected"]
+    unreadable = [e for e in rejected if e["reason"] == "unreadable"]
+    assert 1 <= len(unreadable) <= lab.accessi.images_corrupted
+    assert len(unreadable) < session.settings.max_bad_frames
+    # logged with the reason, and discarded: the request returned no frame, none was kept
+    for e in unreadable:
+        assert "image stream:" in e["message"] and "discarded" in e["message"]
+        following = events[events.index(e) + 1]
+        assert following["kind"] == "frame_missing"
+    kept = {e["number"] for e in events if e["kind"] == "frame"}
+    assert not kept & {e["number"] for e in unreadable if e["number"] is not None}
+    assert sum(st.frames_missing for st in loop.stages) >= len(unreadable)
+    assert not [e for e in events if e["kind"] == "abort"]
+    # the procedure ends at the target, as the loop's tolerance asks
+    assert session.estimated_tip_error_mm <= session.settings.policy.target_tolerance_mm
+    assert tip_error_mm < 2.0, tip_error_mm
+    np.testing.assert_array_equal(lab.controller.position_steps, home_steps())
+    assert lab.accessi.control is None and not lab.accessi.sessions
+
+
+def test_a_stream_of_corrupted_image_messages_retracts_and_names_them(lab, session_on, tmp_path):
+    # every image message damaged, the three corruptions in turn: each is refused as it
+    # arrives, so the run of rejections fills up within max_bad_frames requests, none of which
+    # waited out the stall timeout: the stop comes within the stall bound
+    session, err = _drill(
+        lab, session_on, tmp_path, nth_command(FIRST_STAGE), lambda: lab.accessi.corrupt_images()
+    )
+    assert err.device == "scanner" and err.reason == "unreadable"
+    message = str(err)
+    assert "corrupted image messages" in message and "frames " in message
+    assert "raw 16-bit" in message and "resume" in message
+    _safe_stop(lab, tmp_path / "log", "retract")
+    assert lab.controller.position_steps[4] == home_steps()[4]
+    events = read_events(tmp_path / "log")
+    n_bad = session.settings.max_bad_frames
+    rejected = [e for e in events if e["kind"] == "frame_rejected"]
+    run = rejected[-n_bad:]
+    assert {e["reason"] for e in run} == {"unreadable"}
+    assert not [e for e in rejected if e["reason"] == "stalled"]
+    named = [str(e["number"]) for e in run if e["number"] is not None]
+    assert named and all(n in message for n in named)  # the message names the images
+    # nothing from the corrupted stream was kept as a frame after the fault began
+    first_bad = events.index(run[0])
+    assert not [e for e in events[first_bad:] if e["kind"] == "frame"]
+    assert lab.accessi.images_corrupted >= n_bad
+
+
 def test_unreachable_target_from_the_picker_is_refused_before_anything_moves(
     lab, session_on, tmp_path
 ):
