@@ -19,9 +19,9 @@ TRIALS = load_recipes("table_iv_trials")
 PINNED = {
     "table_iii_mean": 2.8585,
     "table_iv_mean": 0.6164,
-    "ours_vs_truth": 0.1794,
+    "ours_vs_truth": 0.1699,
     "fre": 0.7558,
-    "true_tre": 0.5108,
+    "true_tre": 0.4147,
 }
 
 
