@@ -22,6 +22,7 @@ reached) through the twin's error model drawn from its seed, as ``sim.twin.Digit
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import json
 import os
@@ -215,11 +216,22 @@ class TwinProcess:
     folder : where its tty symlink and output files go (the session's log folder).
     seed, preset : the twin's.
     pace : "fast" or "realtime" (the board's step rate).
+    stop_at_exit : stop the twin when this Python process exits (a notebook's kernel, so a cell
+        that fails halfway leaves no twin behind). Off for ``sunram-lab session --twin``, whose
+        twin outlives a crash of the session so that ``--resume`` can reconnect.
     """
 
-    def __init__(self, folder, seed: int = 0, preset: str = "thesis", pace: str = "fast"):
+    def __init__(
+        self,
+        folder,
+        seed: int = 0,
+        preset: str = "thesis",
+        pace: str = "fast",
+        stop_at_exit: bool = False,
+    ):
         self.folder = Path(folder)
         self.seed, self.preset, self.pace = int(seed), preset, pace
+        self.stop_at_exit = stop_at_exit
         self.proc: subprocess.Popen | None = None
         self.pid: int | None = None
         self.endpoints: dict | None = None
@@ -247,6 +259,8 @@ class TwinProcess:
                 start_new_session=True,
             )
         self.pid = self.proc.pid
+        if self.stop_at_exit:
+            atexit.register(self.stop)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             text = out.read_text()
@@ -298,6 +312,8 @@ class TwinProcess:
 
     def stop(self) -> None:
         self.stop_pid(self.pid, proc=self.proc)
+        if self.stop_at_exit:
+            atexit.unregister(self.stop)
 
 
 def twin_calibration_scan(folder, seed: int = 0, *, pace: str = "fast") -> Path:

@@ -3,6 +3,8 @@ that rebuilds the estimates, phases refused for missing inputs."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from session_support import target_pcs
@@ -84,3 +86,23 @@ def test_links_missing_are_named_before_anything_moves(tmp_path, twin_scan, work
             s.intraop()
     text = str(info.value)
     assert "the controller" in text and "the scanner" in text and "segmenter" in text
+
+
+def test_a_twin_started_with_stop_at_exit_dies_with_its_process(tmp_path):
+    """A notebook kernel that ends (after a failed cell, say) leaves no twin listening."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from sunram_lab.session.lab import TwinProcess\n"
+        f"t = TwinProcess({str(tmp_path)!r}, stop_at_exit=True)\n"
+        "t.start()\n"
+        "print(t.pid, flush=True)\n"
+        "raise SystemExit(0)\n"  # no stop(): the exit hook must do it
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    pid = int(done.stdout.split()[-1])
+    stat = Path(f"/proc/{pid}/stat")
+    assert not stat.exists() or stat.read_text().rsplit(")", 1)[1].split()[0] == "Z"
