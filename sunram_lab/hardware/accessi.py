@@ -87,7 +87,11 @@ class AccessiSettings:
     host : scanner host (its address on the isolated network; 127.0.0.1 for the twin).
     port, ws_port : REST and websocket ports (7787, 7788).
     version : API version in the path ("v2").
-    timeout_s : timeout of every REST call and of opening the websocket.
+    timeout_s : timeout of every REST call and of one attempt at opening the websocket.
+    handshake_attempts : how many times the websocket's opening handshake is tried before the
+        stream counts as unreachable. A TLS + websocket handshake that takes 0.3 s on a quiet
+        machine can take several seconds on a loaded one (a 2-core machine running a kernel, a
+        twin and a test suite); a timed-out handshake is retried, a refused one is not.
     verify : the scanner certificate's PEM path (pinned), or False (no verification).
     licence : the licence fields (``DEFAULT_LICENCE`` with the site's ``Hash``).
     client_name : the informal name registered.
@@ -98,6 +102,7 @@ class AccessiSettings:
     ws_port: int = 7788
     version: str = "v2"
     timeout_s: float = 2.0
+    handshake_attempts: int = 3
     verify: object = False
     licence: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_LICENCE))
     client_name: str = "sunram_lab"
@@ -440,20 +445,31 @@ class AccessiClient:
         self.call("image/connectServiceToDefaultWebSocket")
         s = self.settings
         url = f"wss://{s.host}:{s.ws_port}/SRC?sessionId={self.session_id}"
-        try:
-            # websockets wants its connection used as a context manager: enter it here, exit
-            # in close_images
-            self._ws = ws_connect(
-                url,
-                ssl=self._ssl_context(),
-                open_timeout=s.timeout_s,
-                close_timeout=s.timeout_s,
-                max_size=2**24,
-                compression=None,
-                proxy=None,
-            ).__enter__()
-        except (OSError, WebSocketException, TimeoutError) as err:
-            raise ScannerError(f"Access-i image websocket {url}: {err}") from err
+        attempts = max(1, int(s.handshake_attempts))
+        for attempt in range(1, attempts + 1):
+            try:
+                # websockets wants its connection used as a context manager: enter it here,
+                # exit in close_images
+                self._ws = ws_connect(
+                    url,
+                    ssl=self._ssl_context(),
+                    open_timeout=s.timeout_s,
+                    close_timeout=s.timeout_s,
+                    max_size=2**24,
+                    compression=None,
+                    proxy=None,
+                ).__enter__()
+                break
+            except TimeoutError as err:
+                # a slow handshake (a loaded machine), not a refusal: try again
+                if attempt == attempts:
+                    raise ScannerError(
+                        f"Access-i image websocket {url}: the opening handshake timed out "
+                        f"{attempts} times ({s.timeout_s} s each): {err}; check the scanner "
+                        "is reachable and not overloaded"
+                    ) from err
+            except (OSError, WebSocketException) as err:
+                raise ScannerError(f"Access-i image websocket {url}: {err}") from err
         self._reader = threading.Thread(target=self._read_loop, name="accessi-images", daemon=True)
         self._reader.start()
 

@@ -280,3 +280,91 @@ def test_a_scanner_that_does_not_answer_times_out():
         s = AccessiSettings(port=silent.getsockname()[1], timeout_s=0.2)
         with pytest.raises(ScannerError, match="remote/getIsActive: no answer within 0.2 s"):
             AccessiClient(s).is_active()
+
+
+class _SlowFirstHandshakes:
+    """A loopback TCP relay to the twin's websocket port whose first ``hold`` connections are
+    accepted and never answered: the handshake of a loaded machine, timed out by the client."""
+
+    def __init__(self, target_port: int, hold: int):
+        import socket
+        import threading
+
+        self.target_port, self.hold, self.accepted = target_port, hold, 0
+        self._held: list = []
+        self._threads: list = []
+        self._server = socket.create_server(("127.0.0.1", 0))
+        self._server.settimeout(0.1)
+        self.port = self._server.getsockname()[1]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._accept, daemon=True)
+        self._thread.start()
+
+    def _accept(self):
+        import socket
+        import threading
+
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._server.accept()
+            except (TimeoutError, OSError):
+                continue
+            self.accepted += 1
+            if self.accepted <= self.hold:
+                self._held.append(conn)
+                continue
+            upstream = socket.create_connection(("127.0.0.1", self.target_port))
+            self._held += [conn, upstream]
+            for a, b in ((conn, upstream), (upstream, conn)):
+                t = threading.Thread(target=self._pipe, args=(a, b), daemon=True)
+                t.start()
+                self._threads.append(t)
+
+    def _pipe(self, a, b):
+        import socket
+
+        try:
+            while data := a.recv(65536):
+                b.sendall(data)
+        except OSError:
+            pass
+        try:
+            b.shutdown(socket.SHUT_WR)
+        except OSError:
+            pass
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2)
+        for c in self._held:
+            c.close()
+        self._server.close()
+        for t in self._threads:
+            t.join(2)
+
+
+def test_a_slow_handshake_is_retried_before_the_stream_counts_as_unreachable(twin):
+    relay = _SlowFirstHandshakes(twin.ws_port, hold=1)
+    try:
+        with _client(twin, ws_port=relay.port, timeout_s=0.5) as mr:
+            mr.open_interactive()
+            mr.set_slice(PLANE)
+            mr.connect_images()  # the first handshake times out, the second goes through
+            mr.start()
+            frame = mr.next_frame(3.0)
+            assert frame.raw.shape == (64, 64)
+        assert relay.accepted == 2
+    finally:
+        relay.close()
+
+
+def test_a_handshake_that_never_completes_names_the_attempts(twin):
+    relay = _SlowFirstHandshakes(twin.ws_port, hold=10)
+    try:
+        with _client(twin, ws_port=relay.port, timeout_s=0.2, handshake_attempts=3) as mr:
+            mr.open_interactive()
+            with pytest.raises(ScannerError, match="handshake timed out 3 times"):
+                mr.connect_images()
+        assert relay.accepted == 3
+    finally:
+        relay.close()
