@@ -17,6 +17,9 @@ notebook's parameters).
 >>> float(row["ours"]), row["verdict"], bool(row["within"])
 (17.74, 'reproduced', True)
 >>> r.check()  # every reproduced / by-construction number within its tolerance
+>>> print(r.verdicts().to_string(index=False))  # what nbval compares: no digits of ours
+           quantity    verdict tolerance within
+centre-region share reproduced      ±0.5   True
 """
 
 from __future__ import annotations
@@ -195,6 +198,21 @@ class Report:
     def comparisons(self) -> pd.DataFrame:
         """The comparisons recorded so far, as a table."""
         return pd.DataFrame(self._rows, columns=COLUMNS)
+
+    def verdicts(self) -> pd.DataFrame:
+        """Each compared number's verdict, tolerance and pass/fail, without the numbers.
+
+        Everything in it is exact by nature (names, verdicts, stated tolerances, True/False),
+        so it is the same on every machine: the notebooks print it in a cell that nbval
+        compares (``# NBVAL_CHECK_OUTPUT``), while the numbers themselves, which differ in
+        their last digits from one CPU and library build to another, are checked here by
+        value against their tolerance (``check``).
+        """
+        table = self.comparisons()[["quantity", "verdict", "tolerance", "within"]].copy()
+        table["within"] = table["within"].map(
+            lambda v: "" if v is None or (isinstance(v, float) and math.isnan(v)) else str(bool(v))
+        )
+        return table
 
     def check(self) -> None:
         """Raise AssertionError naming every checked number outside its tolerance."""

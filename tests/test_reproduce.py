@@ -124,3 +124,19 @@ def test_report_check_names_the_number_out_of_tolerance(tmp_path, monkeypatch):
     )
     with pytest.raises(AssertionError, match="drifted: ours 0.3"):
         r.check()
+
+
+def test_the_report_names_installed_versions_that_differ_from_the_lock(tmp_path):
+    from importlib import metadata
+
+    from sunram_lab.cli.reproduce import CONSTRAINTS, lock_differences
+
+    numpy_version = metadata.version("numpy")
+    lock = tmp_path / "constraints.txt"
+    lock.write_text(
+        "# comment\nnumpy==0.0.1\n"
+        f"scipy=={metadata.version('scipy')}\nnot-a-package-here==1.0\n"
+    )
+    assert lock_differences(lock) == {"numpy": ("0.0.1", numpy_version)}
+    assert lock_differences(tmp_path / "missing.txt") is None
+    assert CONSTRAINTS.name == "constraints.txt" and CONSTRAINTS.exists()

@@ -228,6 +228,40 @@ def _versions() -> dict[str, str]:
     return out
 
 
+#: the lock file of the versions CI and `reproduce` were last verified with (in the checkout)
+CONSTRAINTS = Path(__file__).resolve().parents[2] / "constraints.txt"
+
+
+def lock_differences(constraints: Path = CONSTRAINTS) -> dict[str, tuple[str, str]] | None:
+    """The installed packages whose version differs from ``constraints.txt``:
+    ``{name: (locked, installed)}``; None where there is no lock file (an installed wheel)."""
+    if not constraints.exists():
+        return None
+    out = {}
+    for line in constraints.read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if "==" not in line:
+            continue
+        name, locked = (part.strip() for part in line.split("==", 1))
+        try:
+            installed = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            continue  # an extra's package not installed here
+        if installed != locked:
+            out[name] = (locked, installed)
+    return out
+
+
+def _lock_html() -> str:
+    diff = lock_differences()
+    if diff is None:
+        return ""
+    if not diff:
+        return " Every installed package is at its version in <code>constraints.txt</code>."
+    listed = ", ".join(f"{html.escape(k)} {v[1]} (locked {v[0]})" for k, v in sorted(diff.items()))
+    return f" Installed versions that differ from <code>constraints.txt</code>: {listed}."
+
+
 def _figures_html(folder: Path) -> str:
     captions = {}
     if (folder / "figures.json").exists():
@@ -313,7 +347,7 @@ def write_index(out_dir: Path, table: pd.DataFrame, runs: list[dict], seconds: f
         f"<title>sunram_lab: reproduced results</title><style>{_STYLE}</style></head><body>"
         "<h1>sunram_lab — the results of Kuijper 2024, reproduced</h1>"
         f"<p>{len(table)} numbers compared in {len(runs)} notebooks, run in {seconds:.0f} s "
-        f"on {time.strftime('%Y-%m-%d %H:%M')}; {versions}.</p>"
+        f"on {time.strftime('%Y-%m-%d %H:%M')}; {versions}.{_lock_html()}</p>"
         f"<ul>{legend}</ul><p>Each reading of the thesis is explained in the README's "
         f"<a href='{READINGS_LINK}'>readings and inconsistencies table</a>.</p>"
         + "".join(sections)
