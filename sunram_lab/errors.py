@@ -26,23 +26,49 @@ class PlanningError(SunramError, ValueError):
     """A target, entry or path that cannot be planned (outside the breast, unreachable, ...)."""
 
 
-class ControllerError(SunramError, RuntimeError):
-    """The pneumatic controller link failed or answered out of protocol."""
+class DeviceError(SunramError, RuntimeError):
+    """A device failed, timed out, or sent something that cannot be read: the base of every
+    error the hardware clients raise about their peers (``LinkError``, ``ScannerError``,
+    ``IgtlError``, ``SegmenterError``). The session treats any of them as a device fault."""
+
+
+class LinkError(DeviceError):
+    """The pneumatic controller's serial link failed, answered out of protocol, or cannot be
+    used (the port cannot be opened, the position is not known). ``ControllerError`` is the
+    same class.
+
+    Attributes
+    ----------
+    reason : what happened, when the link was lost ("unplugged", "no_ack", "nack_storm",
+        "nack", "done_timeout"; "unsynchronised" for a move before ``resync``), or "".
+    last_acknowledged_steps : (5,) int64 library steps the board last reported, or None.
+    """
+
+    def __init__(self, message: str, reason: str = "", last_acknowledged_steps=None):
+        super().__init__(message)
+        self.reason = reason
+        self.last_acknowledged_steps = last_acknowledged_steps
+
+
+#: The controller's errors are the link's (one class, two names: ``except ControllerError``
+#: and ``except LinkError`` catch the same).
+ControllerError = LinkError
 
 
 class FeedbackError(SunramError, ValueError):
     """A needle measurement, filter state or feedback setting that cannot be used."""
 
 
-class SegmenterError(SunramError, RuntimeError):
+class SegmenterError(DeviceError):
     """The external needle-segmentation service timed out, closed, or answered out of format."""
 
 
 class GuardError(SunramError, ValueError):
-    """A set-point the joint guard refuses (outside a limit, too fast, not finite); never sent."""
+    """A set-point the joint guard refuses (outside a limit, too fast, not finite, not whole
+    steps); never sent. Our own refusal, not a device's fault: not a ``DeviceError``."""
 
 
-class ScannerError(SunramError, RuntimeError):
+class ScannerError(DeviceError):
     """The scanner link (Access-i REST or image stream) failed, timed out or answered no."""
 
 
@@ -55,7 +81,7 @@ class ImageMessageError(ScannerError):
         self.number = number
 
 
-class IgtlError(SunramError, RuntimeError):
+class IgtlError(DeviceError):
     """An OpenIGTLink peer sent an oversized, corrupt or unexpected message, or went silent."""
 
 

@@ -27,8 +27,16 @@ PCS (``setSlicePositionPcs``, ``{"sag", "cor", "tra"}`` as for the orientation) 
 
 Transport: ``requests`` (REST; GET calls carry a JSON body, as the scanner expects) and
 ``websockets`` (the stream). The scanner's certificate is self-signed: pin it with
-``verify=<its PEM file>``, or ``verify=False`` (the public client's default) on an isolated
-network only.
+``verify=<its PEM file>``. Verification is on by default; it is off only with an explicit
+``insecure=True`` (the public client's default, an isolated network only); ``verify=False``
+alone is refused. A certificate file that is missing or unreadable is a ``ScannerError``
+naming the path.
+
+Every reply is checked before it is used: a REST reply that is not a JSON object with a
+``result {success, reason}``, that lacks the field a call reads (``sessionId``, ``value``) or
+has it of the wrong type, or is longer than ``max_reply_bytes``, is a ``ScannerError`` naming
+the call; an image message is ``parse_image_message``'s. No other exception comes out of a
+reply, whatever the scanner sends.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ import base64
 import binascii
 import dataclasses
 import json
+import os
 import ssl
 import threading
 import time
@@ -92,9 +101,14 @@ class AccessiSettings:
         stream counts as unreachable. A TLS + websocket handshake that takes 0.3 s on a quiet
         machine can take several seconds on a loaded one (a 2-core machine running a kernel, a
         twin and a test suite); a timed-out handshake is retried, a refused one is not.
-    verify : the scanner certificate's PEM path (pinned), or False (no verification).
+    verify : the scanner certificate's PEM path (pinned; the scanner's is self-signed), or
+        True (the system's CAs, the default). ``False`` is refused unless ``insecure``.
+    insecure : True to turn certificate verification off (an isolated network only; the
+        public client's default). It must be said explicitly: ``verify=False`` alone is
+        refused, and ``insecure`` with a pinned certificate is a contradiction, refused too.
     licence : the licence fields (``DEFAULT_LICENCE`` with the site's ``Hash``).
     client_name : the informal name registered.
+    max_reply_bytes : a longer REST reply is refused, not read (the scanner's are kilobytes).
     """
 
     host: str = "127.0.0.1"
@@ -103,9 +117,42 @@ class AccessiSettings:
     version: str = "v2"
     timeout_s: float = 2.0
     handshake_attempts: int = 3
-    verify: object = False
+    verify: object = True
     licence: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_LICENCE))
     client_name: str = "sunram_lab"
+    insecure: bool = False
+    max_reply_bytes: int = 4 * 2**20
+
+    def __post_init__(self):
+        if not isinstance(self.insecure, bool):
+            raise ScannerError(f"insecure: expected True or False, got {self.insecure!r}")
+        v = self.verify
+        pinned = isinstance(v, str | os.PathLike) and str(v) != ""
+        if self.insecure:
+            if pinned:
+                raise ScannerError(
+                    f"Access-i settings: insecure=True with a pinned certificate ({v}) is a "
+                    "contradiction: drop insecure to verify against the certificate, or drop "
+                    "the certificate to connect without verification"
+                )
+            return
+        if v is True or pinned:
+            return
+        if v is False or v is None or v == "":
+            raise ScannerError(
+                f"Access-i settings: verify={v!r} would turn certificate verification off; "
+                "pin the scanner's certificate (verify=<its PEM file>) or, on an isolated "
+                "network only, set insecure=True explicitly"
+            )
+        raise ScannerError(
+            f"Access-i settings: verify: expected True or the scanner certificate's PEM path, "
+            f"got {v!r}"
+        )
+
+    @property
+    def tls_verify(self):
+        """What the transports get: False (insecure), True (system CAs) or the PEM path."""
+        return False if self.insecure else (True if self.verify is True else str(self.verify))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -133,22 +180,83 @@ class ImageFrame:
     acquired_wall_s: float | None = None
 
 
-def _sct(d) -> np.ndarray:
-    return np.array([float(d["sag"]), float(d["cor"]), float(d["tra"])])
+#: What ``json.loads`` can raise on hostile text: not JSON (``JSONDecodeError``, a
+#: ``ValueError``), bytes that are not UTF-8 (``UnicodeDecodeError``, also), not text at all
+#: (``TypeError``), nesting deeper than the parser's stack (``RecursionError``).
+_JSON_ERRORS = (TypeError, ValueError, RecursionError)
+#: What reading fields of an unchecked JSON value can raise, besides our own errors.
+_FIELD_ERRORS = (
+    KeyError,
+    TypeError,
+    ValueError,
+    AttributeError,
+    OverflowError,
+    RecursionError,
+    binascii.Error,
+    FeedbackError,
+)
+#: The largest rows or columns an image message may claim (a 16384² raw frame is 512 MiB).
+MAX_IMAGE_SIDE = 16384
+
+
+class _Bad(Exception):
+    """A field that is not what the format says (turned into ``ImageMessageError``)."""
+
+
+def _field(obj, key: str, path: str):
+    if not isinstance(obj, dict):
+        raise _Bad(f"{path}: expected an object, got {type(obj).__name__}")
+    if key not in obj:
+        raise _Bad(f"{path}.{key}: missing")
+    return obj[key]
+
+
+def _finite(value, path: str) -> float:
+    """A JSON number as a finite float (bool, strings, NaN, ±inf and 1e400 refused)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _Bad(f"{path}: expected a number, got {_clip(value)}")
+    try:
+        x = float(value)
+    except OverflowError:
+        raise _Bad(f"{path}: expected a finite number, got an integer of {value.bit_length()} bits")
+    if not np.isfinite(x):
+        raise _Bad(f"{path}: expected a finite number, got {x}")
+    return x
+
+
+def _count(value, path: str, lo: int, hi: int) -> int:
+    """A JSON integer in [lo, hi] (an integral float such as 64.0 is taken)."""
+    x = _finite(value, path)
+    if x != int(x) or not lo <= x <= hi:
+        raise _Bad(f"{path}: expected an integer in [{lo}, {hi}], got {_clip(value)}")
+    return int(x)
+
+
+def _clip(value, n: int = 60) -> str:
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long for repr
+        return f"an integer of {value.bit_length()} bits"
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _sct(d, path: str) -> np.ndarray:
+    return np.array([_finite(_field(d, k, path), f"{path}.{k}") for k in ("sag", "cor", "tra")])
 
 
 def _frame_number(text) -> int | None:
-    """The ``frameNumber`` of a message found by its key (it survives damage to the pixels)."""
-    text = str(text)
+    """The ``frameNumber`` of a message found by its key (it survives damage to the pixels);
+    None when absent or not a plain decimal of at most 18 digits."""
+    text = text.decode("utf-8", "replace") if isinstance(text, bytes | bytearray) else str(text)
     i = text.rfind('"frameNumber":')
     if i < 0:
         return None
     digits = ""
-    for ch in text[i + len('"frameNumber":') :].lstrip():
-        if not ch.isdigit():
+    for ch in text[i + len('"frameNumber":') :].lstrip()[:19]:
+        if ch not in "0123456789":
             break
         digits += ch
-    return int(digits) if digits else None
+    return int(digits) if digits and len(digits) <= 18 else None
 
 
 def parse_image_message(text) -> tuple[np.ndarray, float, ScanPlane | None, int] | None:
@@ -156,88 +264,116 @@ def parse_image_message(text) -> tuple[np.ndarray, float, ScanPlane | None, int]
     for a message that is not an image (``imageStream`` as its service or request).
 
     Raises ``ImageMessageError`` (a ``ScannerError``; ``number`` the frame number when it can
-    be read) for a message that is not JSON (cut short), pixel data that is not strict base64
+    be read) for anything else, and nothing else, whatever ``text`` holds: a message that is
+    not JSON (cut short, not UTF-8, nested too deep), pixel data that is not strict base64
     (characters outside the alphabet are refused, not skipped, so damage cannot shorten the
-    data unseen) or whose length is not ``rows × columns`` 16-bit values, or a missing field:
-    such a message is never turned into a frame.
+    data unseen) or whose length is not ``rows × columns`` 16-bit values, a missing field, a
+    field of the wrong type, or a number that is not finite (NaN, ±inf, 1e400), a count that is
+    not a whole number in range (rows and columns in 1..``MAX_IMAGE_SIDE``, frameNumber ≥ 0)
+    or a scale ≤ 0: such a message is never turned into a frame.
     """
     try:
         msg = json.loads(text)
-    except (TypeError, json.JSONDecodeError) as err:
-        n = _frame_number(text)
+    except _JSON_ERRORS as err:
+        n = _frame_number(text) if isinstance(text, str | bytes | bytearray) else None
+        size = len(text) if isinstance(text, str | bytes | bytearray) else 0
         raise ImageMessageError(
-            f"image stream: an unreadable message, expected JSON, got {len(str(text))} "
-            f"characters that do not parse ({err.__class__.__name__}: {err}; cut short or "
-            f"damaged by the sender; frame number {n if n is not None else 'lost'}): "
+            f"image stream: an unreadable message, expected JSON, got {size} "
+            f"characters that do not parse ({err.__class__.__name__}: {_clip(str(err), 120)}; "
+            f"cut short or damaged by the sender; frame number {n if n is not None else 'lost'}): "
             "discarded",
             n,
         ) from err
     if not isinstance(msg, dict):
-        raise ImageMessageError(f"image stream: expected a JSON object, got {str(text)[:80]!r}")
+        raise ImageMessageError(
+            f"image stream: expected a JSON object, got {type(msg).__name__}: discarded"
+        )
     if "imageStream" not in (msg.get("service"), msg.get("request")):
         return None
     number = _frame_number(text)
     name = f"image message {number}" if number is not None else "an image message"
     try:
-        value = msg["response"]["value"]
-        image = value["image"]
-        rows, cols = int(image["dimensions"]["rows"]), int(image["dimensions"]["columns"])
-        try:
-            data = base64.b64decode(image["data"], validate=True)
-        except (binascii.Error, ValueError) as err:
-            raise ImageMessageError(
-                f"image stream: {name} is unreadable: its pixel data is not base64 ({err}): "
-                "discarded",
-                number,
-            ) from err
-        if rows <= 0 or cols <= 0 or len(data) != 2 * rows * cols:
-            raise ImageMessageError(
-                f"image stream: {name} is unreadable: its pixel data holds {len(data)} bytes, "
-                f"rows × columns = {rows} × {cols} 16-bit values need {2 * rows * cols}: "
-                "discarded",
-                number,
-            )
-        raw = np.frombuffer(data, dtype="<u2").reshape(rows, cols)
-        scale = float(image.get("scale", 1.0))
-        plane = None
-        if "slice" in value:
-            sl = value["slice"]
-            spacing = (float(sl["pixelSpacing"]["row"]), float(sl["pixelSpacing"]["column"]))
-            plane = ScanPlane(
-                _sct(sl["positionPcs"]),
-                _sct(sl["read"]),
-                _sct(sl["phase"]),
-                _sct(sl["normal"]),
-                spacing,
-                (rows, cols),
-                float(sl.get("thickness", 5.0)),
-            )
-    except (KeyError, TypeError, ValueError, FeedbackError) as err:
+        return _read_image(msg, name, number)
+    except ImageMessageError:
+        raise
+    except (_Bad, *_FIELD_ERRORS) as err:
         raise ImageMessageError(
             "image stream: expected response.value.image {data, dimensions {rows, columns}} "
-            f"and a slice geometry, got an unreadable message ({name}): {err}",
+            f"and a slice geometry, got an unreadable message ({name}): {err}: discarded",
             number,
         ) from err
-    return raw, scale, plane, int(value.get("frameNumber", 0))
+
+
+def _read_image(msg: dict, name: str, number: int | None):
+    value = _field(_field(msg, "response", "message"), "value", "response")
+    image = _field(value, "image", "value")
+    dims = _field(image, "dimensions", "image")
+    rows = _count(_field(dims, "rows", "image.dimensions"), "rows", 1, MAX_IMAGE_SIDE)
+    cols = _count(_field(dims, "columns", "image.dimensions"), "columns", 1, MAX_IMAGE_SIDE)
+    encoded = _field(image, "data", "image")
+    if not isinstance(encoded, str):
+        raise _Bad(f"image.data: expected a base64 string, got {type(encoded).__name__}")
+    try:
+        data = base64.b64decode(encoded, validate=True)
+    except (binascii.Error, ValueError) as err:
+        raise ImageMessageError(
+            f"image stream: {name} is unreadable: its pixel data is not base64 ({err}): "
+            "discarded",
+            number,
+        ) from err
+    if len(data) != 2 * rows * cols:
+        raise ImageMessageError(
+            f"image stream: {name} is unreadable: its pixel data holds {len(data)} bytes, "
+            f"rows × columns = {rows} × {cols} 16-bit values need {2 * rows * cols}: "
+            "discarded",
+            number,
+        )
+    raw = np.frombuffer(data, dtype="<u2").reshape(rows, cols)
+    scale = _finite(image.get("scale", 1.0), "image.scale")
+    if scale <= 0:
+        raise _Bad(f"image.scale: expected > 0, got {scale}")
+    if "acquisitionTime" in value:
+        _finite(value["acquisitionTime"], "value.acquisitionTime")
+    plane = None
+    if "slice" in value:
+        sl = value["slice"]
+        spacing = _field(sl, "pixelSpacing", "slice")
+        plane = ScanPlane(
+            _sct(_field(sl, "positionPcs", "slice"), "slice.positionPcs"),
+            _sct(_field(sl, "read", "slice"), "slice.read"),
+            _sct(_field(sl, "phase", "slice"), "slice.phase"),
+            _sct(_field(sl, "normal", "slice"), "slice.normal"),
+            (
+                _finite(_field(spacing, "row", "slice.pixelSpacing"), "pixelSpacing.row"),
+                _finite(_field(spacing, "column", "slice.pixelSpacing"), "pixelSpacing.column"),
+            ),
+            (rows, cols),
+            _finite(sl.get("thickness", 5.0), "slice.thickness"),
+        )
+    frame_number = _count(value.get("frameNumber", 0), "value.frameNumber", 0, 2**63 - 1)
+    return raw, scale, plane, frame_number
 
 
 def acquisition_time(text) -> float | None:
-    """The ``acquisitionTime`` (s since the epoch) of an image message, or None without one.
-    Found by its key (base64 pixel data holds no quotes), so the message is not parsed twice."""
+    """The ``acquisitionTime`` (s since the epoch) of an image message, or None without a
+    finite one. Found by its key (base64 pixel data holds no quotes), so the message is not
+    parsed twice; ``parse_image_message`` refuses a message whose time is not finite."""
+    text = text.decode("utf-8", "replace") if isinstance(text, bytes | bytearray) else str(text)
     key = '"acquisitionTime":'
-    i = str(text).rfind(key)
+    i = text.rfind(key)
     if i < 0:
         return None
-    tail = str(text)[i + len(key) :].lstrip()
+    tail = text[i + len(key) :].lstrip()[:64]
     number = ""
     for ch in tail:
         if ch not in "0123456789.eE+-":
             break
         number += ch
     try:
-        return float(number)
+        t = float(number)
     except ValueError:
         return None
+    return t if np.isfinite(t) else None
 
 
 def plane_mismatch(a: ScanPlane, b: ScanPlane) -> tuple[float, float]:
@@ -325,44 +461,120 @@ class AccessiClient:
         data = dict(body or {})
         if self.session_id is not None and path != "authorization/register":
             data.setdefault("sessionId", self.session_id)
+        verify = self._verify()
         try:
             resp = self._http.request(
                 method,
                 url,
                 json=data if (data or method == "POST") else None,
                 timeout=s.timeout_s,
-                verify=s.verify,
+                verify=verify,
+                stream=True,
             )
-            resp.raise_for_status()
-            reply = resp.json()
+            try:
+                resp.raise_for_status()
+                content = self._read_capped(resp, path)
+            finally:
+                resp.close()
         except requests.Timeout as err:
             raise ScannerError(f"Access-i {path}: no answer within {s.timeout_s} s") from err
-        except (requests.RequestException, ValueError) as err:
+        except (requests.RequestException, OSError, ValueError) as err:
             raise ScannerError(f"Access-i {path}: {err}") from err
-        result = reply.get("result", {}) if isinstance(reply, dict) else {}
-        if not result.get("success", False):
+        try:
+            reply = json.loads(content)
+        except _JSON_ERRORS as err:
             raise ScannerError(
-                f"Access-i {path} refused: {result.get('reason', 'no reason given')}"
+                f"Access-i {path}: expected a JSON reply, got {len(content)} bytes that do not "
+                f"parse ({err.__class__.__name__}: {_clip(str(err), 120)})"
+            ) from err
+        if not isinstance(reply, dict):
+            raise ScannerError(
+                f"Access-i {path}: expected a JSON object as the reply, got "
+                f"{type(reply).__name__} {_clip(reply)}"
+            )
+        result = reply.get("result", {})
+        if not isinstance(result, dict):
+            raise ScannerError(
+                f"Access-i {path}: expected result {{success, reason}} in the reply, got "
+                f"{_clip(result)}"
+            )
+        if result.get("success", False) is not True:
+            reason = result.get("reason", "no reason given")
+            raise ScannerError(
+                f"Access-i {path} refused: {reason if isinstance(reason, str) else _clip(reason)}"
             )
         return reply
 
+    def _read_capped(self, resp, path: str) -> bytes:
+        cap = int(self.settings.max_reply_bytes)
+        declared = resp.headers.get("Content-Length")
+        if declared is not None and declared.strip().isdigit() and int(declared) > cap:
+            raise ScannerError(
+                f"Access-i {path}: a reply of {int(declared)} bytes is over the cap of {cap} "
+                "(max_reply_bytes); not read"
+            )
+        content = bytearray()
+        for chunk in resp.iter_content(65536):
+            content += chunk
+            if len(content) > cap:
+                raise ScannerError(
+                    f"Access-i {path}: the reply is over the cap of {cap} bytes "
+                    "(max_reply_bytes); not read further"
+                )
+        return bytes(content)
+
+    def _verify(self):
+        """``settings.tls_verify``, after checking a pinned certificate is a readable file."""
+        verify = self.settings.tls_verify
+        if isinstance(verify, str):
+            if not os.path.isfile(verify) or not os.access(verify, os.R_OK):
+                raise ScannerError(
+                    f"Access-i: the scanner certificate {verify} is missing or unreadable; "
+                    "copy the scanner's certificate (PEM) there or point verify at it "
+                    "(the twin writes its own: AccessiTwin.cert_path)"
+                )
+        return verify
+
+    @staticmethod
+    def _value(reply: dict, path: str, kind, what: str):
+        value = reply.get("value")
+        if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+            raise ScannerError(
+                f"Access-i {path}: expected value to be {what}, got {_clip(value)}"
+            )
+        return value
+
     def is_active(self) -> bool:
-        return bool(self.call("remote/getIsActive", method="GET").get("value"))
+        path = "remote/getIsActive"
+        return self._value(self.call(path, method="GET"), path, bool, "true or false")
 
     def register(self) -> str:
-        reply = self.call(
-            "authorization/register",
-            {"license": self.settings.licence, "name": self.settings.client_name},
-        )
-        self.session_id = reply["sessionId"]
-        return self.session_id
+        path = "authorization/register"
+        reply = self.call(path, {"license": self.settings.licence, "name": self.settings.client_name})
+        sid = reply.get("sessionId")
+        if not isinstance(sid, str) or not sid or len(sid) > 256 or not sid.isprintable():
+            raise ScannerError(
+                f"Access-i {path}: expected a sessionId (a non-empty string) in the reply, "
+                f"got {_clip(sid)}; the scanner did not register us"
+            )
+        self.session_id = sid
+        return sid
 
     def request_control(self) -> None:
         self.call("hostControl/requestControl")
         self.in_control = True
 
     def templates(self) -> list[dict]:
-        return list(self.call("templateExecution/getTemplates", method="GET")["value"])
+        """The template queue: a list of objects, each with a string ``id``."""
+        path = "templateExecution/getTemplates"
+        value = self._value(self.call(path, method="GET"), path, list, "a list of templates")
+        for t in value:
+            if not isinstance(t, dict) or not isinstance(t.get("id"), str):
+                raise ScannerError(
+                    f"Access-i {path}: expected templates as objects with a string id, got "
+                    f"{_clip(t)}"
+                )
+        return value
 
     def open_interactive(self, label: str | None = None) -> str:
         """Open the interactive template (the first, or the one labelled ``label``)."""
@@ -431,13 +643,19 @@ class AccessiClient:
     # ------------------------------------------------------------------ images
 
     def _ssl_context(self) -> ssl.SSLContext:
-        verify = self.settings.verify
+        verify = self._verify()
         if verify is False:
             ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT)
             ctx.check_hostname = False
             ctx.verify_mode = ssl.CERT_NONE
             return ctx
-        return ssl.create_default_context(cafile=None if verify is True else str(verify))
+        try:
+            return ssl.create_default_context(cafile=None if verify is True else verify)
+        except (OSError, ValueError) as err:  # ssl.SSLError is an OSError
+            raise ScannerError(
+                f"Access-i: the scanner certificate {verify} cannot be loaded ({err}); "
+                "expected a PEM file: copy the scanner's certificate there"
+            ) from err
 
     def connect_images(self, image_format: str = "raw16bit") -> None:
         """Choose the format, connect the image service and open the websocket."""

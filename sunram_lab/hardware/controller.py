@@ -14,7 +14,8 @@ One set-point, one exchange::
 A move longer than one cycle's steps is split into per-cycle set-points, straight in step
 space (``split_move``), each with its own exchange; the first failure ends the move.
 
-Failures end the same way: a ``LinkError`` whose ``reason`` says what happened ("unplugged",
+Failures end the same way: a ``LinkError`` (``errors.LinkError``, the same class as
+``ControllerError``, a ``DeviceError``) whose ``reason`` says what happened ("unplugged",
 "no_ack", "nack_storm", "nack", "done_timeout"), with ``last_acknowledged_steps`` (the position the
 board last reported in an ACK, DONE or report), after a best-effort STOP frame. From then on
 ``move_to`` refuses (``synchronised`` is False) until ``resync()`` has reopened the port if
@@ -41,7 +42,7 @@ import time
 import numpy as np
 import serial
 
-from ..errors import ControllerError
+from ..errors import ControllerError, LinkError
 from ..robot.model import SUNRAM7, RobotModel
 from . import wire
 from .guard import GuardLimits, guard_setpoint, guard_target
@@ -153,24 +154,6 @@ def _reason_name(code: int) -> str:
         return f"code {code}"
 
 
-class LinkError(ControllerError):
-    """The link to the board failed; the robot was told to stop and moves are refused until
-    ``Controller.resync()``.
-
-    Attributes
-    ----------
-    reason : "unplugged", "no_ack", "nack_storm", "nack" or "done_timeout".
-    last_acknowledged_steps : (5,) int64 library steps the board last reported, or None.
-    """
-
-    def __init__(self, message: str, reason: str, last_acknowledged_steps):
-        super().__init__(message)
-        self.reason = reason
-        self.last_acknowledged_steps = (
-            None if last_acknowledged_steps is None else np.array(last_acknowledged_steps)
-        )
-
-
 @dataclasses.dataclass(frozen=True)
 class MoveResult:
     """A finished move: ``acknowledged_steps`` (5,) library steps the board reported at DONE,
@@ -239,9 +222,11 @@ class Controller:
                 exclusive=True,
             )
         except (serial.SerialException, OSError, ValueError) as err:
-            raise ControllerError(
+            raise LinkError(
                 f"cannot open the controller port {self.port}: {err}; check the cable, that no "
-                "other program holds the port, and the device name"
+                "other program holds the port, and the device name",
+                "unplugged",
+                self.position_steps,
             ) from err
         self._reader.clear()
 
@@ -314,7 +299,7 @@ class Controller:
         if reason == "unplugged":
             self.close()
         stopped = "" if reason == "unplugged" else "stop sent, "
-        last = self.last_acknowledged_steps
+        last = self.position_steps
         where = "unknown" if last is None else str(last.tolist())
         return LinkError(
             f"controller link on {self.port}: {detail}; {stopped}last acknowledged position "
@@ -375,20 +360,24 @@ class Controller:
         """The guard's verdict on a final set-point from the current position (raises
         ``GuardError``); nothing is sent."""
         if self.last_acknowledged_steps is None:
-            raise ControllerError("the position is unknown: call resync() first")
+            raise LinkError("the position is unknown: call resync() first", "unsynchronised")
         return guard_target(target_steps, self.last_acknowledged_steps, self.limits)
 
     def move_to(self, target_steps) -> MoveResult:
         """Move to the absolute set-point ``target_steps`` (5,) int library steps.
 
-        Raises ``GuardError`` (nothing sent) for a set-point the guard refuses, ``LinkError``
-        when the link fails (stop sent; refuses further moves until ``resync``), and
-        ``ControllerError`` when not synchronised.
+        ``target_steps`` is checked by the guard as given (a float that is not whole steps,
+        NaN or inf is refused, never rounded or cast first). Raises ``GuardError`` (nothing
+        sent) for a set-point the guard refuses, ``LinkError`` when the link fails (stop sent;
+        refuses further moves until ``resync``), and ``LinkError`` (``reason``
+        "unsynchronised") when not synchronised.
         """
         if not self.synchronised or self.last_acknowledged_steps is None:
-            raise ControllerError(
+            raise LinkError(
                 "the controller is not synchronised (a lost link or a fresh start): call resync() "
-                "to read the position before moving"
+                "to read the position before moving",
+                "unsynchronised",
+                self.position_steps,
             )
         t0 = time.monotonic()
         target = self.check(target_steps)

@@ -4,8 +4,9 @@
 (``hardware.controller`` sends nothing it has not returned). It either returns the set-point
 unchanged, as int64 steps, or raises ``GuardError`` naming the joint, the value and the limit:
 
-1. **Finite integers.** Five finite values, each an integer number of steps (3.0 passes,
-   3.5 and NaN do not): a pneumatic stepper makes whole steps only (II-D.3).
+1. **Finite integers.** Five finite numbers, each an integer number of steps (3.0 passes,
+   3.5, -165.7, NaN and inf do not), checked as given, before any cast: a pneumatic stepper
+   makes whole steps only (II-D.3). A value beyond int32 is out of range.
 2. **Joint limits.** Each joint inside ``[step_lower, step_upper]``, the integer steps inside
    Table I's limits. A joint that already sits *outside* (read back by ``resync`` after a
    manual move, say) may only move back towards the inside: not further out, not past the
@@ -25,6 +26,8 @@ from the homed zero are ``hardware.controller``'s business.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 
 import numpy as np
 
@@ -94,42 +97,92 @@ class GuardLimits:
         return text
 
 
-def _as_steps(values, name: str) -> np.ndarray:
+def _number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
+
+
+def _as_steps(values, name: str, limits: GuardLimits) -> np.ndarray:
+    """``values`` as (5,) int64 steps, checked in this order before any cast: five real
+    numbers, each finite, each whole, each inside int32 (a larger one is out of range)."""
     try:
-        a = np.asarray(values, dtype=float).reshape(-1)
+        items = np.asarray(values, dtype=object).reshape(-1)
     except (TypeError, ValueError) as err:
-        raise GuardError(f"{name}: expected 5 integer steps, got {values!r}") from err
-    if a.shape != (5,):
-        raise GuardError(f"{name}: expected 5 integer steps (J1..J5), got {a.size} values")
-    if not np.all(np.isfinite(a)):
-        bad = [f"J{i + 1}" for i in np.flatnonzero(~np.isfinite(a))]
-        raise GuardError(f"{name}: expected finite steps, got {a.tolist()} (not finite: {bad})")
-    if np.any(np.abs(a) > _INT32_MAX) or not np.all(a == np.round(a)):
+        raise GuardError(f"{name}: expected 5 integer steps (J1..J5), got {values!r}") from err
+    if items.shape != (5,):
         raise GuardError(
-            f"{name}: expected whole steps (a stepper makes whole steps only), got {a.tolist()}; "
-            "discretise the configuration first (robot.discretise)"
+            f"{name}: expected 5 integer steps (J1..J5), got {items.size} values: {values!r}"
         )
+    a = np.zeros(5)
+    for j, v in enumerate(items):
+        if not _number(v):
+            raise GuardError(
+                f"{name}: J{j + 1} = {_short(v)}: expected a number of whole steps inside "
+                f"{limits.describe(j)}; nothing was sent to the controller"
+            )
+        try:
+            a[j] = float(v)
+        except OverflowError:  # an int beyond float: out of range, whatever the limits
+            raise GuardError(
+                f"{name}: J{j + 1} = {_short(v)} steps is out of range: "
+                f"{limits.describe(j)}; nothing was sent to the controller"
+            ) from None
+    for j in range(5):
+        if not math.isfinite(a[j]):
+            raise GuardError(
+                f"{name}: J{j + 1} = {a[j]} is not finite (expected whole steps inside "
+                f"{limits.describe(j)}); nothing was sent to the controller"
+            )
+    for j in range(5):
+        if abs(a[j]) > _INT32_MAX:
+            raise GuardError(
+                f"{name}: J{j + 1} = {_short(items[j])} steps is out of range: "
+                f"{limits.describe(j)}; nothing was sent to the controller"
+            )
+    for j in range(5):
+        if a[j] != math.floor(a[j]):
+            raise GuardError(
+                f"{name}: J{j + 1} = {items[j]!r} is not whole steps (a stepper makes whole "
+                f"steps only; {limits.describe(j)}); discretise the configuration first "
+                "(robot.discretise); nothing was sent to the controller"
+            )
     return a.astype(np.int64)
+
+
+def _short(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 24 else f"{text[:10]}...{text[-6:]} ({len(text)} digits)"
 
 
 def guard_target(target, previous, limits: GuardLimits) -> np.ndarray:
     """Rules 1 and 2: ``target`` (5,) as int64 steps, or ``GuardError``.
 
-    ``previous`` (5,) is where the robot is (the last acknowledged position).
+    ``previous`` (5,) is where the robot is (the last acknowledged position). A joint outside
+    its limits may move back towards them (staying outside, or into the range) but never
+    further out and never past the opposite limit.
     """
-    t = _as_steps(target, "set-point")
-    p = _as_steps(previous, "previous position")
+    t = _as_steps(target, "set-point", limits)
+    p = _as_steps(previous, "previous position", limits)
     lo, hi = np.asarray(limits.step_lower), np.asarray(limits.step_upper)
     for j in range(5):
         if lo[j] <= t[j] <= hi[j]:
             continue
-        # outside: allowed only if the joint is outside already and this moves it back
-        back = (p[j] > hi[j] and t[j] <= p[j]) or (p[j] < lo[j] and t[j] >= p[j])
-        if not back:
-            where = "" if lo[j] <= p[j] <= hi[j] else f" (it is at {p[j]}: move it back inside)"
-            raise GuardError(
-                f"{limits.describe(j, int(t[j]))}{where}; nothing was sent to the controller"
+        # outside: allowed only if the joint is outside already, on that side, and this moves
+        # it back (not past the other limit: t outside on p's side, between p and the limit)
+        back = (p[j] > hi[j] and hi[j] < t[j] <= p[j]) or (p[j] < lo[j] and p[j] <= t[j] < lo[j])
+        if back:
+            continue
+        if lo[j] <= p[j] <= hi[j]:
+            where = ""
+        elif (p[j] > hi[j] and t[j] < lo[j]) or (p[j] < lo[j] and t[j] > hi[j]):
+            where = (
+                f" (it is at {p[j]}, outside the other limit: a joint outside may move back "
+                "into its range, never past the opposite limit)"
             )
+        else:
+            where = f" (it is at {p[j]}: move it back inside, not further out)"
+        raise GuardError(
+            f"{limits.describe(j, int(t[j]))}{where}; nothing was sent to the controller"
+        )
     return t
 
 
@@ -143,7 +196,7 @@ def guard_setpoint(target, previous, limits: GuardLimits) -> np.ndarray:
     [1, 2, 0, 0, -2]
     """
     t = guard_target(target, previous, limits)
-    p = _as_steps(previous, "previous position")
+    p = _as_steps(previous, "previous position", limits)
     delta = np.abs(t - p)
     rate = np.asarray(limits.max_steps_per_cycle)
     for j in np.flatnonzero(delta > rate):

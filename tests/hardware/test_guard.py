@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sunram_lab.errors import GuardError
@@ -36,11 +36,21 @@ def test_inside_passes_unchanged():
         ([0, 0, 0.5, 0, -166], HOME, "whole steps"),
         ([0, 0, 0, 0], HOME, "5 integer steps"),
         ("abc", HOME, "5 integer steps"),
-        ([0, 0, 0, 0, 2**40], HOME, "whole steps"),
+        ([0, 0, 0, 0, 2**40], HOME, r"J5 = 1099511627776 steps is out of range: J5 limits"),
+        ([0, 0, 0, 0, 1e300], HOME, r"J5 = 1e\+300 steps is out of range: J5 limits"),
+        ([0, 0, 0, 0, 10**400], HOME, r"J5 = 1000000000\.\.\.000000 \(401 digits\) steps is out"),
+        ([0, 0, 0, 0, -(10**400)], HOME, "J5 = .* steps is out of range"),
+        ([0, 0, 0, 0, -165.7], HOME, r"J5 = -165.7 is not whole steps .*J5 limits \[-198, 24\]"),
+        ([0, 0, 0, 0, np.float32(-165.5)], HOME, "J5 = .*-165.5.* is not whole steps"),
+        ([0, np.nan, 0, 0, -166], HOME, r"J2 = nan is not finite .*J2 limits"),
+        ([0, 0, 0, -np.inf, -166], HOME, r"J4 = -inf is not finite .*J4 limits"),
+        ([0, 0, "1", 0, -166], HOME, r"J3 = '1': expected a number of whole steps inside J3"),
+        ([0, 0, 0, 0, None], HOME, "J5 = None: expected a number"),
+        ([[0, 0], [0, 0, 0]], HOME, "5 integer steps"),
         ([0, 0, -1, 0, -166], HOME, r"J3 = -1 steps .* outside J3 limits \[0, 86\]"),
         ([0, 0, 0, 0, 25], [0, 0, 0, 0, 23], r"J5 = 25 steps \(15.10 mm\) outside"),
         ([0, 0, 0, 0, -162], HOME, "J5: 4 steps in one cycle, at most 3"),
-        ([0, 0, 0, 0, -166], [0, 0, 0, 0, np.nan], "previous position"),
+        ([0, 0, 0, 0, -166], [0, 0, 0, 0, np.nan], "previous position: J5 = nan"),
     ],
 )
 def test_refused(target, previous, match):
@@ -57,6 +67,30 @@ def test_outside_only_back_inside():
     assert guard_setpoint(below + [0, 0, 1, 0, 0], below, LIMITS)[2] == LO[2] - 1
     with pytest.raises(GuardError):
         guard_setpoint(below - [0, 0, 1, 0, 0], below, LIMITS)
+
+
+def test_outside_never_past_the_opposite_limit():
+    # J5 one step above its upper limit (24): back inside is allowed, past -198 is not
+    above = np.array([0, 0, 0, 0, HI[4] + 1])
+    assert guard_target([0, 0, 0, 0, -198], above, LIMITS)[4] == -198
+    with pytest.raises(
+        GuardError,
+        match=r"J5 = -199 steps \(-120.23 mm\) outside J5 limits \[-198, 24\].*it is at 25.*"
+        "never past the opposite limit",
+    ):
+        guard_target([0, 0, 0, 0, LO[4] - 1], above, LIMITS)
+    # and the same from below: J3 under 0 may go up to 86, not to 87
+    below = np.array([0, 0, LO[2] - 2, 0, -166])
+    assert guard_target([0, 0, HI[2], 0, -166], below, LIMITS)[2] == HI[2]
+    with pytest.raises(GuardError, match=r"J3 = 87 steps .* outside J3 limits \[0, 86\]"):
+        guard_target([0, 0, HI[2] + 1, 0, -166], below, LIMITS)
+
+
+def test_a_fraction_is_refused_not_truncated():
+    # -165.7 is not -165: the guard sees the value as given
+    with pytest.raises(GuardError, match="not whole steps"):
+        guard_target([0, 0, 0, 0, -165.7], HOME, LIMITS)
+    assert guard_target([0, 0, 0, 0, -165.0], HOME, LIMITS).tolist() == [0, 0, 0, 0, -165]
 
 
 def test_target_check_ignores_the_rate():
@@ -87,6 +121,7 @@ def target_and_previous(draw):
     return target, prev
 
 
+@settings(derandomize=True, max_examples=200, deadline=None)
 @given(target_and_previous())
 def test_nothing_outside_is_ever_allowed(pair):
     target, prev = pair
@@ -104,6 +139,7 @@ def test_nothing_outside_is_ever_allowed(pair):
     assert np.all(out >= np.minimum(LO, prev)) and np.all(out <= np.maximum(HI, prev))
 
 
+@settings(derandomize=True, max_examples=200, deadline=None)
 @given(st.lists(st.integers(-5, 5), min_size=5, max_size=5))
 def test_from_inside_every_allowed_target_is_inside(delta):
     start = np.array([0, 0, 1, 1, -196])  # J1/J2 mid-range, J3/J4 one step in, J5 near its low end
@@ -112,3 +148,20 @@ def test_from_inside_every_allowed_target_is_inside(delta):
     except GuardError:
         return
     assert np.all((out >= LO) & (out <= HI))
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(
+    st.lists(st.integers(-400, 300), min_size=5, max_size=5),
+    st.lists(st.one_of(st.integers(-400, 300), anything), min_size=5, max_size=5),
+)
+def test_a_final_target_never_crosses_to_the_other_side(prev, target):
+    """guard_target (no rate limit): a joint outside may come back, never go past the
+    opposite limit or further out; a joint inside stays inside."""
+    prev = np.array(prev)
+    try:
+        out = guard_target(target, prev, LIMITS)
+    except GuardError:
+        return
+    assert np.array_equal(out, np.asarray(target, dtype=float))
+    assert np.all(out >= np.minimum(LO, prev)) and np.all(out <= np.maximum(HI, prev))
