@@ -197,6 +197,10 @@ _FIELD_ERRORS = (
 )
 #: The largest rows or columns an image message may claim (a 16384² raw frame is 512 MiB).
 MAX_IMAGE_SIDE = 16384
+#: Sanity bounds of an image message's numbers (a slice centre, spacings, the pixel scale).
+MAX_PCS_MM = 1e5
+MAX_SPACING_MM = 1e3
+SCALE_RANGE = (1e-30, 1e30)
 
 
 class _Bad(Exception):
@@ -240,8 +244,22 @@ def _clip(value, n: int = 60) -> str:
     return text if len(text) <= n else text[: n - 3] + "..."
 
 
-def _sct(d, path: str) -> np.ndarray:
-    return np.array([_finite(_field(d, k, path), f"{path}.{k}") for k in ("sag", "cor", "tra")])
+def _in(x: float, lo: float, hi: float, path: str) -> float:
+    if not lo <= x <= hi:
+        raise _Bad(f"{path}: expected a value in [{lo:g}, {hi:g}], got {x:g}")
+    return x
+
+
+def _sct(d, path: str, unit: bool = False) -> np.ndarray:
+    """A ``{sag, cor, tra}`` object: a PCS point within ±``MAX_PCS_MM`` or a unit vector."""
+    v = np.array([_finite(_field(d, k, path), f"{path}.{k}") for k in ("sag", "cor", "tra")])
+    if unit:
+        n = float(np.sqrt(np.sum(np.clip(v, -2.0, 2.0) ** 2)))
+        if np.any(np.abs(v) > 2.0) or abs(n - 1.0) > 0.01:
+            raise _Bad(f"{path}: expected a unit vector, got {v.tolist()}")
+    elif np.any(np.abs(v) > MAX_PCS_MM):
+        raise _Bad(f"{path}: expected a point within ±{MAX_PCS_MM:g} mm, got {v.tolist()}")
+    return v
 
 
 def _frame_number(text) -> int | None:
@@ -306,7 +324,7 @@ def parse_image_message(text) -> tuple[np.ndarray, float, ScanPlane | None, int]
 
 def _read_image(msg: dict, name: str, number: int | None):
     value = _field(_field(msg, "response", "message"), "value", "response")
-    image = _field(value, "image", "value")
+    image = _field(value, "image", "response.value")
     dims = _field(image, "dimensions", "image")
     rows = _count(_field(dims, "rows", "image.dimensions"), "rows", 1, MAX_IMAGE_SIDE)
     cols = _count(_field(dims, "columns", "image.dimensions"), "columns", 1, MAX_IMAGE_SIDE)
@@ -329,26 +347,28 @@ def _read_image(msg: dict, name: str, number: int | None):
             number,
         )
     raw = np.frombuffer(data, dtype="<u2").reshape(rows, cols)
-    scale = _finite(image.get("scale", 1.0), "image.scale")
-    if scale <= 0:
-        raise _Bad(f"image.scale: expected > 0, got {scale}")
+    scale = _in(_finite(image.get("scale", 1.0), "image.scale"), *SCALE_RANGE, "image.scale")
     if "acquisitionTime" in value:
         _finite(value["acquisitionTime"], "value.acquisitionTime")
     plane = None
     if "slice" in value:
         sl = value["slice"]
         spacing = _field(sl, "pixelSpacing", "slice")
+
+        def mm(v, path, lo=1e-6):
+            return _in(_finite(v, path), lo, MAX_SPACING_MM, path)
+
         plane = ScanPlane(
             _sct(_field(sl, "positionPcs", "slice"), "slice.positionPcs"),
-            _sct(_field(sl, "read", "slice"), "slice.read"),
-            _sct(_field(sl, "phase", "slice"), "slice.phase"),
-            _sct(_field(sl, "normal", "slice"), "slice.normal"),
+            _sct(_field(sl, "read", "slice"), "slice.read", unit=True),
+            _sct(_field(sl, "phase", "slice"), "slice.phase", unit=True),
+            _sct(_field(sl, "normal", "slice"), "slice.normal", unit=True),
             (
-                _finite(_field(spacing, "row", "slice.pixelSpacing"), "pixelSpacing.row"),
-                _finite(_field(spacing, "column", "slice.pixelSpacing"), "pixelSpacing.column"),
+                mm(_field(spacing, "row", "slice.pixelSpacing"), "pixelSpacing.row"),
+                mm(_field(spacing, "column", "slice.pixelSpacing"), "pixelSpacing.column"),
             ),
             (rows, cols),
-            _finite(sl.get("thickness", 5.0), "slice.thickness"),
+            mm(sl.get("thickness", 5.0) if isinstance(sl, dict) else None, "slice.thickness", 0),
         )
     frame_number = _count(value.get("frameNumber", 0), "value.frameNumber", 0, 2**63 - 1)
     return raw, scale, plane, frame_number

@@ -29,12 +29,14 @@ import pyigtl
 from pyigtl.messages import CRC64, MessageBase
 
 from .. import frames
-from ..errors import IgtlError
+from ..errors import FeedbackError, IgtlError
 from ..feedback.scanplane import ScanPlane
 
 __all__ = [
     "HEADER_BYTES",
     "DEFAULT_MAX_BODY_BYTES",
+    "parse_header",
+    "unpack_body",
     "read_message",
     "send_message",
     "IgtlClient",
@@ -75,6 +77,78 @@ def _recv_exact(sock: socket.socket, n: int, deadline: float | None) -> bytes:
     return bytes(buf)
 
 
+#: What pyigtl's unpacking can raise on a hostile body: struct.error (cut short), ValueError
+#: (a reshape that does not fit, text that is not UTF-8/ASCII), LookupError (an unknown scalar
+#: type), TypeError (its unknown-encoding path raises a string), NotImplementedError
+#: (subvolumes), ArithmeticError, AttributeError, RecursionError.
+_UNPACK_ERRORS = (
+    struct.error,
+    ValueError,
+    LookupError,
+    TypeError,
+    NotImplementedError,
+    ArithmeticError,
+    AttributeError,
+    RecursionError,
+)
+
+
+def parse_header(header: bytes) -> dict:
+    """pyigtl's header fields of a 58-byte header plus ``crc`` (the body's CRC-64); the type
+    and device name are checked (printable ASCII type, UTF-8 name) and the header version is
+    1 or 2. Raises ``IgtlError`` for anything else."""
+    if not isinstance(header, bytes | bytearray) or len(header) != HEADER_BYTES:
+        raise IgtlError(f"OpenIGTLink: expected a {HEADER_BYTES}-byte header, got {header[:80]!r}")
+    version, kind, name = _HEADER.unpack(header)[:3]
+    try:
+        fields = MessageBase.parse_header(bytes(header))
+    except (UnicodeDecodeError, struct.error, ValueError) as err:
+        raise IgtlError(
+            f"OpenIGTLink: unreadable header (type {kind!r}, device {name!r}): {err}; "
+            "expected an ASCII type and a UTF-8 device name"
+        ) from err
+    mtype = fields["message_type"]
+    if not mtype or not mtype.isascii() or not mtype.isprintable():
+        raise IgtlError(f"OpenIGTLink: expected a printable ASCII message type, got {kind!r}")
+    if version not in (1, 2):
+        raise IgtlError(
+            f"OpenIGTLink {mtype} {fields['device_name']!r}: header version {version}, expected "
+            "1 or 2"
+        )
+    fields["crc"] = _HEADER.unpack(header)[6]
+    return fields
+
+
+def unpack_body(fields: dict, body: bytes):
+    """The pyigtl message of a header's ``fields`` and its ``body`` (None for a type pyigtl
+    does not know), its CRC checked and its numbers finite (a TRANSFORM's matrix, an IMAGE's
+    matrix and float pixels, POINT positions). Raises ``IgtlError`` for anything else."""
+    what = f"OpenIGTLink {fields['message_type']} {fields['device_name']!r}"
+    if len(body) != fields["body_size"]:
+        raise IgtlError(f"{what}: body of {len(body)} bytes, the header says {fields['body_size']}")
+    if "crc" in fields and CRC64(body) != fields["crc"]:
+        raise IgtlError(f"{what}: CRC mismatch")
+    message = MessageBase.create_message(fields["message_type"])
+    if message is None:
+        return None
+    try:
+        message.unpack(fields, body)
+        arrays = [
+            (attr, np.asarray(getattr(message, attr), dtype=float))
+            for attr in ("matrix", "ijk_to_world_matrix", "positions", "quaternions")
+            if getattr(message, attr, None) is not None
+        ]
+        image = getattr(message, "image", None)
+        if image is not None and np.asarray(image).dtype.kind == "f":
+            arrays.append(("image", np.asarray(image)))
+    except _UNPACK_ERRORS as err:
+        raise IgtlError(f"{what}: unreadable body: {err.__class__.__name__}: {err}") from err
+    for attr, values in arrays:
+        if not np.all(np.isfinite(values)):
+            raise IgtlError(f"{what}: {attr} holds non-finite values (NaN or inf): refused")
+    return message
+
+
 def read_message(
     sock: socket.socket,
     timeout_s: float | None = None,
@@ -83,8 +157,10 @@ def read_message(
     """The next message on ``sock`` (a pyigtl message; None for a type pyigtl does not know),
     or ``TimeoutError`` when none starts within ``timeout_s`` (nothing consumed then).
 
-    Raises ``IgtlError`` for a body over ``max_body_bytes`` (before reading it), a CRC
-    mismatch, or a closed connection.
+    Raises ``IgtlError`` for a body over ``max_body_bytes`` (before reading it), a header or
+    body that cannot be read (``parse_header``, ``unpack_body``: a CRC mismatch, non-finite
+    numbers included), a stall mid-message, or a closed connection; nothing else for what the
+    peer sends.
     """
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     first = _recv_exact(sock, 1, deadline)  # the only wait that may time out quietly
@@ -92,8 +168,7 @@ def read_message(
         header = first + _recv_exact(sock, HEADER_BYTES - 1, time.monotonic() + _STALL_S)
     except TimeoutError as err:
         raise IgtlError(f"OpenIGTLink: header stalled for {_STALL_S} s mid-message") from err
-    fields = MessageBase.parse_header(header)
-    crc = _HEADER.unpack(header)[6]
+    fields = parse_header(header)
     size = fields["body_size"]
     if size > max_body_bytes:
         raise IgtlError(
@@ -105,21 +180,7 @@ def read_message(
         body = _recv_exact(sock, size, time.monotonic() + _STALL_S + size / 1e7)
     except TimeoutError as err:
         raise IgtlError(f"OpenIGTLink: body of {size} bytes stalled mid-message") from err
-    if CRC64(body) != crc:
-        raise IgtlError(
-            f"OpenIGTLink {fields['message_type']} {fields['device_name']!r}: CRC mismatch"
-        )
-    message = MessageBase.create_message(fields["message_type"])
-    if message is None:
-        return None
-    try:
-        message.unpack(fields, body)
-    except (struct.error, ValueError, KeyError, NotImplementedError) as err:
-        raise IgtlError(
-            f"OpenIGTLink {fields['message_type']} {fields['device_name']!r}: unreadable body: "
-            f"{err}"
-        ) from err
-    return message
+    return unpack_body(fields, body)
 
 
 def send_message(sock: socket.socket, message, timeout_s: float = 2.0) -> None:
@@ -160,26 +221,41 @@ def image_message(pixels, plane: ScanPlane, device_name: str = "IMAGE_0"):
 
 
 def plane_from_image(message) -> ScanPlane:
-    """The ``ScanPlane`` (PCS) of a single-slice IMAGE message in RAS."""
+    """The ``ScanPlane`` (PCS) of a single-slice IMAGE message in RAS.
+
+    Raises ``IgtlError`` for a message that is not that: not an IMAGE, not RAS, not one slice,
+    a matrix that is not finite, with a zero spacing, or whose axes are not orthogonal (more
+    than 0.01 rad off: float32 on the wire is far closer)."""
+    name = getattr(message, "device_name", "?")
+    if not isinstance(message, pyigtl.ImageMessage) or message.image is None:
+        raise IgtlError(f"{name!r}: expected an IMAGE message, got {type(message).__name__}")
     if message.world_coordinate_system != "ras":
-        raise IgtlError(
-            f"IMAGE {message.device_name!r}: expected RAS, got {message.world_coordinate_system}"
-        )
+        raise IgtlError(f"IMAGE {name!r}: expected RAS, got {message.world_coordinate_system}")
     m = np.asarray(message.ijk_to_world_matrix, dtype=float)
     image = np.asarray(message.image)
-    if image.ndim != 3 or image.shape[0] != 1:
-        raise IgtlError(f"IMAGE {message.device_name!r}: expected one slice, got {image.shape}")
+    if image.ndim != 3 or image.shape[0] != 1 or min(image.shape) < 1:
+        raise IgtlError(f"IMAGE {name!r}: expected one slice, got {image.shape}")
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise IgtlError(f"IMAGE {name!r}: expected a finite (4, 4) ijk -> RAS matrix, got {m}")
     rows, cols = image.shape[1:]
     spacing = np.linalg.norm(m[:3, :3], axis=0)
-    read, phase, normal = (frames.lps_from_ras(m[:3, i] / spacing[i]) for i in range(3))
+    if not np.all(spacing > 1e-9):
+        raise IgtlError(f"IMAGE {name!r}: expected a non-zero spacing on i, j, k, got {spacing}")
+    axes = m[:3, :3] / spacing
+    if np.max(np.abs(axes.T @ axes - np.eye(3))) > 0.01:
+        raise IgtlError(f"IMAGE {name!r}: the ijk -> RAS axes are not orthogonal: {m[:3, :3]}")
+    read, phase, normal = (frames.lps_from_ras(axes[:, i]) for i in range(3))
     p00 = frames.lps_from_ras(m[:3, 3])
     centre = p00 + (cols - 1) / 2 * spacing[0] * read + (rows - 1) / 2 * spacing[1] * phase
     # float32 on the wire: re-orthonormalise before building the plane
-    u, _, vt = np.linalg.svd(np.stack([read, phase, normal], 1))
-    r = u @ vt
-    return ScanPlane(
-        centre, r[:, 0], r[:, 1], r[:, 2], (spacing[1], spacing[0]), (rows, cols), spacing[2]
-    )
+    try:
+        u, _, vt = np.linalg.svd(np.stack([read, phase, normal], 1))
+        r = u @ vt
+        return ScanPlane(
+            centre, r[:, 0], r[:, 1], r[:, 2], (spacing[1], spacing[0]), (rows, cols), spacing[2]
+        )
+    except (np.linalg.LinAlgError, FeedbackError, ValueError) as err:
+        raise IgtlError(f"IMAGE {name!r}: not a slice geometry: {err}") from err
 
 
 def calibration_message(rbf_from_pcs, device_name: str = "CALIBRATION"):
@@ -221,9 +297,12 @@ class IgtlClient:
     host, port : the server (the scanner bridge or the twin; 18944 by default).
     timeout_s : connect and send timeout, and the default receive timeout.
     max_body_bytes : the largest body read (checked before allocating).
+    max_names : ``latest`` keeps the newest message of at most this many device names (the
+        least recently heard dropped first), so a peer cannot grow it without bound.
 
     ``wait_for(device_name, timeout_s)`` returns the next message of that name, keeping the
-    others in ``latest`` (newest per name).
+    others in ``latest`` (newest per name). Whatever the peer sends, it returns a message or
+    raises ``IgtlError``.
     """
 
     def __init__(
@@ -232,10 +311,12 @@ class IgtlClient:
         port: int = 18944,
         timeout_s: float = 2.0,
         max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+        max_names: int = 64,
     ):
         self.host, self.port = host, int(port)
         self.timeout_s = timeout_s
         self.max_body_bytes = max_body_bytes
+        self.max_names = max(1, int(max_names))
         self.latest: dict[str, object] = {}
         try:
             self._sock = socket.create_connection((host, self.port), timeout=timeout_s)
@@ -245,7 +326,7 @@ class IgtlClient:
     def send(self, message) -> None:
         try:
             send_message(self._sock, message, self.timeout_s)
-        except OSError as err:
+        except (OSError, struct.error, ValueError) as err:
             raise IgtlError(f"OpenIGTLink send {message.device_name!r}: {err}") from err
 
     def wait_for(self, device_name: str, timeout_s: float | None = None):
@@ -263,9 +344,17 @@ class IgtlClient:
                     f"OpenIGTLink: no {device_name!r} from {self.host}:{self.port} within "
                     f"{timeout_s} s"
                 ) from err
+            except OSError as err:  # reset by the peer, say
+                raise IgtlError(
+                    f"OpenIGTLink: the link to {self.host}:{self.port} failed waiting for "
+                    f"{device_name!r}: {err}"
+                ) from err
             if message is None:
                 continue
+            self.latest.pop(message.device_name, None)  # newest last
             self.latest[message.device_name] = message
+            while len(self.latest) > self.max_names:
+                self.latest.pop(next(iter(self.latest)))
             if message.device_name == device_name:
                 return message
 

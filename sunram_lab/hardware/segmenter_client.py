@@ -65,53 +65,82 @@ def encode_request(request_id: int, pixels, spacing_mm, hint=None) -> bytes:
     return (json.dumps(msg, separators=(",", ":")) + "\n").encode("utf-8")
 
 
+def _finite(v) -> float | None:
+    """``v`` as a finite float, or None (bool, not a number, NaN, ±inf, an int beyond float)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        x = float(v)
+    except OverflowError:
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _clip(value, n: int = 80) -> str:
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long to print
+        return "an integer too long to print"
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
 def _point(value, name: str) -> np.ndarray:
-    if (
-        not isinstance(value, list)
-        or len(value) != 2
-        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        or not all(math.isfinite(v) for v in value)
-    ):
+    xs = [_finite(v) for v in value] if isinstance(value, list) and len(value) == 2 else None
+    if xs is None or None in xs:
         raise SegmenterError(
-            f"reply: {name} must be [row, col] with two finite numbers, got {value!r}"
+            f"reply: {name} must be [row, col] with two finite numbers, got {_clip(value)}"
         )
-    return np.array(value, dtype=float)
+    return np.array(xs, dtype=float)
+
+
+def _load_line(line: bytes, what: str) -> dict:
+    """One reply line as a JSON object; ``SegmenterError`` for anything else (not UTF-8, not
+    JSON, an integer too long to read, nesting deeper than the parser's stack, not an object)."""
+    try:
+        msg = json.loads(bytes(line).decode("utf-8"))
+    except (TypeError, ValueError, RecursionError) as err:  # JSONDecodeError, UnicodeDecodeError
+        raise SegmenterError(
+            f"{what}: expected one JSON object per line, got {bytes(line)[:80]!r}: "
+            f"{err.__class__.__name__}: {_clip(str(err), 120)}"
+        ) from err
+    if not isinstance(msg, dict):
+        raise SegmenterError(f"{what}: expected a JSON object, got {type(msg).__name__}")
+    return msg
 
 
 def decode_reply(line: bytes, request_id: int) -> NeedleSegment | None:
     """The ``NeedleSegment`` (or None) of one reply line; ``SegmenterError`` unless the line is
-    exactly the documented format for ``request_id``."""
-    try:
-        msg = json.loads(line.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise SegmenterError(
-            f"reply: expected one JSON object per line, got {line[:80]!r}: {err}"
-        ) from err
-    if not isinstance(msg, dict):
-        raise SegmenterError(f"reply: expected a JSON object, got {type(msg).__name__}")
-    if msg.get("id") != request_id:
-        raise SegmenterError(f"reply: expected id {request_id}, got {msg.get('id')!r}")
+    exactly the documented format for ``request_id``, and no other exception, whatever the
+    line holds."""
+    msg = _load_line(line, "reply")
+    rid = msg.get("id")
+    if isinstance(rid, bool) or not isinstance(rid, int) or rid != request_id:
+        raise SegmenterError(f"reply: expected id {request_id}, got {_clip(rid)}")
     status = msg.get("status")
     if status == "error":
+        text = msg.get("message", "(no message)")
         raise SegmenterError(
             f"segmentation service refused request {request_id}: "
-            f"{msg.get('message', '(no message)')}"
+            f"{text if isinstance(text, str) else _clip(text)}"[:500]
         )
     if status != "ok":
-        raise SegmenterError(f"reply: status must be 'ok' or 'error', got {status!r}")
+        raise SegmenterError(f"reply: status must be 'ok' or 'error', got {_clip(status)}")
     if "needle" not in msg:
         raise SegmenterError("reply: missing 'needle' (an object, or null for no needle)")
     needle = msg["needle"]
     if needle is None:
         return None
     if not isinstance(needle, dict):
-        raise SegmenterError(f"reply: 'needle' must be an object or null, got {needle!r}")
+        raise SegmenterError(f"reply: 'needle' must be an object or null, got {_clip(needle)}")
     tip = _point(needle.get("tip_px"), "needle.tip_px")
     base = _point(needle.get("base_px"), "needle.base_px")
-    conf = needle.get("confidence")
-    if not isinstance(conf, int | float) or isinstance(conf, bool) or not 0.0 <= conf <= 1.0:
-        raise SegmenterError(f"reply: needle.confidence must be a number in [0, 1], got {conf!r}")
-    return NeedleSegment(tip_px=tip, base_px=base, confidence=float(conf))
+    conf = _finite(needle.get("confidence"))
+    if conf is None or not 0.0 <= conf <= 1.0:
+        raise SegmenterError(
+            f"reply: needle.confidence must be a number in [0, 1], "
+            f"got {_clip(needle.get('confidence'))}"
+        )
+    return NeedleSegment(tip_px=tip, base_px=base, confidence=conf)
 
 
 class SegmenterClient:
@@ -195,12 +224,11 @@ class SegmenterClient:
         line = self._call(
             (json.dumps({"version": PROTOCOL_VERSION, "id": rid, "type": "ping"}) + "\n").encode()
         )
-        try:
-            msg = json.loads(line)
-        except json.JSONDecodeError as err:
-            raise SegmenterError(f"ping reply: expected a JSON object, got {line[:80]!r}") from err
-        if not isinstance(msg, dict) or msg.get("id") != rid or msg.get("status") != "ok":
-            raise SegmenterError(f"ping reply: expected id {rid} and status 'ok', got {msg!r}")
+        msg = _load_line(line, "ping reply")
+        if msg.get("id") != rid or msg.get("status") != "ok":
+            raise SegmenterError(
+                f"ping reply: expected id {rid} and status 'ok', got {_clip(msg)}"
+            )
         return msg
 
     def _take_id(self) -> int:

@@ -158,6 +158,8 @@ def decode(raw: bytes) -> Frame | BadFrame:
 class FrameReader:
     """Finds frames in a byte stream: ``feed(bytes)`` returns the frames and bad frames found.
 
+    Whatever bytes arrive, ``feed`` returns only ``Frame`` and ``BadFrame`` items and raises
+    nothing (a hypothesis property in the suite), and the next good frame is found.
     Bytes before an STX are dropped (counted in ``skipped_bytes``). A frame whose ETX is in
     place but whose CRC (or kind) fails is dropped whole and reported once. Without its ETX
     the framing is lost: the search restarts one byte past the STX, and further bad frames are not

@@ -5,7 +5,7 @@ from __future__ import annotations
 import struct
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sunram_lab.errors import ControllerError
@@ -35,11 +35,13 @@ def test_layout_byte_by_byte():
     assert struct.unpack(">H", raw[24:26])[0] == wire.crc16_ccitt(raw[1:24])
 
 
+@settings(derandomize=True, max_examples=200, deadline=None)
 @given(frames)
 def test_round_trip(frame):
     assert wire.decode(wire.encode(frame)) == frame
 
 
+@settings(derandomize=True, max_examples=200, deadline=None)
 @given(frames, st.integers(1, 25), st.integers(1, 255))
 def test_any_flipped_byte_is_caught(frame, index, flip):
     raw = bytearray(wire.encode(frame))
@@ -95,3 +97,11 @@ def test_rejected_frames(kwargs, match):
 def test_decode_needs_a_whole_frame():
     with pytest.raises(ControllerError, match="27 bytes"):
         wire.decode(b"\x02abc")
+
+
+def test_the_errors_of_the_wire_are_link_errors():
+    from sunram_lab.errors import DeviceError, LinkError
+
+    with pytest.raises(LinkError, match="27 bytes") as err:
+        wire.decode(b"\x02")
+    assert isinstance(err.value, DeviceError) and ControllerError is LinkError
