@@ -222,7 +222,9 @@ def _finite(value, path: str) -> float:
     try:
         x = float(value)
     except OverflowError:
-        raise _Bad(f"{path}: expected a finite number, got an integer of {value.bit_length()} bits")
+        raise _Bad(
+            f"{path}: expected a finite number, got an int of {value.bit_length()} bits"
+        ) from None
     if not np.isfinite(x):
         raise _Bad(f"{path}: expected a finite number, got {x}")
     return x
@@ -287,8 +289,10 @@ def parse_image_message(text) -> tuple[np.ndarray, float, ScanPlane | None, int]
     (characters outside the alphabet are refused, not skipped, so damage cannot shorten the
     data unseen) or whose length is not ``rows × columns`` 16-bit values, a missing field, a
     field of the wrong type, or a number that is not finite (NaN, ±inf, 1e400), a count that is
-    not a whole number in range (rows and columns in 1..``MAX_IMAGE_SIDE``, frameNumber ≥ 0)
-    or a scale ≤ 0: such a message is never turned into a frame.
+    not a whole number in range (rows and columns in 1..``MAX_IMAGE_SIDE``, frameNumber ≥ 0),
+    a scale outside ``SCALE_RANGE``, a slice centre beyond ±``MAX_PCS_MM``, read / phase /
+    normal that are not unit vectors, or spacings and thickness outside (0, ``MAX_SPACING_MM``]:
+    such a message is never turned into a frame.
     """
     try:
         msg = json.loads(text)
@@ -335,8 +339,7 @@ def _read_image(msg: dict, name: str, number: int | None):
         data = base64.b64decode(encoded, validate=True)
     except (binascii.Error, ValueError) as err:
         raise ImageMessageError(
-            f"image stream: {name} is unreadable: its pixel data is not base64 ({err}): "
-            "discarded",
+            f"image stream: {name} is unreadable: its pixel data is not base64 ({err}): discarded",
             number,
         ) from err
     if len(data) != 2 * rows * cols:
@@ -559,9 +562,7 @@ class AccessiClient:
     def _value(reply: dict, path: str, kind, what: str):
         value = reply.get("value")
         if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
-            raise ScannerError(
-                f"Access-i {path}: expected value to be {what}, got {_clip(value)}"
-            )
+            raise ScannerError(f"Access-i {path}: expected value to be {what}, got {_clip(value)}")
         return value
 
     def is_active(self) -> bool:
@@ -570,7 +571,9 @@ class AccessiClient:
 
     def register(self) -> str:
         path = "authorization/register"
-        reply = self.call(path, {"license": self.settings.licence, "name": self.settings.client_name})
+        reply = self.call(
+            path, {"license": self.settings.licence, "name": self.settings.client_name}
+        )
         sid = reply.get("sessionId")
         if not isinstance(sid, str) or not sid or len(sid) > 256 or not sid.isprintable():
             raise ScannerError(

@@ -226,9 +226,7 @@ class SegmenterClient:
         )
         msg = _load_line(line, "ping reply")
         if msg.get("id") != rid or msg.get("status") != "ok":
-            raise SegmenterError(
-                f"ping reply: expected id {rid} and status 'ok', got {_clip(msg)}"
-            )
+            raise SegmenterError(f"ping reply: expected id {rid} and status 'ok', got {_clip(msg)}")
         return msg
 
     def _take_id(self) -> int:

@@ -19,7 +19,9 @@ pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
 
 def _moves(sim):
-    return [f for f in sim.frames_received if isinstance(f, wire.Frame) and f.kind == wire.Kind.MOVE]
+    return [
+        f for f in sim.frames_received if isinstance(f, wire.Frame) and f.kind == wire.Kind.MOVE
+    ]
 
 
 def test_every_controller_failure_is_a_link_error_with_a_reason(tmp_path):

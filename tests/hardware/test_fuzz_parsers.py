@@ -110,9 +110,6 @@ def mutated_json(draw, valid):
     path, old = draw(st.sampled_from(paths))
     how = draw(st.sampled_from(["replace", "delete", "nest"]))
     if how == "delete" and path:
-        parent = _replace(valid, (), valid)
-        for p in path[:-1]:
-            parent = parent[p]
         out = json.loads(json.dumps(valid))
         target = out
         for p in path[:-1]:
@@ -268,9 +265,7 @@ def test_igtl_read_message_on_a_socket_gives_a_message_or_an_igtl_error(pair):
 
 
 def _igtl(kind: bytes, name: bytes, body: bytes, version: int = 1) -> bytes:
-    header = struct.pack(
-        "> H 12s 20s II Q Q", version, kind, name, 0, 0, len(body), CRC64(body)
-    )
+    header = struct.pack("> H 12s 20s II Q Q", version, kind, name, 0, 0, len(body), CRC64(body))
     return header + body
 
 
@@ -565,7 +560,7 @@ def test_a_malformed_rest_reply_is_named(scanner, reply, call, match):
     client = scanner.client()
     try:
         with pytest.raises(ScannerError, match=match):
-            (lambda: client.call("x")) () if call == "call" else getattr(client, call)()
+            (lambda: client.call("x"))() if call == "call" else getattr(client, call)()
     finally:
         client.close()
 
@@ -574,7 +569,7 @@ def test_a_deeply_nested_or_oversized_reply_is_named(scanner):
     client = scanner.client(max_reply_bytes=100_000)
     try:
         scanner.body = b"[" * 40_000 + b"]" * 40_000
-        with pytest.raises(ScannerError, match="x: expected a JSON reply, got 80000 bytes .*RecursionError"):
+        with pytest.raises(ScannerError, match="x: expected a JSON reply, got 80000 .*Recursion"):
             client.call("x")
         scanner.body = b'{"a": "' + b"x" * 200_000 + b'"}'
         with pytest.raises(ScannerError, match="a reply of 200009 bytes is over the cap of 100000"):
