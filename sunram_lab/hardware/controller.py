@@ -42,6 +42,13 @@ import time
 import numpy as np
 import serial
 
+try:
+    import termios
+
+    _TERMIOS_ERRORS: tuple = (termios.error,)
+except ImportError:  # not POSIX
+    _TERMIOS_ERRORS = ()
+
 from ..errors import ControllerError, LinkError
 from ..robot.model import SUNRAM7, RobotModel
 from . import wire
@@ -145,6 +152,10 @@ class ControllerSettings:
 
 
 _RETRYABLE = ("CHECKSUM", "MALFORMED", "BUSY")
+#: What a port can raise when its device goes away: pyserial's own error, the OS's, and
+#: termios.error (not an OSError) from ``flush`` / ``reset_input_buffer`` / ``open`` on a
+#: vanished tty.
+_PORT_ERRORS = (serial.SerialException, OSError, *_TERMIOS_ERRORS)
 
 
 def _reason_name(code: int) -> str:
@@ -221,7 +232,7 @@ class Controller:
                 write_timeout=self.settings.write_timeout_s,
                 exclusive=True,
             )
-        except (serial.SerialException, OSError, ValueError) as err:
+        except (*_PORT_ERRORS, ValueError) as err:
             raise LinkError(
                 f"cannot open the controller port {self.port}: {err}; check the cable, that no "
                 "other program holds the port, and the device name",
@@ -236,7 +247,7 @@ class Controller:
         if ser is not None:
             try:
                 ser.close()
-            except (serial.SerialException, OSError):
+            except _PORT_ERRORS:
                 pass
 
     def __enter__(self) -> Controller:
@@ -258,7 +269,7 @@ class Controller:
         try:
             self._ser.write(wire.encode(frame))
             self._ser.flush()
-        except (serial.SerialException, OSError) as err:
+        except _PORT_ERRORS as err:
             raise self._lost("unplugged", f"write failed: {err}") from err
         self.sent.append(frame)
         self._last_write = time.monotonic()
@@ -278,7 +289,7 @@ class Controller:
                 return None
             try:
                 data = self._ser.read(max(1, self._ser.in_waiting))
-            except (serial.SerialException, OSError) as err:
+            except _PORT_ERRORS as err:
                 raise self._lost("unplugged", f"read failed: {err}") from err
             if data:
                 self._pending.extend(self._reader.feed(data))
@@ -294,7 +305,7 @@ class Controller:
             try:
                 self._ser.write(wire.encode(wire.Frame(wire.Kind.STOP, self._next_seq())))
                 self._ser.flush()
-            except (serial.SerialException, OSError):
+            except _PORT_ERRORS:
                 pass
         if reason == "unplugged":
             self.close()
@@ -341,7 +352,7 @@ class Controller:
         self.open()
         try:
             self._ser.reset_input_buffer()
-        except (serial.SerialException, OSError) as err:
+        except _PORT_ERRORS as err:
             raise self._lost("unplugged", f"reset failed: {err}") from err
         self._reader.clear()
         self._pending = []
