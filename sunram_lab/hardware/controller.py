@@ -14,7 +14,8 @@ One set-point, one exchange::
 A move longer than one cycle's steps is split into per-cycle set-points, straight in step
 space (``split_move``), each with its own exchange; the first failure ends the move.
 
-Failures end the same way: a ``LinkError`` whose ``reason`` says what happened ("unplugged",
+Failures end the same way: a ``LinkError`` (``errors.LinkError``, the same class as
+``ControllerError``, a ``DeviceError``) whose ``reason`` says what happened ("unplugged",
 "no_ack", "nack_storm", "nack", "done_timeout"), with ``last_acknowledged_steps`` (the position the
 board last reported in an ACK, DONE or report), after a best-effort STOP frame. From then on
 ``move_to`` refuses (``synchronised`` is False) until ``resync()`` has reopened the port if
@@ -41,7 +42,14 @@ import time
 import numpy as np
 import serial
 
-from ..errors import ControllerError
+try:
+    import termios
+
+    _TERMIOS_ERRORS: tuple = (termios.error,)
+except ImportError:  # not POSIX
+    _TERMIOS_ERRORS = ()
+
+from ..errors import ControllerError, LinkError
 from ..robot.model import SUNRAM7, RobotModel
 from . import wire
 from .guard import GuardLimits, guard_setpoint, guard_target
@@ -144,6 +152,10 @@ class ControllerSettings:
 
 
 _RETRYABLE = ("CHECKSUM", "MALFORMED", "BUSY")
+#: What a port can raise when its device goes away: pyserial's own error, the OS's, and
+#: termios.error (not an OSError) from ``flush`` / ``reset_input_buffer`` / ``open`` on a
+#: vanished tty.
+_PORT_ERRORS = (serial.SerialException, OSError, *_TERMIOS_ERRORS)
 
 
 def _reason_name(code: int) -> str:
@@ -151,24 +163,6 @@ def _reason_name(code: int) -> str:
         return wire.NackReason(code).name
     except ValueError:
         return f"code {code}"
-
-
-class LinkError(ControllerError):
-    """The link to the board failed; the robot was told to stop and moves are refused until
-    ``Controller.resync()``.
-
-    Attributes
-    ----------
-    reason : "unplugged", "no_ack", "nack_storm", "nack" or "done_timeout".
-    last_acknowledged_steps : (5,) int64 library steps the board last reported, or None.
-    """
-
-    def __init__(self, message: str, reason: str, last_acknowledged_steps):
-        super().__init__(message)
-        self.reason = reason
-        self.last_acknowledged_steps = (
-            None if last_acknowledged_steps is None else np.array(last_acknowledged_steps)
-        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -238,10 +232,12 @@ class Controller:
                 write_timeout=self.settings.write_timeout_s,
                 exclusive=True,
             )
-        except (serial.SerialException, OSError, ValueError) as err:
-            raise ControllerError(
+        except (*_PORT_ERRORS, ValueError) as err:
+            raise LinkError(
                 f"cannot open the controller port {self.port}: {err}; check the cable, that no "
-                "other program holds the port, and the device name"
+                "other program holds the port, and the device name",
+                "unplugged",
+                self.position_steps,
             ) from err
         self._reader.clear()
 
@@ -251,7 +247,7 @@ class Controller:
         if ser is not None:
             try:
                 ser.close()
-            except (serial.SerialException, OSError):
+            except _PORT_ERRORS:
                 pass
 
     def __enter__(self) -> Controller:
@@ -273,7 +269,7 @@ class Controller:
         try:
             self._ser.write(wire.encode(frame))
             self._ser.flush()
-        except (serial.SerialException, OSError) as err:
+        except _PORT_ERRORS as err:
             raise self._lost("unplugged", f"write failed: {err}") from err
         self.sent.append(frame)
         self._last_write = time.monotonic()
@@ -293,7 +289,7 @@ class Controller:
                 return None
             try:
                 data = self._ser.read(max(1, self._ser.in_waiting))
-            except (serial.SerialException, OSError) as err:
+            except _PORT_ERRORS as err:
                 raise self._lost("unplugged", f"read failed: {err}") from err
             if data:
                 self._pending.extend(self._reader.feed(data))
@@ -309,12 +305,12 @@ class Controller:
             try:
                 self._ser.write(wire.encode(wire.Frame(wire.Kind.STOP, self._next_seq())))
                 self._ser.flush()
-            except (serial.SerialException, OSError):
+            except _PORT_ERRORS:
                 pass
         if reason == "unplugged":
             self.close()
         stopped = "" if reason == "unplugged" else "stop sent, "
-        last = self.last_acknowledged_steps
+        last = self.position_steps
         where = "unknown" if last is None else str(last.tolist())
         return LinkError(
             f"controller link on {self.port}: {detail}; {stopped}last acknowledged position "
@@ -356,7 +352,7 @@ class Controller:
         self.open()
         try:
             self._ser.reset_input_buffer()
-        except (serial.SerialException, OSError) as err:
+        except _PORT_ERRORS as err:
             raise self._lost("unplugged", f"reset failed: {err}") from err
         self._reader.clear()
         self._pending = []
@@ -375,20 +371,24 @@ class Controller:
         """The guard's verdict on a final set-point from the current position (raises
         ``GuardError``); nothing is sent."""
         if self.last_acknowledged_steps is None:
-            raise ControllerError("the position is unknown: call resync() first")
+            raise LinkError("the position is unknown: call resync() first", "unsynchronised")
         return guard_target(target_steps, self.last_acknowledged_steps, self.limits)
 
     def move_to(self, target_steps) -> MoveResult:
         """Move to the absolute set-point ``target_steps`` (5,) int library steps.
 
-        Raises ``GuardError`` (nothing sent) for a set-point the guard refuses, ``LinkError``
-        when the link fails (stop sent; refuses further moves until ``resync``), and
-        ``ControllerError`` when not synchronised.
+        ``target_steps`` is checked by the guard as given (a float that is not whole steps,
+        NaN or inf is refused, never rounded or cast first). Raises ``GuardError`` (nothing
+        sent) for a set-point the guard refuses, ``LinkError`` when the link fails (stop sent;
+        refuses further moves until ``resync``), and ``LinkError`` (``reason``
+        "unsynchronised") when not synchronised.
         """
         if not self.synchronised or self.last_acknowledged_steps is None:
-            raise ControllerError(
+            raise LinkError(
                 "the controller is not synchronised (a lost link or a fresh start): call resync() "
-                "to read the position before moving"
+                "to read the position before moving",
+                "unsynchronised",
+                self.position_steps,
             )
         t0 = time.monotonic()
         target = self.check(target_steps)
