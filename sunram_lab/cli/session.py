@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import SessionError, SunramError
-from ..session.devices import DeviceFault
+from ..session.devices import DeviceFault, Interrupted
 from ..session.lab import (
     PACES,
     LabConfig,
@@ -21,7 +23,7 @@ from ..session.lab import (
     twin_lesion_pcs_mm,
     twin_truth,
 )
-from ..session.log import EventLog, read_events
+from ..session.log import LOG_NAME, EventLog, read_events
 from ..session.procedure import Session, SessionSettings, phase_times
 
 __all__ = ["HELP", "EXIT_CODES", "add_arguments", "run", "THESIS_KEYS"]
@@ -33,8 +35,12 @@ EXIT_CODES = {
     "without a plan)",
     3: "refused before anything moved (calibration residual too large, target unreachable, an "
     "input missing): the message says which",
-    4: "stopped safely after a device fault (robot holding or retracted, scanner released): the "
-    "message says what happened and what to do; continue with --resume LOG",
+    4: "stopped safely after a device fault or an internal error (robot holding or retracted, "
+    "scanner released, the traceback in the log): the message says what happened and what to "
+    "do; continue with --resume LOG",
+    130: "stopped by SIGINT after a safe stop (STOP sent, robot holding, scanner released, the "
+    "twin stopped)",
+    143: "stopped by SIGTERM, as for SIGINT",
 }
 
 #: the thesis's numbers the phase times are shown beside (III-5)
@@ -94,13 +100,13 @@ def _fmt_min(seconds: float) -> str:
     return f"{m}:{s:02d}"
 
 
-def _result(session: Session, status: str, message: str | None) -> dict:
-    events = read_events(session.log.folder)
+def _result(log: EventLog, session: Session | None, status: str, message: str | None) -> dict:
+    events = read_events(log.folder)
     cfg = next((e for e in events if e["kind"] == "config"), {})
     twin = cfg.get("twin")
-    final = session.estimated_tip_error_mm
+    final = None if session is None else session.estimated_tip_error_mm
     source = "estimate"
-    if twin and session.plan is not None and session.loop is not None:
+    if twin and session is not None and session.plan is not None and session.loop is not None:
         # the physical tip when the loop ended (before the post-operative retraction)
         ends = [
             i
@@ -116,14 +122,15 @@ def _result(session: Session, status: str, message: str | None) -> dict:
         for e in events
         if e["kind"] == "wire" and e.get("direction") == "tx" and e.get("frame") == "MOVE"
     )
+    loop = None if session is None else session.loop
     return {
         "final_tip_error_mm": final,
-        "estimated_tip_error_mm": session.estimated_tip_error_mm,
+        "estimated_tip_error_mm": None if session is None else session.estimated_tip_error_mm,
         "tip_error_source": source,
-        "reinsertions": None if session.loop is None else int(session.loop.reinsertions),
+        "reinsertions": None if loop is None else int(loop.reinsertions),
         "phases": phase_times(events),
         "robot_cycles": cycles,
-        "log": str(session.log.folder),
+        "log": str(log.folder),
         "events": len(events),
         "status": status,
         "message": message,
@@ -162,48 +169,153 @@ def _scan_phase(log: EventLog, folder: Path, seed: int, pace: str) -> Path:
     return scan
 
 
-def run(args) -> int:  # noqa: C901 - one procedure, its branches are its exits
-    """Start or resume a session, run its remaining phases, print the result."""
+class _Signals:
+    """SIGINT and SIGTERM raise ``Interrupted`` (once: a second signal during the safe stop is
+    noted and ignored, so the stop completes); the previous handlers come back on exit."""
+
+    NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
+
+    def __init__(self):
+        self.received: list[str] = []
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame):
+        name = self.NAMES.get(signum, str(signum))
+        self.received.append(name)
+        if len(self.received) == 1:
+            raise Interrupted(name, 128 + signum)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.NAMES:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
+def _fail(message: str, code: int = 2) -> int:
+    print(f"sunram-lab session: {message}", file=sys.stderr)
+    return code
+
+
+def run(args) -> int:
+    """Start or resume a session, run its remaining phases, print the result (``EXIT_CODES``);
+    SIGINT and SIGTERM end it with a safe stop (exit 130, 143), never a traceback."""
+    with _Signals() as signals:
+        state = {"twin_proc": None, "twin": None, "log": None}
+        try:
+            return _run(args, state)
+        except Interrupted as sig:
+            # outside a phase (connecting, the scan, between phases): nothing moves
+            log = state["log"]
+            if log is not None and not log.closed:
+                if not any(
+                    e["kind"] == "abort" and e.get("signal") for e in read_events(log.folder)
+                ):
+                    log.append("abort", phase="session", reason="interrupted", signal=sig.signal_name,
+                               action="none", message=f"stopped by {sig.signal_name}")
+                log.close()
+            twin_note = _stop_twin(state, "the session was stopped")
+            print(f"sunram-lab session: stopped by {sig.signal_name}{twin_note}", file=sys.stderr)
+            return sig.exit_code
+        finally:
+            if signals.received[1:]:
+                print(
+                    f"sunram-lab session: ignored {', '.join(signals.received[1:])} during the "
+                    "safe stop",
+                    file=sys.stderr,
+                )
+
+
+def _stop_twin(state: dict, why: str) -> str:
+    """Stop the session's twin (the one it started, or the one a log names once its identity is
+    checked); a note for the message ("" without a twin)."""
+    proc, twin = state.get("twin_proc"), state.get("twin")
+    if proc is not None:
+        alive = proc.alive()
+        proc.stop()
+        pid = proc.pid
+        return f"; {why}: its twin (pid {pid}) " + ("stopped" if alive else "was dead already")
+    if twin and twin.get("pid"):
+        problem = TwinProcess.check_identity(twin)
+        if problem is None:
+            TwinProcess.stop_pid(int(twin["pid"]))
+            return f"; {why}: its twin (pid {twin['pid']}) stopped"
+        return f"; {problem}"
+    return ""
+
+
+def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches are its exits
     twin_proc = None
     if args.resume is not None:
         folder = args.resume
         try:
             events = read_events(folder)
         except (FileNotFoundError, ValueError) as err:
-            print(f"sunram-lab session: {err}", file=sys.stderr)
-            return 2
-        cfg_event = next((e for e in events if e["kind"] == "config"), None)
-        if cfg_event is None:
-            print(f"sunram-lab session: {folder} records no devices to resume", file=sys.stderr)
-            return 2
-        config = LabConfig.from_dict(cfg_event)
+            return _fail(str(err))
+        configs = [e for e in events if e["kind"] == "config"]
+        if not configs:
+            return _fail(f"{folder} records no devices to resume")
+        if len(configs) > 1:
+            return _fail(
+                f"{folder} holds {len(configs)} sessions (a log folder reused): it cannot tell "
+                "which to resume; give each session its own --log folder"
+            )
+        cfg_event = configs[0]
+        try:
+            config = LabConfig.from_dict(cfg_event)
+        except SessionError as err:
+            return _fail(f"{folder}: {err}")
+        state["twin"] = config.twin
         pace = cfg_event.get("pace", "realtime")
+        if config.twin:
+            problem = TwinProcess.check_identity(config.twin)
+            if problem is not None:
+                return _fail(f"cannot resume {folder}: {problem}; start a new session")
+        if not any(e["kind"] == "plan" for e in events):
+            note = _stop_twin(state, "nothing had moved")
+            return _fail(
+                f"the log in {folder} holds no plan: the session died in its pre-operative "
+                f"phase; start it again (nothing had moved){note}"
+            )
         log = EventLog(folder)
+        state["log"] = log
     else:
         if not args.twin and args.config is None:
-            print("sunram-lab session: give --twin or --config FILE", file=sys.stderr)
-            return 2
+            return _fail("give --twin or --config FILE")
         pace = args.pace or ("fast" if args.twin else "realtime")
         if not args.twin and pace != "realtime":
-            print("sunram-lab session: the lab runs at --pace realtime only", file=sys.stderr)
-            return 2
+            return _fail("the lab runs at --pace realtime only")
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         folder = args.log or Path(f"sunram-session-{stamp}")
+        if (Path(folder) / LOG_NAME).exists():
+            return _fail(
+                f"{folder} already holds a session log ({LOG_NAME}); continue it with --resume "
+                f"{folder}, or give a new --log folder"
+            )
         try:
             config = None if args.twin else LabConfig.load(args.config)
         except SunramError as err:
-            print(f"sunram-lab session: {err}", file=sys.stderr)
-            return 2
+            return _fail(str(err))
         log = EventLog(folder)
-        try:
-            if args.twin:
-                twin_proc = TwinProcess(Path(folder) / "twin", args.seed, "thesis", pace)
-                twin_proc.start()
-                config = twin_proc.config()
-        except SunramError as err:
-            print(f"sunram-lab session: {err}", file=sys.stderr)
-            return 2
+        state["log"] = log
+        if args.twin:
+            twin_proc = TwinProcess(Path(folder) / "twin", args.seed, "thesis", pace)
+            state["twin_proc"] = twin_proc
+            try:
+                twin_proc.start()  # a signal meanwhile: start() stops it
+            except SunramError as err:
+                return _fail(str(err))
+            config = twin_proc.config()
         log.append("config", pace=pace, **config.to_dict())
+        if twin_proc is not None:
+            twin_proc.outlive()  # the log names it: from now on it outlives a crash
+        state["twin"] = config.twin
+    if config.insecure:
+        print(f"sunram-lab session: WARNING, Access-i {config.tls}", file=sys.stderr)
     twin = config.twin
     try:
         previous = None
@@ -219,10 +331,9 @@ def run(args) -> int:  # noqa: C901 - one procedure, its branches are its exits
         devices = open_devices(config, log, pace, previous)
     except SunramError as err:
         log.append("abort", phase="connect", message=str(err))
-        print(f"sunram-lab session: cannot connect: {err}", file=sys.stderr)
-        if twin_proc is not None:
-            twin_proc.stop()
-        return 2
+        log.close()
+        note = _stop_twin(state, "the procedure cannot go on")
+        return _fail(f"cannot connect: {err}{note}")
     status, message, code = "completed", None, 0
     session = None
     try:
@@ -232,8 +343,10 @@ def run(args) -> int:  # noqa: C901 - one procedure, its branches are its exits
                     log, devices.controller, devices.scanner, devices.segmenter
                 )
             except SessionError as err:
-                print(f"sunram-lab session: {err}", file=sys.stderr)
-                return 2
+                devices.close()
+                log.close()
+                note = _stop_twin(state, "the procedure cannot go on")
+                return _fail(f"{err}{note}")
             session.run()
         else:
             from ..studies.closed_loop import workspace_map
@@ -264,18 +377,35 @@ def run(args) -> int:  # noqa: C901 - one procedure, its branches are its exits
         status, message, code = "stopped safely", str(fault), 4
     except SessionError as err:
         status, message, code = "refused", str(err), 3
-    finally:
+    except Exception as err:  # noqa: BLE001 - outside a phase (the scan, the workspace map)
+        fault = Session.fault_of(err, "session")
+        log.append("abort", phase="session", device="session", reason="internal",
+                   action="none", message=str(fault), traceback=fault.traceback)
+        status, message, code = "stopped safely", str(fault), 4
+    except Interrupted:
         devices.close()
-    out = _result(session, status, message)
+        raise
+    devices.close()
+    out = _result(log, session, status, message)
     log.append("result", **{k: v for k, v in out.items() if k != "phases"}, phases=out["phases"])
     log.close()
-    if code != 4 and twin and twin.get("pid"):
-        # the session that finishes stops the twin it (or the session it resumed) started
-        TwinProcess.stop_pid(int(twin["pid"]), proc=twin_proc.proc if twin_proc else None)
-    elif code == 4 and twin:
-        out["message"] = (
-            f"{message}\nthe twin (pid {twin['pid']}) keeps running, holding the robot, for "
-            f"sunram-lab session --resume {folder}"
-        )
+    resumable = code == 4 and any(e["kind"] == "plan" for e in read_events(log.folder))
+    if twin and not resumable:
+        # the session that ends stops the twin it (or the session it resumed) started
+        note = _stop_twin(state, "the session ended")
+        if code != 0 and note:
+            out["message"] = f"{message}{note}"
+    elif twin:
+        alive = twin_proc.alive() if twin_proc else TwinProcess.check_identity(twin) is None
+        if alive:
+            out["message"] = (
+                f"{message}\nthe twin (pid {twin['pid']}) keeps running, holding the robot, for "
+                f"sunram-lab session --resume {folder}"
+            )
+        else:
+            out["message"] = (
+                f"{message}\nthe twin (pid {twin['pid']}) is dead (it exited or was killed): "
+                "the session cannot be resumed on it; start a new one"
+            )
     _print(out, args.json)
     return code

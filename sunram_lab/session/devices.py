@@ -12,7 +12,9 @@ the twin's, which speak the same protocols) and into the ``EventLog``:
     ``move_to(steps)``: a ``command`` event (fsynced) before anything is sent, the move through
     ``hardware.Controller`` (guard, per-cycle set-points, ACK/DONE), then a ``done`` event
     (fsynced) with the acknowledged steps; a failed link is a ``link_error`` event and a
-    ``DeviceFault`` that says what happened and what to do.
+    ``DeviceFault`` that says what happened and what to do. The set-point goes to the guard
+    as given, before any cast: one it refuses (a fraction, NaN, a limit) is a
+    ``guard_refused`` event and a ``DeviceFault`` (reason "guard"), nothing sent.
 ``AccessiScanner``
     ``acquire(plane)``: sets the slice when the plane changes (a ``slice`` event), waits for the
     newest frame, logs its geometry and timestamps (``frame``, pixels in the side file) and
@@ -21,7 +23,8 @@ the twin's, which speak the same protocols) and into the ``EventLog``:
     ``max_frame_age_s``, an unreadable one and a stalled stream are ``frame_rejected`` events;
     the loop discards such frames itself (it checks plane and age), and after
     ``max_bad_frames`` of them in a row the scanner is faulty: ``DeviceFault``. An unreadable
-    one (a corrupted image message, ``ImageMessageError``) never reaches the loop: the request
+    one (a corrupted image message: ``ImageMessageError``, or any decoder error of
+    ``DECODE_ERRORS`` the parser let through) never reaches the loop: the request
     returns no frame (``frame_missing``), and the fault's message names the frames of the run.
 ``LoggedSegmenter``
     the segmenter (``feedback.classical_segmenter`` or the segmentation service's client);
@@ -47,6 +50,7 @@ import serial
 
 from ..errors import (
     ControllerError,
+    GuardError,
     ImageMessageError,
     ScannerError,
     SegmenterError,
@@ -60,6 +64,8 @@ from ..hardware.controller import LinkError, steps_from_wire
 
 __all__ = [
     "DeviceFault",
+    "Interrupted",
+    "DECODE_ERRORS",
     "ReplayExhausted",
     "WireTap",
     "tapped_serial",
@@ -93,7 +99,26 @@ ADVICE = {
     "format is raw 16-bit and restart the real-time template at the console, then resume",
     "stalled": "the image stream stopped: check the real-time template still runs at the "
     "console, then resume",
+    "guard": "the joint guard refused the loop's set-point (nothing was sent; the board holds "
+    "its position): a fault of the planning or the loop, not of the robot; keep the log and "
+    "report it, then retract by hand or resume",
+    "internal": "an error inside sunram_lab (its traceback is in the log's abort event): keep "
+    "the log and report it; the robot was stopped, then resume or start again",
+    "interrupted": "the session was stopped by a signal; resume it (sunram-lab session --resume "
+    "LOG) or start again",
 }
+
+#: what a parser or decoder raises on a malformed message (besides the named errors): a
+#: message that raises one of them is unreadable, as an ``ImageMessageError`` is
+DECODE_ERRORS = (
+    ValueError,
+    TypeError,
+    KeyError,
+    IndexError,
+    OverflowError,
+    RecursionError,
+    UnicodeDecodeError,
+)
 
 
 class DeviceFault(SessionError):
@@ -112,6 +137,22 @@ class DeviceFault(SessionError):
         self.last_acknowledged_steps = (
             None if last_acknowledged_steps is None else np.asarray(last_acknowledged_steps)
         )
+
+
+class Interrupted(BaseException):
+    """A signal ends the session (``sunram-lab session`` raises it from its SIGINT and SIGTERM
+    handlers): like ``KeyboardInterrupt`` it is not an ``Exception``, so nothing on the way
+    swallows it; the phases catch it for their safe stop and raise it on.
+
+    Attributes
+    ----------
+    signal_name : "SIGINT", "SIGTERM", ...
+    exit_code : 128 + the signal's number (130, 143).
+    """
+
+    def __init__(self, signal_name: str, exit_code: int):
+        super().__init__(f"stopped by {signal_name}")
+        self.signal_name, self.exit_code = signal_name, int(exit_code)
 
 
 class ReplayExhausted(SessionError):
@@ -166,6 +207,14 @@ class WireTap:
         return getattr(self._port, name)
 
 
+def _shown(values) -> str:
+    """``values`` as text for a message (NaN and infinities are not JSON)."""
+    try:
+        return str(np.asarray(values, dtype=float).reshape(-1).tolist())
+    except (TypeError, ValueError, OverflowError):
+        return repr(values)[:200]
+
+
 def tapped_serial(log, factory=serial.Serial):
     """A ``serial_factory`` for ``Controller`` whose ports log their frames (``WireTap``)."""
 
@@ -209,8 +258,23 @@ class ControllerRobot:
         advice = ADVICE.get(err.reason, "check the controller, then resume")
         return DeviceFault("controller", err.reason, f"{err}. {advice}", last)
 
+    def _refused(self, err: Exception, raw) -> DeviceFault:
+        who = "the joint guard" if isinstance(err, GuardError) else "the controller"
+        text = f"{who} refused the set-point {raw}: {err}"
+        self.log.append("guard_refused", phase=self.phase, command=self.commands, message=text)
+        position = self.controller.position_steps
+        return DeviceFault("controller", "guard", f"{text}. {ADVICE['guard']}", position)
+
     def move_to(self, steps) -> np.ndarray:
-        s = np.asarray(steps, dtype=np.int64).reshape(5)
+        """Move to ``steps`` (5,) whole library steps; the acknowledged steps.
+
+        The set-point is checked by the guard as given, before any cast (a fraction, NaN or
+        an overflowing value is refused, never rounded or wrapped): a refusal, like a failed
+        link, is a ``DeviceFault`` (nothing sent)."""
+        try:
+            s = self.controller.check(steps)
+        except (GuardError, ControllerError) as err:
+            raise self._refused(err, _shown(steps)) from err
         self.log.append(
             "command",
             phase=self.phase,
@@ -222,6 +286,8 @@ class ControllerRobot:
             result = self.controller.move_to(s)
         except LinkError as err:
             raise self._fault(err) from err
+        except (GuardError, ControllerError) as err:
+            raise self._refused(err, _shown(s)) from err
         ack = np.asarray(result.acknowledged_steps, dtype=np.int64)
         self.log.append(
             "done",
@@ -370,6 +436,14 @@ class AccessiScanner:
             return None
         except ScannerError as err:
             self._reject("stalled", str(err))
+            self.log.append("frame_missing", sync=False)
+            return None
+        except DECODE_ERRORS as err:  # a malformed message the parser did not name
+            text = (
+                f"image stream: an unreadable image message ({err.__class__.__name__}: "
+                f"{str(err)[:200]}): discarded"
+            )
+            self._reject("unreadable", text)
             self.log.append("frame_missing", sync=False)
             return None
         now_mono, now_wall = self.clock(), time.time()

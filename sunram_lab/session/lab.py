@@ -26,6 +26,7 @@ import atexit
 import dataclasses
 import json
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -59,6 +60,8 @@ __all__ = [
     "open_devices",
     "Devices",
     "TwinProcess",
+    "twin_identity",
+    "TWIN_TOKEN_VAR",
     "twin_calibration_scan",
     "twin_truth",
 ]
@@ -77,9 +80,14 @@ class LabConfig:
     serial : the controller's tty (the lab: /dev/serial/by-id/...; the twin: its symlink).
     accessi : the scanner's Access-i base URL (``https://host:7787``).
     accessi_ws : the image websocket URL (``wss://host:7788``).
-    accessi_certificate : the scanner's certificate (PEM) to pin, or "" for none.
+    accessi_certificate : the scanner's certificate (PEM) to pin, or "" for none (then
+        ``insecure`` must say so).
     segmenter : ``host:port`` of the segmentation service, or "" for the classical one.
-    twin : the twin's settings when the devices are the twin (``seed``, ``preset``, ``pid``).
+    twin : the twin's settings when the devices are the twin (``seed``, ``preset``, ``pid``,
+        and ``token``, ``start_time`` by which ``--resume`` knows the process is that twin).
+    insecure : True to connect to Access-i without verifying its certificate (no
+        ``accessi_certificate``): only when given explicitly, and every scanner event of the
+        log says so.
     """
 
     serial: str
@@ -89,15 +97,44 @@ class LabConfig:
     segmenter: str = ""
     igtl: str = ""
     twin: dict | None = None
+    insecure: bool = False
+
+    def __post_init__(self):
+        if not isinstance(self.insecure, bool):
+            raise SessionError(
+                f"lab config: insecure: expected true or false, got {self.insecure!r}"
+            )
+        if self.insecure and self.accessi_certificate:
+            raise SessionError(
+                f"lab config: both accessi_certificate ({self.accessi_certificate}) and "
+                '"insecure": true; give the certificate to pin, or insecure without one'
+            )
+        if not self.insecure and not self.accessi_certificate:
+            raise SessionError(
+                "lab config: no accessi_certificate, and no explicit \"insecure\": true; "
+                "expected the scanner's certificate (PEM) to verify the connection against; "
+                'give its path as accessi_certificate, or "insecure": true to connect without '
+                "verifying who answers (every log line of the scanner then says so)"
+            )
+
+    @property
+    def tls(self) -> str:
+        """How the Access-i connection is secured, for every scanner log line."""
+        if self.insecure:
+            return "insecure: the scanner's certificate is not verified (insecure: true)"
+        return f"verified against {self.accessi_certificate}"
 
     @classmethod
     def from_dict(cls, d: dict) -> LabConfig:
+        if not isinstance(d, dict):
+            raise SessionError(f"lab config: expected a JSON object, got {type(d).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         missing = [n for n in ("serial", "accessi", "accessi_ws") if n not in d]
         if missing:
             raise SessionError(
                 f"lab config: missing {missing}; expected a JSON object with serial, accessi, "
-                "accessi_ws (and optionally accessi_certificate, segmenter)"
+                "accessi_ws, and accessi_certificate or \"insecure\": true (optionally "
+                "segmenter)"
             )
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -116,6 +153,18 @@ def _host_port(url: str) -> tuple[str, int]:
     rest = url.split("//", 1)[-1].split("/", 1)[0]
     host, port = rest.rsplit(":", 1)
     return host, int(port)
+
+
+def _verify_fields(config: LabConfig) -> dict:
+    """``AccessiSettings``' certificate fields: the pinned certificate, or no verification
+    only when the config says ``insecure`` (with the client's explicit ``insecure`` setting
+    where it has one)."""
+    if not config.insecure:
+        return {"verify": config.accessi_certificate}
+    fields = {"verify": False}
+    if "insecure" in {f.name for f in dataclasses.fields(AccessiSettings)}:
+        fields["insecure"] = True
+    return fields
 
 
 def controller_settings(pace: str) -> ControllerSettings:
@@ -161,9 +210,10 @@ def open_devices(
     )
     host, port = _host_port(config.accessi)
     _, ws_port = _host_port(config.accessi_ws)
-    verify = config.accessi_certificate or False
     scanner = AccessiClient(
-        AccessiSettings(host=host, port=port, ws_port=ws_port, verify=verify, timeout_s=5.0)
+        AccessiSettings(
+            host=host, port=port, ws_port=ws_port, timeout_s=5.0, **_verify_fields(config)
+        )
     )
     if previous_scanner_session:
         scanner.session_id = previous_scanner_session
@@ -176,9 +226,11 @@ def open_devices(
             scanner.deregister()
         except ScannerError:
             scanner.session_id = None
-        log.append("scanner", action="released the dead session's", session_id=None)
+        log.append(
+            "scanner", action="released the dead session's", session_id=None, tls=config.tls
+        )
     scanner.__enter__()
-    log.append("scanner", action="registered", session_id=scanner.session_id)
+    log.append("scanner", action="registered", session_id=scanner.session_id, tls=config.tls)
     client = None
     segmenter = classical_segmenter
     if config.segmenter:
@@ -192,6 +244,46 @@ def open_devices(
 
 
 # ---------------------------------------------------------------------------- the twin
+
+
+#: the environment variable that carries a twin's token (``TwinProcess``): read back from
+#: /proc/PID/environ, it tells that twin from any process that got its PID since
+TWIN_TOKEN_VAR = "SUNRAM_LAB_TWIN_TOKEN"
+
+#: what the twin's process runs: PR_SET_PDEATHSIG first, so a session killed (even SIGKILL)
+#: before it has logged this twin takes it along; SIGUSR1 (``TwinProcess.outlive``) disarms
+#: it once the log names the twin, so from then on it outlives a crash for ``--resume``
+_TWIN_BOOT = """\
+import ctypes, os, signal, sys
+libc = ctypes.CDLL(None, use_errno=True)
+libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+if os.getppid() != int(os.environ["SUNRAM_LAB_TWIN_PARENT"]):
+    sys.exit(3)  # the session died before the prctl
+signal.signal(signal.SIGUSR1, lambda *_: libc.prctl(1, 0))
+from sunram_lab.cli import main
+sys.exit(main())
+"""
+
+
+def twin_identity(pid: int) -> tuple[str | None, int | None]:
+    """``(token, start_time)`` of process ``pid``: its ``TWIN_TOKEN_VAR`` (None without one)
+    and its start time (/proc/PID/stat field 22, clock ticks after boot); ``(None, None)``
+    for a process that does not exist or cannot be read."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        start = int(stat.rsplit(")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None, None
+    token = None
+    try:
+        environ = Path(f"/proc/{pid}/environ").read_bytes()
+    except OSError:
+        return None, start
+    prefix = TWIN_TOKEN_VAR.encode() + b"="
+    for item in environ.split(b"\0"):
+        if item.startswith(prefix):
+            token = item[len(prefix) :].decode(errors="replace")
+    return token, start
 
 
 def _alive(pid: int) -> bool:
@@ -235,20 +327,20 @@ class TwinProcess:
         self.proc: subprocess.Popen | None = None
         self.pid: int | None = None
         self.endpoints: dict | None = None
+        self.token = secrets.token_hex(16)
+        self.start_time: int | None = None
 
     def start(self, timeout_s: float = 60.0) -> dict:
         self.folder.mkdir(parents=True, exist_ok=True)
         out, err = self.folder / "twin.out", self.folder / "twin.err"
         hz = 10.0 * (FAST_FACTOR if self.pace == "fast" else 1.0)
-        cmd = [
-            sys.executable,
-            "-c",
-            "import sys; from sunram_lab.cli import main; sys.exit(main())",
-        ]
+        cmd = [sys.executable, "-c", _TWIN_BOOT]
         cmd += ["twin", "--serial-link", str(self.folder / "sunram-tty")]
         cmd += ["--accessi-port", "0", "--accessi-ws-port", "0", "--igtl-port", "0"]
         cmd += ["--preset", self.preset, "--seed", str(self.seed), "--stepper-hz", str(hz)]
         env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
+        env[TWIN_TOKEN_VAR] = self.token
+        env["SUNRAM_LAB_TWIN_PARENT"] = str(os.getpid())
         with open(out, "w") as fo, open(err, "w") as fe:
             self.proc = subprocess.Popen(
                 cmd,
@@ -259,23 +351,62 @@ class TwinProcess:
                 start_new_session=True,
             )
         self.pid = self.proc.pid
+        self.start_time = twin_identity(self.pid)[1]
         if self.stop_at_exit:
             atexit.register(self.stop)
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            text = out.read_text()
-            if text.endswith("\n"):
-                self.endpoints = json.loads(text.splitlines()[0])
-                return self.endpoints
-            if self.proc.poll() is not None:
-                raise SessionError(f"the twin did not start: {err.read_text()[-2000:]}")
-            time.sleep(0.05)
-        self.stop()
-        raise SessionError(f"the twin printed no endpoints within {timeout_s} s")
+        try:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                text = out.read_text()
+                if text.endswith("\n"):
+                    self.endpoints = json.loads(text.splitlines()[0])
+                    return self.endpoints
+                if self.proc.poll() is not None:
+                    raise SessionError(f"the twin did not start: {err.read_text()[-2000:]}")
+                time.sleep(0.05)
+            raise SessionError(f"the twin printed no endpoints within {timeout_s} s")
+        except BaseException:  # not started, or a signal meanwhile: no twin left behind
+            self.stop()
+            raise
+
+    def outlive(self) -> None:
+        """Let the twin outlive this process from now on (the log names it, ``--resume``
+        can find it): disarm the parent-death signal it was started with."""
+        if self.proc is not None and self.proc.poll() is None:
+            os.kill(self.pid, signal.SIGUSR1)
+
+    @staticmethod
+    def check_identity(twin: dict | None) -> str | None:
+        """None when the process ``twin["pid"]`` is the twin a log's ``twin`` settings name
+        (its token and start time match), else why not (never signal it then)."""
+        if not twin or not twin.get("pid"):
+            return "the log names no twin process"
+        pid = int(twin["pid"])
+        token, start = twin_identity(pid)
+        if start is None or not _alive(pid):
+            return f"the twin (pid {pid}) is dead: no such process"
+        if not twin.get("token") or twin.get("start_time") is None:
+            return (
+                f"the log names pid {pid} without the twin's token and start time (a log of an "
+                "older version): it cannot be told from another process and is not signalled"
+            )
+        if token != twin["token"] or start != int(twin["start_time"]):
+            return (
+                f"pid {pid} is not the twin the log started (its start time or token differ: "
+                "the twin died and the PID now belongs to another process); it is not signalled"
+            )
+        return None
 
     def config(self) -> LabConfig:
         e = self.endpoints
-        twin = {"seed": self.seed, "preset": self.preset, "pid": self.pid, "pace": self.pace}
+        twin = {
+            "seed": self.seed,
+            "preset": self.preset,
+            "pid": self.pid,
+            "pace": self.pace,
+            "token": self.token,
+            "start_time": self.start_time,
+        }
         return LabConfig(
             e["serial"],
             e["accessi"],
@@ -310,8 +441,13 @@ class TwinProcess:
         if proc is not None:
             proc.wait(timeout=5)
 
+    def alive(self) -> bool:
+        """The twin this object started is still running."""
+        return self.proc is not None and self.proc.poll() is None
+
     def stop(self) -> None:
-        self.stop_pid(self.pid, proc=self.proc)
+        if self.proc is not None:
+            self.stop_pid(self.pid, proc=self.proc)
         if self.stop_at_exit:
             atexit.unregister(self.stop)
 

@@ -4,7 +4,7 @@ Every command sent, every ACK / NACK / DONE, every frame's geometry and timestam
 estimate and decision is one line ``{"seq", "t_mono_s", "t_wall", "kind", ...}`` in
 ``<dir>/events.jsonl``; each line is flushed and fsynced before ``append`` returns, so nothing
 acknowledged is lost when the process dies. Frame pixels go to ``<dir>/frames/<seq>.npz``
-(compressed), named by the event that logged them. ``read_events`` reads a log back and
+(compressed, fsynced before the event that names them), named by the event that logged them. ``read_events`` reads a log back and
 tolerates a last line cut by a crash (it is dropped, and counted).
 
 >>> import tempfile
@@ -89,10 +89,19 @@ class EventLog:
         self._observers.append(callback)
 
     def save_frame(self, pixels, **fields) -> dict:
-        """Log a frame's geometry and timestamp, its pixels in ``frames/<seq>.npz``."""
+        """Log a frame's geometry and timestamp, its pixels in ``frames/<seq>.npz`` (written
+        and fsynced before the event that names it, when the log fsyncs)."""
         name = f"frames/{self._seq:06d}.npz"
-        np.savez_compressed(self.folder / name, pixels=np.asarray(pixels))
+        with open(self.folder / name, "wb") as fh:
+            np.savez_compressed(fh, pixels=np.asarray(pixels))
+            fh.flush()
+            if self.fsync:
+                os.fsync(fh.fileno())
         return self.append("frame", pixels_file=name, **fields)
+
+    @property
+    def closed(self) -> bool:
+        return self._fh.closed
 
     def close(self) -> None:
         if not self._fh.closed:

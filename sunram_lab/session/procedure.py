@@ -22,7 +22,11 @@ A phase whose inputs are missing is refused with a ``SessionError`` naming them 
 target unreachable, a link not connected). A device that fails mid-procedure ends in a **safe
 stop**: the robot holds (a lost link: the board holds its position) or, when the link still
 works and the scanner failed, retracts J5 out of the breast; the scanner is released; the log
-gets an ``abort`` event with the message, which says what happened and what to do.
+gets an ``abort`` event with the message, which says what happened and what to do. Anything
+else that goes wrong inside a phase is a fault too: any other exception is an "internal error"
+(device "session", its traceback in the abort event; retract when the link works, as for the
+scanner), and a signal (``devices.Interrupted``, ``KeyboardInterrupt``, ``SystemExit``) sends
+STOP and holds, the abort event naming the signal, before it is raised on.
 
 Every step is in the ``EventLog``: ``phase`` start/end with both clocks, the calibration and
 the plan (so a resumed session does not scan again), every command and its ``done``, the wire
@@ -37,7 +41,10 @@ goes live where the log ends.
 from __future__ import annotations
 
 import dataclasses
+import signal
+import threading
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -61,9 +68,11 @@ from ..planning.path import discretise_path, plan_from_entry
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7
 from .devices import (
+    ADVICE,
     AccessiScanner,
     ControllerRobot,
     DeviceFault,
+    Interrupted,
     LoggedClock,
     LoggedSegmenter,
     Replayer,
@@ -372,12 +381,51 @@ class Session:
         if missing:
             self._refuse(phase, f"missing {', '.join(missing)}")
 
+    @staticmethod
+    def fault_of(exc: BaseException, phase: str) -> DeviceFault:
+        """The ``DeviceFault`` that stands for ``exc`` in ``phase``: itself, a signal's
+        (reason "interrupted", ``signal_name``) or an internal error's (reason "internal", the
+        traceback in ``traceback``)."""
+        if isinstance(exc, DeviceFault):
+            return exc
+        if isinstance(exc, Interrupted | KeyboardInterrupt | SystemExit):
+            name = (
+                exc.signal_name
+                if isinstance(exc, Interrupted)
+                else "SIGINT"
+                if isinstance(exc, KeyboardInterrupt)
+                else "SystemExit"
+            )
+            fault = DeviceFault(
+                "session", "interrupted", f"{phase}: stopped by {name}. {ADVICE['interrupted']}"
+            )
+            fault.signal_name = name
+            return fault
+        fault = DeviceFault(
+            "session",
+            "internal",
+            f"{phase}: internal error, {exc.__class__.__name__}: {str(exc)[:300]}. "
+            f"{ADVICE['internal']}",
+        )
+        fault.traceback = "".join(traceback.format_exception(exc))
+        return fault
+
     def _safe_stop(self, robot: ControllerRobot | None, fault: DeviceFault, phase: str) -> None:
-        """The robot holds (a lost link) or retracts J5 out of the breast (a scanner fault);
-        the scanner is released; an ``abort`` event with the message."""
-        action = "hold"
+        """The robot holds (a lost link, a refused set-point, a signal: STOP) or retracts J5 out
+        of the breast (a scanner fault or an internal error, when the link works); the scanner
+        is released; an ``abort`` event with the message. Never raises an ``Exception``;
+        SIGINT and SIGTERM wait until it is done (blocked, then delivered)."""
+        mask = _block_signals()
+        try:
+            self._safe_stop_unshielded(robot, fault, phase)
+        finally:
+            _unblock_signals(mask)
+
+    def _safe_stop_unshielded(self, robot, fault: DeviceFault, phase: str) -> None:
+        action = "hold" if robot is not None else "none"
         if robot is not None:
-            if fault.device == "scanner" and self.controller.synchronised:
+            retract = fault.device == "scanner" or fault.reason == "internal"
+            if retract and self.controller.synchronised:
                 try:
                     here = self.controller.position_steps
                     back = here.copy()
@@ -386,13 +434,20 @@ class Session:
                         robot.phase = "abort"
                         robot.move_to(back)
                         action = "retract"
-                except (DeviceFault, SessionError):
+                except Exception:  # noqa: BLE001 - the retraction failed: hold
                     action = "hold"
             if action == "hold":
                 robot.stop()
         released = self.release_scanner()
-        position = self.controller.position_steps if self.controller is not None else None
+        position = None
+        if self.controller is not None:
+            position = self.controller.position_steps
         self.stopped = str(fault)
+        extra = {}
+        if getattr(fault, "signal_name", None):
+            extra["signal"] = fault.signal_name
+        if getattr(fault, "traceback", None):
+            extra["traceback"] = fault.traceback
         self.log.append(
             "abort",
             phase=phase,
@@ -402,7 +457,15 @@ class Session:
             scanner_released=released,
             position_steps=position,
             message=str(fault),
+            **extra,
         )
+
+    def _stop_on(self, exc: BaseException, robot, phase: str) -> DeviceFault:
+        """The safe stop for ``exc`` raised inside ``phase``; the fault to raise (a signal's
+        own exception is raised on by the caller)."""
+        fault = self.fault_of(exc, phase)
+        self._safe_stop(robot, fault, phase)
+        return fault
 
     def release_scanner(self) -> bool:
         """Stop the template, close the stream, release control, deregister (best effort)."""
@@ -411,7 +474,7 @@ class Session:
         try:
             self.scanner.close()
             ok = True
-        except (ScannerError, OSError) as err:
+        except Exception as err:  # noqa: BLE001 - best effort, logged
             self.log.append("scanner", action="release failed", message=str(err))
             ok = False
         self.log.append("scanner", action="released")
@@ -471,6 +534,11 @@ class Session:
         except DeviceFault as fault:
             self._safe_stop(robot, fault, "intraop")
             raise
+        except Exception as err:  # an internal error or a device's unnamed one: a fault too
+            raise self._stop_on(err, robot, "intraop") from err
+        except BaseException as exc:  # a signal: the safe stop, then on
+            self._stop_on(exc, robot, "intraop")
+            raise
         self.loop = result
         for k, st in enumerate(result.stages):
             self.log.append(
@@ -526,6 +594,11 @@ class Session:
         except DeviceFault as fault:
             self._safe_stop(robot, fault, "postop")
             raise
+        except Exception as err:
+            raise self._stop_on(err, robot, "postop") from err
+        except BaseException as exc:
+            self._stop_on(exc, robot, "postop")
+            raise
         self.release_scanner()
         self._phase("postop", "end")
 
@@ -535,7 +608,15 @@ class Session:
         """All three phases (``preop`` keywords: ``target_rbf_mm`` / ``target_pcs_mm``,
         ``direction``); the ``summary``."""
         if "preop" not in self.completed:
-            self.preop(scan, **target)
+            try:
+                self.preop(scan, **target)
+            except SessionError:
+                raise
+            except Exception as err:  # nothing has moved: no robot to stop
+                raise self._stop_on(err, None, "preop") from err
+            except BaseException as exc:
+                self._stop_on(exc, None, "preop")
+                raise
         if "intraop" not in self.completed:
             self.intraop()
         if "postop" not in self.completed:
@@ -644,6 +725,22 @@ class Session:
         else:
             session.loop = cls.replay(folder, settings).loop
         return session
+
+
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+def _block_signals():
+    """Block SIGINT and SIGTERM (main thread only: elsewhere they are not delivered); the mask
+    to restore, or None."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+
+
+def _unblock_signals(mask) -> None:
+    if mask is not None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def tip_error_to_target(tip_rbf_mm, plan: Plan) -> float:
