@@ -260,7 +260,7 @@ class ControllerRobot:
 
     def _refused(self, err: Exception, raw) -> DeviceFault:
         who = "the joint guard" if isinstance(err, GuardError) else "the controller"
-        text = f"{who} refused the set-point {raw}: {err}"
+        text = f"{who} refused the set-point {raw} (nothing was sent): {err}"
         self.log.append("guard_refused", phase=self.phase, command=self.commands, message=text)
         position = self.controller.position_steps
         return DeviceFault("controller", "guard", f"{text}. {ADVICE['guard']}", position)
