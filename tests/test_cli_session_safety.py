@@ -16,7 +16,6 @@ from pathlib import Path
 import pytest
 
 from sunram_lab.cli import main
-from sunram_lab.session.lab import TwinProcess, twin_identity
 from sunram_lab.session.log import EventLog, read_events
 
 CLI = [sys.executable, "-c", "import sys; from sunram_lab.cli import main; sys.exit(main())"]
@@ -75,16 +74,23 @@ def _session(folder: Path) -> subprocess.Popen:
     )
 
 
-def _finish(proc: subprocess.Popen, folder: Path, timeout_s: float = 60.0) -> tuple[str, str]:
+def _finish(proc: subprocess.Popen, timeout_s: float = 60.0) -> tuple[str, str]:
     try:
         out, err = proc.communicate(timeout=timeout_s)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-        for pid in _twins_of(folder):  # never leave one, even when the test fails
-            os.kill(pid, signal.SIGKILL)
     return out, err
+
+
+@pytest.fixture
+def folder(tmp_path):
+    """The session's log folder; after the test (its assertions), any twin of it is killed, so
+    none is left even by a failing test."""
+    yield tmp_path / "log"
+    for pid in _twins_of(tmp_path / "log"):
+        os.kill(pid, signal.SIGKILL)
 
 
 def _no_twin_within(folder: Path, seconds: float = 15.0) -> None:
@@ -94,19 +100,23 @@ def _no_twin_within(folder: Path, seconds: float = 15.0) -> None:
     assert not _twins_of(folder)
 
 
+def _start_time(pid: int) -> int:
+    """/proc/PID/stat field 22: the process's start, clock ticks after boot."""
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19])
+
+
 def _twin_pid(folder: Path) -> int:
     return int(next(e for e in read_events(folder) if e["kind"] == "config")["twin"]["pid"])
 
 
-def test_sigterm_mid_procedure_stops_safely_exits_143_and_stops_the_twin(tmp_path):
-    folder = tmp_path / "log"
+def test_sigterm_mid_procedure_stops_safely_exits_143_and_stops_the_twin(folder):
     proc = _session(folder)
     try:
         _wait_for(lambda: _count(folder, '"kind": "done"') >= 6, proc)
         twin = _twin_pid(folder)
         proc.send_signal(signal.SIGTERM)
     finally:
-        out, err = _finish(proc, folder)
+        out, err = _finish(proc)
     assert proc.returncode == 143, err
     assert "Traceback" not in err and "SIGTERM" in err
     assert f"twin (pid {twin}) stopped" in err
@@ -122,15 +132,14 @@ def test_sigterm_mid_procedure_stops_safely_exits_143_and_stops_the_twin(tmp_pat
     _no_twin_within(folder, 1.0)
 
 
-def test_sigint_in_the_preoperative_phase_exits_130_and_stops_the_twin(tmp_path):
-    folder = tmp_path / "log"
+def test_sigint_in_the_preoperative_phase_exits_130_and_stops_the_twin(folder):
     proc = _session(folder)
     try:
         _wait_for(lambda: _count(folder, '"phase": "preop", "state": "start"') >= 1, proc)
         twin = _twin_pid(folder)
         proc.send_signal(signal.SIGINT)
     finally:
-        out, err = _finish(proc, folder)
+        out, err = _finish(proc)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
     abort = [e for e in read_events(folder) if e["kind"] == "abort"]
@@ -141,15 +150,14 @@ def test_sigint_in_the_preoperative_phase_exits_130_and_stops_the_twin(tmp_path)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
-def test_a_kill_during_the_twins_start_leaves_no_twin(tmp_path, sig):
-    folder = tmp_path / "log"
+def test_a_kill_during_the_twins_start_leaves_no_twin(folder, sig):
     proc = _session(folder)
     try:
         _wait_for(lambda: _twins_of(folder), proc, 60.0)  # the twin is starting
         assert not (folder / "twin" / "twin.out").read_text()  # not ready yet
         proc.send_signal(sig)
     finally:
-        out, err = _finish(proc, folder)
+        out, err = _finish(proc)
     assert proc.returncode == (143 if sig == signal.SIGTERM else -9), err
     assert "Traceback" not in err
     _no_twin_within(folder)
@@ -158,7 +166,7 @@ def test_a_kill_during_the_twins_start_leaves_no_twin(tmp_path, sig):
 def test_resume_never_signals_a_process_the_log_names_that_is_not_its_twin(tmp_path, capsys):
     foreign = subprocess.Popen(["sleep", "60"])
     try:
-        token, start = twin_identity(foreign.pid)
+        start = _start_time(foreign.pid)
         cases = {
             "old": {"pid": foreign.pid},  # a log without the twin's identity
             "token": {"pid": foreign.pid, "token": "0" * 32, "start_time": start},
@@ -181,6 +189,8 @@ def test_resume_never_signals_a_process_the_log_names_that_is_not_its_twin(tmp_p
         foreign.kill()
         foreign.wait()
     # a twin that died is reported as dead, not as "keeps running"
+    from sunram_lab.session.lab import TwinProcess
+
     assert "is dead" in (TwinProcess.check_identity({"pid": foreign.pid}) or "")
 
 

@@ -215,8 +215,14 @@ def run(args) -> int:
                 if not any(
                     e["kind"] == "abort" and e.get("signal") for e in read_events(log.folder)
                 ):
-                    log.append("abort", phase="session", reason="interrupted", signal=sig.signal_name,
-                               action="none", message=f"stopped by {sig.signal_name}")
+                    log.append(
+                        "abort",
+                        phase="session",
+                        reason="interrupted",
+                        signal=sig.signal_name,
+                        action="none",
+                        message=f"stopped by {sig.signal_name}",
+                    )
                 log.close()
             twin_note = _stop_twin(state, "the session was stopped")
             print(f"sunram-lab session: stopped by {sig.signal_name}{twin_note}", file=sys.stderr)
@@ -379,8 +385,15 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
         status, message, code = "refused", str(err), 3
     except Exception as err:  # noqa: BLE001 - outside a phase (the scan, the workspace map)
         fault = Session.fault_of(err, "session")
-        log.append("abort", phase="session", device="session", reason="internal",
-                   action="none", message=str(fault), traceback=fault.traceback)
+        log.append(
+            "abort",
+            phase="session",
+            device="session",
+            reason="internal",
+            action="none",
+            message=str(fault),
+            traceback=fault.traceback,
+        )
         status, message, code = "stopped safely", str(fault), 4
     except Interrupted:
         devices.close()

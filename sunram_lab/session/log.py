@@ -4,7 +4,8 @@ Every command sent, every ACK / NACK / DONE, every frame's geometry and timestam
 estimate and decision is one line ``{"seq", "t_mono_s", "t_wall", "kind", ...}`` in
 ``<dir>/events.jsonl``; each line is flushed and fsynced before ``append`` returns, so nothing
 acknowledged is lost when the process dies. Frame pixels go to ``<dir>/frames/<seq>.npz``
-(compressed, fsynced before the event that names them), named by the event that logged them. ``read_events`` reads a log back and
+(compressed, fsynced before the event that names them), named by the event that logged
+them. ``read_events`` reads a log back and
 tolerates a last line cut by a crash (it is dropped, and counted).
 
 >>> import tempfile

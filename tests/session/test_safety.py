@@ -99,7 +99,8 @@ def test_an_internal_error_mid_loop_retracts_and_logs_its_traceback(lab, session
     assert "ZeroDivisionError" in str(info.value) and "report" in str(info.value)
     abort = [e for e in read_events(tmp_path / "log") if e["kind"] == "abort"]
     assert len(abort) == 1 and abort[0]["action"] == "retract"
-    assert "Traceback" in abort[0]["traceback"] and "a bug in the segmenter" in abort[0]["traceback"]
+    trace = abort[0]["traceback"]
+    assert "Traceback" in trace and "a bug in the segmenter" in trace
     assert lab.controller.position_steps[4] == home_steps()[4]
     _released(lab)
 
@@ -151,7 +152,9 @@ def test_a_config_without_a_certificate_must_say_insecure_and_the_log_says_it(la
     scanner = [ev for ev in read_events(tmp_path / "log") if ev["kind"] == "scanner"]
     assert scanner and all("insecure" in ev["tls"] for ev in scanner)
     # with the certificate: verified, and said so
-    pinned = lab_module.LabConfig.from_dict({**plain, "accessi_certificate": e["accessi_certificate"]})
+    pinned = lab_module.LabConfig.from_dict(
+        {**plain, "accessi_certificate": e["accessi_certificate"]}
+    )
     assert "verified against" in pinned.tls and not pinned.insecure
 
 
