@@ -157,14 +157,10 @@ def _host_port(url: str) -> tuple[str, int]:
 
 def _verify_fields(config: LabConfig) -> dict:
     """``AccessiSettings``' certificate fields: the pinned certificate, or no verification
-    only when the config says ``insecure`` (with the client's explicit ``insecure`` setting
-    where it has one)."""
+    only when the config says ``insecure`` (the client's explicit ``insecure`` setting)."""
     if not config.insecure:
         return {"verify": config.accessi_certificate}
-    fields = {"verify": False}
-    if "insecure" in {f.name for f in dataclasses.fields(AccessiSettings)}:
-        fields["insecure"] = True
-    return fields
+    return {"verify": False, "insecure": True}
 
 
 def controller_settings(pace: str) -> ControllerSettings:
