@@ -29,6 +29,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--accessi-port", type=int, default=7787, help="Access-i REST (7787)")
     parser.add_argument("--accessi-ws-port", type=int, default=7788, help="image websocket (7788)")
+    parser.add_argument(
+        "--accessi-licence",
+        default=None,
+        metavar="HASH",
+        help="the licence hash Access-i registration needs (default: a fresh random one, "
+        "printed in the ready line as accessi_licence)",
+    )
     parser.add_argument("--igtl-port", type=int, default=18944, help="OpenIGTLink (18944)")
     parser.add_argument("--preset", choices=PRESETS, default="thesis", help="robot error preset")
     parser.add_argument("--seed", type=int, default=0, help="the lab's one seed (default 0)")
@@ -54,7 +61,11 @@ def run(args) -> int:
         preset=args.preset,
         seed=args.seed,
         stepper_hz=args.stepper_hz,
+        accessi_licence=args.accessi_licence,
     )
+    if args.accessi_licence is not None and not args.accessi_licence.strip():
+        print("sunram-lab twin: --accessi-licence: expected a non-empty hash", file=sys.stderr)
+        return 2
     try:
         lab = DigitalLab(settings).start()
     except (SunramError, OSError) as err:

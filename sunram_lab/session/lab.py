@@ -36,7 +36,7 @@ import numpy as np
 
 from ..errors import ScannerError, SessionError
 from ..feedback.loop import classical_segmenter
-from ..hardware.accessi import AccessiClient, AccessiSettings
+from ..hardware.accessi import DEFAULT_LICENCE, AccessiClient, AccessiSettings
 from ..hardware.controller import (
     Controller,
     ControllerSettings,
@@ -78,6 +78,7 @@ class LabConfig:
     accessi : the scanner's Access-i base URL (``https://host:7787``).
     accessi_ws : the image websocket URL (``wss://host:7788``).
     accessi_certificate : the scanner's certificate (PEM) to pin, or "" for none.
+    accessi_licence : the licence ``Hash`` to register with ("": ``DEFAULT_LICENCE``'s).
     segmenter : ``host:port`` of the segmentation service, or "" for the classical one.
     twin : the twin's settings when the devices are the twin (``seed``, ``preset``, ``pid``).
     """
@@ -89,6 +90,7 @@ class LabConfig:
     segmenter: str = ""
     igtl: str = ""
     twin: dict | None = None
+    accessi_licence: str = ""
 
     @classmethod
     def from_dict(cls, d: dict) -> LabConfig:
@@ -162,8 +164,11 @@ def open_devices(
     host, port = _host_port(config.accessi)
     _, ws_port = _host_port(config.accessi_ws)
     verify = config.accessi_certificate or False
+    licence = dict(DEFAULT_LICENCE, Hash=config.accessi_licence or DEFAULT_LICENCE["Hash"])
     scanner = AccessiClient(
-        AccessiSettings(host=host, port=port, ws_port=ws_port, verify=verify, timeout_s=5.0)
+        AccessiSettings(
+            host=host, port=port, ws_port=ws_port, verify=verify, timeout_s=5.0, licence=licence
+        )
     )
     if previous_scanner_session:
         scanner.session_id = previous_scanner_session
@@ -284,6 +289,7 @@ class TwinProcess:
             "",
             e.get("igtl", ""),
             twin,
+            e.get("accessi_licence", ""),
         )
 
     @staticmethod

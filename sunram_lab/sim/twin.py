@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import frames
 from ..errors import ControllerError
-from .accessi_twin import AccessiTwin, AccessiTwinSettings
+from .accessi_twin import AccessiTwin, AccessiTwinSettings, new_licence_hash
 from .controller import SimControllerSettings, SimulatedController
 from .igtl_twin import IgtlTwin, IgtlTwinSettings
 from .realtime import RealtimeSettings, render_frame
@@ -48,6 +48,8 @@ class LabSettings:
     stepper_hz : the board's step rate (10 Hz, II-D.3).
     realtime : how frames look (``sim.realtime.RealtimeSettings``).
     matrix, fov_mm : the OpenIGTLink slice size.
+    accessi_licence : the licence hash the Access-i twin accepts (None: a fresh random one,
+        in ``endpoints()["accessi_licence"]``).
     """
 
     serial_link: Path = Path("sunram-tty")
@@ -61,6 +63,7 @@ class LabSettings:
     realtime: RealtimeSettings = RealtimeSettings()
     matrix: int = 256
     fov_mm: float = 300.0
+    accessi_licence: str | None = None
 
 
 class DigitalLab:
@@ -96,6 +99,7 @@ class DigitalLab:
                 sequence=seq,
                 fov_mm=settings.fov_mm,
                 base_resolution=settings.matrix,
+                licence_hash=settings.accessi_licence or new_licence_hash(),
             ),
         )
         self.igtl = IgtlTwin(
@@ -152,6 +156,7 @@ class DigitalLab:
             "accessi_ws": self.accessi.ws_url,
             "igtl": self.igtl.address,
             "accessi_certificate": str(self.accessi.cert_path),
+            "accessi_licence": self.accessi.licence_hash,
         }
 
     def close(self) -> None:
