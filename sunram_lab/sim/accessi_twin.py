@@ -405,7 +405,7 @@ class AccessiTwin:
             self.close()
             raise
         for target, name in (
-            (self._http.serve_forever, "accessi-rest"),
+            (lambda: self._http.serve_forever(poll_interval=0.05), "accessi-rest"),
             (self._wss.serve_forever, "accessi-wss"),
             (self._frames_loop, "accessi-frames"),
         ):

@@ -48,8 +48,12 @@ def test_the_lab_end_to_end(tmp_path):
         q = lab.controller.true_q()
         plane = scan_plane(q, lab.rbf_from_pcs, matrix=(96, 96), fov_mm=(192.0, 192.0))
         tip_px, _ = plane.pixel_from_rbf(lab.needle().tip_rbf_mm, lab.rbf_from_pcs)
+        licence = {**AccessiSettings().licence, "Hash": ends["accessi_licence"]}
         s = AccessiSettings(
-            port=lab.accessi.port, ws_port=lab.accessi.ws_port, verify=lab.accessi.cert_path
+            port=lab.accessi.port,
+            ws_port=lab.accessi.ws_port,
+            verify=lab.accessi.cert_path,
+            licence=licence,
         )
         with AccessiClient(s) as mr:
             mr.open_interactive()
