@@ -33,7 +33,13 @@ def lab_settings(tmp_path, matrix=MATRIX, fov_mm=FOV_MM) -> LabSettings:
 
 def config_of(lab) -> LabConfig:
     e = lab.endpoints()
-    return LabConfig(e["serial"], e["accessi"], e["accessi_ws"], e["accessi_certificate"])
+    return LabConfig(
+        e["serial"],
+        e["accessi"],
+        e["accessi_ws"],
+        e["accessi_certificate"],
+        accessi_licence=e["accessi_licence"],
+    )
 
 
 class FaultLog(EventLog):
