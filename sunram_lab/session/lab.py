@@ -37,7 +37,7 @@ import numpy as np
 
 from ..errors import ScannerError, SessionError
 from ..feedback.loop import classical_segmenter
-from ..hardware.accessi import AccessiClient, AccessiSettings
+from ..hardware.accessi import DEFAULT_LICENCE, AccessiClient, AccessiSettings
 from ..hardware.controller import (
     Controller,
     ControllerSettings,
@@ -82,6 +82,7 @@ class LabConfig:
     accessi_ws : the image websocket URL (``wss://host:7788``).
     accessi_certificate : the scanner's certificate (PEM) to pin, or "" for none (then
         ``insecure`` must say so).
+    accessi_licence : the licence ``Hash`` to register with ("": ``DEFAULT_LICENCE``'s).
     segmenter : ``host:port`` of the segmentation service, or "" for the classical one.
     twin : the twin's settings when the devices are the twin (``seed``, ``preset``, ``pid``,
         and ``token``, ``start_time`` by which ``--resume`` knows the process is that twin).
@@ -98,6 +99,7 @@ class LabConfig:
     igtl: str = ""
     twin: dict | None = None
     insecure: bool = False
+    accessi_licence: str = ""
 
     def __post_init__(self):
         if not isinstance(self.insecure, bool):
@@ -206,9 +208,15 @@ def open_devices(
     )
     host, port = _host_port(config.accessi)
     _, ws_port = _host_port(config.accessi_ws)
+    licence = dict(DEFAULT_LICENCE, Hash=config.accessi_licence or DEFAULT_LICENCE["Hash"])
     scanner = AccessiClient(
         AccessiSettings(
-            host=host, port=port, ws_port=ws_port, timeout_s=5.0, **_verify_fields(config)
+            host=host,
+            port=port,
+            ws_port=ws_port,
+            timeout_s=5.0,
+            licence=licence,
+            **_verify_fields(config),
         )
     )
     if previous_scanner_session:
@@ -411,6 +419,7 @@ class TwinProcess:
             "",
             e.get("igtl", ""),
             twin,
+            accessi_licence=e.get("accessi_licence", ""),
         )
 
     @staticmethod
