@@ -153,7 +153,8 @@ def _header(kind: bytes, name: bytes, body_size: int, crc: int = 0) -> bytes:
 def test_an_oversized_body_is_refused_before_it_is_read(twin):
     with socket.create_connection(("127.0.0.1", twin.port), timeout=5) as s:
         s.sendall(_header(b"IMAGE", b"HUGE", 2**40))
-        assert s.recv(1) == b""  # the twin closed the connection
+        got = b"".join(iter(lambda: s.recv(4096), b""))  # a STATUS, then the twin closes
+        assert got[2:8] == b"STATUS" and b"BODY_TOO_LARGE" in got
     assert "over the cap" in twin.rejected[-1]
     a, b = socket.socketpair()
     with a, b:
