@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -40,12 +41,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+#: s from SIGINT/SIGTERM to the lab closed; past it the process ends anyway (ports close with it)
+CLOSE_TIMEOUT_S = 2.0
+_WATCHDOG_S = 2.5
+
+
+def _watchdog(lab_box: list) -> None:
+    """Last resort after a signal: remove the lab's files and end the process."""
+    for lab in lab_box:
+        lab.remove_files()
+    print(
+        f"sunram-lab twin: not closed {_WATCHDOG_S} s after the signal; ended (ports close "
+        "with the process)",
+        file=sys.stderr,
+        flush=True,
+    )
+    os._exit(0)
+
+
 def run(args) -> int:
-    """Start the lab, print its endpoints as one JSON line, serve until a signal."""
+    """Start the lab, print its endpoints as one JSON line, serve until a signal; then close
+    within ``CLOSE_TIMEOUT_S`` whatever the clients do (the pty symlink and the certificate are
+    removed on every path)."""
     stop = threading.Event()
-    previous = {
-        sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)
-    }
+    lab_box: list[DigitalLab] = []
+    watchdog = threading.Timer(_WATCHDOG_S, _watchdog, args=(lab_box,))
+    watchdog.daemon = True
+
+    def on_signal(*_):
+        if not stop.is_set():
+            stop.set()
+            watchdog.start()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     settings = LabSettings(
         serial_link=args.serial_link,
         accessi_port=args.accessi_port,
@@ -56,16 +84,32 @@ def run(args) -> int:
         stepper_hz=args.stepper_hz,
     )
     try:
-        lab = DigitalLab(settings).start()
-    except (SunramError, OSError) as err:
-        print(f"sunram-lab twin: could not start: {err}", file=sys.stderr)
-        return 2
-    try:
-        print(json.dumps(lab.endpoints()), flush=True)
-        while not stop.wait(0.5):
-            pass
+        try:
+            lab = DigitalLab(settings)
+            lab_box.append(lab)
+            lab.start()
+        except (SunramError, OSError) as err:
+            print(f"sunram-lab twin: could not start: {err}", file=sys.stderr)
+            return 2
+        stuck = []
+        try:
+            print(json.dumps(lab.endpoints()), flush=True)
+            while not stop.wait(0.5):
+                pass
+        finally:
+            stuck = lab.close(CLOSE_TIMEOUT_S)
+        if stuck:
+            # their threads may never end: leave now, the ports close with the process
+            print(
+                f"sunram-lab twin: {', '.join(stuck)} did not close within {CLOSE_TIMEOUT_S} s; "
+                "ended anyway (ports close with the process)",
+                file=sys.stderr,
+                flush=True,
+            )
+            sys.stdout.flush()
+            os._exit(0)
+        return 0
     finally:
-        lab.close()
+        watchdog.cancel()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return 0

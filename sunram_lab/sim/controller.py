@@ -8,8 +8,11 @@ exactly as to the board. Like the firmware it
 - answers a MOVE with an ACK (the position now) after ``ack_delay_s``, steps every joint one
   step towards the set-point every ``1 / stepper_hz`` s (10 Hz, II-D.3), and sends DONE when
   there; a QUERY with a REPORT; a STOP by holding where it is (ACK);
-- NACKs a damaged frame (CHECKSUM / MALFORMED) and a set-point outside its own limits
-  (OUT_OF_RANGE), as a second line of defence behind the host's guard.
+- NACKs a damaged frame (CHECKSUM / MALFORMED), a frame of a kind the host may not send
+  (MALFORMED) and a set-point outside its own limits (OUT_OF_RANGE), as a second line of defence
+  behind the host's guard; bytes outside a frame are skipped. It never blocks on a host that does
+  not read (a reply that does not fit the pty's buffer is dropped) and keeps serving after any
+  frame; ``log`` keeps the newest ``max_log_entries`` frames.
 
 Where the robot *really* is follows the twin's error model: the set-points reached so far go
 through ``sim.robot_error.reached_q`` (zero offsets, J4 sag, J3 shortfall, missed steps) and the
@@ -25,6 +28,7 @@ and sent.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import select
 import threading
@@ -44,6 +48,8 @@ from .scene import Scene, intensity_rbf
 
 __all__ = ["SimControllerSettings", "LogEntry", "SimulatedController"]
 
+_log = logging.getLogger(__name__)
+
 
 @dataclasses.dataclass(frozen=True)
 class SimControllerSettings:
@@ -53,10 +59,12 @@ class SimControllerSettings:
     ----------
     stepper_hz : steps per second per joint (10 Hz through 7 m tubes, II-D.3).
     ack_delay_s : from a frame's last byte to its ACK.
+    max_log_entries : frames kept in ``log`` (the newest; a flooding host cannot grow it).
     """
 
     stepper_hz: float = 10.0
     ack_delay_s: float = 0.001
+    max_log_entries: int = 100_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -250,12 +258,18 @@ class SimulatedController:
 
     # ------------------------------------------------------------------ the board
 
+    def _record(self, direction: str, frame) -> None:
+        self.log.append(LogEntry(time.monotonic(), direction, frame))
+        cap = self.settings.max_log_entries
+        if len(self.log) > cap + cap // 10 + 1:  # trim in batches: amortised O(1)
+            del self.log[: len(self.log) - cap]
+
     def _send(self, frame: wire.Frame) -> None:
         with self._lock:
             fd = self._master
         if fd is None:
             return
-        self.log.append(LogEntry(time.monotonic(), "tx", frame))
+        self._record("tx", frame)
         try:
             os.write(fd, wire.encode(frame))
         except OSError:
@@ -305,11 +319,15 @@ class SimulatedController:
                 self._corrupt -= 1
             data = bytes(buf)
         for item in self._reader.feed(data):
-            self.log.append(LogEntry(time.monotonic(), "rx", item))
+            self._record("rx", item)
             if isinstance(item, wire.BadFrame):
                 self._reply(wire.Kind.NACK, item.seq or 0, item.reason)
                 continue
-            self._on_frame(item)
+            try:
+                self._on_frame(item)
+            except Exception:  # a bug of the twin: logged with its traceback; the board goes on
+                _log.exception("simulated controller: frame %r", item)
+                self._reply(wire.Kind.NACK, item.seq, wire.NackReason.MALFORMED)
 
     def _on_frame(self, frame: wire.Frame) -> None:
         if self.settings.ack_delay_s > 0:

@@ -16,7 +16,9 @@ Presets: ``"thesis"`` (``RobotErrorModel.thesis()``, the random parts drawn from
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -154,10 +156,45 @@ class DigitalLab:
             "accessi_certificate": str(self.accessi.cert_path),
         }
 
-    def close(self) -> None:
-        """Close every port and thread, in reverse order of starting (idempotent)."""
-        while self._started:
-            self._started.pop().close()
+    def close(self, timeout_s: float = 2.0) -> list[str]:
+        """Close every port and thread (idempotent) within ``timeout_s`` whatever the clients
+        do: the parts close side by side, and one whose close has not returned by then is left
+        to the process's exit and named in the list returned (empty: all closed). The lab's
+        files (the pty symlink, the certificate folder) are removed in any case."""
+        deadline = time.monotonic() + timeout_s
+        errors = []
+
+        def close(part):
+            try:
+                part.close()
+            except Exception as err:  # raised below, once every part had its turn
+                errors.append(err)
+
+        parts, self._started = self._started[::-1], []
+        closing = [
+            threading.Thread(target=close, args=(p,), name=f"close-{type(p).__name__}", daemon=True)
+            for p in parts
+        ]
+        try:
+            for t in closing:
+                t.start()
+            for t in closing:
+                t.join(max(deadline - time.monotonic(), 0.0))
+        finally:
+            self.remove_files()
+        if errors:
+            raise errors[0]
+        return [type(p).__name__ for p, t in zip(parts, closing, strict=True) if t.is_alive()]
+
+    def remove_files(self) -> None:
+        """Remove the pty symlink and the Access-i certificate folder (idempotent; safe from
+        any thread, even while the parts still run)."""
+        link = self.controller.link_path
+        if link.is_symlink():
+            link.unlink(missing_ok=True)
+        cert = getattr(self.accessi, "cert_path", None)
+        if cert is not None and Path(cert).parent.name.startswith("sunram-accessi-"):
+            shutil.rmtree(Path(cert).parent, ignore_errors=True)
 
     def __enter__(self) -> DigitalLab:
         return self.start()
