@@ -41,6 +41,7 @@ class LimitedTCPServer(socketserver.ThreadingTCPServer):
 
     daemon_threads = True
     allow_reuse_address = True
+    request_queue_size = 128  # a burst of connects waits in the backlog, not in SYN retries
 
     def __init__(self, address, handler, *, max_connections: int, refusal=None, allow_peer=None):
         if max_connections < 1:
