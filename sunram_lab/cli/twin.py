@@ -42,8 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 #: s from SIGINT/SIGTERM to the lab closed; past it the process ends anyway (ports close with it)
-CLOSE_TIMEOUT_S = 2.0
-_WATCHDOG_S = 2.5
+CLOSE_TIMEOUT_S = 1.5
+_WATCHDOG_S = 2.2
 
 
 def _watchdog(lab_box: list) -> None:
