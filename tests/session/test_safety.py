@@ -75,7 +75,8 @@ def test_malformed_image_messages_mid_procedure_stop_safely_exit_4_without_trace
     abort = [e for e in events if e["kind"] == "abort"]
     assert len(abort) == 1 and abort[0]["action"] == "retract" and abort[0]["scanner_released"]
     rejected = [e for e in events if e["kind"] == "frame_rejected"]
-    assert "OverflowError" in rejected[-1]["message"]
+    # the parser names the damage (it once escaped as a bare OverflowError)
+    assert "rows: expected a finite number" in rejected[-1]["message"]
     assert lab.controller.position_steps[4] == home_steps()[4]  # the needle out
     _released(lab)
     assert events[-1]["kind"] == "result"
@@ -136,6 +137,7 @@ def test_a_set_point_the_guard_refuses_is_a_fault_and_nothing_is_sent(lab, tmp_p
 def test_a_config_without_a_certificate_must_say_insecure_and_the_log_says_it(lab, tmp_path):
     e = lab.endpoints()
     plain = {"serial": e["serial"], "accessi": e["accessi"], "accessi_ws": e["accessi_ws"]}
+    plain["accessi_licence"] = e["accessi_licence"]
     with pytest.raises(SessionError, match='"insecure": true') as info:
         LabConfig.from_dict(plain)
     assert "accessi_certificate" in str(info.value)
@@ -145,7 +147,7 @@ def test_a_config_without_a_certificate_must_say_insecure_and_the_log_says_it(la
     log = EventLog(tmp_path / "log")
     devices = open_devices(config, log, "fast")
     try:
-        assert devices.scanner.settings.verify is False
+        assert devices.scanner.settings.verify is False and devices.scanner.settings.insecure
     finally:
         devices.close()
         log.close()
