@@ -125,6 +125,8 @@ class DetectionSettings:
         at the wall; the model with the least robust cost gives the centre. On the
         ``uneven`` recipe set: 0.096 mm mean, 0.225 mm worst (edge fit alone: 0.26 / 0.98).
     model_shell_mm : voxels within ± this of the wall enter the model fit.
+    model_max_nfev : evaluations allowed to each of the model fits (``None``: scipy's
+        default, 100 per parameter; a cut that fits nothing then wanders to ~1400).
     min_edge_snr : with ``edge_fit="step"``, rays whose step contrast is below this many
         times the profiles' median residual RMS (air at the wall: a meniscus, a bubble, the
         phantom touching) give no point.
@@ -158,6 +160,7 @@ class DetectionSettings:
     min_edge_snr: float = 3.0
     model_fit: bool = True
     model_shell_mm: float = 2.5
+    model_max_nfev: int | None = 40
 
     @property
     def radius_mm(self) -> float:
@@ -538,11 +541,104 @@ def fit_sphere(points, centre0, radius0, f_scale_mm, radius_slack_mm: float = 1.
 
 
 def _cdf(z):
-    return 0.5 * scipy.special.erfc(-z / np.sqrt(2.0))
+    return 0.5 * scipy.special.erfc(-z * _SQRT_HALF)
+
+
+def _pdf(z):
+    return _INV_SQRT_2PI * np.exp(-0.5 * z * z)
+
+
+_SQRT_HALF = np.sqrt(0.5)
+_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
+_MODEL_TOL = 1e-5  # ftol and xtol of the model fits (1e-8 moved no centre by 0.01 mm more)
+_SURFACE_STARTS_MM = (0.0, 2.0)  # the flat surface's starting heights above the centre
+
+
+class _MarkerModel:
+    """Residuals and analytic Jacobian of one model of ``fit_marker_model``, over all voxels.
+
+    ``q`` = c (3), b, a, g (3), σ, then for ``"surface"`` m (3, the normal unnormalised), h, k
+    and for ``"bubble"`` p (3), ρ, k. The Jacobian at the last residual's ``q`` reuses its
+    intermediates; it is computed only when asked for.
+    """
+
+    def __init__(self, xs, ys, big_r, kind):
+        self.xs, self.ys, self.big_r, self.kind = xs, ys, big_r, kind
+        self._q = None
+
+    def residual(self, q):
+        xs, big_r = self.xs, self.big_r
+        v = xs - q[:3]
+        dist = np.maximum(np.sqrt(np.einsum("ij,ij->i", v, v)), 1e-9)
+        s = abs(q[8])
+        amp = q[4] + (v @ q[5:8]) / big_r
+        zs = (big_r - dist) / s
+        sph = _cdf(zs)
+        pred = amp * sph
+        st = {"v": v, "dist": dist, "s": s, "amp": amp, "zs": zs, "sph": sph, "pred": pred}
+        if self.kind == "plain":
+            cut = 1.0
+        else:
+            if self.kind == "surface":
+                m_norm = float(np.linalg.norm(q[9:12]))
+                n = q[9:12] / m_norm
+                vn = v @ n
+                z = (vn - q[12]) / s
+                st.update(m_norm=m_norm, n=n, vn=vn)
+            else:
+                w = xs - q[9:12]
+                wn = np.maximum(np.sqrt(np.einsum("ij,ij->i", w, w)), 1e-9)
+                z = (q[12] - wn) / s
+                st.update(w=w, wn=wn)
+            big_phi = _cdf(z)
+            cut = 1.0 - (1.0 - q[13]) * big_phi
+            st.update(z=z, big_phi=big_phi)
+        st["cut"] = cut
+        self._q, self._st = np.array(q, copy=True), st
+        return q[3] + pred * cut - self.ys
+
+    def jacobian(self, q):
+        if self._q is None or not np.array_equal(q, self._q):
+            self.residual(q)
+        st, big_r = self._st, self.big_r
+        v, dist, s, amp, zs, sph, pred, cut = (
+            st[k] for k in ("v", "dist", "s", "amp", "zs", "sph", "pred", "cut")
+        )
+        sgn = 1.0 if q[8] >= 0 else -1.0
+        dsph = _pdf(zs) / s  # d sph / d(R − |x − c|)
+        jac = np.empty((len(v), len(q)))
+        cut_c = cut if self.kind == "plain" else cut[:, None]
+        jac[:, 3] = 1.0
+        jac[:, 4] = sph * cut
+        jac[:, 5:8] = (sph * cut / big_r)[:, None] * v
+        dpred_dc = -(sph / big_r)[:, None] * q[5:8] + ((amp * dsph) / dist)[:, None] * v
+        dpred_ds = -amp * dsph * zs * sgn
+        jac[:, :3] = dpred_dc * cut_c
+        jac[:, 8] = dpred_ds * cut
+        if self.kind == "plain":
+            return jac
+        z = st["z"]
+        dcut = -(1.0 - q[13]) * _pdf(z) / s * pred  # pred · d cut / d(σ z)
+        jac[:, 8] += dcut * (-z * sgn)
+        jac[:, 13] = pred * st["big_phi"]
+        if self.kind == "surface":
+            n, vn = st["n"], st["vn"]
+            jac[:, :3] -= dcut[:, None] * n
+            jac[:, 9:12] = (dcut / st["m_norm"])[:, None] * (v - vn[:, None] * n)
+            jac[:, 12] = -dcut
+        else:
+            jac[:, 9:12] = (dcut / st["wn"])[:, None] * st["w"]
+            jac[:, 12] = dcut
+        return jac
 
 
 def fit_marker_model(
-    voxels, spacing_mm, centre_dcs_mm, radius_mm: float = 5.0, shell_mm: float = 2.5
+    voxels,
+    spacing_mm,
+    centre_dcs_mm,
+    radius_mm: float = 5.0,
+    shell_mm: float = 2.5,
+    max_nfev: int | None = 40,
 ):
     """Centre (3,) DCS mm of one marker by fitting a model of its voxels (step 5, last).
 
@@ -558,9 +654,11 @@ def fit_marker_model(
     ``k ≈ 0``; a dark cap: ``k ≈ 0.25``); a bubble, ``F = 1 − (1 − k) Φ((ρ − |x − p|)/σ)``.
     The cut models start on the dim side of the first fit's gradient (a meniscus or a cap
     first shows as a gradient). Each is fitted by ``scipy.optimize.least_squares`` with the
-    soft-L1 loss (scale 10 % of the contrast); the one with the least cost gives ``c``.
-    Since the radius is fixed, a missing part of the fill cannot shrink the sphere; since
-    the surface is modelled, its blurred corner with the wall does not pull the centre.
+    soft-L1 loss (scale 10 % of the contrast), an analytic Jacobian and at most ``max_nfev``
+    evaluations (``None``: scipy's default, 100 per parameter); the one with the least cost
+    gives ``c``. Since the radius is fixed, a missing part of the fill cannot shrink the
+    sphere; since the surface is modelled, its blurred corner with the wall does not pull
+    the centre.
 
     Returns the centre (3,) DCS mm, or ``None`` when the box is cut by the field of view
     or holds no contrast.
@@ -588,33 +686,22 @@ def fit_marker_model(
     sigma0 = float(np.sqrt(np.mean(spacing**2) / 12.0))
     scale = 0.1 * a0
 
-    def filled(q):  # background, signal, blurred sphere, offsets, blur
-        v = xs - q[:3]
-        dist = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
-        s = abs(q[8])
-        return q[3], q[4] + (v / big_r) @ q[5:8], _cdf((big_r - dist) / s), v, s
-
-    def plain(q):
-        b, a, sph, _, _ = filled(q)
-        return b + a * sph - ys
-
-    def surface(q):  # eq. of the flat fluid surface: n·(x − c) = h
-        b, a, sph, v, s = filled(q)
-        n = q[9:12] / np.linalg.norm(q[9:12])
-        return b + a * sph * (1 - (1 - q[13]) * _cdf((v @ n - q[12]) / s)) - ys
-
-    def bubble(q):
-        b, a, sph, _, s = filled(q)
-        rho = np.linalg.norm(xs - q[9:12], axis=1) - q[12]
-        return b + a * sph * (1 - (1 - q[13]) * _cdf(-rho / s)) - ys
-
-    def solve(fun, q0, lo_b=None, hi_b=None):
-        bounds = (-np.inf, np.inf) if lo_b is None else (lo_b, hi_b)
+    def solve(kind, q0, lo_b=None, hi_b=None):
+        model = _MarkerModel(xs, ys, big_r, kind)
         return scipy.optimize.least_squares(
-            fun, q0, loss="soft_l1", f_scale=scale, x_scale="jac", bounds=bounds
+            model.residual,
+            q0,
+            jac=model.jacobian,
+            loss="soft_l1",
+            f_scale=scale,
+            x_scale="jac",
+            bounds=(-np.inf, np.inf) if lo_b is None else (lo_b, hi_b),
+            ftol=_MODEL_TOL,
+            xtol=_MODEL_TOL,
+            max_nfev=max_nfev,
         )
 
-    first = solve(plain, np.r_[c0, b0, a0, 0.0, 0.0, 0.0, sigma0])
+    first = solve("plain", np.r_[c0, b0, a0, 0.0, 0.0, 0.0, sigma0])
     p = first.x
     best_cost, best = first.cost, p[:3]
     g = p[5:8]
@@ -622,15 +709,15 @@ def fit_marker_model(
     free = np.full(12, np.inf)
     start = np.r_[p[:4], a0, 0.0, 0.0, 0.0, p[8]]
     fits = [
-        (surface, np.r_[start, n0, h, 0.2], np.r_[-free, -big_r, -0.5], np.r_[free, big_r, 1.0])
-        for h in (0.0, 2.0)
+        ("surface", np.r_[start, n0, h, 0.2], np.r_[-free, -big_r, -0.5], np.r_[free, big_r, 1.0])
+        for h in _SURFACE_STARTS_MM
     ]
     fits.append(
-        (bubble, np.r_[start, p[:3] + n0 * (big_r - 2.5), 2.5, 0.1],
+        ("bubble", np.r_[start, p[:3] + n0 * (big_r - 2.5), 2.5, 0.1],
          np.r_[-free, 1.0, -0.5], np.r_[free, 4.0, 1.0])
     )  # fmt: skip
-    for fun, q0, lo_b, hi_b in fits:
-        fit = solve(fun, q0, lo_b, hi_b)
+    for kind, q0, lo_b, hi_b in fits:
+        fit = solve(kind, q0, lo_b, hi_b)
         if fit.cost < best_cost:
             best_cost, best = fit.cost, fit.x[:3]
     return np.asarray(best, dtype=float)
@@ -720,7 +807,12 @@ def refine_centre(
     centre = centre + origin
     if settings.model_fit:
         model = fit_marker_model(
-            voxels, spacing, centre, settings.radius_mm, settings.model_shell_mm
+            voxels,
+            spacing,
+            centre,
+            settings.radius_mm,
+            settings.model_shell_mm,
+            settings.model_max_nfev,
         )
         # the model refines a centre good to a voxel; a larger move is a failed fit
         if model is not None and np.linalg.norm(model - centre) <= 1.5:
