@@ -551,7 +551,9 @@ def _pdf(z):
 _SQRT_HALF = np.sqrt(0.5)
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 _MODEL_TOL = 1e-5  # ftol and xtol of the model fits (1e-8 moved no centre by 0.01 mm more)
-_SURFACE_STARTS_MM = (0.0, 2.0)  # the flat surface's starting heights above the centre
+# the flat surface's starting heights above the centre, on the dim side (the 2 mm start
+# alone leaves one meniscus of the uneven set at 0.32 mm instead of 0.17 mm)
+_SURFACE_STARTS_MM = (0.0, 2.0)
 
 
 class _MarkerModel:
@@ -821,18 +823,33 @@ def refine_centre(
 
 
 def refine_detection(
-    volume: Volume, detection: Detection, indices=None, settings: DetectionSettings | None = None
+    volume: Volume,
+    detection: Detection,
+    indices=None,
+    settings: DetectionSettings | None = None,
+    cache: dict | None = None,
 ) -> Detection:
-    """``detection`` with candidates ``indices`` (default: all) refined by ``refine_centre``."""
+    """``detection`` with candidates ``indices`` (default: all) refined by ``refine_centre``.
+
+    ``cache`` (a dict kept by the caller for one volume and one ``settings``) holds each
+    refinement by its starting point: a candidate found again at the same peak (the next,
+    lower threshold) is not refined twice.
+    """
     settings = settings or DetectionSettings()
     indices = range(len(detection.candidates)) if indices is None else indices
     directions = fibonacci_directions(settings.n_rays)
     cands = list(detection.candidates)
     for i in indices:
         c = cands[i]
-        centre, radius, n_pts, rms, ok = refine_centre(
-            volume.voxels, volume.spacing_mm, c.peak_dcs_mm, settings, directions
-        )
+        key = tuple(np.asarray(c.peak_dcs_mm, dtype=float).tolist())
+        if cache is not None and key in cache:
+            centre, radius, n_pts, rms, ok = cache[key]
+        else:
+            centre, radius, n_pts, rms, ok = refine_centre(
+                volume.voxels, volume.spacing_mm, c.peak_dcs_mm, settings, directions
+            )
+            if cache is not None:
+                cache[key] = (centre, radius, n_pts, rms, ok)
         cands[i] = dataclasses.replace(
             c,
             centre_dcs_mm=centre if ok else c.centroid_dcs_mm,

@@ -142,14 +142,15 @@ class Calibration:
         return rows
 
 
-def _one(volume, detection, names, truth, settings, min_matched, tolerance_mm):
-    """Pair the coarse centres, refine the paired ones only, register."""
+def _one(volume, detection, names, truth, settings, min_matched, tolerance_mm, cache=None):
+    """Pair the coarse centres, refine the paired ones only (``cache``: refinements of the
+    passes before, by starting point), register."""
     coarse = frames.apply(volume.pcs_from_dcs, detection.centroids_dcs_mm)
     corr = match_markers(coarse, truth, names, tolerance_mm=tolerance_mm, min_matched=min_matched)
     idx = corr.candidate_of_marker
     ok = idx >= 0
     if settings.refine:
-        detection = refine_detection(volume, detection, idx[ok], settings)
+        detection = refine_detection(volume, detection, idx[ok], settings, cache)
     centres = detection.centres_dcs_mm
     pcs = frames.apply(volume.pcs_from_dcs, centres)
     reg = register(
@@ -295,6 +296,7 @@ def calibrate(
     check_calibration_limits(min_matched, max_residual_mm, n_markers)
     best = None
     errors = []
+    refined = {}  # refine_centre by starting point, shared by the passes
     for factor in settings.threshold_factors:
         # one threshold per pass (the thesis's manual lowering, automated). A pass that finds
         # every marker with small residuals ends the search, and so does a pass that does no
@@ -305,7 +307,7 @@ def calibrate(
         detection = detect_markers(volume, trial, workers=workers)
         try:
             detection, corr, reg, dcs = _one(
-                volume, detection, names, truth, settings, min_matched, tolerance_mm
+                volume, detection, names, truth, settings, min_matched, tolerance_mm, refined
             )
         except CalibrationError as exc:
             errors.append(f"threshold factor {factor:g}: {exc}")
