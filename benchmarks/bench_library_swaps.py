@@ -4,7 +4,10 @@ Run: python benchmarks/bench_library_swaps.py [--repeat N]
 Prints, per swap, the best time of the old path and of the library's, and old / new (> 1: the
 library is faster). The old paths are kept here, verbatim, as the baselines:
 
-- template matching: rfftn product by hand vs ``scipy.signal.fftconvolve`` (kept: fftconvolve);
+- template matching: rfftn product by hand vs ``scipy.signal.fftconvolve`` (fftconvolve was kept
+  at first; reverted to the rfftn product, which is what ``match_template`` runs again, because
+  importing scipy.signal costs ~1 s, most of one ``sunram-lab calibrate``: the row now compares
+  the two equal paths);
 - robust sphere fit: Cauchy-weighted Gauss-Newton vs ``scipy.optimize.least_squares`` (kept);
 - voxel lookup: a dict of voxel tuples vs ``ravel_multi_index`` + ``searchsorted`` (kept);
 - breast surface: our surface nets vs ``skimage.measure.marching_cubes``, and point-in-mesh by
@@ -84,7 +87,7 @@ def main(argv=None) -> int:
     template = mk.sphere_template(volume.spacing_mm)
     old = best_of(lambda: rfftn_correlation(image, template), args.repeat)
     new = best_of(lambda: mk.match_template(image, template), args.repeat)
-    row(f"template matching {image.shape}", old, new, "fftconvolve")
+    row(f"template matching {image.shape}", old, new, "rfftn product (scipy.signal not imported)")
 
     pts = 5.0 * fibonacci_directions(200) + rng.normal(0, 0.15, (200, 3))
     pts[:20] += rng.normal(0, 2.0, (20, 3))

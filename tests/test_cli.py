@@ -104,3 +104,21 @@ def test_help_shows_no_raw_rest(command, capsys):
 def test_datasets_list(capsys):
     assert main(["datasets", "list"]) == 0
     assert "table_iv_trials" in capsys.readouterr().out
+
+
+def test_a_subcommand_imports_only_its_own_module():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from sunram_lab.cli import main\n"
+        "try:\n"
+        "    main(['discretise', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print(sorted(m for m in sys.modules if m.startswith('sunram_lab.cli.')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "['sunram_lab.cli.discretise']"
+    assert "--max-angle" in out.stdout or "usage: sunram-lab discretise" in out.stdout

@@ -37,7 +37,6 @@ import numpy as np
 import scipy.fft
 import scipy.ndimage as ndi
 import scipy.optimize
-import scipy.signal
 import scipy.special
 
 from ..directions import fibonacci_directions
@@ -305,8 +304,13 @@ def match_template(image, template, workers: int = -1, pad: str = "edge") -> np.
         img = np.pad(img, [(a, a) for a in h], mode="edge")
     elif pad != "zero":
         raise ValueError(f"pad: expected 'edge' or 'zero', got {pad!r}")
+    # the full linear convolution as a product of real FFTs at fast lengths (what
+    # scipy.signal.fftconvolve(mode="full") does; scipy.signal itself costs ~1 s to import,
+    # most of a `sunram-lab calibrate` run before the scan is read)
+    full = [n + m - 1 for n, m in zip(img.shape, tpl.shape, strict=True)]
+    fast = [scipy.fft.next_fast_len(n, real=True) for n in full]
     with scipy.fft.set_workers(workers):
-        out = scipy.signal.fftconvolve(img, tpl, mode="full")
+        out = scipy.fft.irfftn(scipy.fft.rfftn(img, fast) * scipy.fft.rfftn(tpl, fast), fast)
     o = [2 * a for a in h] if pad == "edge" else h
     return np.ascontiguousarray(
         out[o[0] : o[0] + shape[0], o[1] : o[1] + shape[1], o[2] : o[2] + shape[2]],

@@ -33,15 +33,16 @@ def _epilog(module) -> str:
     return "exit status: " + "; ".join(f"{code} {meaning}" for code, meaning in codes.items())
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict]:
-    """The top-level parser and the imported subcommand modules by name."""
+def build_parser(names=COMMANDS) -> tuple[argparse.ArgumentParser, dict]:
+    """The top-level parser and the imported subcommand modules by name (``names``: the
+    subcommands to import and add, all of them by default)."""
     parser = argparse.ArgumentParser(
         prog="sunram-lab",
         description="Research toolkit for MRI-guided robotic breast biopsy with the Sunram 7.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     modules = {}
-    for name in COMMANDS:
+    for name in names:
         module = importlib.import_module(f"{__name__}.{name}")
         modules[name] = module
         module.add_arguments(
@@ -58,7 +59,12 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
 
 def main(argv=None) -> int:
     """Run ``sunram-lab`` with ``argv`` (default: the process's arguments); the exit status."""
-    parser, modules = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # import only the subcommand asked for: the others pull in the simulator, the twins and
+    # the notebooks' stack (2 s of imports before `calibrate` would start); `--help`, no
+    # command or an unknown one build the whole parser
+    chosen = argv[0] if argv and argv[0] in COMMANDS else None
+    parser, modules = build_parser((chosen,) if chosen else COMMANDS)
     args = parser.parse_args(argv)
     return int(modules[args.command].run(args) or 0)
 
