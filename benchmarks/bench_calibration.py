@@ -17,8 +17,8 @@ import time
 import numpy as np
 
 from sunram_lab import calibration, thesis
-from sunram_lab.sim.datasets import load_recipes
-from sunram_lab.sim.scans import render_calibration_scan
+from sunram_lab.world.datasets import load_recipes
+from sunram_lab.world.scans import render_calibration_scan
 
 BUDGET_S = 3.0
 CLEAN_TARGET_MM = 0.1

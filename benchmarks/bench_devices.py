@@ -17,8 +17,8 @@ from sunram_lab.feedback.scanplane import scan_plane
 from sunram_lab.hardware.accessi import AccessiClient, AccessiSettings
 from sunram_lab.hardware.controller import Controller, ControllerSettings
 from sunram_lab.hardware.igtl import IgtlClient, plane_message
-from sunram_lab.sim.realtime import RealtimeSettings
-from sunram_lab.sim.twin import DigitalLab, LabSettings
+from sunram_lab.twin.lab import DigitalLab, LabSettings
+from sunram_lab.world.realtime import RealtimeSettings
 
 
 def main() -> None:
@@ -32,7 +32,7 @@ def run(folder: Path) -> None:
         accessi_port=0,
         accessi_ws_port=0,
         igtl_port=0,
-        preset="perfect",
+        preset="ideal",
         stepper_hz=10_000.0,
         realtime=RealtimeSettings(),
     )

@@ -17,9 +17,9 @@ from sunram_lab import frames
 from sunram_lab.feedback import scan_plane, segment_needle
 from sunram_lab.imaging.reslice import reslice
 from sunram_lab.robot import SUNRAM7, forward
-from sunram_lab.sim.realtime import Needle, render_frame
-from sunram_lab.sim.scans import ScanRecipe, nominal_pcs_from_rbf, render_calibration_scan
-from sunram_lab.sim.scene import default_scene
+from sunram_lab.world.realtime import Needle, render_frame
+from sunram_lab.world.scans import ScanRecipe, nominal_pcs_from_rbf, render_calibration_scan
+from sunram_lab.world.scene import default_scene
 
 BUDGET_S = 0.010
 

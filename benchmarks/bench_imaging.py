@@ -14,7 +14,7 @@ import numpy as np
 from timing import best_of
 
 from sunram_lab.imaging.reslice import Plane, reslice
-from sunram_lab.sim.scans import ScanRecipe, render_calibration_scan
+from sunram_lab.world.scans import ScanRecipe, render_calibration_scan
 
 
 def main() -> None:

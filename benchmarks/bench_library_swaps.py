@@ -28,8 +28,8 @@ from sunram_lab.calibration import markers as mk  # noqa: E402
 from sunram_lab.directions import fibonacci_directions  # noqa: E402
 from sunram_lab.planning import mesh as pm  # noqa: E402
 from sunram_lab.robot.workspace import monte_carlo_map  # noqa: E402
-from sunram_lab.sim.datasets import load_recipes  # noqa: E402
-from sunram_lab.sim.scans import render_calibration_scan  # noqa: E402
+from sunram_lab.world.datasets import load_recipes  # noqa: E402
+from sunram_lab.world.scans import render_calibration_scan  # noqa: E402
 
 
 def rfftn_correlation(image, template):

@@ -7,8 +7,8 @@ import pytest
 
 from sunram_lab.cli import main
 from sunram_lab.robot import SUNRAM7
-from sunram_lab.sim.datasets import load_recipes
-from sunram_lab.sim.scans import write_scan
+from sunram_lab.world.datasets import load_recipes
+from sunram_lab.world.scans import write_scan
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +68,7 @@ API_WORDS = ("inverse_batch", "pydicom", "series_uid=", "as a list", "pass ")
 
 def test_calibrate_single_slice_advice_is_for_the_command_line(tmp_path, capsys):
     from sunram_lab.imaging import Volume
-    from sunram_lab.sim.dicom_writer import write_series
+    from sunram_lab.imaging.dicom_writer import write_series
 
     write_series(Volume(np.zeros((1, 8, 8), np.float32), (1.0, 1.0, 1.0), np.eye(4)), tmp_path)
     assert main(["calibrate", str(tmp_path)]) == 2

@@ -14,7 +14,7 @@ import pytest
 
 from sunram_lab.cli import main
 from sunram_lab.hardware import wire
-from sunram_lab.sim.controller import SimulatedController
+from sunram_lab.twin.board import SimulatedController
 
 CLI = [sys.executable, "-c", "import sys; from sunram_lab.cli import main; sys.exit(main())"]
 
@@ -29,7 +29,7 @@ def twin_process(tmp_path):
     proc = subprocess.Popen(
         CLI
         + ["twin", "--serial-link", str(link), "--accessi-port", "0", "--accessi-ws-port", "0"]
-        + ["--igtl-port", "0", "--preset", "perfect", "--seed", "3"],
+        + ["--igtl-port", "0", "--preset", "ideal", "--seed", "3"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -189,7 +189,7 @@ def test_resume_never_signals_a_process_the_log_names_that_is_not_its_twin(tmp_p
         foreign.kill()
         foreign.wait()
     # a twin that died is reported as dead, not as "keeps running"
-    from sunram_lab.session.lab import TwinProcess
+    from sunram_lab.twin.process import TwinProcess
 
     assert "is dead" in (TwinProcess.check_identity({"pid": foreign.pid}) or "")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..sim.datasets import build, load_recipe_file, load_recipes, recipe_sets
+from ..world.datasets import build, load_recipe_file, load_recipes, recipe_sets
 
 __all__ = ["HELP", "EXIT_CODES", "add_arguments", "run"]
 

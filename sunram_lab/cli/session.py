@@ -14,17 +14,11 @@ import numpy as np
 
 from ..errors import SessionError, SunramError
 from ..session.devices import DeviceFault, Interrupted
-from ..session.lab import (
-    PACES,
-    LabConfig,
-    TwinProcess,
-    open_devices,
-    twin_calibration_scan,
-    twin_lesion_pcs_mm,
-    twin_truth,
-)
+from ..session.lab import LabConfig, open_devices
 from ..session.log import LOG_NAME, EventLog, read_events
-from ..session.procedure import Session, SessionSettings, phase_times
+from ..session.session import Session, SessionSettings, phase_times
+from ..twin.lab import twin_calibration_scan, twin_lesion_pcs_mm, twin_truth
+from ..twin.process import PACES, TwinProcess
 
 __all__ = ["HELP", "EXIT_CODES", "add_arguments", "run", "THESIS_KEYS"]
 
@@ -315,7 +309,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 twin_proc.start()  # a signal meanwhile: start() stops it
             except SunramError as err:
                 return _fail(str(err))
-            config = twin_proc.config()
+            config = LabConfig.of_twin(twin_proc)
         log.append("config", pace=pace, **config.to_dict())
         if twin_proc is not None:
             twin_proc.outlive()  # the log names it: from now on it outlives a crash

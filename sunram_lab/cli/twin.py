@@ -11,7 +11,7 @@ import threading
 from pathlib import Path
 
 from ..errors import SunramError
-from ..sim.twin import PRESETS, DigitalLab, LabSettings
+from ..twin.lab import PRESETS, DigitalLab, LabSettings
 
 __all__ = ["HELP", "EXIT_CODES", "add_arguments", "run"]
 
@@ -38,7 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "printed in the ready line as accessi_licence)",
     )
     parser.add_argument("--igtl-port", type=int, default=18944, help="OpenIGTLink (18944)")
-    parser.add_argument("--preset", choices=PRESETS, default="thesis", help="robot error preset")
+    parser.add_argument(
+        "--preset",
+        choices=(*PRESETS, "perfect"),
+        default="thesis",
+        help='robot error preset ("perfect": the old name of "ideal", deprecated)',
+    )
     parser.add_argument("--seed", type=int, default=0, help="the lab's one seed (default 0)")
     parser.add_argument(
         "--stepper-hz",
@@ -81,6 +86,9 @@ def run(args) -> int:
             watchdog.start()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if args.preset == "perfect":
+        print('sunram-lab twin: --preset perfect is deprecated; use "ideal"', file=sys.stderr)
+        args.preset = "ideal"
     settings = LabSettings(
         serial_link=args.serial_link,
         accessi_port=args.accessi_port,

@@ -3,5 +3,40 @@
 ``controller`` (the pneumatic board over pyserial, frames in ``wire``, every set-point through
 the one pure ``guard``), ``accessi`` (the scanner: Access-i REST + image websocket), ``igtl``
 (OpenIGTLink to the scanner bridge and 3D Slicer), ``segmenter_client`` (the needle-segmentation
-service).
+service). ``from sunram_lab.hardware import Controller`` imports ``controller`` alone.
 """
+
+from __future__ import annotations
+
+import importlib
+
+#: each public name and its module (imported when the name is first used, so importing one
+#: module of the package does not import the others)
+_WHERE = {
+    "Controller": "controller",
+    "ControllerSettings": "controller",
+    "LinkError": "controller",
+    "MoveResult": "controller",
+    "home_steps": "controller",
+    "home_residual_q": "controller",
+    "steps_from_wire": "controller",
+    "wire_from_steps": "controller",
+    "GuardLimits": "guard",
+    "guard_target": "guard",
+    "guard_setpoint": "guard",
+    "AccessiClient": "accessi",
+    "AccessiSettings": "accessi",
+    "ImageFrame": "accessi",
+    "ImageMessageError": "accessi",
+    "check_plane": "accessi",
+    "DEFAULT_LICENCE": "accessi",
+    "IgtlClient": "igtl",
+    "SegmenterClient": "segmenter_client",
+}
+__all__ = list(_WHERE)
+
+
+def __getattr__(name):  # the names above, imported on first use (module docstring)
+    if name in _WHERE:
+        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -30,7 +30,7 @@ board's counters, and the homed zero is the lattice point nearest home**,
 ``HOME_STEPS = (0, 0, 0, 0, −166)``, so ``wire = steps − HOME_STEPS``. The price is a constant
 J5 offset: after homing at −100 mm, library step s sits at ``s·Δ5 + 0.293 mm``
 (``home_residual_q``), 0.49 of a step, inside the ±0.5-step zero offset homing already leaves
-(IV-E). The twin reproduces it (``sim.controller``), and a calibration of the needle's zero that
+(IV-E). The twin reproduces it (``twin.board``), and a calibration of the needle's zero that
 absorbs it is the place to remove it.
 """
 

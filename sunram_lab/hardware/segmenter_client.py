@@ -3,7 +3,7 @@ al. ran behind a TCP connection, III-5).
 
 The wire format is JSON lines: one UTF-8 JSON object per line, ``\\n``-terminated, each request
 answered by one reply with the same ``id``. It is documented in ``environment.md``
-("Needle segmentation service"); ``sim.segmenter_service`` serves the built-in classical
+("Needle segmentation service"); ``twin.segmenter_service`` serves the built-in classical
 segmenter with it, so tests run client and server on loopback.
 
 Every call has a connect timeout and a read timeout (the whole reply must arrive within

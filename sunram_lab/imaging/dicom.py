@@ -526,7 +526,7 @@ def read_series(
     >>> geometry = pcs_from_dcs_matrix([1, 0, 0], [0, 1, 0], [-50, -50, 10], [2.0, 0.5, 0.5])
     >>> vol = Volume(np.ones((3, 4, 5)), [2.0, 0.5, 0.5], geometry)
     >>> folder = tempfile.mkdtemp()
-    >>> from sunram_lab.sim.dicom_writer import write_series  # the twin writes a small series
+    >>> from sunram_lab.imaging.dicom_writer import write_series  # the twin writes a small series
     >>> _ = write_series(vol, folder)
     >>> back = read_series(folder)
     >>> back.shape, back.spacing_mm.tolist()

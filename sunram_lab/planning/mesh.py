@@ -271,7 +271,7 @@ def breast_mesh_from_scan(
 
     Examples
     --------
-    >>> from sunram_lab.sim.scans import ScanRecipe, render_calibration_scan
+    >>> from sunram_lab.world.scans import ScanRecipe, render_calibration_scan
     >>> vol, truth = render_calibration_scan(ScanRecipe(seed=1))  # doctest: +SKIP
     >>> mesh = breast_mesh_from_scan(vol, truth.rbf_from_dcs)  # doctest: +SKIP
     """

@@ -1,6 +1,6 @@
 """The calibration's error budget in the lab (III-2, III-3, IV-B, IV-C): fit and predictions.
 
-The ``lab`` preset (``sim.calibration_lab``) gives the twin the lab's physical error sources.
+The ``lab`` preset (``world.calibration_lab``) gives the twin the lab's physical error sources.
 This module
 
 1. evaluates scans under a preset the way the thesis measured them — its pipeline (Otsu,
@@ -31,8 +31,8 @@ from ..calibration.pipeline import calibrate
 from ..calibration.registration import procrustes, residuals_mm
 from ..errors import CalibrationError
 from ..robot.model import SUNRAM7
-from ..sim.calibration_lab import LAB_PRESET, LabPreset, clean_recipe, lab_recipe, manual_picks
-from ..sim.scans import render_calibration_scan
+from ..world.calibration_lab import LAB_PRESET, LabPreset, clean_recipe, lab_recipe, manual_picks
+from ..world.scans import render_calibration_scan
 from .marker_detection import THESIS_DETECTION
 
 __all__ = [

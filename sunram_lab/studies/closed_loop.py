@@ -4,14 +4,14 @@ The thesis ran its path open loop and replayed the filter afterwards (III-5, III
 closing the loop and does not (II-F, last paragraph; IV-F). Here each procedure runs on the twin
 from start to end, seeded by one integer:
 
-1. **Calibration scan** (``sim.scans.render_calibration_scan``, a random scanner pose, the
+1. **Calibration scan** (``world.scans.render_calibration_scan``, a random scanner pose, the
    thesis's 1.5 mm voxels) and **automatic calibration** (``calibration.calibrate``).
 2. **Target**: one of the phantom's lesions (drawn by the seed), picked at its centre in the scan
    (PCS) and taken to RBF through the calibration.
 3. **Plan**: the breast surface from the scan (``planning.breast_mesh_from_scan``), the entry by
    Algorithm 1 inside the IK workspace mask (computed once per process, ``workspace_map``), the
    Table II pose sequence, **discretised** (``planning.discretise_path``, exact optimiser).
-4. **Execute** on the twin's robot (``sim.procedure.SimulatedRobot``, error model preset
+4. **Execute** on the twin's robot (``twin.devices.SimulatedRobot``, error model preset
    ``thesis`` by default): open loop (every pose of the plan as commanded) or closed
    (``feedback.run_loop`` with the twin's scanner: late frames, dropped frames, the classical
    segmenter).
@@ -47,11 +47,11 @@ from ..planning.path import discretise_path, plan_from_entry
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7
 from ..robot.workspace import WorkspaceSettings, ik_quality_map, monte_carlo_map
-from ..sim.procedure import SimClock, SimulatedRobot, SimulatedScanner
-from ..sim.realtime import Needle, RealtimeSettings, tissue_entry_rbf
-from ..sim.robot_error import RobotErrorModel, draw_errors, estimated_calibration
-from ..sim.scans import ScanRecipe, render_calibration_scan
-from ..sim.scene import default_scene
+from ..twin.devices import SimClock, SimulatedRobot, SimulatedScanner
+from ..world.realtime import Needle, RealtimeSettings, tissue_entry_rbf
+from ..world.robot_error import RobotErrorModel, draw_errors, estimated_calibration
+from ..world.scans import ScanRecipe, render_calibration_scan
+from ..world.scene import default_scene
 
 __all__ = [
     "PRESETS",

@@ -295,7 +295,7 @@ def twin_measurements(
     """A measurement set with III-5/III-6's statistics, from a documented statistical model.
 
     The set comes from a statistical model of the published statistics, not from the twin's
-    robot error model (``sim.robot_error``, whose ``thesis`` preset is fitted to the same
+    robot error model (``world.robot_error``, whose ``thesis`` preset is fitted to the same
     8.81 mm / 7.48° through a whole simulated procedure, was not available when this study was
     written); a set rendered and segmented by the twin drops into ``replay`` as arrays.
 

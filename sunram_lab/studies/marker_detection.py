@@ -19,7 +19,7 @@ from ..calibration.pipeline import calibrate, manual_pick_dcs_mm
 from ..errors import CalibrationError, SunramError
 from ..imaging.dicom import read_series
 from ..robot.model import SUNRAM7
-from ..sim.scans import render_calibration_scan
+from ..world.scans import render_calibration_scan
 
 __all__ = [
     "ScanEvaluation",
@@ -139,7 +139,7 @@ def evaluate_scans(recipes, robot=None):
 
     Parameters
     ----------
-    recipes : ``sunram_lab.sim.scans.ScanRecipe`` objects.
+    recipes : ``sunram_lab.world.scans.ScanRecipe`` objects.
 
     Returns (markers, scans): two pandas DataFrames. ``markers`` has one row per scan and
     marker: ``found``, ``expected`` (wholly inside the field of view and present, so it must

@@ -11,12 +11,12 @@ Here, on the twin:
 1. **Plan** (``plan_execution``): IK at III-5's target and direction, the entry where that line
    enters the phantom's tissue, the Table II pose sequence (10 mm stages), its integer steps
    (``planning.discretise_path``, the exact optimiser within 2°).
-2. **Run** (``run_path_execution``): the robot error model (``sim.robot_error``, ``thesis``
+2. **Run** (``run_path_execution``): the robot error model (``world.robot_error``, ``thesis``
    preset) turns the commanded steps into the reached poses and the physical needle; the
    system's calibration is the truth perturbed by term (f).
 3. **Image** every pose with the tip ≥ 10 mm in tissue (II-F: feedback starts there): the slice
    is commanded from the *planned* pose through the *estimated* calibration (``feedback.
-   scan_plane``), rendered by the twin from the *physical* needle (``sim.realtime``), and
+   scan_plane``), rendered by the twin from the *physical* needle (``world.realtime``), and
    segmented (``feedback.segment_needle``) with the planned tip and entry as the hint; the
    tip goes back to RBF through the estimated calibration (``NeedleSegment.to_rbf``).
 4. **Evaluate** as II-G.5 does, in the robot frame the system believes in: the "evaluation
@@ -49,7 +49,7 @@ from ..feedback.scanplane import ScanPlane, scan_plane
 from ..planning.path import DiscretePath, PlannedPath, discretise_path, plan_path, schedule
 from ..robot.kinematics import forward, inverse
 from ..robot.model import SUNRAM7, RobotModel
-from ..sim.realtime import (
+from ..world.realtime import (
     REALTIME_SNR,
     Needle,
     RealtimeFrame,
@@ -57,7 +57,7 @@ from ..sim.realtime import (
     render_frame,
     tissue_entry_rbf,
 )
-from ..sim.robot_error import (
+from ..world.robot_error import (
     TERMS,
     ErrorDraw,
     RobotErrorModel,
@@ -67,8 +67,8 @@ from ..sim.robot_error import (
     reached_q,
     true_needle,
 )
-from ..sim.scans import nominal_pcs_from_rbf
-from ..sim.scene import Scene, default_scene
+from ..world.scans import nominal_pcs_from_rbf
+from ..world.scene import Scene, default_scene
 
 __all__ = [
     "ExecutionSettings",

@@ -44,8 +44,8 @@ CELLS = [
 import json
 
 from sunram_lab import planning
-from sunram_lab.sim.datasets import load_recipes
-from sunram_lab.sim.scans import render_calibration_scan
+from sunram_lab.world.datasets import load_recipes
+from sunram_lab.world.scans import render_calibration_scan
 from sunram_lab.widgets import PickerWidget, TargetPicker
 
 volume, truth = render_calibration_scan(load_recipes("calibration_32")[0])

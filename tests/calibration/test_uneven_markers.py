@@ -28,8 +28,8 @@ import numpy as np
 import pytest
 
 from sunram_lab.calibration import DetectionSettings, calibrate
-from sunram_lab.sim.datasets import load_recipes
-from sunram_lab.sim.scans import render_calibration_scan
+from sunram_lab.world.datasets import load_recipes
+from sunram_lab.world.scans import render_calibration_scan
 
 RECIPES = load_recipes("uneven")
 STEP = DetectionSettings(edge_fit="step", model_fit=False)

@@ -1,4 +1,4 @@
-"""The closed loop (feedback.loop) on the twin's robot and scanner (sim.procedure)."""
+"""The closed loop (feedback.loop) on the twin's robot and scanner (twin.devices)."""
 
 from __future__ import annotations
 
@@ -19,11 +19,11 @@ from sunram_lab.feedback.aim import (
 from sunram_lab.feedback.loop import LoopPolicy, classical_segmenter, run_loop
 from sunram_lab.robot.kinematics import forward
 from sunram_lab.robot.model import SUNRAM7
-from sunram_lab.sim.procedure import SimClock, SimulatedRobot, SimulatedScanner
-from sunram_lab.sim.robot_error import ErrorDraw, RobotErrorModel, draw_errors
-from sunram_lab.sim.scans import nominal_pcs_from_rbf
-from sunram_lab.sim.scene import default_scene
 from sunram_lab.studies.path_execution import plan_execution
+from sunram_lab.twin.devices import SimClock, SimulatedRobot, SimulatedScanner
+from sunram_lab.world.robot_error import ErrorDraw, RobotErrorModel, draw_errors
+from sunram_lab.world.scans import nominal_pcs_from_rbf
+from sunram_lab.world.scene import default_scene
 
 SCENE = default_scene()
 PLAN = plan_execution(scene=SCENE)

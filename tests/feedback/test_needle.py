@@ -7,9 +7,9 @@ from sunram_lab import frames
 from sunram_lab.errors import FeedbackError
 from sunram_lab.feedback import NeedleSegment, plane_through_needle, scan_plane, segment_needle
 from sunram_lab.robot import SUNRAM7, forward
-from sunram_lab.sim.realtime import Needle, RealtimeSettings, render_frame
-from sunram_lab.sim.scans import nominal_pcs_from_rbf
-from sunram_lab.sim.scene import default_scene
+from sunram_lab.world.realtime import Needle, RealtimeSettings, render_frame
+from sunram_lab.world.scans import nominal_pcs_from_rbf
+from sunram_lab.world.scene import default_scene
 
 PCS_FROM_RBF = nominal_pcs_from_rbf()
 RBF_FROM_PCS = frames.invert(PCS_FROM_RBF)

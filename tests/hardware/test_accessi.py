@@ -1,4 +1,4 @@
-"""hardware.accessi and sim.accessi_twin over HTTPS + WSS on loopback; the public ``accessi``
+"""hardware.accessi and twin.accessi over HTTPS + WSS on loopback; the public ``accessi``
 package drives the same twin."""
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from sunram_lab import frames
 from sunram_lab.errors import ImageMessageError, ScannerError
 from sunram_lab.feedback.scanplane import scan_plane
 from sunram_lab.hardware.accessi import AccessiClient, AccessiSettings, check_plane
-from sunram_lab.sim.accessi_twin import PIXEL_SCALE, AccessiTwin, AccessiTwinSettings
-from sunram_lab.sim.realtime import RealtimeSettings, render_frame
-from sunram_lab.sim.scans import nominal_pcs_from_rbf
-from sunram_lab.sim.scene import default_scene
+from sunram_lab.twin.accessi import PIXEL_SCALE, AccessiTwin, AccessiTwinSettings
+from sunram_lab.world.realtime import RealtimeSettings, render_frame
+from sunram_lab.world.scans import nominal_pcs_from_rbf
+from sunram_lab.world.scene import default_scene
 
 RBF_FROM_PCS = frames.invert(nominal_pcs_from_rbf())
 SCENE = default_scene()

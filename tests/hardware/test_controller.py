@@ -1,4 +1,4 @@
-"""hardware.controller through pyserial on the simulated board's pty (sim.controller)."""
+"""hardware.controller through pyserial on the simulated board's pty (twin.board)."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from sunram_lab.hardware.controller import (
     wire_from_steps,
 )
 from sunram_lab.robot.model import SUNRAM7
-from sunram_lab.sim.controller import SimControllerSettings, SimulatedController
+from sunram_lab.twin.board import SimControllerSettings, SimulatedController
 
 FAST = ControllerSettings(cycle_s=0.005, stepper_hz=1000.0, max_steps_per_cycle=5)
 SIM = SimControllerSettings(stepper_hz=1000.0)

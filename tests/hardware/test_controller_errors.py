@@ -10,7 +10,7 @@ import pytest
 from sunram_lab.errors import DeviceError, GuardError, LinkError
 from sunram_lab.hardware import wire
 from sunram_lab.hardware.controller import Controller, ControllerSettings
-from sunram_lab.sim.controller import SimControllerSettings, SimulatedController
+from sunram_lab.twin.board import SimControllerSettings, SimulatedController
 
 FAST = ControllerSettings(cycle_s=0.005, stepper_hz=1000.0, max_steps_per_cycle=5)
 SIM = SimControllerSettings(stepper_hz=1000.0)

@@ -40,7 +40,7 @@ from sunram_lab.hardware import wire
 from sunram_lab.hardware.accessi import AccessiClient, AccessiSettings, parse_image_message
 from sunram_lab.hardware.igtl import HEADER_BYTES, parse_header, read_message, unpack_body
 from sunram_lab.hardware.segmenter_client import SegmenterClient, decode_reply
-from sunram_lab.sim.accessi_twin import make_self_signed_certificate
+from sunram_lab.twin.accessi import make_self_signed_certificate
 
 pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 

@@ -1,4 +1,4 @@
-"""hardware.igtl and sim.igtl_twin over TCP on loopback; pyigtl's own client in another process."""
+"""hardware.igtl and twin.igtl over TCP on loopback; pyigtl's own client in another process."""
 
 from __future__ import annotations
 
@@ -27,10 +27,10 @@ from sunram_lab.hardware.igtl import (
     read_message,
     target_message,
 )
-from sunram_lab.sim.igtl_twin import IgtlTwin, IgtlTwinSettings
-from sunram_lab.sim.realtime import RealtimeSettings, render_frame
-from sunram_lab.sim.scans import nominal_pcs_from_rbf
-from sunram_lab.sim.scene import default_scene
+from sunram_lab.twin.igtl import IgtlTwin, IgtlTwinSettings
+from sunram_lab.world.realtime import RealtimeSettings, render_frame
+from sunram_lab.world.scans import nominal_pcs_from_rbf
+from sunram_lab.world.scene import default_scene
 
 RBF_FROM_PCS = frames.invert(nominal_pcs_from_rbf())
 SCENE = default_scene()

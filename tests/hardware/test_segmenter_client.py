@@ -12,10 +12,10 @@ from sunram_lab import frames
 from sunram_lab.errors import SegmenterError
 from sunram_lab.feedback import plane_through_needle, segment_needle
 from sunram_lab.hardware.segmenter_client import SegmenterClient, decode_reply, encode_request
-from sunram_lab.sim.realtime import Needle, render_frame
-from sunram_lab.sim.scans import nominal_pcs_from_rbf
-from sunram_lab.sim.scene import default_scene
-from sunram_lab.sim.segmenter_service import SegmenterService, handle_request
+from sunram_lab.twin.segmenter_service import SegmenterService, handle_request
+from sunram_lab.world.realtime import Needle, render_frame
+from sunram_lab.world.scans import nominal_pcs_from_rbf
+from sunram_lab.world.scene import default_scene
 
 
 @pytest.fixture(scope="module")

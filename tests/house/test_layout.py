@@ -1,14 +1,17 @@
 """The house rules, read from the source with ``ast``: floors, no circles, no private imports.
 
-Floors from the bottom: ``frames``, ``errors``, ``directions``, ``data``, ``thesis``, ``report``
-→ ``robot``, ``imaging`` → ``calibration`` → ``planning`` → ``feedback`` → ``hardware``; above
-them ``sim``, ``studies``, ``figures``, ``widgets``, ``session``, ``cli``. A method package
-imports nothing above its floor, not even inside a function.
+Floors from the bottom: the base (``frames``, ``errors``, ``directions``, ``data``, ``thesis``,
+``report``) → the methods (``robot``, ``imaging`` → ``calibration`` → ``planning`` →
+``feedback`` → ``hardware``) → (a slot for ``procedure``) → ``world`` (the simulated physics) →
+``twin`` (the devices' twins) → ``session``, ``studies``, ``figures``, ``widgets`` → ``cli``.
+A module imports nothing above its own floor, not even inside a function (so ``world`` never
+imports ``twin``, and no method imports the world).
 """
 
 from __future__ import annotations
 
 import ast
+import importlib
 from pathlib import Path
 
 import pytest
@@ -29,12 +32,17 @@ FLOORS = {
     "planning": 3,
     "feedback": 4,
     "hardware": 5,
+    # 6: procedure (the pipeline's spine and the ports the loop and the session call)
+    "world": 7,
+    "twin": 8,
+    "session": 9,
+    "studies": 9,
+    "figures": 9,
+    "widgets": 9,
+    "cli": 10,
 }
-#: the method packages: these may never import anything above their floor
-METHOD_PARTS = set(FLOORS)
-#: everything above the methods, in no particular order among themselves except ``cli`` on top
-ABOVE = {"sim": 6, "studies": 7, "figures": 7, "figures_feedback": 7, "widgets": 7}
-ABOVE.update({"session": 8, "cli": 9})
+#: the packages whose ``__init__`` hands on their public API (``__all__``)
+EXPORTING = ("feedback", "hardware", "world", "twin", "session", "figures")
 
 
 def _module_name(path: Path) -> str:
@@ -77,9 +85,7 @@ def _part(module: str) -> str:
 def _floor(part: str) -> int:
     if part in FLOORS:
         return FLOORS[part]
-    if part in ABOVE:
-        return ABOVE[part]
-    raise AssertionError(f"sunram_lab.{part}: not placed on a floor; add it to FLOORS or ABOVE")
+    raise AssertionError(f"sunram_lab.{part}: not placed on a floor; add it to FLOORS")
 
 
 SOURCES = sorted(PACKAGE.rglob("*.py"))
@@ -95,7 +101,7 @@ def test_every_module_is_on_a_floor():
 @pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_no_upward_import(path):
     part = _part(_module_name(path))
-    if part not in METHOD_PARTS:
+    if not part:
         return
     bad = [
         f"line {line}: imports {module}"
@@ -103,6 +109,24 @@ def test_no_upward_import(path):
         if _part(module) and _floor(_part(module)) > FLOORS[part]
     ]
     assert not bad, f"{path.relative_to(PACKAGE)} (floor {FLOORS[part]}) imports upward: {bad}"
+
+
+@pytest.mark.parametrize("part", EXPORTING)
+def test_each_package_exports_its_api(part):
+    """Its ``__init__`` names its public API in ``__all__``, and every name there resolves."""
+    init = PACKAGE / part / "__init__.py"
+    tree = ast.parse(init.read_text())
+    names = [
+        node
+        for node in tree.body
+        if isinstance(node, ast.Assign)
+        and any(getattr(target, "id", "") == "__all__" for target in node.targets)
+    ]
+    assert names, f"sunram_lab/{part}/__init__.py has no __all__"
+    module = importlib.import_module(f"sunram_lab.{part}")
+    missing = [name for name in module.__all__ if not hasattr(module, name)]
+    assert not missing, f"sunram_lab.{part}.__all__ names what it does not have: {missing}"
+    assert len(module.__all__) == len(set(module.__all__)), f"sunram_lab.{part}.__all__ repeats"
 
 
 @pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(PACKAGE)))
@@ -168,3 +192,12 @@ def test_the_checker_sees_an_upward_import(tmp_path, monkeypatch):
     monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: source)
     found = [m for m, _, _ in _imports(fake) if _part(m) and _floor(_part(m)) > FLOORS["robot"]]
     assert found == ["sunram_lab.figures"]
+
+
+def test_the_checker_sees_the_world_import_a_twin(tmp_path, monkeypatch):
+    """The world stands below the twins: a world module importing ``twin`` is caught."""
+    fake = PACKAGE / "world" / "scene.py"
+    source = "from ..twin.lab import DigitalLab\n"
+    monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: source)
+    found = [m for m, _, _ in _imports(fake) if _floor(_part(m)) > FLOORS["world"]]
+    assert found == ["sunram_lab.twin.lab"]

@@ -7,7 +7,7 @@ import pytest
 from imaging_synth import ANISO_SPACING_MM, make_volume, oblique_rotation
 
 from sunram_lab.imaging import Volume
-from sunram_lab.sim.dicom_writer import write_series
+from sunram_lab.imaging.dicom_writer import write_series
 
 
 @pytest.fixture

@@ -13,7 +13,7 @@ from imaging_synth import edit, make_volume, oblique_rotation, stack_from_testfi
 from sunram_lab import frames
 from sunram_lab.errors import DicomError
 from sunram_lab.imaging import SeriesSelectionWarning, Volume, read_series
-from sunram_lab.sim.dicom_writer import write_enhanced, write_series
+from sunram_lab.imaging.dicom_writer import write_enhanced, write_series
 
 POSITION_TOL_MM = 1e-6
 

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from sunram_lab import frames
 from sunram_lab.errors import DicomError
 from sunram_lab.imaging import SeriesSelectionWarning, Volume, read_series
-from sunram_lab.sim.dicom_writer import write_series
+from sunram_lab.imaging.dicom_writer import write_series
 
 # ------------------------------------------------------------------------------ series choice
 

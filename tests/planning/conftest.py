@@ -9,7 +9,7 @@ import pytest
 from sunram_lab import frames
 from sunram_lab.planning import surface_nets
 from sunram_lab.robot.workspace import WorkspaceSettings, ik_quality_map, monte_carlo_map
-from sunram_lab.sim.scene import default_scene
+from sunram_lab.world.scene import default_scene
 
 GRID_MM = 1.5
 
@@ -51,6 +51,6 @@ def ik_map():
 @pytest.fixture(scope="session")
 def clean_scan():
     """A noise-free simulated calibration scan (axial, random pose) and its truth."""
-    from sunram_lab.sim.scans import ScanRecipe, render_calibration_scan
+    from sunram_lab.world.scans import ScanRecipe, render_calibration_scan
 
     return render_calibration_scan(ScanRecipe(name="planning_test", seed=7, snr=None))

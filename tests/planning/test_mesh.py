@@ -104,7 +104,7 @@ def test_a_marker_touching_the_breast_is_cut_away():
     """The breast moved against the green marker: with the markers' centres the mesh keeps
     the breast's own surface (a dent of the cleared ball at most); without them the marker
     becomes part of the breast."""
-    from sunram_lab.sim.scans import ScanRecipe, render_calibration_scan
+    from sunram_lab.world.scans import ScanRecipe, render_calibration_scan
 
     volume, truth = render_calibration_scan(
         ScanRecipe(name="touch", seed=11, snr=30, breast_touches_marker="green")

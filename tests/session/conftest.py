@@ -6,10 +6,10 @@ from __future__ import annotations
 import pytest
 from session_support import SEED, config_of, lab_settings, settings
 
-from sunram_lab.session.lab import open_devices, twin_calibration_scan
+from sunram_lab.session.lab import open_devices
 from sunram_lab.session.log import EventLog
-from sunram_lab.session.procedure import Session
-from sunram_lab.sim.twin import DigitalLab
+from sunram_lab.session.session import Session
+from sunram_lab.twin.lab import DigitalLab, twin_calibration_scan
 
 
 @pytest.fixture(autouse=True)

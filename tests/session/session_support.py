@@ -7,10 +7,11 @@ import threading
 
 import numpy as np
 
-from sunram_lab.session.lab import FAST_FACTOR, LabConfig, twin_lesion_pcs_mm
+from sunram_lab.session.lab import LabConfig
 from sunram_lab.session.log import EventLog
-from sunram_lab.session.procedure import SessionSettings
-from sunram_lab.sim.twin import LabSettings
+from sunram_lab.session.session import SessionSettings
+from sunram_lab.twin.lab import LabSettings, twin_lesion_pcs_mm
+from sunram_lab.twin.process import FAST_FACTOR
 
 SEED = 1
 #: smaller real-time frames than the lab's (256 over 300 mm) keep the drills quick

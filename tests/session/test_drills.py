@@ -18,9 +18,9 @@ from sunram_lab.planning.mesh import breast_mesh_from_scan
 from sunram_lab.session.devices import DeviceFault
 from sunram_lab.session.lab import controller_settings
 from sunram_lab.session.log import read_events
-from sunram_lab.session.procedure import Session
-from sunram_lab.sim.scans import ScanRecipe, write_scan
+from sunram_lab.session.session import Session
 from sunram_lab.widgets.picker import TargetPicker
+from sunram_lab.world.scans import ScanRecipe, write_scan
 
 pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 

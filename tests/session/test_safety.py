@@ -19,8 +19,8 @@ from sunram_lab.session import lab as lab_module
 from sunram_lab.session.devices import ControllerRobot, DeviceFault, tapped_serial
 from sunram_lab.session.lab import LabConfig, controller_settings, open_devices
 from sunram_lab.session.log import EventLog, read_events
-from sunram_lab.sim import accessi_twin
-from sunram_lab.sim.scene import default_scene
+from sunram_lab.twin import accessi as accessi_twin
+from sunram_lab.world.scene import default_scene
 
 pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 

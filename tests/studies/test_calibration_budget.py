@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sunram_lab.sim.calibration_lab import LAB_PRESET
-from sunram_lab.sim.datasets import load_recipes
 from sunram_lab.studies.calibration_budget import (
     evaluate_lab_scans,
     fit_lab_preset,
     thesis_pipeline_markers,
 )
+from sunram_lab.world.calibration_lab import LAB_PRESET
+from sunram_lab.world.datasets import load_recipes
 
 TRIALS = load_recipes("table_iv_trials")
 #: the lab preset on Table IV trials 1-3 (seeded: these move only when the preset or the

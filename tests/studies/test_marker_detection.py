@@ -103,7 +103,7 @@ def test_found_per_case_lists_expected_markers_that_are_missing():
 
 
 def test_evaluate_scans_is_evaluate_scan_then_tabulate():
-    from sunram_lab.sim.datasets import load_recipes
+    from sunram_lab.world.datasets import load_recipes
 
     recipe = next(r for r in load_recipes("stress") if r.name == "marker_hidden")
     ev = study.evaluate_scan(recipe)
@@ -118,7 +118,7 @@ def test_evaluate_scans_is_evaluate_scan_then_tabulate():
 
 def test_snr8_uneven_markers_of_the_stress_set_meet_the_targets():
     # the target: < 0.3 mm mean at SNR 8 with a hollow shell, a dark cap, a bubble
-    from sunram_lab.sim.datasets import load_recipes
+    from sunram_lab.world.datasets import load_recipes
 
     recipes = [r for r in load_recipes("stress") if r.snr == 8 and r.marker_features]
     features = {f for r in recipes for _, f in r.marker_features}

@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 
 from sunram_lab import thesis
-from sunram_lab.sim.robot_error import (
+from sunram_lab.studies import path_execution as pe
+from sunram_lab.world.robot_error import (
     TERMS,
     THESIS_DEFLECTION_MM_AT_50MM,
     THESIS_J3_SHORTFALL_STEPS,
     ErrorDraw,
     RobotErrorModel,
 )
-from sunram_lab.studies import path_execution as pe
 
 
 @pytest.fixture(scope="module")

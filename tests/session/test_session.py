@@ -11,9 +11,9 @@ from session_support import target_pcs
 
 from sunram_lab.errors import SessionError
 from sunram_lab.hardware.controller import home_steps
-from sunram_lab.session.lab import twin_truth
 from sunram_lab.session.log import LOG_NAME, EventLog, read_events
-from sunram_lab.session.procedure import PHASES, Session, phase_times
+from sunram_lab.session.session import PHASES, Session, phase_times
+from sunram_lab.twin.lab import twin_truth
 
 pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
@@ -95,7 +95,7 @@ def test_a_twin_started_with_stop_at_exit_dies_with_its_process(tmp_path):
 
     code = (
         "import sys\n"
-        "from sunram_lab.session.lab import TwinProcess\n"
+        "from sunram_lab.twin.process import TwinProcess\n"
         f"t = TwinProcess({str(tmp_path)!r}, stop_at_exit=True)\n"
         "t.start()\n"
         "print(t.pid, flush=True)\n"

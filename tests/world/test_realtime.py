@@ -7,7 +7,7 @@ import pytest
 from sunram_lab import frames
 from sunram_lab.errors import FeedbackError
 from sunram_lab.feedback import plane_through_needle
-from sunram_lab.sim.realtime import (
+from sunram_lab.world.realtime import (
     Needle,
     NeedleArtefact,
     RealtimeSequence,
@@ -16,8 +16,8 @@ from sunram_lab.sim.realtime import (
     render_frames,
     tissue_entry_rbf,
 )
-from sunram_lab.sim.scans import nominal_pcs_from_rbf
-from sunram_lab.sim.scene import default_scene, intensity_rbf
+from sunram_lab.world.scans import nominal_pcs_from_rbf
+from sunram_lab.world.scene import default_scene, intensity_rbf
 
 PCS_FROM_RBF = nominal_pcs_from_rbf()
 RBF_FROM_PCS = frames.invert(PCS_FROM_RBF)

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from sunram_lab import frames
-from sunram_lab.sim.calibration_lab import (
+from sunram_lab.world.calibration_lab import (
     LAB_PRESET,
     ManualPickModel,
     clean_recipe,
     lab_recipe,
     manual_pick,
 )
-from sunram_lab.sim.scans import (
+from sunram_lab.world.scans import (
     DISTORTION_SHAPE,
     SCANNER_UP_PCS,
     ScanRecipe,
@@ -26,7 +26,7 @@ from sunram_lab.sim.scans import (
     render_calibration_scan,
     scene_for_recipe,
 )
-from sunram_lab.sim.scene import default_scene
+from sunram_lab.world.scene import default_scene
 
 NOMINAL = default_scene().markers.centres_rbf_mm
 

@@ -43,7 +43,7 @@ from pyigtl.messages import CRC64, MessageBase
 from ..errors import FeedbackError, IgtlError
 from ..feedback.scanplane import ScanPlane
 from ..hardware.igtl import DEFAULT_MAX_BODY_BYTES, image_message, is_loopback, send_message
-from .realtime import RealtimeSequence
+from ..world.realtime import RealtimeSequence
 from .tcp_server import LimitedTCPServer
 
 __all__ = ["IgtlTwinSettings", "IgtlTwin", "status_message"]

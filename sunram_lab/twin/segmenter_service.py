@@ -4,7 +4,7 @@
 
 It stands in for the thesis's external YOLOv8 service on the twin and in tests:
 
->>> from sunram_lab.sim.segmenter_service import SegmenterService
+>>> from sunram_lab.twin.segmenter_service import SegmenterService
 >>> with SegmenterService() as service:            # loopback, a free port
 ...     host, port = service.address
 

@@ -7,7 +7,7 @@
     ``move_to(steps) -> acknowledged steps``: refuses set-points outside the joint limits (as the
     controller does), runs the move as 10 Hz ticks (``planning.schedule``), and keeps the tick
     history so that the *reached* configuration of every tick follows from the whole command
-    history through the error model (``sim.robot_error.reached_q``: zero offsets, J4 sag, J3
+    history through the error model (``world.robot_error.reached_q``: zero offsets, J4 sag, J3
     short of its set-point on the side it came from, J5 steps missed in tissue);
     ``needle_at(t)`` is the physical needle (with deflection, ``true_needle``) at time t.
 ``SimulatedScanner``
@@ -33,9 +33,9 @@ from ..feedback.scanplane import ScanPlane
 from ..planning.path import schedule
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
-from .realtime import Needle, RealtimeSettings, render_frame
-from .robot_error import ErrorDraw, RobotErrorModel, reached_q, true_needle
-from .scene import Scene, intensity_rbf
+from ..world.realtime import Needle, RealtimeSettings, render_frame
+from ..world.robot_error import ErrorDraw, RobotErrorModel, reached_q, true_needle
+from ..world.scene import Scene, intensity_rbf
 
 __all__ = ["SimClock", "SimulatedRobot", "SimulatedScanner", "SimFrame"]
 

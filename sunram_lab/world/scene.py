@@ -9,7 +9,7 @@ two pure functions read it:
   point to the nearest place where the signal may jump. Voxels farther than their half
   diagonal from every edge are uniform and need no supersampling.
 
-Both take any leading axes, so a 3D calibration scan (``sim.scans``) and, later, a 2D slice at
+Both take any leading axes, so a 3D calibration scan (``world.scans``) and, later, a 2D slice at
 an arbitrary plane are rendered by the same two calls.
 
 The six markers sit at Table IV's ground truth (``SUNRAM7.markers_rbf_mm``), Ø10 mm,

@@ -1,6 +1,6 @@
 """The ``lab`` preset of the calibration scene, and a model of the thesis's manual pick.
 
-The ``clean`` twin (``sim.scans`` with its defaults) has ideal spheres at their nominal
+The ``clean`` twin (``world.scans`` with its defaults) has ideal spheres at their nominal
 positions in an undistorted scanner, and its "manual pick" is the truth snapped to voxels.
 The lab the thesis measured in (III-2, III-3) had physical error sources the clean twin
 lacks; the ``lab`` preset adds each as a documented, seeded ``ScanRecipe`` parameter:

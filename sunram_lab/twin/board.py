@@ -15,7 +15,7 @@ exactly as to the board. Like the firmware it
   frame; ``log`` keeps the newest ``max_log_entries`` frames.
 
 Where the robot *really* is follows the twin's error model: the set-points reached so far go
-through ``sim.robot_error.reached_q`` (zero offsets, J4 sag, J3 shortfall, missed steps) and the
+through ``world.robot_error.reached_q`` (zero offsets, J4 sag, J3 shortfall, missed steps) and the
 home residual of the zero convention (``hardware.controller.home_residual_q``) is added.
 
 Faults on command, for tests and drills: ``unplug()`` (the master closes: reads on the tty
@@ -43,8 +43,8 @@ from ..hardware import wire
 from ..hardware.controller import home_residual_q, home_steps, steps_from_wire
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
-from .robot_error import ErrorDraw, RobotErrorModel, reached_q, true_needle
-from .scene import Scene, intensity_rbf
+from ..world.robot_error import ErrorDraw, RobotErrorModel, reached_q, true_needle
+from ..world.scene import Scene, intensity_rbf
 
 __all__ = ["SimControllerSettings", "LogEntry", "SimulatedController"]
 
@@ -138,7 +138,7 @@ class SimulatedController:
 
     def start(self) -> SimulatedController:
         self._open_pty()
-        self._thread = threading.Thread(target=self._run, name="sim-controller", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="twin-board", daemon=True)
         self._thread.start()
         return self
 
@@ -250,7 +250,7 @@ class SimulatedController:
         return q.copy()
 
     def true_needle(self, scene: Scene | None = None):
-        """The physical needle at ``true_q`` (``sim.realtime.Needle``, RBF)."""
+        """The physical needle at ``true_q`` (``world.realtime.Needle``, RBF)."""
         scene = self.scene if scene is None else scene
         if scene is None:
             raise ControllerError("true_needle: pass the scene (the controller was built without)")

@@ -1,4 +1,4 @@
-"""sim.twin: the digital lab — the robot moved over the pty shows up in both scanners' images."""
+"""twin.lab: the digital lab — the robot moved over the pty shows up in both scanners' images."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from sunram_lab.feedback.scanplane import scan_plane
 from sunram_lab.hardware.accessi import AccessiClient, AccessiSettings, check_plane
 from sunram_lab.hardware.controller import Controller, ControllerSettings
 from sunram_lab.hardware.igtl import IgtlClient, plane_from_image, plane_message
-from sunram_lab.sim.realtime import RealtimeSettings
-from sunram_lab.sim.twin import DigitalLab, LabSettings
+from sunram_lab.twin.lab import DigitalLab, LabSettings
+from sunram_lab.world.realtime import RealtimeSettings
 
 pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
@@ -23,7 +23,7 @@ def no_proxy(monkeypatch):
         monkeypatch.delenv(var, raising=False)
 
 
-def _settings(tmp_path, preset="perfect"):
+def _settings(tmp_path, preset="ideal"):
     return LabSettings(
         serial_link=tmp_path / "tty",
         accessi_port=0,
@@ -87,4 +87,4 @@ def test_thesis_preset_moves_the_real_needle_away_from_the_plan(tmp_path):
 
 def test_unknown_preset():
     with pytest.raises(ControllerError, match="preset"):
-        DigitalLab(LabSettings(preset="ideal"))
+        DigitalLab(LabSettings(preset="perfect"))  # the CLI's deprecated alias only

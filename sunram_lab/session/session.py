@@ -758,8 +758,8 @@ def wall_time() -> float:
 
 
 def needle_track(events) -> dict:
-    """The needle of a logged session against its plan, for ``figures_feedback``'s
-    ``session_needle_vs_plan``: ``entry_rbf_mm``, ``direction``, ``target_rbf_mm`` (3,) and
+    """The needle of a logged session against its plan, for
+    ``figures.session_needle_vs_plan``: ``entry_rbf_mm``, ``direction``, ``target_rbf_mm`` (3,) and
     (N, 3) RBF mm ``commanded_tips`` (FK of every acknowledged intra-operative set-point),
     ``measured_tips`` (every segmented tip, through its frame's plane and the calibration) and
     ``estimated_tips`` (the filter's, one per stage, once the loop has ended)."""

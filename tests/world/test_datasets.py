@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
+from sunram_lab.sim import datasets
 
 from sunram_lab import cli
-from sunram_lab.sim import datasets
-from sunram_lab.sim.scans import ScanRecipe
+from sunram_lab.world.scans import ScanRecipe
 
 
 @pytest.mark.parametrize(

@@ -20,8 +20,8 @@ from pydicom.sequence import Sequence as DicomSequence
 from pydicom.valuerep import format_number_as_ds
 
 from ..errors import DicomError
-from ..imaging.dicom import IOP_TOLERANCE
-from ..imaging.volume import Volume, orthonormal_directions
+from .dicom import IOP_TOLERANCE
+from .volume import Volume, orthonormal_directions
 
 __all__ = ["write_series", "write_enhanced", "content_uid"]
 

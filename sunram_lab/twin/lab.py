@@ -1,16 +1,23 @@
 """The whole digital lab in one process: the board on a pty, the scanner over Access-i and
 OpenIGTLink, one phantom and one robot behind all three (thesis Fig. 3).
 
-``DigitalLab`` wires the twins together: the simulated controller (``sim.controller``) moves
+``DigitalLab`` wires the twins together: the simulated controller (``twin.board``) moves
 the twin robot through the error model; both scanner front ends image the phantom scene
-(``sim.scene``) with the robot's *physical* needle (``sim.robot_error.true_needle``, so the
+(``world.scene``) with the robot's *physical* needle (``world.robot_error.true_needle``, so the
 frames show where the needle really is, not where it was commanded) at the commanded plane
-(``sim.realtime``). The twin's PCS -> RBF transform is the nominal scanner pose of the
-calibration scans (``sim.scans.nominal_pcs_from_rbf``).
+(``world.realtime``). The twin's PCS -> RBF transform is the nominal scanner pose of the
+calibration scans (``world.scans.nominal_pcs_from_rbf``).
 
 Presets: ``"thesis"`` (``RobotErrorModel.thesis()``, the random parts drawn from ``seed``) or
-``"perfect"`` (no robot error). Randomness (error draw, image noise) comes from one
+``"ideal"`` (no robot error). Randomness (error draw, image noise) comes from one
 ``np.random.default_rng(seed)``.
+
+For a session on the twin (``twin.process.TwinProcess``, or ``DigitalLab`` itself):
+``twin_calibration_scan`` writes the twin's calibration scan (the phantom at
+the twin's pose, DICOM through ``world.scans.write_scan``), ``twin_lesion_pcs_mm`` a lesion to
+target, and ``twin_truth`` the physical needle tip, rebuilt from a session log's wire frames
+(every DONE is one set-point the twin's board reached) through the twin's error model drawn
+from its seed, as ``DigitalLab`` does.
 """
 
 from __future__ import annotations
@@ -25,17 +32,27 @@ import numpy as np
 
 from .. import frames
 from ..errors import ControllerError
-from .accessi_twin import AccessiTwin, AccessiTwinSettings, new_licence_hash
-from .controller import SimControllerSettings, SimulatedController
-from .igtl_twin import IgtlTwin, IgtlTwinSettings
-from .realtime import RealtimeSettings, render_frame
-from .robot_error import ErrorDraw, RobotErrorModel, draw_errors
-from .scans import nominal_pcs_from_rbf
-from .scene import default_scene
+from ..hardware.controller import home_residual_q, home_steps, steps_from_wire
+from ..robot.kinematics import forward
+from ..robot.model import SUNRAM7
+from ..world.realtime import RealtimeSettings, render_frame
+from ..world.robot_error import ErrorDraw, RobotErrorModel, draw_errors, reached_q, true_needle
+from ..world.scans import ScanRecipe, nominal_pcs_from_rbf, write_scan
+from ..world.scene import default_scene, intensity_rbf
+from .accessi import AccessiTwin, AccessiTwinSettings, new_licence_hash
+from .board import SimControllerSettings, SimulatedController
+from .igtl import IgtlTwin, IgtlTwinSettings
 
-__all__ = ["PRESETS", "LabSettings", "DigitalLab"]
+__all__ = [
+    "PRESETS",
+    "LabSettings",
+    "DigitalLab",
+    "twin_calibration_scan",
+    "twin_lesion_pcs_mm",
+    "twin_truth",
+]
 
-PRESETS = ("thesis", "perfect")
+PRESETS = ("thesis", "ideal")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,10 +62,10 @@ class LabSettings:
     serial_link : where the board's tty appears (a symlink).
     accessi_port, accessi_ws_port, igtl_port : the scanner's ports (0: any free one).
     host : where the scanner services listen (loopback).
-    preset : "thesis" or "perfect" robot.
+    preset : "thesis" or "ideal" robot (``PRESETS``).
     seed : the one seed of the lab's randomness.
     stepper_hz : the board's step rate (10 Hz, II-D.3).
-    realtime : how frames look (``sim.realtime.RealtimeSettings``).
+    realtime : how frames look (``world.realtime.RealtimeSettings``).
     matrix, fov_mm : the OpenIGTLink slice size.
     accessi_licence : the licence hash the Access-i twin accepts (None: a fresh random one,
         in ``endpoints()["accessi_licence"]``).
@@ -206,3 +223,55 @@ class DigitalLab:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# ------------------------------------------------------------- the twin seen from a session
+
+
+def twin_calibration_scan(folder, seed: int = 0, *, pace: str = "fast") -> Path:
+    """The twin's calibration scan as a DICOM series in ``folder`` (the phantom at the twin's
+    nominal pose); at "realtime" pace it takes the thesis's 1:32 min (III-5). The series
+    folder."""
+    from ..thesis import value
+
+    t0 = time.monotonic()
+    recipe = ScanRecipe(name=f"session-{seed}", seed=int(seed), tilt_max_deg=0.0, shift_max_mm=0.0)
+    out, _ = write_scan(recipe, Path(folder))
+    if pace == "realtime":
+        left = value("path_calibration_scan_time") - (time.monotonic() - t0)
+        if left > 0:
+            time.sleep(left)
+    return out / "dicom"
+
+
+def twin_lesion_pcs_mm(seed: int = 0) -> np.ndarray:
+    """(3,) a lesion of the twin's phantom (drawn by ``seed``) at the twin's pose, PCS mm: the
+    target a radiologist would pick in the twin's scan."""
+
+    scene = default_scene()
+    lesions = np.asarray(scene.lesions.centres_rbf_mm, float)
+    k = int(np.random.default_rng([int(seed), 7]).integers(len(lesions)))
+    return frames.apply(nominal_pcs_from_rbf(), lesions[k])
+
+
+def twin_truth(events, seed: int, preset: str = "thesis") -> np.ndarray:
+    """(3,) the twin's physical needle tip (RBF mm, true frame) after the logged session.
+
+    Every DONE on the wire is one set-point the twin's board reached (its history); the
+    twin's error model is drawn from its seed as the digital lab draws it."""
+    model = SUNRAM7
+    rows = [home_steps(model)]
+    for e in events:
+        if e["kind"] == "wire" and e.get("direction") == "rx" and e.get("frame") == "DONE":
+            rows.append(steps_from_wire(e["values"], model))
+    history = np.array(rows, dtype=np.int64)
+    if preset == "thesis":
+        rng = np.random.default_rng(seed)  # the lab's first draw from its seed
+        errors, draw = RobotErrorModel.thesis(), draw_errors(rng)
+    else:
+        errors, draw = RobotErrorModel(), ErrorDraw.nominal()
+    scene = default_scene()
+    tips = forward(model.q_from_steps(history), model, check=False)[0]
+    in_tissue = intensity_rbf(scene, tips) > 0
+    q = reached_q(history, errors, draw, in_tissue, model)[-1] + home_residual_q(model)
+    return true_needle(q, scene, errors, model).tip_rbf_mm

@@ -7,7 +7,7 @@ import pytest
 
 from sunram_lab.errors import FeedbackError
 from sunram_lab.robot import SUNRAM7, forward
-from sunram_lab.sim.robot_error import (
+from sunram_lab.world.robot_error import (
     TERMS,
     ErrorDraw,
     RobotErrorModel,
@@ -17,7 +17,7 @@ from sunram_lab.sim.robot_error import (
     reached_q,
     true_needle,
 )
-from sunram_lab.sim.scene import default_scene
+from sunram_lab.world.scene import default_scene
 
 HOME = SUNRAM7.steps_from_q(SUNRAM7.home_q)
 TARGET = np.array([70, 7, 20, 52, -59])

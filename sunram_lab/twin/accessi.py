@@ -28,7 +28,7 @@ Frames: while a template runs (the guide's ``imageStreamStart`` before the first
 ``imageStreamEnd`` after stop), every ``frame_interval_s`` (the sequence model's, 1/30 s by
 default) the slice (the template's own, a sagittal one through the isocentre, until a client sets
 another) is rendered by ``render(plane) -> (rows, cols) float`` (the
-phantom resliced, ``sim.realtime``) and sent to every session that connected its image
+phantom resliced, ``world.realtime``) and sent to every session that connected its image
 service, as raw 16-bit (``round(1000 · signal)``, ``image.scale`` = 1000), row-major, with the
 slice's geometry (centre, normal, phase, read in PCS, pixel spacing). The twin's slice group
 is square: the phase field of view equals the read one, rows = columns = base resolution.
@@ -87,7 +87,7 @@ from websockets.sync.server import serve as ws_serve
 from .. import frames
 from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
-from .realtime import RealtimeSequence
+from ..world.realtime import RealtimeSequence
 
 __all__ = [
     "AccessiTwinSettings",
@@ -174,7 +174,7 @@ class AccessiTwinSettings:
     port, ws_port : REST and websocket ports (0: any free one; the scanner's are 7787, 7788).
     licence_hash : the licence ``Hash`` ``register`` accepts (None: a fresh random one, read
         back from ``AccessiTwin.licence_hash``); no other hash, and no empty one, registers.
-    sequence : the frame timing (``sim.realtime.RealtimeSequence``).
+    sequence : the frame timing (``world.realtime.RealtimeSequence``).
     fov_mm, base_resolution, thickness_mm : the slice group before a client sets it.
     stop_requires_control : False (the guide, 2.7.6.2.5: any registered client with the
         execute privilege may stop a running template); True: only the client in control.

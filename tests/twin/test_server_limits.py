@@ -27,10 +27,10 @@ from sunram_lab.hardware import wire
 from sunram_lab.hardware.controller import Controller, ControllerSettings
 from sunram_lab.hardware.igtl import plane_message, read_message
 from sunram_lab.hardware.segmenter_client import SegmenterClient, encode_request
-from sunram_lab.sim.controller import SimControllerSettings, SimulatedController
-from sunram_lab.sim.igtl_twin import IgtlTwin, IgtlTwinSettings
-from sunram_lab.sim.scans import nominal_pcs_from_rbf
-from sunram_lab.sim.segmenter_service import SegmenterService
+from sunram_lab.twin.board import SimControllerSettings, SimulatedController
+from sunram_lab.twin.igtl import IgtlTwin, IgtlTwinSettings
+from sunram_lab.twin.segmenter_service import SegmenterService
+from sunram_lab.world.scans import nominal_pcs_from_rbf
 
 pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
@@ -240,7 +240,7 @@ def test_igtl_retention_is_bounded_by_names_and_bytes(twin):
 RSS_TWIN = r"""
 import sys
 import numpy as np
-from sunram_lab.sim.igtl_twin import IgtlTwin, IgtlTwinSettings
+from sunram_lab.twin.igtl import IgtlTwin, IgtlTwinSettings
 twin = IgtlTwin(lambda p: np.ones(p.shape, np.float32), IgtlTwinSettings(port=0, matrix=32))
 twin.start()
 print(twin.port, flush=True)

@@ -51,7 +51,7 @@ def test_the_twin_ends_within_3_s_whatever_its_clients_do(tmp_path, sig):
     proc = subprocess.Popen(
         CLI
         + ["twin", "--serial-link", str(link), "--accessi-port", "0", "--accessi-ws-port", "0"]
-        + ["--igtl-port", "0", "--preset", "perfect"],
+        + ["--igtl-port", "0", "--preset", "ideal"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -655,7 +655,7 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
     volume : ``Volume`` with voxels (K, I, J) float32 (stored units: PVC ≈
         ``recipe.signal_scale``), ``spacing_mm = recipe.voxel_mm`` and ``pcs_from_dcs``;
         its metadata holds the recipe's name, seed and series description.
-        ``write_scan`` adds the Siemens MAGNETOM Aera tags (``sim.dicom_writer.write_series``).
+        ``write_scan`` adds the Siemens MAGNETOM Aera tags (``imaging.dicom_writer.write_series``).
     truth : ``ScanTruth``: pose, marker and lesion centres in RBF, PCS and DCS, which markers
         are in the field of view.
 
@@ -765,7 +765,7 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
         + distortion_pcs_mm(lesions_pcs, recipe.distortion_mm_at_150mm),
     )
     metadata = {
-        "source": "sunram_lab.sim.scans",
+        "source": "sunram_lab.world.scans",
         "recipe": recipe.name,
         "seed": recipe.seed,
         "SeriesDescription": f"sim calibration {recipe.name}"[:64],
@@ -777,7 +777,7 @@ def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
 def write_scan(recipe: ScanRecipe, folder, scene: Scene | None = None) -> tuple[Path, ScanTruth]:
     """Render ``recipe`` and write it as a DICOM MR series plus ``truth.json`` into ``folder``.
 
-    The series goes to ``folder/dicom`` through ``sunram_lab.sim.dicom_writer.write_series``
+    The series goes to ``folder/dicom`` through ``sunram_lab.imaging.dicom_writer.write_series``
     (Siemens MAGNETOM Aera tags, uint16 with rescale slope/intercept, HFP); its UIDs are
     derived from the recipe's name and seed, so a rebuild writes identical files.
     ``truth.json`` holds ``ScanTruth.to_dict()``.
@@ -794,11 +794,12 @@ def write_scan(recipe: ScanRecipe, folder, scene: Scene | None = None) -> tuple[
     """
     import pydicom.uid
 
-    from . import dicom_writer
+    from ..imaging import dicom_writer
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     volume, truth = render_calibration_scan(recipe, scene)
+    # the UIDs' seed (its text predates the world package: kept, so a rebuild stays identical)
     key = [f"sunram_lab.sim:{recipe.name}:{recipe.seed}"]
     dicom_writer.write_series(
         volume,

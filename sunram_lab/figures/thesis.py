@@ -9,11 +9,23 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .robot.kinematics import joint_points
-from .robot.model import SUNRAM7, RobotModel
-from .robot.workspace import VoxelGrid
+from ..robot.kinematics import joint_points
+from ..robot.model import SUNRAM7, RobotModel
+from ..robot.workspace import VoxelGrid
 
-__all__ = ["workspace_scatter", "fig9_monte_carlo_workspace", "fig10_ik_workspace", "robot_chain"]
+__all__ = [
+    "MARKER_COLOURS",
+    "workspace_scatter",
+    "fig9_monte_carlo_workspace",
+    "fig10_ik_workspace",
+    "robot_chain",
+    "fig11_marker_cross_section",
+    "mpr_target",
+    "fig8_entry_point",
+    "planning_scene",
+    "joint_effect_error_over_iterations",
+    "discretisation_pareto_fronts",
+]
 
 #: Display colours of the six markers (Table III, Fig. 6).
 MARKER_COLOURS = {
@@ -163,9 +175,6 @@ def fig11_marker_cross_section(
 
 
 # ---------------------------------------------------------------------------- II-D: planning
-
-__all__ += ["mpr_target", "fig8_entry_point", "planning_scene"]
-
 
 def mpr_target(views, target_dcs=None, axes=None, titles=None):
     """The three linked MPR views (II-D.1) with the crosshair and the picked target.

@@ -16,7 +16,7 @@ import pytest
 import requests
 
 from sunram_lab.hardware.accessi import DEFAULT_LICENCE
-from sunram_lab.sim.accessi_twin import AccessiTwin, AccessiTwinSettings
+from sunram_lab.twin.accessi import AccessiTwin, AccessiTwinSettings
 
 pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 

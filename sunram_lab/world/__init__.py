@@ -1,0 +1,50 @@
+"""The simulated world, what the lab's physics does: the phantom scene (``scene``), 3D
+calibration scans and their recipes (``scans``, ``calibration_lab`` for the lab-like preset,
+``datasets`` for the recipe sets of ``sunram_lab/data/recipes`` and ``sunram-lab datasets``),
+real-time frames (``realtime``) and the robot's errors (``robot_error``).
+
+The world knows no device: the devices' twins (``twin``) stand on it. ``from sunram_lab.world
+import Scene`` imports ``scene`` alone.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+#: each public name and its module (imported when the name is first used, so importing one
+#: module of the package does not import the others)
+_WHERE = {
+    "Scene": "scene",
+    "default_scene": "scene",
+    "intensity_rbf": "scene",
+    "ScanRecipe": "scans",
+    "ScanTruth": "scans",
+    "render_calibration_scan": "scans",
+    "write_scan": "scans",
+    "nominal_pcs_from_rbf": "scans",
+    "LabPreset": "calibration_lab",
+    "LAB_PRESET": "calibration_lab",
+    "lab_recipe": "calibration_lab",
+    "clean_recipe": "calibration_lab",
+    "manual_picks": "calibration_lab",
+    "load_recipes": "datasets",
+    "recipe_sets": "datasets",
+    "Needle": "realtime",
+    "RealtimeSettings": "realtime",
+    "RealtimeFrame": "realtime",
+    "render_frame": "realtime",
+    "tissue_entry_rbf": "realtime",
+    "RobotErrorModel": "robot_error",
+    "ErrorDraw": "robot_error",
+    "draw_errors": "robot_error",
+    "reached_q": "robot_error",
+    "true_needle": "robot_error",
+    "estimated_calibration": "robot_error",
+}
+__all__ = list(_WHERE)
+
+
+def __getattr__(name):  # the names above, imported on first use (module docstring)
+    if name in _WHERE:
+        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
