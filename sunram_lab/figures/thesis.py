@@ -25,6 +25,10 @@ __all__ = [
     "planning_scene",
     "joint_effect_error_over_iterations",
     "discretisation_pareto_fronts",
+    "fig12_realtime_frame",
+    "fig13_path_vs_needle",
+    "fig14_kalman_replay",
+    "final_tip_error_distribution",
 ]
 
 #: Display colours of the six markers (Table III, Fig. 6).
@@ -175,6 +179,7 @@ def fig11_marker_cross_section(
 
 
 # ---------------------------------------------------------------------------- II-D: planning
+
 
 def mpr_target(views, target_dcs=None, axes=None, titles=None):
     """The three linked MPR views (II-D.1) with the crosshair and the picked target.
@@ -362,4 +367,155 @@ def discretisation_pareto_fronts(
     )
     axes[1].legend(fontsize=7)
     fig.tight_layout()
+    return fig
+
+
+def fig12_realtime_frame(frame, planned_px, segment=None, true_tip_px=None, ax=None, crop_mm=80.0):
+    """Fig. 12: a real-time frame at the commanded plane with the planned path in ICS (green).
+
+    Parameters
+    ----------
+    frame : a ``world.realtime.RealtimeFrame`` (or anything with ``pixels`` and ``plane``).
+    planned_px : (k, 2) planned tip positions in the frame's pixels (row, col).
+    segment : optional ``feedback.NeedleSegment``: its tip (red) and base (orange).
+    true_tip_px : optional (2,) the physical tip (twin only), a white cross.
+    crop_mm : side of the square shown around the planned path, mm (None: the whole frame).
+    """
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(6, 6))
+    else:
+        fig = ax.figure
+    planned_px = np.asarray(planned_px, float).reshape(-1, 2)
+    sp = frame.plane.pixel_spacing_mm
+    rows, cols = frame.pixels.shape
+    extent = (-0.5 * sp[1], (cols - 0.5) * sp[1], (rows - 0.5) * sp[0], -0.5 * sp[0])
+    ax.imshow(frame.pixels, cmap="gray", extent=extent, vmin=0.0)
+    mm = planned_px * sp
+    ax.plot(mm[:, 1], mm[:, 0], "-", color="lime", lw=1.5, label="planned path")
+    if segment is not None:
+        t, b = segment.tip_px * sp, segment.base_px * sp
+        ax.plot([b[1], t[1]], [b[0], t[0]], "-", color="tab:red", lw=1.0)
+        ax.plot(t[1], t[0], "o", mfc="none", color="tab:red", label="segmented tip")
+        ax.plot(b[1], b[0], "s", mfc="none", color="tab:orange", label="segmented entry")
+    if true_tip_px is not None:
+        tt = np.asarray(true_tip_px) * sp
+        ax.plot(tt[1], tt[0], "x", color="white", label="physical tip (twin)")
+    if crop_mm is not None:
+        c = mm.mean(axis=0)
+        ax.set_xlim(c[1] - crop_mm / 2, c[1] + crop_mm / 2)
+        ax.set_ylim(c[0] + crop_mm / 2, c[0] - crop_mm / 2)
+    ax.set_xlabel("ICS x (mm, along read)")
+    ax.set_ylabel("ICS y (mm, along phase)")
+    ax.set_title("Fig. 12: real-time slice at the commanded plane")
+    ax.legend(loc="lower right", fontsize=8)
+    return fig
+
+
+def fig13_path_vs_needle(data: dict, ax=None):
+    """Fig. 13: the planned path (green), the segmented tips and their least-squares line
+    (red), and the needle of the evaluation scan (purple), in RBF (mm).
+
+    ``data`` is ``studies.path_execution.fig13_data(run)``.
+    """
+    if ax is None:
+        fig = plt.figure(figsize=(7, 6))
+        ax = fig.add_subplot(projection="3d")
+    else:
+        fig = ax.figure
+    p = np.asarray(data["planned_tips_rbf_mm"])
+    ax.plot(*p.T, "-o", color="tab:green", ms=3, label="planned path (FK)")
+    o = np.asarray(data["observed_rbf_mm"])
+    ax.plot(*o.T, "-", color="tab:purple", lw=2, label="needle in the evaluation scan")
+    s = np.asarray(data["segmented_tips_rbf_mm"]).reshape(-1, 3)
+    if len(s):
+        ax.scatter(*s.T, color="tab:red", s=6, label="segmented tips")
+    if "segmented_line_rbf_mm" in data:
+        ax.plot(
+            *np.asarray(data["segmented_line_rbf_mm"]).T,
+            "-",
+            color="tab:red",
+            lw=1.5,
+            label="least-squares line of the tips",
+        )
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    ax.set_title("Fig. 13: planned path vs segmented tips vs the needle (RBF)")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def fig14_kalman_replay(mset, result, axes=None):
+    """Fig. 14 (a: re-orientation, b: insertion): measured states (red), estimates (blue),
+    predictions (black), lighter to darker by iteration, with the planned path (green) and the
+    evaluation-scan needle (purple), in RBF (mm).
+
+    ``mset`` is a ``studies.kalman_replay.MeasurementSet``, ``result`` its ``ReplayResult``.
+    """
+    from matplotlib import cm
+
+    if axes is None:
+        fig = plt.figure(figsize=(12, 5.5))
+        axes = [fig.add_subplot(1, 2, i + 1, projection="3d") for i in range(2)]
+    fig = axes[0].figure
+    n = len(mset.planned)
+    shades = np.linspace(0.4, 1.0, n)
+    point, direction = mset.needle
+    for ax, strategy, letter in zip(axes, ("reorientation", "insertion"), "ab", strict=True):
+        plan = mset.planned[:, :3]
+        ax.plot(*plan.T, "-", color="tab:green", lw=1.5, label="planned path")
+        s = np.linspace(-5.0, 50.0, 2)
+        needle = point + s[:, None] * direction
+        ax.plot(*needle.T, "-", color="tab:purple", lw=2, label="needle (evaluation scan)")
+        z = result.measurements
+        x = result.estimates[strategy]
+        pr = result.predictions[strategy]
+        for i in range(n):
+            for state, cmap, length, lab in (
+                (z[i], cm.Reds, 10.0, "measured"),
+                (x[i], cm.Blues, 10.0, "estimated"),
+                (pr[i], cm.Greys, 5.0, "predicted"),
+            ):
+                c = cmap(shades[i])
+                o = state[3:] / np.linalg.norm(state[3:])
+                seg = np.stack([state[:3] - length * o, state[:3]])
+                ax.plot(*seg.T, "-", color=c, lw=1.2)
+                ax.scatter(*state[:3], color=c, s=14, label=lab if i == n - 1 else None)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_zlabel("z (mm)")
+        ax.set_title(f"Fig. 14{letter}: {strategy}")
+    axes[0].legend(fontsize=7, loc="upper left")
+    return fig
+
+
+def final_tip_error_distribution(open_table, closed_table, ax=None, thresholds_mm=(1.5, 3.0)):
+    """The final tip error of seeded procedures, open loop against closed (beyond the thesis):
+    empirical distribution functions with the 1.5 mm and 3 mm marks.
+
+    ``open_table`` and ``closed_table`` are ``studies.closed_loop.run_procedures`` tables.
+    """
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+    else:
+        fig = ax.figure
+    for table, label, color in (
+        (open_table, "open loop (feed-forward)", "tab:red"),
+        (closed_table, "closed loop", "tab:blue"),
+    ):
+        e = np.sort(table["final_tip_error_mm"].to_numpy(float))
+        ax.step(
+            e,
+            np.arange(1, len(e) + 1) / len(e),
+            where="post",
+            color=color,
+            label=f"{label}, n = {len(e)}",
+        )
+    for t in thresholds_mm:
+        ax.axvline(t, color="grey", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_xlabel("final tip error to the lesion centre (mm)")
+    ax.set_ylabel("share of procedures")
+    ax.set_title("Final tip error of simulated procedures")
+    ax.legend(fontsize=8)
     return fig
