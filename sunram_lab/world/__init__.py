@@ -9,7 +9,7 @@ import Scene`` imports ``scene`` alone.
 
 from __future__ import annotations
 
-import importlib
+from .. import lazy_exports
 
 #: each public name and its module (imported when the name is first used, so importing one
 #: module of the package does not import the others)
@@ -41,10 +41,4 @@ _WHERE = {
     "true_needle": "robot_error",
     "estimated_calibration": "robot_error",
 }
-__all__ = list(_WHERE)
-
-
-def __getattr__(name):  # the names above, imported on first use (module docstring)
-    if name in _WHERE:
-        return getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__, __getattr__ = lazy_exports(__name__, _WHERE)

@@ -120,7 +120,8 @@ def test_each_package_exports_its_api(part):
         node
         for node in tree.body
         if isinstance(node, ast.Assign)
-        and any(getattr(target, "id", "") == "__all__" for target in node.targets)
+        for target in node.targets
+        if "__all__" in {getattr(n, "id", "") for n in ast.walk(target)}
     ]
     assert names, f"sunram_lab/{part}/__init__.py has no __all__"
     module = importlib.import_module(f"sunram_lab.{part}")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from sunram_lab.sim import datasets
 
 from sunram_lab import cli
+from sunram_lab.world import datasets
 from sunram_lab.world.scans import ScanRecipe
 
 

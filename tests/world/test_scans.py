@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from sunram_lab.sim import scans
 
 from sunram_lab import frames
 from sunram_lab.imaging.dicom import read_series
+from sunram_lab.world import scans
 from sunram_lab.world.scans import ScanRecipe, render_calibration_scan
 
 CENTROID_TOL_MM = 0.1

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sunram_lab.sim import scene as S
 
 from sunram_lab.robot.model import SUNRAM7
+from sunram_lab.world import scene as S
 
 
 def test_default_scene_markers_are_table_iv_ground_truth():
