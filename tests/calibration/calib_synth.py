@@ -1,4 +1,4 @@
-"""Tiny synthetic calibration scans for the calibration tests (no dependency on sunram_lab.sim).
+"""Tiny synthetic calibration scans for the calibration tests (no dependency on sunram_lab.world).
 
 Spheres are rendered by supersampling each voxel (``supersample``³ sub-samples), so a marker
 whose centre lies between voxels is drawn there exactly; then a Gaussian PSF and Gaussian

@@ -7,8 +7,8 @@ import json
 import pytest
 
 from sunram_lab import cli
-from sunram_lab.sim import datasets
-from sunram_lab.sim.scans import ScanRecipe
+from sunram_lab.world import datasets
+from sunram_lab.world.scans import ScanRecipe
 
 
 @pytest.mark.parametrize(
