@@ -52,7 +52,7 @@ import time
 
 import numpy as np
 import requests
-from websockets.exceptions import WebSocketException
+from websockets.exceptions import ConnectionClosed, InvalidMessage, WebSocketException
 from websockets.sync.client import connect as ws_connect
 
 from .. import frames
@@ -701,13 +701,20 @@ class AccessiClient:
                     proxy=None,
                 ).__enter__()
                 break
-            except TimeoutError as err:
-                # a slow handshake (a loaded machine), not a refusal: try again
+            except (TimeoutError, InvalidMessage, ConnectionClosed, ConnectionResetError) as err:
+                # a handshake that timed out or was cut off (a loaded machine, a scanner that
+                # gave up on a slow TLS handshake), not a refusal: try again
                 if attempt == attempts:
                     raise ScannerError(
-                        f"Access-i image websocket {url}: the opening handshake timed out "
-                        f"{attempts} times ({s.timeout_s} s each): {err}; check the scanner "
-                        "is reachable and not overloaded"
+                        f"Access-i image websocket {url}: the opening handshake timed out or "
+                        f"was cut off {attempts} times ({s.timeout_s} s each): {err}; check "
+                        "the scanner is reachable and not overloaded"
+                    ) from err
+            except ssl.SSLEOFError as err:  # the peer closed during the TLS handshake
+                if attempt == attempts:
+                    raise ScannerError(
+                        f"Access-i image websocket {url}: the TLS handshake was cut off "
+                        f"{attempts} times: {err}; check the scanner is reachable"
                     ) from err
             except (OSError, WebSocketException) as err:
                 raise ScannerError(f"Access-i image websocket {url}: {err}") from err

@@ -179,7 +179,9 @@ class AccessiTwinSettings:
     stop_requires_control : False (the guide, 2.7.6.2.5: any registered client with the
         execute privilege may stop a running template); True: only the client in control.
     handshake_timeout_s : a TLS (REST) or TLS + websocket handshake not done within this is
-        dropped; it runs on the connection's own thread, never the accept thread.
+        dropped; it runs on the connection's own thread, never the accept thread, so a
+        half-open peer holds one connection slot, not the server (10 s: a 2 s bound cut off
+        the honest handshakes of a loaded 2-core machine).
     idle_timeout_s : a REST connection silent this long (between or inside requests) is closed.
     max_connections : REST connections served at once; more are closed at accept.
     max_ws_connections : image websockets open at once; more are closed (1013, try again).
@@ -197,7 +199,7 @@ class AccessiTwinSettings:
     base_resolution: int = 256
     thickness_mm: float = 5.0
     stop_requires_control: bool = False
-    handshake_timeout_s: float = 2.0
+    handshake_timeout_s: float = 10.0
     idle_timeout_s: float = 10.0
     max_connections: int = 32
     max_ws_connections: int = 8

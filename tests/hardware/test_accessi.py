@@ -286,11 +286,11 @@ class _SlowFirstHandshakes:
     """A loopback TCP relay to the twin's websocket port whose first ``hold`` connections are
     accepted and never answered: the handshake of a loaded machine, timed out by the client."""
 
-    def __init__(self, target_port: int, hold: int):
+    def __init__(self, target_port: int, hold: int, cut: bool = False):
         import socket
         import threading
 
-        self.target_port, self.hold, self.accepted = target_port, hold, 0
+        self.target_port, self.hold, self.cut, self.accepted = target_port, hold, cut, 0
         self._held: list = []
         self._threads: list = []
         self._server = socket.create_server(("127.0.0.1", 0))
@@ -311,7 +311,10 @@ class _SlowFirstHandshakes:
                 continue
             self.accepted += 1
             if self.accepted <= self.hold:
-                self._held.append(conn)
+                if self.cut:  # a peer that gives up on the handshake: closed at once
+                    conn.close()
+                else:
+                    self._held.append(conn)
                 continue
             upstream = socket.create_connection(("127.0.0.1", self.target_port))
             self._held += [conn, upstream]
@@ -363,8 +366,22 @@ def test_a_handshake_that_never_completes_names_the_attempts(twin):
     try:
         with _client(twin, ws_port=relay.port, timeout_s=0.2, handshake_attempts=3) as mr:
             mr.open_interactive()
-            with pytest.raises(ScannerError, match="handshake timed out 3 times"):
+            with pytest.raises(ScannerError, match="handshake timed out or was cut off 3 times"):
                 mr.connect_images()
+        assert relay.accepted == 3
+    finally:
+        relay.close()
+
+
+def test_a_handshake_cut_off_by_the_scanner_is_retried(twin):
+    relay = _SlowFirstHandshakes(twin.ws_port, hold=2, cut=True)
+    try:
+        with _client(twin, ws_port=relay.port, timeout_s=2.0) as mr:
+            mr.open_interactive()
+            mr.set_slice(PLANE)
+            mr.connect_images()  # two handshakes cut off, the third goes through
+            mr.start()
+            assert mr.next_frame(3.0).raw.shape == (64, 64)
         assert relay.accepted == 3
     finally:
         relay.close()
