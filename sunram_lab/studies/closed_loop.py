@@ -52,6 +52,7 @@ from ..world.realtime import Needle, RealtimeSettings, tissue_entry_rbf
 from ..world.robot_error import RobotErrorModel, draw_errors, estimated_calibration
 from ..world.scans import ScanRecipe, render_calibration_scan
 from ..world.scene import default_scene
+from ..world.spec import World
 
 __all__ = [
     "PRESETS",
@@ -88,6 +89,11 @@ class ProcedureSettings:
     fov_mm, matrix, prefer : the real-time slice (``feedback.scan_plane``).
     realtime : the twin's ``RealtimeSettings`` (SNR, artefact, 30 Hz, 150-350 ms latency).
     stepper_hz : the controller's set-point rate (II-D.3: 10 Hz).
+    world : the twin's ``world.spec.World`` (or a preset name / world file): None is the
+        world of ``preset`` ("thesis": today's twin, "ideal": a perfect robot) with
+        ``drop_rate`` and ``realtime`` as given; a world sets the robot's errors, the frames
+        (SNR, artefact, latency on top of ``realtime``), the drop rate, the reported plane,
+        the table shift and the target pick. The calibration term (f) stays ``preset``'s.
     """
 
     preset: str = "thesis"
@@ -101,10 +107,18 @@ class ProcedureSettings:
     prefer: str = "sagittal"
     realtime: RealtimeSettings = RealtimeSettings()
     stepper_hz: float = 10.0
+    world: World | str | None = None
 
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
+        if self.world is not None:
+            object.__setattr__(self, "world", World.named(self.world).require_modelled())
+
+    @property
+    def the_world(self) -> World:
+        """The world the procedures run in (``world``, else ``preset``'s)."""
+        return World.preset(self.preset) if self.world is None else self.world
         if not 0.0 <= self.drop_rate < 1.0:
             raise ValueError(f"drop_rate: expected a probability in [0, 1), got {self.drop_rate}")
 
@@ -155,14 +169,16 @@ def run_procedure(
     Returns
     -------
     dict with ``seed, loop, lesion, final_tip_error_mm, target_error_mm, path_error_mm,
-    reinsertions, seconds, compute_s`` (and ``run`` with ``keep``).
+    reinsertions, seconds, compute_s, drawn`` (``drawn``: the world's values this procedure
+    drew, ``world.spec.Drawn.to_dict``; and ``run`` with ``keep``).
     """
     if loop not in LOOPS:
         raise ValueError(f"loop: expected one of {LOOPS}, got {loop!r}")
     wall = time.perf_counter()
     model = SUNRAM7
     ss = np.random.SeedSequence(int(seed))
-    s_scan, s_lesion, s_err, s_image = ss.spawn(4)
+    s_scan, s_lesion, s_err, s_image, s_world = ss.spawn(5)  # the first four as before
+    drawn = settings.the_world.draw(np.random.default_rng(s_world))
     scene = default_scene()
     recipe = ScanRecipe(
         name=f"procedure-{seed}",
@@ -171,7 +187,7 @@ def run_procedure(
     )
     volume, truth = render_calibration_scan(recipe, scene)
     cal = calibrate(volume, workers=1)
-    errors = PRESETS[settings.preset]()
+    errors = drawn.robot_errors(calibration_from=PRESETS[settings.preset]())
     draw = draw_errors(np.random.default_rng(s_err))
     lesion = int(np.random.default_rng(s_lesion).integers(len(truth.lesion_radii_mm)))
     t_true = truth.rbf_from_pcs
@@ -180,7 +196,7 @@ def run_procedure(
     t_sys = estimated_calibration(cal.rbf_from_pcs, errors, draw, target_cal)
     to_system = t_sys @ frames.invert(t_true)
     # the target the system aims at: the lesion picked in the scan, through its calibration
-    target_sys = frames.apply(t_sys, truth.lesions_pcs_mm[lesion])
+    target_sys = frames.apply(t_sys, drawn.picked_target_pcs(truth.lesions_pcs_mm[lesion]))
     mesh = breast_mesh_from_scan(volume, t_sys @ volume.pcs_from_dcs)
     entry = automatic_entry(mesh, target_sys, workspace_map(), settings.workspace_threshold)
     path = plan_from_entry(entry)
@@ -204,9 +220,17 @@ def run_procedure(
     else:
         clock = SimClock()
         robot = SimulatedRobot(scene, errors, draw, clock, model, stepper_hz=settings.stepper_hz)
-        drop = settings.drop_rate if frame_drop is None else frame_drop
+        drop = settings.drop_rate if settings.world is None else drawn.drop_rate
+        drop = drop if frame_drop is None else frame_drop
         scanner = SimulatedScanner(
-            scene, t_true, robot, clock, np.random.default_rng(s_image), settings.realtime, drop
+            scene,
+            drawn.live_rbf_from_pcs(t_true),
+            robot,
+            clock,
+            np.random.default_rng(s_image),
+            drawn.realtime_settings(settings.realtime),
+            drop,
+            reported_plane_decimals=drawn.reported_plane_decimals,
         )
         result = run_loop(
             robot,
@@ -239,6 +263,7 @@ def run_procedure(
         "reinsertions": int(reinsertions),
         "seconds": float(clock()),
         "compute_s": time.perf_counter() - wall,
+        "drawn": drawn.to_dict(),
     }
     if keep:
         out["run"] = {

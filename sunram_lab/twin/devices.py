@@ -34,10 +34,16 @@ from ..planning.path import schedule
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
 from ..world.realtime import Needle, RealtimeSettings, render_frame
-from ..world.robot_error import ErrorDraw, RobotErrorModel, reached_q, true_needle
+from ..world.robot_error import (
+    ErrorDraw,
+    RobotErrorModel,
+    insertion_index,
+    reached_q,
+    true_needle,
+)
 from ..world.scene import Scene, intensity_rbf
 
-__all__ = ["SimClock", "SimulatedRobot", "SimulatedScanner", "SimFrame"]
+__all__ = ["SimClock", "SimulatedRobot", "SimulatedScanner", "SimFrame", "rounded_plane"]
 
 #: a set-point whose nominal tip has at least this signal is "in tissue" (PVC = 1, air = 0)
 _TISSUE_SIGNAL = 0.35
@@ -136,6 +142,7 @@ class SimulatedRobot:
             tips = forward(self.model.q_from_steps(ticks), self.model, check=False)[0]
             in_tissue = intensity_rbf(self.scene, tips) > _TISSUE_SIGNAL
             self._q_true = reached_q(ticks, self.errors, self.draw, in_tissue, self.model)
+            self._insertion = insertion_index(in_tissue)
         return self._q_true
 
     def q_at(self, t_s: float) -> np.ndarray:
@@ -144,15 +151,25 @@ class SimulatedRobot:
         return self.reached_q()[max(i, 0)]
 
     def needle_at(self, t_s: float) -> Needle:
-        """The physical needle (RBF, true frame) at time ``t_s``."""
-        return _needle(self, tuple(self.q_at(t_s)))
+        """The physical needle (RBF, true frame) at time ``t_s`` (its deflection that of the
+        insertion it belongs to, when the error model draws it per insertion)."""
+        q = tuple(self.q_at(t_s))
+        k = 0
+        e = self.errors
+        if e.deflection_per_insertion is not None or e.deflection_azimuth_sd_deg > 0:
+            i = int(np.searchsorted(self._times, t_s, side="right")) - 1
+            k = int(self._insertion[max(i, 0)])
+        return _needle(self, q, k)
 
 
-def _needle(robot: SimulatedRobot, q: tuple) -> Needle:
+def _needle(robot: SimulatedRobot, q: tuple, insertion: int = 0) -> Needle:
     cache = robot.__dict__.setdefault("_needles", {})
-    if q not in cache:
-        cache[q] = true_needle(np.array(q), robot.scene, robot.errors, robot.model)
-    return cache[q]
+    if (q, insertion) not in cache:
+        cache[(q, insertion)] = true_needle(
+            np.array(q), robot.scene, robot.errors, robot.model,
+            draw=robot.draw, insertion=insertion,
+        )
+    return cache[(q, insertion)]
 
 
 @dataclasses.dataclass(eq=False)
@@ -165,6 +182,8 @@ class SimFrame:
     acquired_s, delivered_s : timestamps on the ``SimClock``, s.
     index : the frame's number in the sequence.
     needle : the physical needle at acquisition (twin only, never given to the loop's logic).
+    acquired_plane : where it was really acquired, when ``plane`` (the reported one) is
+        rounded (twin only; None: ``plane``).
     """
 
     plane: ScanPlane
@@ -173,6 +192,7 @@ class SimFrame:
     index: int
     needle: Needle
     _render: object = dataclasses.field(repr=False, default=None)
+    acquired_plane: ScanPlane | None = dataclasses.field(repr=False, default=None)
     _pixels: np.ndarray | None = dataclasses.field(repr=False, default=None)
 
     @property
@@ -199,6 +219,8 @@ class SimulatedScanner:
     settings : ``RealtimeSettings`` (SNR, artefact, the sequence's frame interval and latency).
     drop : probability that a frame is lost, or a callable ``index -> bool``.
     timeout_s : how long ``acquire`` waits for a frame before returning None, s.
+    reported_plane_decimals : the frame reports its slice position rounded to this many
+        decimals of a mm (None: exact; world field ``imaging.reported_plane_decimals``).
     """
 
     def __init__(
@@ -211,6 +233,7 @@ class SimulatedScanner:
         settings: RealtimeSettings = RealtimeSettings(),  # noqa: B008 (frozen)
         drop=0.0,
         timeout_s: float = 1.0,
+        reported_plane_decimals: int | None = None,
     ):
         self.scene, self.t_true, self.robot, self.clock, self.rng = (
             scene,
@@ -222,6 +245,7 @@ class SimulatedScanner:
         self.settings = settings
         self.drop = drop
         self.timeout_s = float(timeout_s)
+        self.reported_plane_decimals = reported_plane_decimals
         self._requests: list[tuple[float, ScanPlane]] = []
         self._next = 0  # next frame index not yet handed out or skipped
         self._last_delivered = -math.inf
@@ -247,7 +271,7 @@ class SimulatedScanner:
         self.rendered += 1
         out = render_frame(
             self.scene,
-            frame.plane,
+            frame.plane if frame.acquired_plane is None else frame.acquired_plane,
             self.t_true,
             frame.needle,
             np.random.default_rng([frame.index, self._seed]),
@@ -291,11 +315,22 @@ class SimulatedScanner:
             self._next = k
             self.clock.advance_to(delivered)
             self.delivered += 1
+            plane = self._plane_at(acquired)
+            reported = rounded_plane(plane, self.reported_plane_decimals)
             return SimFrame(
-                plane=self._plane_at(acquired),
+                plane=reported,
+                acquired_plane=None if reported is plane else plane,
                 acquired_s=acquired,
                 delivered_s=delivered,
                 index=k - 1,
                 needle=self.robot.needle_at(acquired),
                 _render=self._render,
             )
+
+
+def rounded_plane(plane: ScanPlane, decimals: int | None) -> ScanPlane:
+    """``plane`` as a scanner reports it: its slice position rounded to ``decimals`` of a mm
+    (None: ``plane`` itself)."""
+    if decimals is None:
+        return plane
+    return dataclasses.replace(plane, centre_pcs_mm=np.round(plane.centre_pcs_mm, decimals))

@@ -127,12 +127,38 @@ class NeedleArtefact:
     void_signal : signal left inside the void relative to the tissue (0: black).
     offset_mm : (along read, along phase) in-plane shift of the whole artefact from the
         physical needle, mm.
+    contrast : the void's darkness relative to ``void_signal``'s (1: as given, 0: invisible):
+        inside the void the signal is ``1 − contrast · (1 − void_signal)`` of the tissue's.
+    bloom_offset_mm : (along, across) the bloom's centre from the physical tip, mm: along the
+        tip's direction, and across it towards the scanner's +z (B0; PCS x when the needle
+        runs along B0). World fields ``imaging.bloom_offset_along_mm`` / ``_across_mm``.
     """
 
     void_radius_mm: float = 1.5
     bloom_radius_mm: float = 3.0
     void_signal: float = 0.05
     offset_mm: tuple = (0.0, 0.0)
+    contrast: float = 1.0
+    bloom_offset_mm: tuple = (0.0, 0.0)
+
+    def __post_init__(self):
+        if not 0.0 <= self.contrast <= 1.0:
+            raise FeedbackError(f"contrast: expected a number in [0, 1], got {self.contrast!r}")
+
+    def bloom_centre_pcs(self, needle_pcs) -> np.ndarray:
+        """(3,) the bloom's centre for a needle polyline in PCS (the tip + ``bloom_offset_mm``)."""
+        tip = needle_pcs[-1]
+        along, across = self.bloom_offset_mm
+        if along == 0.0 and across == 0.0:
+            return tip
+        d = needle_pcs[-1] - needle_pcs[-2]
+        d = d / np.linalg.norm(d)
+        b0 = np.array([0.0, 0.0, 1.0])
+        perp = b0 - (b0 @ d) * d
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.array([1.0, 0.0, 0.0]) - d[0] * d
+        perp = perp / np.linalg.norm(perp)
+        return tip + along * d + across * perp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -285,7 +311,7 @@ def _void_fraction(points_pcs, normal, needle_pcs, artefact: NeedleArtefact, thi
         frac[on] = np.maximum(frac[on], ov / (2 * half))
     rb = artefact.bloom_radius_mm
     if rb > 0:
-        w = points_pcs - needle_pcs[-1]
+        w = points_pcs - artefact.bloom_centre_pcs(needle_pcs)
         u0 = -(w @ normal)
         perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
         ok = perp2 < rb * rb
@@ -360,7 +386,8 @@ def render_frame(
         needle_pcs = needle_pcs + shift
         # only pixels near the needle's projection can be touched: a bounding box in pixels
         rc, _ = plane.pixel_from_pcs(needle_pcs)
-        reach = max(art.void_radius_mm, art.bloom_radius_mm) + plane.thickness_mm
+        reach = max(art.void_radius_mm, art.bloom_radius_mm + np.hypot(*art.bloom_offset_mm))
+        reach += plane.thickness_mm
         pad = reach / plane.pixel_spacing_mm + 2
         lo = np.floor(rc.min(axis=0) - pad).astype(int)
         hi = np.ceil(rc.max(axis=0) + pad).astype(int) + 1
@@ -371,7 +398,10 @@ def render_frame(
             frac = _void_fraction(box, plane.normal, needle_pcs, art, plane.thickness_mm)
             signal = tissue.copy()
             sub = signal[lo[0] : hi[0], lo[1] : hi[1]]
-            sub *= 1.0 - (1.0 - art.void_signal) * frac.reshape(sub.shape)
+            depth = 1.0 - art.void_signal
+            if art.contrast != 1.0:  # world field imaging.needle_contrast
+                depth = art.contrast * depth
+            sub *= 1.0 - depth * frac.reshape(sub.shape)
     if settings.snr is not None:
         sigma = np.float32(1.0 / settings.snr)
         noise = rng.standard_normal((2, rows, cols), dtype=np.float32)

@@ -59,6 +59,8 @@ __all__ = [
     "true_needle",
     "estimated_calibration",
     "error_budget",
+    "move_index",
+    "insertion_index",
     "THESIS_J3_SHORTFALL_STEPS",
     "THESIS_DEFLECTION_MM_AT_50MM",
 ]
@@ -72,10 +74,10 @@ THESIS_DEFLECTION_MM_AT_50MM = 4.217
 
 _TERM_FIELDS = {
     "zero_offsets": ("zero_offset_steps",),
-    "j4_sag": ("j4_sag_steps",),
-    "j3_shortfall": ("j3_shortfall_steps",),
+    "j4_sag": ("j4_sag_steps", "j4_sag_per_move"),
+    "j3_shortfall": ("j3_shortfall_steps", "j3_shortfall_per_move"),
     "missed_steps": ("missed_step_rate",),
-    "deflection": ("deflection_mm_at_50mm",),
+    "deflection": ("deflection_mm_at_50mm", "deflection_per_insertion", "deflection_azimuth_sd_deg"),
     "calibration": ("calibration_error_mm", "calibration_rotation_deg"),
 }
 
@@ -95,6 +97,17 @@ class RobotErrorModel:
         needle), RBF.
     calibration_error_mm : (f) displacement of the calibration's estimate at the target, mm.
     calibration_rotation_deg : (f) rotation of the estimate about the target, degrees.
+    j3_shortfall_per_move : (c) optional (low, high) steps: the shortfall drawn anew at every
+        J3 move (a run of ticks moving J3 one way), replacing ``j3_shortfall_steps``.
+    j4_sag_per_move : (b) optional (low, high) steps: the sag drawn anew at every J4 move
+        (held from the start until J4's first move, then per move), replacing ``j4_sag_steps``.
+    deflection_per_insertion : (e) optional (low, high) mm at 50 mm, drawn anew per insertion
+        (each entry of the tip into tissue), replacing ``deflection_mm_at_50mm``.
+    deflection_azimuth_sd_deg : (e) SD of the deflection direction's rotation about the
+        needle, drawn per insertion (Gaussian), degrees.
+
+    The per-move and per-insertion draws come from ``ErrorDraw.world_seed`` (so one draw gives
+    one history of moves the same errors, whatever order the twin asks them in).
     """
 
     zero_offset_steps: float = 0.0
@@ -105,10 +118,21 @@ class RobotErrorModel:
     deflection_direction_rbf: tuple = (0.0, 0.0, -1.0)
     calibration_error_mm: float = 0.0
     calibration_rotation_deg: float = 0.0
+    j3_shortfall_per_move: tuple | None = None
+    j4_sag_per_move: tuple | None = None
+    deflection_per_insertion: tuple | None = None
+    deflection_azimuth_sd_deg: float = 0.0
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
             if f.name == "deflection_direction_rbf":
+                continue
+            if f.name in _RANGE_FIELDS:
+                r = getattr(self, f.name)
+                if r is not None and not (
+                    len(r) == 2 and all(np.isfinite(r)) and 0 <= r[0] <= r[1]
+                ):
+                    raise FeedbackError(f"{f.name}: expected None or (low, high), 0 ≤ low ≤ high, got {r!r}")
                 continue
             v = getattr(self, f.name)
             if not np.isfinite(v) or v < 0:
@@ -135,12 +159,20 @@ class RobotErrorModel:
     def only(self, term: str) -> RobotErrorModel:
         """This model with every term but ``term`` switched off."""
         keep = _TERM_FIELDS[_check_term(term)]
-        zero = {f: 0.0 for fs in _TERM_FIELDS.values() for f in fs if f not in keep}
+        zero = {f: _off(f) for fs in _TERM_FIELDS.values() for f in fs if f not in keep}
         return dataclasses.replace(self, **zero)
 
     def without(self, term: str) -> RobotErrorModel:
         """This model with ``term`` switched off."""
-        return dataclasses.replace(self, **{f: 0.0 for f in _TERM_FIELDS[_check_term(term)]})
+        return dataclasses.replace(self, **{f: _off(f) for f in _TERM_FIELDS[_check_term(term)]})
+
+
+_RANGE_FIELDS = ("j3_shortfall_per_move", "j4_sag_per_move", "deflection_per_insertion")
+
+
+def _off(field: str):
+    """The value that switches a field's term off."""
+    return None if field in _RANGE_FIELDS else 0.0
 
 
 def _check_term(term: str) -> str:
@@ -160,12 +192,22 @@ class ErrorDraw:
     missed_seed : seed of the missed-step draws (one Bernoulli per J5 step in tissue).
     calibration_direction : (3,) unit direction of the calibration displacement, RBF.
     calibration_axis : (3,) unit axis of the calibration rotation, RBF.
+    world_seed : seed of the per-move and per-insertion draws (``RobotErrorModel``'s
+        ``*_per_move``, ``deflection_per_insertion``, ``deflection_azimuth_sd_deg``); None:
+        derived from ``missed_seed`` (so ``draw_errors`` draws nothing more than it did).
     """
 
     zero_offset_unit: np.ndarray
     missed_seed: int | None
     calibration_direction: np.ndarray
     calibration_axis: np.ndarray
+    world_seed: int | None = None
+
+    def stream(self, kind: int, index: int = 0) -> np.random.Generator:
+        """The generator of draw ``index`` of a per-move (kind 3: J3, 4: J4) or per-insertion
+        (kind 5) term."""
+        seed = self.world_seed if self.world_seed is not None else self.missed_seed
+        return np.random.default_rng([0 if seed is None else int(seed), kind, int(index)])
 
     @classmethod
     def nominal(cls) -> ErrorDraw:
@@ -219,7 +261,10 @@ def reached_q(
     true_steps = s.astype(float)
     true_steps += errors.zero_offset_steps * draw.zero_offset_unit  # (a)
     # (b) J4 sag: the sense that lowers the tip (dz/dθ4 < 0 for the Sunram 7: +θ4 pitches down)
-    true_steps[:, 3] += errors.j4_sag_steps * _lowering_sign(model)
+    sag = errors.j4_sag_steps
+    if errors.j4_sag_per_move is not None:  # (b) drawn anew at every J4 move
+        sag = _per_move(s[:, 3], errors.j4_sag_per_move, draw.stream(4))
+    true_steps[:, 3] += sag * _lowering_sign(model)
     # (c) J3 short of its set-point, towards the previous set-point of the last J3 move
     last_move = np.zeros(p)
     sign = 0.0
@@ -228,7 +273,10 @@ def reached_q(
         if delta != 0:
             sign = float(np.sign(delta))
         last_move[i] = sign
-    shortfall = np.minimum(errors.j3_shortfall_steps, np.abs(s[:, 2] - s[0, 2]))
+    j3 = errors.j3_shortfall_steps
+    if errors.j3_shortfall_per_move is not None:  # (c) drawn anew at every J3 move
+        j3 = _per_move(s[:, 2], errors.j3_shortfall_per_move, draw.stream(3))
+    shortfall = np.minimum(j3, np.abs(s[:, 2] - s[0, 2]))
     true_steps[:, 2] -= last_move * shortfall
     # (d) missed J5 steps while in tissue, accumulated
     if errors.missed_step_rate > 0 and draw.missed_seed is not None:
@@ -240,6 +288,32 @@ def reached_q(
                 missed += int(rng.binomial(delta, errors.missed_step_rate))
             true_steps[i, 4] -= missed
     return true_steps * model.step_size
+
+
+def move_index(joint_steps) -> np.ndarray:
+    """(P,) int: for each pose, how many moves of this joint began up to it (0 before the
+    first). A move is a run of consecutive poses changing the joint the same way."""
+    j = np.asarray(joint_steps)
+    delta = np.sign(np.diff(j, prepend=j[:1]))
+    prev = np.concatenate([[0], delta[:-1]])
+    starts = (delta != 0) & (delta != prev)
+    return np.cumsum(starts)
+
+
+def _per_move(joint_steps, bounds, rng: np.random.Generator) -> np.ndarray:
+    """(P,) the value of a per-move term at every pose: draw k (uniform in ``bounds``) from
+    the start of move k on (draw 0 before the first move)."""
+    idx = move_index(joint_steps)
+    values = rng.uniform(bounds[0], bounds[1], size=int(idx[-1]) + 1 if len(idx) else 1)
+    return values[idx]
+
+
+def insertion_index(in_tissue) -> np.ndarray:
+    """(P,) int: which insertion each pose belongs to (0 for the first entry into tissue and
+    the poses before it; +1 at every later air -> tissue crossing)."""
+    t = np.asarray(in_tissue, bool)
+    entries = t & ~np.concatenate([[False], t[:-1]])
+    return np.maximum(np.cumsum(entries) - 1, 0)
 
 
 def _lowering_sign(model: RobotModel) -> float:
@@ -257,17 +331,30 @@ def true_needle(
     model: RobotModel = SUNRAM7,
     length_mm: float = 150.0,
     step_mm: float = 1.0,
+    *,
+    draw: ErrorDraw | None = None,
+    insertion: int = 0,
 ) -> Needle:
     """The physical needle at the reached configuration ``q_true`` (5,), in RBF.
 
     FK gives the straight needle; past its entry into the scene's tissue the needle bends by
     (e): lateral offset ``deflection_mm_at_50mm · (s / 50 mm)²`` at depth s, perpendicular to
     the needle, towards ``deflection_direction_rbf``. Arc length is kept to first order.
+    With ``deflection_per_insertion`` or ``deflection_azimuth_sd_deg`` the size and the
+    direction (turned about the needle) are those of insertion ``insertion``, drawn from
+    ``draw.stream(5, insertion)``.
     """
     tip, d = forward(np.asarray(q_true, dtype=float), model)
     straight = Needle.straight(tip, d, length_mm)
+    size = errors.deflection_mm_at_50mm
+    azimuth = 0.0
+    if errors.deflection_per_insertion is not None or errors.deflection_azimuth_sd_deg > 0:
+        rng = (draw or ErrorDraw.nominal()).stream(5, insertion)
+        lo, hi = errors.deflection_per_insertion or (size, size)
+        size = float(rng.uniform(lo, hi))
+        azimuth = float(np.radians(rng.normal(0.0, errors.deflection_azimuth_sd_deg)))
     entry = tissue_entry_rbf(scene, straight)
-    if entry is None or errors.deflection_mm_at_50mm == 0:
+    if entry is None or size == 0:
         return straight
     depth = float((tip - entry) @ d)
     g = np.asarray(errors.deflection_direction_rbf, dtype=float)
@@ -275,8 +362,10 @@ def true_needle(
     if np.linalg.norm(g) < 1e-9 or depth <= 0:
         return straight
     g /= np.linalg.norm(g)
+    if azimuth != 0.0:  # turned about the needle (Rodrigues, g ⟂ d)
+        g = np.cos(azimuth) * g + np.sin(azimuth) * np.cross(d, g)
     s = np.linspace(0.0, depth, max(2, int(np.ceil(depth / step_mm)) + 1))
-    offset = errors.deflection_mm_at_50mm * (s / 50.0) ** 2
+    offset = size * (s / 50.0) ** 2
     bent = entry + s[:, None] * d + offset[:, None] * g
     hub = tip - length_mm * d
     return Needle(np.concatenate([hub[None], bent]))
