@@ -87,7 +87,7 @@ from websockets.sync.server import serve as ws_serve
 from .. import frames
 from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
-from ..world.realtime import RealtimeSequence
+from ..world.realtime import RealtimeSequence, rounded_plane
 
 __all__ = [
     "AccessiTwinSettings",
@@ -186,6 +186,8 @@ class AccessiTwinSettings:
     max_body_bytes : the largest REST body read (a larger Content-Length: HTTP 413 and a
         named refusal, the body never read).
     max_ws_message_bytes : the largest websocket message a client may send (larger: closed, 1009).
+    reported_plane_decimals : the image messages report the slice position rounded to this
+        many decimals of a mm (None: exact; world field ``imaging.reported_plane_decimals``).
     """
 
     host: str = "127.0.0.1"
@@ -203,6 +205,7 @@ class AccessiTwinSettings:
     max_ws_connections: int = 8
     max_body_bytes: int = 1 << 20
     max_ws_message_bytes: int = 1 << 16
+    reported_plane_decimals: int | None = None
 
 
 def new_licence_hash() -> str:
@@ -1082,7 +1085,8 @@ class AccessiTwin:
                     )
             pixels = self.render(acquired)
             self.frames_sent += 1
-            text = self._message(acquired, np.asarray(pixels, dtype=float), self.frames_sent)
+            reported = rounded_plane(acquired, self.settings.reported_plane_decimals)
+            text = self._message(reported, np.asarray(pixels, dtype=float), self.frames_sent)
             for _, conn in targets:
                 try:
                     conn.send(text)

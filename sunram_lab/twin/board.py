@@ -43,7 +43,13 @@ from ..hardware import wire
 from ..hardware.controller import home_residual_q, home_steps, steps_from_wire
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
-from ..world.robot_error import ErrorDraw, RobotErrorModel, reached_q, true_needle
+from ..world.robot_error import (
+    ErrorDraw,
+    RobotErrorModel,
+    insertion_index,
+    reached_q,
+    true_needle,
+)
 from ..world.scene import Scene, intensity_rbf
 
 __all__ = ["SimControllerSettings", "LogEntry", "SimulatedController"]
@@ -241,9 +247,11 @@ class SimulatedController:
         if cached is not None and cached[0] == len(history):
             return cached[1].copy()
         in_tissue = None
+        self._insertion = 0
         if self.scene is not None:
             tips = forward(self.model.q_from_steps(history), self.model, check=False)[0]
             in_tissue = intensity_rbf(self.scene, tips) > 0
+            self._insertion = int(insertion_index(in_tissue)[-1])
         q = reached_q(history, self.errors, self.draw, in_tissue, self.model)[-1]
         q = q + home_residual_q(self.model)
         self._true_q_cache = (len(history), q)
@@ -254,7 +262,9 @@ class SimulatedController:
         scene = self.scene if scene is None else scene
         if scene is None:
             raise ControllerError("true_needle: pass the scene (the controller was built without)")
-        return true_needle(self.true_q(), scene, self.errors, self.model)
+        q = self.true_q()
+        k = getattr(self, "_insertion", 0)  # the insertion the tip is in (per-insertion draws)
+        return true_needle(q, scene, self.errors, self.model, draw=self.draw, insertion=k)
 
     # ------------------------------------------------------------------ the board
 

@@ -33,7 +33,7 @@ from ..feedback.scanplane import ScanPlane
 from ..planning.path import schedule
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
-from ..world.realtime import Needle, RealtimeSettings, render_frame
+from ..world.realtime import Needle, RealtimeSettings, render_frame, rounded_plane
 from ..world.robot_error import (
     ErrorDraw,
     RobotErrorModel,
@@ -43,7 +43,7 @@ from ..world.robot_error import (
 )
 from ..world.scene import Scene, intensity_rbf
 
-__all__ = ["SimClock", "SimulatedRobot", "SimulatedScanner", "SimFrame", "rounded_plane"]
+__all__ = ["SimClock", "SimulatedRobot", "SimulatedScanner", "SimFrame"]
 
 #: a set-point whose nominal tip has at least this signal is "in tissue" (PVC = 1, air = 0)
 _TISSUE_SIGNAL = 0.35
@@ -327,10 +327,3 @@ class SimulatedScanner:
                 _render=self._render,
             )
 
-
-def rounded_plane(plane: ScanPlane, decimals: int | None) -> ScanPlane:
-    """``plane`` as a scanner reports it: its slice position rounded to ``decimals`` of a mm
-    (None: ``plane`` itself)."""
-    if decimals is None:
-        return plane
-    return dataclasses.replace(plane, centre_pcs_mm=np.round(plane.centre_pcs_mm, decimals))

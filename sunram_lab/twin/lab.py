@@ -38,7 +38,9 @@ from ..robot.model import SUNRAM7
 from ..world.realtime import RealtimeSettings, render_frame
 from ..world.robot_error import ErrorDraw, RobotErrorModel, draw_errors, reached_q, true_needle
 from ..world.scans import ScanRecipe, nominal_pcs_from_rbf, write_scan
+from ..world.robot_error import insertion_index
 from ..world.scene import default_scene, intensity_rbf
+from ..world.spec import World
 from .accessi import AccessiTwin, AccessiTwinSettings, new_licence_hash
 from .board import SimControllerSettings, SimulatedController
 from .igtl import IgtlTwin, IgtlTwinSettings
@@ -69,6 +71,13 @@ class LabSettings:
     matrix, fov_mm : the OpenIGTLink slice size.
     accessi_licence : the licence hash the Access-i twin accepts (None: a fresh random one,
         in ``endpoints()["accessi_licence"]``).
+    world : the twin's ``world.spec.World`` (or a preset name / world file); None: the
+        world of ``preset``. It sets the robot's errors, the frames (SNR, artefact, latency
+        on top of ``realtime``), the Access-i twin's reported plane and the table shift of
+        the live frames; its per-procedure ranges are drawn from ``[seed, 18]`` (the robot's
+        draw stays the lab's first draw from ``seed``). The session picks its own target, and
+        the wire twin drops no frames: ``target_pick_sd_mm`` and ``drop_rate`` apply to the
+        in-process twin (``studies.closed_loop``) only.
     """
 
     serial_link: Path = Path("sunram-tty")
@@ -83,6 +92,17 @@ class LabSettings:
     matrix: int = 256
     fov_mm: float = 300.0
     accessi_licence: str | None = None
+    world: World | str | None = None
+
+    def the_world(self) -> World:
+        """The world the lab runs (``world``, else ``preset``'s), checked as modelled."""
+        w = World.preset(self.preset) if self.world is None else World.named(self.world)
+        return w.require_modelled()
+
+
+def _lab_draw(settings: LabSettings):
+    """The world's draw of a lab (seeded by ``[seed, 18]``)."""
+    return settings.the_world().draw(np.random.default_rng([int(settings.seed), 18]))
 
 
 class DigitalLab:
@@ -94,11 +114,17 @@ class DigitalLab:
         self.settings = settings
         self.rng = np.random.default_rng(settings.seed)
         self.scene = default_scene()
-        self.rbf_from_pcs = frames.invert(nominal_pcs_from_rbf())
+        self.drawn = _lab_draw(settings)
+        self.world = self.drawn.world
+        # the live frames' PCS -> RBF (the table shift moves them off the calibration scan's)
+        self.rbf_from_pcs = self.drawn.live_rbf_from_pcs(frames.invert(nominal_pcs_from_rbf()))
         if settings.preset == "thesis":
             errors, draw = RobotErrorModel.thesis(), draw_errors(self.rng)
         else:
             errors, draw = RobotErrorModel(), ErrorDraw.nominal()
+        if settings.world is not None:
+            errors = self.drawn.robot_errors(calibration_from=errors)
+        self.realtime = self.drawn.realtime_settings(settings.realtime)
         self.controller = SimulatedController(
             settings.serial_link,
             SimControllerSettings(stepper_hz=settings.stepper_hz),
@@ -108,7 +134,7 @@ class DigitalLab:
         )
         self._render_lock = threading.Lock()
         self._needle_cache = None
-        seq = settings.realtime.sequence
+        seq = self.realtime.sequence
         self.accessi = AccessiTwin(
             self.render,
             AccessiTwinSettings(
@@ -119,6 +145,7 @@ class DigitalLab:
                 fov_mm=settings.fov_mm,
                 base_resolution=settings.matrix,
                 licence_hash=settings.accessi_licence or new_licence_hash(),
+                reported_plane_decimals=self.drawn.reported_plane_decimals,
             ),
         )
         self.igtl = IgtlTwin(
@@ -152,7 +179,7 @@ class DigitalLab:
                 self.rbf_from_pcs,
                 self.needle(),
                 self.rng,
-                self.settings.realtime,
+                self.realtime,
                 with_truth=False,
             )
         return frame.pixels
@@ -254,11 +281,12 @@ def twin_lesion_pcs_mm(seed: int = 0) -> np.ndarray:
     return frames.apply(nominal_pcs_from_rbf(), lesions[k])
 
 
-def twin_truth(events, seed: int, preset: str = "thesis") -> np.ndarray:
+def twin_truth(events, seed: int, preset: str = "thesis", world=None) -> np.ndarray:
     """(3,) the twin's physical needle tip (RBF mm, true frame) after the logged session.
 
     Every DONE on the wire is one set-point the twin's board reached (its history); the
-    twin's error model is drawn from its seed as the digital lab draws it."""
+    twin's error model is drawn from its seed (and ``world``, as ``LabSettings.world``) as
+    the digital lab draws it."""
     model = SUNRAM7
     rows = [home_steps(model)]
     for e in events:
@@ -270,8 +298,12 @@ def twin_truth(events, seed: int, preset: str = "thesis") -> np.ndarray:
         errors, draw = RobotErrorModel.thesis(), draw_errors(rng)
     else:
         errors, draw = RobotErrorModel(), ErrorDraw.nominal()
+    if world is not None:
+        drawn = _lab_draw(LabSettings(preset=preset, seed=seed, world=world))
+        errors = drawn.robot_errors(calibration_from=errors)
     scene = default_scene()
     tips = forward(model.q_from_steps(history), model, check=False)[0]
     in_tissue = intensity_rbf(scene, tips) > 0
     q = reached_q(history, errors, draw, in_tissue, model)[-1] + home_residual_q(model)
-    return true_needle(q, scene, errors, model).tip_rbf_mm
+    k = int(insertion_index(in_tissue)[-1])
+    return true_needle(q, scene, errors, model, draw=draw, insertion=k).tip_rbf_mm

@@ -48,6 +48,7 @@ __all__ = [
     "render_frame",
     "render_frames",
     "tissue_entry_rbf",
+    "rounded_plane",
 ]
 
 #: The SNR of the twin's real-time slices (PVC signal over per-channel noise σ), see module doc.
@@ -440,3 +441,11 @@ def render_frames(
         render_frame(scene, p, rbf_from_pcs, n, rng, settings, acquired_s=a, delivered_s=d)
         for p, n, a, d in zip(planes, needles, acquired, delivered, strict=True)
     ]
+
+
+def rounded_plane(plane: ScanPlane, decimals: int | None) -> ScanPlane:
+    """``plane`` as a scanner reports it: its slice position rounded to ``decimals`` of a mm
+    (None: ``plane`` itself)."""
+    if decimals is None:
+        return plane
+    return dataclasses.replace(plane, centre_pcs_mm=np.round(plane.centre_pcs_mm, decimals))
