@@ -3,9 +3,13 @@
 Each procedure (``studies.closed_loop.run_procedure``): calibration scan -> automatic
 calibration -> a lesion as target -> plan -> discretise -> execute. With ``--json`` it prints::
 
-    {"procedures": [{"seed", "final_tip_error_mm", "path_error_mm", "reinsertions",
-                     "seconds"}, ...],
+    {"world": {...},
+     "procedures": [{"seed", "final_tip_error_mm", "path_error_mm", "reinsertions",
+                     "seconds", "drawn": {...}}, ...],
      "summary": {"median_mm", "p95_mm", "max_mm"}}
+
+``world`` is the world it ran (``world.spec.World.to_dict``, ``--world NAME|FILE``;
+``--preset`` is its alias for the presets), ``drawn`` the values each procedure drew from it.
 
 ``seconds`` is the simulated procedure time (the robot's 10 Hz moves and the frames' latency),
 so the same seeds give the same numbers whatever ``--workers`` or ``--scheduler``.
@@ -27,16 +31,24 @@ EXIT_CODES = {0: "done", 2: "an argument is rejected or a procedure failed"}
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``simulate`` options on ``parser``."""
-    from ..studies.closed_loop import LOOPS, PRESETS
+    from ..studies.closed_loop import LOOPS
+    from ..world.spec import PRESET_NAMES
 
     parser.add_argument("--procedures", type=int, default=10, help="how many (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="first seed; procedure i has seed+i")
     parser.add_argument("--loop", choices=LOOPS, default="closed", help="default closed")
     parser.add_argument(
+        "--world",
+        default=None,
+        metavar="NAME|FILE",
+        help=f"the twin's world: one of {', '.join(PRESET_NAMES)} (default thesis) or a "
+        "world JSON file",
+    )
+    parser.add_argument(
         "--preset",
-        choices=sorted(PRESETS),
-        default="thesis",
-        help="robot error preset (default thesis)",
+        choices=PRESET_NAMES,
+        default=None,
+        help="alias of --world for the presets",
     )
     parser.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
     parser.add_argument(
@@ -52,16 +64,17 @@ def run(args: argparse.Namespace) -> int:
     """Run the procedures and print them; 0 on success, 2 on a rejected argument or failure."""
     from ..studies.closed_loop import ProcedureSettings, run_procedures, summary
     from ..studies.sweep import executor_for
+    from ..world.spec import preset_and_world
 
     if args.procedures < 1 or args.workers < 1:
         print("sunram-lab simulate: --procedures and --workers must be >= 1", file=sys.stderr)
         return 2
     try:
+        preset, world = preset_and_world(args.world or args.preset or "thesis")
+        settings = ProcedureSettings(preset=preset, world=world)
         executor = executor_for(args.workers, args.scheduler)
         seeds = range(args.seed, args.seed + args.procedures)
-        table = run_procedures(
-            seeds, args.loop, ProcedureSettings(preset=args.preset), executor=executor
-        )
+        table = run_procedures(seeds, args.loop, settings, executor=executor)
     except (SunramError, ValueError, ImportError, OSError) as exc:
         print(f"sunram-lab simulate: {exc}", file=sys.stderr)
         return 2
@@ -70,9 +83,14 @@ def run(args: argparse.Namespace) -> int:
             executor.close()
     keys = ["seed", "final_tip_error_mm", "path_error_mm", "reinsertions", "seconds"]
     procedures = [{k: row[k] for k in keys} for row in table[keys].to_dict("records")]
-    for p in procedures:
+    for p, drawn in zip(procedures, table["drawn"], strict=True):
         p["seed"], p["reinsertions"] = int(p["seed"]), int(p["reinsertions"])
-    out = {"procedures": procedures, "summary": summary(table)}
+        p["drawn"] = drawn
+    out = {
+        "world": settings.the_world.to_dict(),
+        "procedures": procedures,
+        "summary": summary(table),
+    }
     if args.json:
         print(json.dumps(out))
         return 0

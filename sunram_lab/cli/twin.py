@@ -39,10 +39,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--igtl-port", type=int, default=18944, help="OpenIGTLink (18944)")
     parser.add_argument(
+        "--world",
+        default=None,
+        metavar="NAME|FILE",
+        help="the twin's world: thesis (default), ideal, lab, harsh or a world JSON file",
+    )
+    parser.add_argument(
         "--preset",
-        choices=(*PRESETS, "perfect"),
-        default="thesis",
-        help='robot error preset ("perfect": the old name of "ideal", deprecated)',
+        choices=(*PRESETS, "lab", "harsh", "perfect"),
+        default=None,
+        help='alias of --world for the presets ("perfect": the old name of "ideal", deprecated)',
     )
     parser.add_argument("--seed", type=int, default=0, help="the lab's one seed (default 0)")
     parser.add_argument(
@@ -89,12 +95,20 @@ def run(args) -> int:
     if args.preset == "perfect":
         print('sunram-lab twin: --preset perfect is deprecated; use "ideal"', file=sys.stderr)
         args.preset = "ideal"
+    from ..world.spec import preset_and_world
+
+    try:
+        preset, world = preset_and_world(args.world or args.preset or "thesis")
+    except SunramError as err:
+        print(f"sunram-lab twin: --world: {err}", file=sys.stderr)
+        return 2
     settings = LabSettings(
+        world=world,
         serial_link=args.serial_link,
         accessi_port=args.accessi_port,
         accessi_ws_port=args.accessi_ws_port,
         igtl_port=args.igtl_port,
-        preset=args.preset,
+        preset=preset,
         seed=args.seed,
         stepper_hz=args.stepper_hz,
         accessi_licence=args.accessi_licence,

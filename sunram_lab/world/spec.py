@@ -42,6 +42,7 @@ __all__ = [
     "PRESET_NAMES",
     "FIELDS",
     "world_table",
+    "preset_and_world",
 ]
 
 
@@ -731,6 +732,15 @@ class Drawn:
         """(3,) the target picked in the scan for a lesion at ``lesion_pcs_mm`` (PCS mm)."""
         c = np.asarray(lesion_pcs_mm, float)
         return c + self.target_pick_offset_pcs_mm if np.any(self.target_pick_offset_pcs_mm) else c
+
+
+def preset_and_world(name_or_path) -> tuple[str, World | None]:
+    """What ``--world NAME|FILE`` (or its alias ``--preset``) runs: ``("thesis" | "ideal",
+    None)`` for those two (today's code path, bit for bit), else ``("thesis", world)`` (the
+    world sets every modelled field; the calibration term (f) stays the thesis's)."""
+    if str(name_or_path) in ("thesis", "ideal"):
+        return str(name_or_path), None
+    return "thesis", World.named(name_or_path).require_modelled()
 
 
 def _fmt(v) -> str:
