@@ -23,7 +23,9 @@ def test_simulate_json_same_for_one_and_two_workers(capsys):
         "path_error_mm",
         "reinsertions",
         "seconds",
+        "drawn",
     }
+    assert one["world"]["name"] == "thesis"
     assert set(one["summary"]) == {"median_mm", "p95_mm", "max_mm"}
 
 
@@ -36,3 +38,30 @@ def test_simulate_closed_json_parses(capsys):
 def test_simulate_rejects_zero_procedures(capsys):
     assert main(["simulate", "--procedures", "0"]) == 2
     assert "--procedures" in capsys.readouterr().err
+
+
+def test_simulate_world_file_is_echoed_with_each_procedures_draws(capsys, tmp_path):
+    from sunram_lab.world.spec import World
+
+    path = tmp_path / "noisy.json"
+    path.write_text(json.dumps({"imaging": {"snr": [6, 20]}, "robot": {"j4_sag_steps": [2, 4]}}))
+    out = _json(capsys, "--loop", "open", "--world", str(path))
+    assert World.from_json(out["world"]) == World.from_json(path)
+    sags = [p["drawn"]["robot"]["j4_sag_steps"] for p in out["procedures"]]
+    snrs = [p["drawn"]["imaging"]["snr"] for p in out["procedures"]]
+    assert all(2 <= s <= 4 for s in sags) and sags[0] != sags[1]
+    assert all(6 <= s <= 20 for s in snrs)
+    # --preset is the alias of --world for the presets
+    assert _json(capsys, "--loop", "open", "--preset", "thesis") == _json(
+        capsys, "--loop", "open", "--world", "thesis"
+    )
+
+
+def test_simulate_refuses_an_unmodelled_world_naming_the_field(capsys, tmp_path):
+    path = tmp_path / "bent.json"
+    path.write_text(json.dumps({"tissue": {"tip_response_in_tissue": 0.7}}))
+    assert main(["simulate", "--procedures", "1", "--world", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "tissue.tip_response_in_tissue" in err and "not modelled yet" in err
+    assert main(["simulate", "--procedures", "1", "--world", "nowhere.json"]) == 2
+    assert "not found" in capsys.readouterr().err

@@ -1,7 +1,9 @@
 """The simulated world, what the lab's physics does: the phantom scene (``scene``), 3D
 calibration scans and their recipes (``scans``, ``calibration_lab`` for the lab-like preset,
 ``datasets`` for the recipe sets of ``sunram_lab/data/recipes`` and ``sunram-lab datasets``),
-real-time frames (``realtime``) and the robot's errors (``robot_error``).
+real-time frames (``realtime``), the robot's errors (``robot_error``) and the whole world as
+one seeded spec of ranges (``spec``: ``World``, loadable from JSON, presets thesis, ideal,
+lab, harsh).
 
 The world knows no device: the devices' twins (``twin``) stand on it. ``from sunram_lab.world
 import Scene`` imports ``scene`` alone.
@@ -40,5 +42,11 @@ _WHERE = {
     "reached_q": "robot_error",
     "true_needle": "robot_error",
     "estimated_calibration": "robot_error",
+    "World": "spec",
+    "Drawn": "spec",
+    "WorldError": "spec",
+    "NotModelledError": "spec",
+    "world_table": "spec",
+    "preset_and_world": "spec",
 }
 __all__, __getattr__ = lazy_exports(__name__, _WHERE)

@@ -81,3 +81,25 @@ def test_rejects_unknown_preset_and_loop():
         ProcedureSettings(preset="nope")
     with pytest.raises(ValueError, match="loop"):
         run_procedure(0, "sideways")
+
+
+def test_the_thesis_world_gives_todays_numbers():
+    # measured on main before the World existed (the default code path, seed 3)
+    from sunram_lab.world.spec import World
+
+    r = run_procedure(3, "closed", ProcedureSettings(world=World.preset("thesis")))
+    assert r["final_tip_error_mm"] == 0.10907613668840857
+    assert r["path_error_mm"] == 12.179272814966101
+    assert r["target_error_mm"] == 0.10907494215028851
+    assert (r["reinsertions"], r["seconds"], r["lesion"]) == (1, 69.0803587606951, 2)
+
+
+def test_a_world_field_changes_the_procedure():
+    from sunram_lab.world.spec import World
+
+    w = World.preset("thesis").replace(**{"robot.j3_shortfall_steps": 9.0})
+    a = run_procedure(3, "open")
+    b = run_procedure(3, "open", ProcedureSettings(world=w))
+    assert a["lesion"] == b["lesion"]
+    assert abs(a["path_error_mm"] - b["path_error_mm"]) > 0.5
+    assert b["drawn"]["robot"]["j3_shortfall_steps"] == 9.0

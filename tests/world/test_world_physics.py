@@ -269,3 +269,13 @@ def test_target_pick_scatters_about_the_lesion():
                      for k in range(400)])
     assert offs.std(axis=0) == pytest.approx([1.5] * 3, rel=0.15)
     assert not World.preset("thesis").draw(np.random.default_rng(0)).picked_target_pcs(np.ones(3)).any() - 1
+
+
+def test_the_wire_twins_truth_takes_the_world():
+    from sunram_lab.twin.lab import twin_truth
+
+    events = [{"kind": "wire", "direction": "rx", "frame": "DONE", "values": [0, 0, 0, 0, 0]}]
+    base = twin_truth(events, 4)
+    np.testing.assert_array_equal(twin_truth(events, 4, world=World.preset("thesis")), base)
+    sag = World.preset("thesis").replace(**{"robot.j4_sag_steps": 8.0})
+    assert np.linalg.norm(twin_truth(events, 4, world=sag) - base) > 0.5
