@@ -97,9 +97,9 @@ def test_the_thesis_world_gives_todays_numbers():
 def test_a_world_field_changes_the_procedure():
     from sunram_lab.world.spec import World
 
-    w = World.preset("thesis").replace(**{"robot.j3_shortfall_steps": 9.0})
+    w = World.preset("thesis").replace(**{"robot.j4_sag_steps": 8.0})
     a = run_procedure(3, "open")
     b = run_procedure(3, "open", ProcedureSettings(world=w))
     assert a["lesion"] == b["lesion"]
-    assert abs(a["path_error_mm"] - b["path_error_mm"]) > 0.5
-    assert b["drawn"]["robot"]["j3_shortfall_steps"] == 9.0
+    assert abs(a["final_tip_error_mm"] - b["final_tip_error_mm"]) > 1.0
+    assert b["drawn"]["robot"]["j4_sag_steps"] == 8.0
