@@ -11,7 +11,8 @@ from sunram_lab.feedback.loop import LOOP_KALMAN, NeedleTracker, joint_offset_fr
 from sunram_lab.feedback.needle import segment_needle
 from sunram_lab.feedback.scanplane import scan_plane
 from sunram_lab.robot.kinematics import forward
-from sunram_lab.studies.closed_loop import run_procedure, workspace_map
+from sunram_lab.procedure import workspace_map
+from sunram_lab.studies.closed_loop import run_procedure
 from sunram_lab.studies.path_execution import plan_execution
 from sunram_lab.world.realtime import Needle, render_frame
 from sunram_lab.world.scans import nominal_pcs_from_rbf

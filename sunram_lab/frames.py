@@ -15,6 +15,7 @@ __all__ = [
     "check_points",
     "check_transform",
     "unit",
+    "angle_deg",
     "make_transform",
     "invert",
     "apply",
@@ -49,17 +50,37 @@ def check_transform(transform, name: str = "transform") -> np.ndarray:
     return arr
 
 
-def unit(vectors, name: str = "direction") -> np.ndarray:
-    """``vectors`` (..., 3) scaled to unit length; ValueError on a zero-length one.
+def unit(vectors, name: str = "direction", error: type[Exception] = ValueError, shape=None):
+    """``vectors`` (..., 3) scaled to unit length (the package's one ``unit``).
+
+    ``error`` is the exception raised for a bad vector (non-finite, wrong ``shape`` when one is
+    asked, zero length): each layer passes its own (``PlanningError``, ``FeedbackError``, ...).
 
     >>> unit([0.0, 3.0, 4.0]).tolist()
     [0.0, 0.6, 0.8]
     """
-    v = check_points(vectors, name)
+    try:
+        v = check_points(vectors, name)
+    except ValueError as err:
+        raise error(str(err)) from None
+    if shape is not None and v.shape != tuple(shape):
+        raise error(f"{name}: expected a {tuple(shape)} vector, got shape {v.shape}")
     norm = np.linalg.norm(v, axis=-1, keepdims=True)
     if np.any(norm < 1e-12):
-        raise ValueError(f"{name}: has zero length; pass a non-zero direction vector")
+        raise error(f"{name}: has zero length; pass a non-zero direction vector")
     return v / norm
+
+
+def angle_deg(direction_a, direction_b) -> np.ndarray:
+    """Angle (...) in degrees between directions (..., 3) of any non-zero length: the package's
+    one ``angle_deg``, atan2(|a × b|, a · b), accurate at every angle (arccos of the dot
+    product loses digits near 0° and 180°, where its slope is unbounded).
+
+    >>> round(float(angle_deg([1.0, 0.0, 0.0], [1.0, 1.0, 0.0])), 6)
+    45.0
+    """
+    a, b = unit(direction_a, "direction_a"), unit(direction_b, "direction_b")
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
 
 
 def make_transform(rotation=None, translation=None) -> np.ndarray:

@@ -349,7 +349,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 return _fail(f"{err}{note}")
             session.run()
         else:
-            from ..studies.closed_loop import workspace_map
+            from ..procedure.preop import workspace_map
 
             session = Session(
                 devices.controller,

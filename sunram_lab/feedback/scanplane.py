@@ -63,16 +63,6 @@ _PARALLEL_SIN = np.sin(np.radians(1.0))
 _ORTHO_TOL = 1e-6
 
 
-def _unit3(v, name: str) -> np.ndarray:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise FeedbackError(f"{name}: expected a finite (3,) PCS vector, got {a!r}")
-    n = np.linalg.norm(a)
-    if n < 1e-12:
-        raise FeedbackError(f"{name}: expected a non-zero vector, got {a.tolist()}")
-    return a / n
-
-
 def _xyz(v) -> dict:
     return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
 
@@ -117,7 +107,7 @@ class ScanPlane:
         if c.shape != (3,) or not np.all(np.isfinite(c)):
             raise FeedbackError(f"centre_pcs_mm: expected a finite (3,) PCS point, got {c!r}")
         read, phase, normal = (
-            _unit3(v, n)
+            frames.unit(v, n, FeedbackError, shape=(3,))
             for v, n in ((self.read, "read"), (self.phase, "phase"), (self.normal, "normal"))
         )
         if abs(read @ phase) > _ORTHO_TOL or np.linalg.norm(np.cross(normal, read) - phase) > 1e-6:
@@ -330,7 +320,7 @@ def plane_through_needle(
     if prefer not in PREFERRED_AXES_PCS:
         raise FeedbackError(f"prefer: expected one of {sorted(PREFERRED_AXES_PCS)}, got {prefer!r}")
     tip = np.asarray(tip_pcs_mm, dtype=float)
-    d = _unit3(direction_pcs, "direction_pcs")
+    d = frames.unit(direction_pcs, "direction_pcs", FeedbackError, shape=(3,))
     axis = prefer
     e = PREFERRED_AXES_PCS[axis]
     if np.linalg.norm(np.cross(e, d)) < _PARALLEL_SIN:

@@ -32,16 +32,6 @@ from .volume import Volume
 __all__ = ["Plane", "Slice", "reslice"]
 
 
-def _unit(v, name: str) -> np.ndarray:
-    a = frames.check_points(v, name)
-    if a.shape != (3,):
-        raise ValueError(f"{name}: expected a (3,) direction in PCS, got shape {a.shape}")
-    norm = np.linalg.norm(a)
-    if norm < 1e-9:
-        raise ValueError(f"{name}: expected a non-zero direction, got {a.tolist()}")
-    return a / norm
-
-
 @dataclasses.dataclass(frozen=True, eq=False)
 class Plane:
     """An oblique slice in PCS, Access-i style (centre, read, phase; normal = read × phase).
@@ -74,8 +64,8 @@ class Plane:
         centre = frames.check_points(self.centre_pcs_mm, "centre_pcs_mm")
         if centre.shape != (3,):
             raise ValueError(f"centre_pcs_mm: expected shape (3,), got {centre.shape}")
-        read = _unit(self.read, "read")
-        phase = _unit(self.phase, "phase")
+        read = frames.unit(self.read, "read", shape=(3,))
+        phase = frames.unit(self.phase, "phase", shape=(3,))
         if abs(read @ phase) > 1e-6:
             raise ValueError(
                 f"read and phase must be orthogonal, got read·phase = {read @ phase:.3g}; build "
@@ -101,8 +91,8 @@ class Plane:
     def from_normal_read(cls, centre_pcs_mm, normal, read, fov_mm, matrix, thickness_mm=0.0):
         """Access-i's form: normal and read given, phase = normal × read (read is
         re-orthogonalised against the normal)."""
-        n = _unit(normal, "normal")
-        r = _unit(read, "read")
+        n = frames.unit(normal, "normal", shape=(3,))
+        r = frames.unit(read, "read", shape=(3,))
         r = r - (r @ n) * n
         if np.linalg.norm(r) < 1e-6:
             raise ValueError("read must not be parallel to normal")

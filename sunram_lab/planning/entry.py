@@ -81,14 +81,6 @@ def check_point(value, name: str) -> np.ndarray:
     return arr
 
 
-def _unit(direction) -> np.ndarray:
-    d = check_point(direction, "direction")
-    n = np.linalg.norm(d)
-    if n < 1e-12:
-        raise PlanningError("direction: has zero length; give the needle direction as a vector")
-    return d / n
-
-
 def _vertices(mesh) -> np.ndarray:
     if isinstance(mesh, trimesh.Trimesh):
         return np.asarray(mesh.vertices, dtype=float)
@@ -387,7 +379,7 @@ def manual_entry(
         the entry or target unreachable along ``direction``.
     """
     target = check_point(target_rbf_mm, "target_rbf_mm")
-    d = _unit(direction)
+    d = frames.unit(check_point(direction, "direction"), "direction", PlanningError)
     if check_inside:
         require_inside(mesh, target)
     verts = _vertices(mesh)
@@ -448,7 +440,7 @@ def line_entry(
         the entry/target is unreachable along ``direction``.
     """
     target = check_point(target_rbf_mm, "target_rbf_mm")
-    d = _unit(direction)
+    d = frames.unit(check_point(direction, "direction"), "direction", PlanningError)
     if check_inside:
         require_inside(mesh, target)
     t = ray_intersections(mesh, target, -d)

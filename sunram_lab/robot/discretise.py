@@ -49,7 +49,7 @@ import time
 import numpy as np
 
 from ..errors import UnreachableError
-from ..frames import check_points, unit
+from ..frames import angle_deg, check_points, unit
 from .kinematics import forward, inverse, inverse_batch
 from .model import SUNRAM7, RobotModel
 
@@ -178,15 +178,6 @@ def _check_angle(max_angle_deg: float) -> float:
             f"got {max_angle_deg}"
         )
     return np.radians(a)
-
-
-def angle_deg(direction_a, direction_b) -> np.ndarray:
-    """Angle (...) in degrees between needle directions (..., 3) (any non-zero lengths).
-
-    Computed as atan2(|a × b|, a · b), accurate for small angles.
-    """
-    a, b = unit(direction_a), unit(direction_b)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
 
 
 def yaw_pitch(d: np.ndarray):

@@ -62,9 +62,8 @@ from ..feedback.loop import LOOP_KALMAN, LoopPolicy, run_loop
 from ..hardware.controller import home_steps
 from ..imaging.dicom import read_series
 from ..imaging.volume import Volume
-from ..planning.entry import automatic_entry, check_target, line_entry
 from ..planning.mesh import breast_mesh_from_scan
-from ..planning.path import discretise_path, plan_from_entry
+from ..procedure.preop import Plan, PreopSettings, plan, residual_refusal
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7
 from .devices import (
@@ -112,48 +111,16 @@ class SessionSettings:
     fire: bool = False
     save_pixels: bool = True
 
+    def preop(self) -> PreopSettings:
+        """The pre-operative part as ``procedure.PreopSettings``."""
+        return PreopSettings(
+            max_residual_mm=self.max_residual_mm,
+            workspace_threshold=self.workspace_threshold,
+            max_angle_deg=self.max_angle_deg,
+        )
+
     def plane_settings(self) -> dict:
         return {"fov_mm": tuple(self.fov_mm), "matrix": tuple(self.matrix), "prefer": self.prefer}
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Plan:
-    """The pre-operative result the intra-operative phase needs.
-
-    Attributes
-    ----------
-    rbf_from_pcs : (4, 4) the calibration.
-    target_rbf_mm : (3,) RBF mm.
-    entry_rbf_mm, direction : the entry and the unit needle direction, RBF.
-    path_steps : (P, 5) int, the discretised path; ``entry_pose`` its entry.
-    q_target : (5,) rad/mm, the continuous target configuration.
-    calibration_residual_mm : the largest marker residual of the calibration, mm.
-    """
-
-    rbf_from_pcs: np.ndarray
-    target_rbf_mm: np.ndarray
-    entry_rbf_mm: np.ndarray
-    direction: np.ndarray
-    path_steps: np.ndarray
-    entry_pose: int
-    q_target: np.ndarray
-    calibration_residual_mm: float
-
-    def fields(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-
-    @classmethod
-    def from_event(cls, e: dict) -> Plan:
-        return cls(
-            np.array(e["rbf_from_pcs"], float),
-            np.array(e["target_rbf_mm"], float),
-            np.array(e["entry_rbf_mm"], float),
-            np.array(e["direction"], float),
-            np.array(e["path_steps"], dtype=np.int64),
-            int(e["entry_pose"]),
-            np.array(e["q_target"], float),
-            float(e["calibration_residual_mm"]),
-        )
 
 
 def phase_times(events) -> dict:
@@ -216,7 +183,7 @@ class Session:
         (``feedback.classical_segmenter``, or the segmentation service's client wrapped).
     log : an ``EventLog`` or the folder to log to.
     settings : ``SessionSettings``.
-    workspace : the IK workspace map of Algorithm 1 (``robot.workspace``), needed only when
+    workspace : the IK workspace map of Algorithm 1 (``procedure.workspace_map()``), needed only when
         no needle direction is given.
     """
 
@@ -313,13 +280,7 @@ class Session:
             warnings=list(cal.warnings),
         )
         if not cal.ok:
-            self._refuse(
-                "preop",
-                f"the calibration's largest marker residual is {residual:.2f} mm, above the "
-                f"{s.max_residual_mm} mm accepted: the markers or the scan cannot be trusted; "
-                "check the marker fills and that the robot did not move during the scan, then "
-                "scan again",
-            )
+            self._refuse("preop", residual_refusal(cal, s.max_residual_mm))
         self.volume, self.calibration = volume, cal
         self.mesh = breast_mesh_from_scan(volume, cal.rbf_from_pcs @ volume.pcs_from_dcs)
         return cal
@@ -338,32 +299,24 @@ class Session:
             if target_rbf_mm is not None
             else frames.apply(t, np.asarray(target_pcs_mm, float))
         )
+        if direction is None and self.workspace is None:
+            self._refuse(
+                "preop",
+                "no needle direction and no workspace map for Algorithm 1: give a direction or "
+                "the workspace (procedure.workspace_map())",
+            )
         try:
-            check_target(target, self.mesh)
-            if direction is not None:
-                entry = line_entry(self.mesh, target, direction)
-            else:
-                if self.workspace is None:
-                    self._refuse(
-                        "preop",
-                        "no needle direction and no workspace map for Algorithm 1: give a "
-                        "direction or the workspace (studies.closed_loop.workspace_map())",
-                    )
-                entry = automatic_entry(self.mesh, target, self.workspace, s.workspace_threshold)
-            path = plan_from_entry(entry)
-            discrete = discretise_path(path, "optimal", s.max_angle_deg)
+            self.plan = plan(
+                target,
+                scan=self.volume,
+                calibration=self.calibration,
+                mesh=self.mesh,
+                direction=direction,
+                workspace=self.workspace,
+                settings=s.preop(),
+            )
         except (PlanningError, UnreachableError) as err:
             self._refuse("preop", f"target {np.round(target, 2).tolist()} RBF mm refused: {err}")
-        self.plan = Plan(
-            rbf_from_pcs=t,
-            target_rbf_mm=target,
-            entry_rbf_mm=np.asarray(entry.entry_rbf_mm, float),
-            direction=np.asarray(entry.direction, float),
-            path_steps=np.asarray(discrete.steps, dtype=np.int64),
-            entry_pose=int(path.entry_pose),
-            q_target=np.asarray(path.q_target, float),
-            calibration_residual_mm=self.calibration.max_residual_found_mm,
-        )
         self.log.append("plan", **self.plan.fields())
         self._phase("preop", "end")
         return self.plan

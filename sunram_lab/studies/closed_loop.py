@@ -8,11 +8,12 @@ from start to end, seeded by one integer:
    thesis's 1.5 mm voxels) and **automatic calibration** (``calibration.calibrate``).
 2. **Target**: one of the phantom's lesions (drawn by the seed), picked at its centre in the scan
    (PCS) and taken to RBF through the calibration.
-3. **Plan**: the breast surface from the scan (``planning.breast_mesh_from_scan``), the entry by
-   Algorithm 1 inside the IK workspace mask (computed once per process, ``workspace_map``), the
-   Table II pose sequence, **discretised** (``planning.discretise_path``, exact optimiser).
+3. **Plan** (``procedure.plan``): the breast surface from the scan, the entry by Algorithm 1
+   inside the IK workspace mask (``procedure.workspace_map``, once per process), the Table II
+   pose sequence, **discretised** (exact optimiser).
 4. **Execute** on the twin's robot (``twin.devices.SimulatedRobot``, error model preset
-   ``thesis`` by default): open loop (every pose of the plan as commanded) or closed
+   ``thesis`` by default): open loop (``world.open_loop``: every pose of the plan as
+   commanded, from home) or closed
    (``feedback.run_loop`` with the twin's scanner: late frames, dropped frames, the classical
    segmenter).
 
@@ -23,7 +24,8 @@ against III-5's 0.47 mm), so (f) puts the thesis's calibration error back.
 Per procedure: ``final_tip_error_mm`` (the physical tip to the lesion centre, true frame),
 ``target_error_mm`` (the physical tip, seen through the system's calibration, to the planned
 target), ``path_error_mm`` (the feed-forward path error: mean orthogonal distance of the planned
-insertion tips from the needle of the open-loop run, II-G.5's measure; the same for both loops
+insertion tips from the needle of the open-loop run, ``procedure.evaluation_line``, II-G.5's
+measure; the same for both loops
 of one seed), ``reinsertions``, ``seconds`` (simulated procedure time: the robot's 10 Hz moves
 and the frames' latency, so it does not depend on the machine) and ``compute_s`` (wall time, not
 part of the reproducible numbers).
@@ -32,23 +34,20 @@ part of the reproducible numbers).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import numpy as np
 import pandas as pd
 
 from .. import frames
-from ..calibration.pipeline import calibrate
 from ..feedback.loop import LOOP_KALMAN, LoopPolicy, classical_segmenter, run_loop
-from ..planning.entry import automatic_entry
-from ..planning.mesh import breast_mesh_from_scan
-from ..planning.path import discretise_path, plan_from_entry
+from ..procedure.evaluate import evaluation_line, path_error_mm, tip_error_mm
+from ..procedure.preop import PreopSettings, calibrate_scan, plan, workspace_map
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7
-from ..robot.workspace import WorkspaceSettings, ik_quality_map, monte_carlo_map
 from ..twin.devices import SimClock, SimulatedRobot, SimulatedScanner
-from ..world.realtime import Needle, RealtimeSettings, tissue_entry_rbf
+from ..world.execution import open_loop
+from ..world.realtime import RealtimeSettings, tissue_entry_rbf
 from ..world.robot_error import RobotErrorModel, draw_errors, estimated_calibration
 from ..world.scans import ScanRecipe, render_calibration_scan
 from ..world.scene import default_scene
@@ -57,7 +56,6 @@ __all__ = [
     "PRESETS",
     "LOOPS",
     "ProcedureSettings",
-    "workspace_map",
     "run_procedure",
     "run_procedures",
     "summary",
@@ -109,31 +107,6 @@ class ProcedureSettings:
             raise ValueError(f"drop_rate: expected a probability in [0, 1), got {self.drop_rate}")
 
 
-@functools.lru_cache(maxsize=1)
-def workspace_map(seed: int = 0):
-    """The IK workspace quality map (II-B.3) of Algorithm 1, computed once per process."""
-    settings = WorkspaceSettings()
-    mc = monte_carlo_map(np.random.default_rng(seed), settings)[0]
-    return ik_quality_map(mc, settings)
-
-
-def _evaluation_line(needle: Needle, scene, to_system) -> tuple[np.ndarray, np.ndarray]:
-    """The needle's part in tissue as the evaluation scan sees it (system RBF): LS line."""
-    entry = tissue_entry_rbf(scene, needle)
-    pts = needle.sample(0.5)
-    if entry is not None:
-        along = (pts - entry) @ needle.tip_direction_rbf
-        inside = pts[along >= 0]
-        if len(inside) >= 2:
-            pts = inside
-    pts = frames.apply(to_system, pts)
-    c = pts.mean(axis=0)
-    d = np.linalg.svd(pts - c)[2][0]
-    if (pts[-1] - pts[0]) @ d < 0:
-        d = -d
-    return c, d
-
-
 def run_procedure(
     seed: int,
     loop: str = "closed",
@@ -170,7 +143,7 @@ def run_procedure(
         voxel_mm=settings.voxel_mm,
     )
     volume, truth = render_calibration_scan(recipe, scene)
-    cal = calibrate(volume, workers=1)
+    _, cal = calibrate_scan(volume)
     errors = PRESETS[settings.preset]()
     draw = draw_errors(np.random.default_rng(s_err))
     lesion = int(np.random.default_rng(s_lesion).integers(len(truth.lesion_radii_mm)))
@@ -181,25 +154,30 @@ def run_procedure(
     to_system = t_sys @ frames.invert(t_true)
     # the target the system aims at: the lesion picked in the scan, through its calibration
     target_sys = frames.apply(t_sys, truth.lesions_pcs_mm[lesion])
-    mesh = breast_mesh_from_scan(volume, t_sys @ volume.pcs_from_dcs)
-    entry = automatic_entry(mesh, target_sys, workspace_map(), settings.workspace_threshold)
-    path = plan_from_entry(entry)
-    discrete = discretise_path(path, "optimal", settings.max_angle_deg, model=model)
+    p = plan(
+        target_sys,
+        scan=volume,
+        calibration=cal,
+        rbf_from_pcs=t_sys,
+        workspace=workspace_map(),
+        settings=PreopSettings(
+            workspace_threshold=settings.workspace_threshold, max_angle_deg=settings.max_angle_deg
+        ),
+        model=model,
+    )
+    path, discrete, entry = p.path, p.discrete, p.entry
 
-    # the feed-forward run (open loop): its path error is II-G.5's measure for this seed
-    clock_ff = SimClock()
-    robot_ff = SimulatedRobot(scene, errors, draw, clock_ff, model, stepper_hz=settings.stepper_hz)
-    for s in discrete.steps:
-        robot_ff.move_to(np.asarray(s, dtype=np.int64))
-    needle_ff = robot_ff.needle_at(clock_ff())
-    point, direction = _evaluation_line(needle_ff, scene, to_system)
-    planned_tips = forward(discrete.q[path.entry_pose :], model)[0]
-    rel = planned_tips - point
-    path_error = float(np.linalg.norm(rel - np.outer(rel @ direction, direction), axis=1).mean())
+    # the feed-forward run (open loop) from home: its path error is II-G.5's measure
+    home = model.steps_from_q(model.home_q)
+    ff = open_loop(
+        p, scene, errors, draw, model=model, stepper_hz=settings.stepper_hz, start_steps=home
+    )
+    line = evaluation_line(ff.needle.sample(0.5), tissue_entry_rbf(scene, ff.needle), to_system)
+    path_error = path_error_mm(forward(discrete.q[path.entry_pose :], model)[0], line)
 
     result = None
     if loop == "open":
-        robot, clock, needle = robot_ff, clock_ff, needle_ff
+        robot, seconds, needle = ff, ff.seconds, ff.needle
         reinsertions = 0
     else:
         clock = SimClock()
@@ -227,22 +205,24 @@ def run_procedure(
             },
         )
         needle = robot.needle_at(clock())
+        seconds = clock()
         reinsertions = result.reinsertions
     tip_true = needle.tip_rbf_mm
     out = {
         "seed": int(seed),
         "loop": loop,
         "lesion": lesion,
-        "final_tip_error_mm": float(np.linalg.norm(tip_true - truth.lesions_rbf_mm[lesion])),
-        "target_error_mm": float(np.linalg.norm(frames.apply(to_system, tip_true) - target_sys)),
+        "final_tip_error_mm": tip_error_mm(tip_true, truth.lesions_rbf_mm[lesion]),
+        "target_error_mm": tip_error_mm(frames.apply(to_system, tip_true), target_sys),
         "path_error_mm": path_error,
         "reinsertions": int(reinsertions),
-        "seconds": float(clock()),
+        "seconds": float(seconds),
         "compute_s": time.perf_counter() - wall,
     }
     if keep:
         out["run"] = {
             "robot": robot,
+            "plan": p,
             "loop_result": result,
             "path": path,
             "discrete": discrete,

@@ -48,8 +48,9 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import brentq
 
-from .. import thesis
+from .. import frames, thesis
 from ..errors import FeedbackError
+from ..frames import angle_deg
 from ..feedback.kalman import (
     GatingSettings,
     KalmanSettings,
@@ -269,19 +270,6 @@ def orthogonal_distance_mm(points_rbf_mm, line_point_rbf_mm, line_direction) -> 
     return np.linalg.norm(d - (d @ u)[..., None] * u, axis=-1)
 
 
-def angle_deg(a, b) -> np.ndarray:
-    """Angle (...,) in degrees between direction vectors (..., 3) of any length."""
-    a = np.asarray(a, float)
-    b = np.asarray(b, float)
-    cos = np.sum(a * b, axis=-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-
-
-def _unit(v) -> np.ndarray:
-    v = np.asarray(v, float)
-    return v / np.linalg.norm(v)
-
-
 def _across(rng, n: int, direction: np.ndarray) -> np.ndarray:
     """(n, 3) standard-normal vectors with their component along ``direction`` removed."""
     e = rng.normal(size=(n, 3))
@@ -329,20 +317,20 @@ def twin_measurements(
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     s = settings
     target = np.asarray(s.target_rbf_mm, float)
-    u_p = _unit(s.planned_direction)
+    u_p = frames.unit(s.planned_direction)
     k = np.arange(1, s.stages + 1)
     entry_planned = target - s.stages * s.stage_mm * u_p
     planned_tips = entry_planned + (k * s.stage_mm)[:, None] * u_p
 
     # the needle: u_p turned toward the azimuth (0 = −z across u_p)
     down = np.array([0.0, 0.0, -1.0])
-    w0 = _unit(down - (down @ u_p) * u_p)
+    w0 = frames.unit(down - (down @ u_p) * u_p)
     w90 = np.cross(u_p, w0)
     az = math.radians(s.deviation_azimuth_deg)
     w = math.cos(az) * w0 + math.sin(az) * w90
     th = math.radians(s.feed_forward_angle_deg)
     u_t = math.cos(th) * u_p + math.sin(th) * w
-    shift = _unit(w - (w @ u_t) * u_t)
+    shift = frames.unit(w - (w @ u_t) * u_t)
 
     def mean_distance(c: float) -> float:
         return float(orthogonal_distance_mm(planned_tips, entry_planned + c * shift, u_t).mean())
@@ -362,7 +350,7 @@ def twin_measurements(
         + sigma * _across(rng, s.stages, u_t)
         + rng.normal(0, s.segmentation_along_mm, s.stages)[:, None] * u_t
     )
-    jump_dir = _unit(_across(rng, 1, u_t)[0])
+    jump_dir = frames.unit(_across(rng, 1, u_t)[0])
     bases[s.base_jump_stage - 1] += s.base_jump_mm * jump_dir  # III-6: the base at iteration 3
 
     planned = np.column_stack([planned_tips, np.tile(u_p, (s.stages, 1))])

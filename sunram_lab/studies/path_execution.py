@@ -8,20 +8,21 @@ needle, the segmented tips 1.28 ± 0.61 mm and 4.31° (III-5).
 
 Here, on the twin:
 
-1. **Plan** (``plan_execution``): IK at III-5's target and direction, the entry where that line
-   enters the phantom's tissue, the Table II pose sequence (10 mm stages), its integer steps
-   (``planning.discretise_path``, the exact optimiser within 2°).
-2. **Run** (``run_path_execution``): the robot error model (``world.robot_error``, ``thesis``
-   preset) turns the commanded steps into the reached poses and the physical needle; the
+1. **Plan** (``plan_iii5``, ``procedure.plan`` with a given entry): IK at III-5's target and
+   direction, the entry where that line enters the phantom's tissue, the Table II pose sequence
+   (10 mm stages), its integer steps (the exact optimiser within 2°).
+2. **Run** (``run_path_execution``, ``world.open_loop``): the robot error model
+   (``world.robot_error``, ``thesis`` preset) turns the commanded steps into the reached poses
+   and the physical needle; the
    system's calibration is the truth perturbed by term (f).
 3. **Image** every pose with the tip ≥ 10 mm in tissue (II-F: feedback starts there): the slice
    is commanded from the *planned* pose through the *estimated* calibration (``feedback.
    scan_plane``), rendered by the twin from the *physical* needle (``world.realtime``), and
    segmented (``feedback.segment_needle``) with the planned tip and entry as the hint; the
    tip goes back to RBF through the estimated calibration (``NeedleSegment.to_rbf``).
-4. **Evaluate** as II-G.5 does, in the robot frame the system believes in: the "evaluation
-   scan" needle is the physical needle's part in tissue at the last pose, seen through the
-   estimated calibration, as a least-squares line. Distances are orthogonal distances of the
+4. **Evaluate** as II-G.5 does (``procedure.evaluate``), in the robot frame the system
+   believes in: the "evaluation scan" needle is the physical needle's part in tissue at the
+   last pose, seen through the estimated calibration, as a least-squares line. Distances are orthogonal distances of the
    planned tips (entry to target, one per pose) and of the segmented tips to that line: mean and
    SD (population SD, ``ddof=0``); angles are between the planned needle direction (FK) or the
    least-squares line through the segmented tips and the evaluation line.
@@ -46,7 +47,9 @@ from scipy import optimize
 from .. import frames, thesis
 from ..feedback.needle import NeedleSegment, segment_needle
 from ..feedback.scanplane import ScanPlane, scan_plane
-from ..planning.path import DiscretePath, PlannedPath, discretise_path, plan_path, schedule
+from ..planning.path import DiscretePath, PlannedPath
+from ..procedure.evaluate import angle_deg, evaluation_line, fit_line, orthogonal_distances_mm
+from ..procedure.preop import Plan, PreopSettings, plan
 from ..robot.kinematics import forward, inverse
 from ..robot.model import SUNRAM7, RobotModel
 from ..world.realtime import (
@@ -67,6 +70,7 @@ from ..world.robot_error import (
     reached_q,
     true_needle,
 )
+from ..world.execution import open_loop
 from ..world.scans import nominal_pcs_from_rbf
 from ..world.scene import Scene, default_scene
 
@@ -77,6 +81,7 @@ __all__ = [
     "orthogonal_distances_mm",
     "angle_deg",
     "plan_execution",
+    "plan_iii5",
     "run_path_execution",
     "path_metrics",
     "comparison_table",
@@ -123,38 +128,6 @@ class ExecutionSettings:
     realtime: RealtimeSettings = RealtimeSettings()
 
 
-# ------------------------------------------------------------------------------ geometry
-
-
-def fit_line(points) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares line through points (n ≥ 2, 3): ``(centroid, unit direction)``, the
-    direction oriented from the first point towards the last."""
-    p = frames.check_points(points, "points")
-    if p.ndim != 2 or len(p) < 2:
-        raise ValueError(f"points: expected (n ≥ 2, 3), got {p.shape}")
-    c = p.mean(axis=0)
-    _, _, vt = np.linalg.svd(p - c)
-    d = vt[0]
-    if (p[-1] - p[0]) @ d < 0:
-        d = -d
-    return c, d
-
-
-def orthogonal_distances_mm(points, line_point, line_direction) -> np.ndarray:
-    """Orthogonal distances (n,) of points (n, 3) from a line, mm."""
-    p = np.asarray(points, float) - np.asarray(line_point, float)
-    d = np.asarray(line_direction, float)
-    d = d / np.linalg.norm(d)
-    return np.linalg.norm(p - np.outer(p @ d, d), axis=1)
-
-
-def angle_deg(a, b) -> float:
-    """Angle between two directions, degrees."""
-    a = np.asarray(a, float) / np.linalg.norm(a)
-    b = np.asarray(b, float) / np.linalg.norm(b)
-    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
-
-
 # ------------------------------------------------------------------------------ plan
 
 
@@ -163,20 +136,33 @@ def plan_execution(
     scene: Scene | None = None,
     model: RobotModel = SUNRAM7,
 ) -> tuple[PlannedPath, DiscretePath]:
-    """III-5's path on the twin's phantom: IK at the target, the entry where the needle line
-    enters tissue, the Table II sequence and its integer steps."""
+    """III-5's path on the twin's phantom (``procedure.plan`` with the entry where the needle
+    line enters the phantom's tissue): the ``(PlannedPath, DiscretePath)``."""
+    p = plan_iii5(settings, scene, model)
+    return p.path, p.discrete
+
+
+def plan_iii5(
+    settings: ExecutionSettings = ExecutionSettings(),
+    scene: Scene | None = None,
+    model: RobotModel = SUNRAM7,
+) -> Plan:
+    """III-5's ``procedure.Plan`` on the twin's phantom: IK at the target, the entry where the
+    needle line enters tissue (no scan: ``procedure.plan``'s given-entry rule), the Table II
+    sequence and its integer steps."""
     scene = default_scene() if scene is None else scene
     target = np.asarray(settings.target_rbf_mm, float)
-    d = np.asarray(settings.direction_rbf, float)
-    d = d / np.linalg.norm(d)
-    q_t = inverse(target, d, model)
+    d = frames.unit(settings.direction_rbf, "direction_rbf")
     entry = tissue_entry_rbf(scene, Needle.straight(target, d, 200.0))
     if entry is None:
         raise ValueError(f"the target {target.tolist()} is not inside the phantom's tissue")
-    q_e = q_t.copy()
-    q_e[4] -= float((target - entry) @ d)
-    path = plan_path(q_e, q_t, model=model)
-    return path, discretise_path(path, "optimal", settings.max_angle_deg, model=model)
+    return plan(
+        target,
+        direction=d,
+        entry_rbf_mm=entry,
+        settings=PreopSettings(max_angle_deg=settings.max_angle_deg),
+        model=model,
+    )
 
 
 # ------------------------------------------------------------------------------ run
@@ -242,23 +228,6 @@ class ExecutionRun:
         return np.array([s is not None for s in self.segments], dtype=bool)
 
 
-def _true_to_system(run_true_from_pcs, est_from_pcs) -> np.ndarray:
-    """(4, 4) true RBF -> the system's RBF (what the estimated calibration makes of it)."""
-    return est_from_pcs @ frames.invert(run_true_from_pcs)
-
-
-def _in_tissue_points(needle: Needle, scene: Scene) -> np.ndarray:
-    entry = tissue_entry_rbf(scene, needle)
-    pts = needle.sample(0.5)
-    if entry is None:
-        return pts[-2:]
-    # points past the entry: along the polyline from its last air -> tissue crossing
-    dist_from_tip = np.cumsum(np.r_[0, np.linalg.norm(np.diff(pts[::-1], axis=0), axis=1)])
-    depth = np.linalg.norm(needle.tip_rbf_mm - entry)
-    keep = dist_from_tip[::-1] <= depth + 1e-9
-    return pts[keep] if keep.sum() >= 2 else pts[-2:]
-
-
 def run_path_execution(
     rng: np.random.Generator,
     errors: RobotErrorModel | None = None,
@@ -297,23 +266,26 @@ def run_path_execution(
     )
     target = np.asarray(settings.target_rbf_mm, float)
     t_est = estimated_calibration(t_true, errors, draw, target)
-    to_system = _true_to_system(t_true, t_est)
+    to_system = t_est @ frames.invert(t_true)  # true RBF -> the system's RBF
     planned_tips, planned_dirs = forward(steps.q, model)
     insertion = np.arange(path.entry_pose, len(path.q))
     entry_rbf = planned_tips[path.entry_pose]
-    # the 10 Hz set-points (II-D.3); the robot error acts tick by tick
-    sched = schedule(steps.steps, settings.stepper_hz)
+    p = Plan(
+        None, target, entry_rbf, planned_dirs[-1], steps.steps, path.entry_pose, path.q_target,
+        float("nan"), path=path, discrete=steps,
+    )
+    # the 10 Hz set-points (II-D.3) from the plan's first pose; the robot error acts tick by
+    # tick, J5 loaded in tissue past the planned entry (the rule the preset is fitted with)
+    run = open_loop(p, scene, errors, draw, model=model, stepper_hz=settings.stepper_hz, tissue="plan")
+    sched, tick_q_true, q_true = run.schedule, run.q_reached, run.q_poses
     tick_q = model.q_from_steps(sched.setpoints)
     tick_tips = forward(tick_q, model)[0]
     tick_depth = (tick_tips - entry_rbf) @ planned_dirs[-1]
     inserting = sched.pose > path.entry_pose
-    tick_in_tissue = inserting & (tick_depth > 0)
-    tick_q_true = reached_q(sched.setpoints, errors, draw, tick_in_tissue, model)
-    pose_tick = np.array([np.flatnonzero(sched.pose == i).max() for i in range(len(path.q))])
-    q_true = tick_q_true[pose_tick]
-    final_needle = true_needle(q_true[-1], scene, errors, model)
-    observed_pts = frames.apply(to_system, _in_tissue_points(final_needle, scene))
-    observed_line = fit_line(observed_pts)
+    final_needle = run.needle
+    observed_line = evaluation_line(
+        final_needle.sample(0.5), tissue_entry_rbf(scene, final_needle), to_system
+    )
     # continuous imaging (III-5, Fig. 13): one frame per tick once the tip is 10 mm in tissue
     imaged = np.flatnonzero(inserting & (tick_depth >= settings.feedback_depth_mm - 1e-6))
     needles = [true_needle(tick_q_true[i], scene, errors, model) for i in imaged]
@@ -378,7 +350,7 @@ def path_metrics(run: ExecutionRun) -> dict:
     out = {
         "planned_distance_mean_mm": float(dist.mean()),
         "planned_distance_sd_mm": float(dist.std()),
-        "planned_angle_deg": angle_deg(run.planned_direction_rbf, direction),
+        "planned_angle_deg": float(angle_deg(run.planned_direction_rbf, direction)),
         "planned_tip_error_mm": float(
             np.linalg.norm(run.planned_tips_rbf_mm[-1] - run.true_tips_rbf_mm[-1])
         )
@@ -392,7 +364,9 @@ def path_metrics(run: ExecutionRun) -> dict:
         out.update(
             segmented_distance_mean_mm=float(sd.mean()),
             segmented_distance_sd_mm=float(sd.std()),
-            segmented_angle_deg=angle_deg(fit_line(seg)[1], direction) if len(seg) >= 2 else np.nan,
+            segmented_angle_deg=float(angle_deg(fit_line(seg)[1], direction))
+            if len(seg) >= 2
+            else np.nan,
             segmented_tip_error_median_mm=float(np.median(np.linalg.norm(seg - truth, axis=1))),
             frames_segmented=int(len(seg)),
             frames_imaged=int(len(run.segments)),

@@ -41,12 +41,23 @@ import numpy as np
 from ..errors import ControllerError
 from ..hardware import wire
 from ..hardware.controller import home_residual_q, home_steps, steps_from_wire
-from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
+from ..world.execution import reached_history
 from ..world.robot_error import ErrorDraw, RobotErrorModel, reached_q, true_needle
-from ..world.scene import Scene, intensity_rbf
+from ..world.scene import Scene
 
-__all__ = ["SimControllerSettings", "LogEntry", "SimulatedController"]
+__all__ = ["SimControllerSettings", "LogEntry", "SimulatedController", "board_reached_q"]
+
+
+def board_reached_q(history, scene, errors, draw, model: RobotModel = SUNRAM7) -> np.ndarray:
+    """(5,) rad/mm where the board's robot really is after a history of set-points reached
+    (P, 5): the error model over them, each in tissue where its nominal tip has any signal in
+    ``scene`` (None: none in tissue), plus the home residual of the zero convention."""
+    if scene is None:
+        q = reached_q(np.asarray(history, dtype=np.int64), errors, draw, None, model)[-1]
+    else:
+        q = reached_history(history, scene, errors, draw, model, tissue_signal=0.0)[-1]
+    return q + home_residual_q(model)
 
 _log = logging.getLogger(__name__)
 
@@ -240,12 +251,7 @@ class SimulatedController:
         cached = self._true_q_cache
         if cached is not None and cached[0] == len(history):
             return cached[1].copy()
-        in_tissue = None
-        if self.scene is not None:
-            tips = forward(self.model.q_from_steps(history), self.model, check=False)[0]
-            in_tissue = intensity_rbf(self.scene, tips) > 0
-        q = reached_q(history, self.errors, self.draw, in_tissue, self.model)[-1]
-        q = q + home_residual_q(self.model)
+        q = board_reached_q(history, self.scene, self.errors, self.draw, self.model)
         self._true_q_cache = (len(history), q)
         return q.copy()
 

@@ -31,17 +31,13 @@ import numpy as np
 from ..errors import ControllerError
 from ..feedback.scanplane import ScanPlane
 from ..planning.path import schedule
-from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
 from ..world.realtime import Needle, RealtimeSettings, render_frame
-from ..world.robot_error import ErrorDraw, RobotErrorModel, reached_q, true_needle
-from ..world.scene import Scene, intensity_rbf
+from ..world.execution import reached_history
+from ..world.robot_error import ErrorDraw, RobotErrorModel, true_needle
+from ..world.scene import Scene
 
 __all__ = ["SimClock", "SimulatedRobot", "SimulatedScanner", "SimFrame"]
-
-#: a set-point whose nominal tip has at least this signal is "in tissue" (PVC = 1, air = 0)
-_TISSUE_SIGNAL = 0.35
-
 
 class SimClock:
     """Simulated seconds; ``clock()`` reads it, ``advance_to`` moves it forward only."""
@@ -132,10 +128,9 @@ class SimulatedRobot:
         """(T, 5) rad/mm: the configuration really reached at every tick (the error model over
         the whole command history)."""
         if self._q_true is None:
-            ticks = self.tick_steps
-            tips = forward(self.model.q_from_steps(ticks), self.model, check=False)[0]
-            in_tissue = intensity_rbf(self.scene, tips) > _TISSUE_SIGNAL
-            self._q_true = reached_q(ticks, self.errors, self.draw, in_tissue, self.model)
+            self._q_true = reached_history(
+                self.tick_steps, self.scene, self.errors, self.draw, self.model
+            )
         return self._q_true
 
     def q_at(self, t_s: float) -> np.ndarray:

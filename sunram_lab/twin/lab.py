@@ -32,15 +32,14 @@ import numpy as np
 
 from .. import frames
 from ..errors import ControllerError
-from ..hardware.controller import home_residual_q, home_steps, steps_from_wire
-from ..robot.kinematics import forward
+from ..hardware.controller import home_steps, steps_from_wire
 from ..robot.model import SUNRAM7
 from ..world.realtime import RealtimeSettings, render_frame
-from ..world.robot_error import ErrorDraw, RobotErrorModel, draw_errors, reached_q, true_needle
+from ..world.robot_error import ErrorDraw, RobotErrorModel, draw_errors, true_needle
 from ..world.scans import ScanRecipe, nominal_pcs_from_rbf, write_scan
-from ..world.scene import default_scene, intensity_rbf
+from ..world.scene import default_scene
 from .accessi import AccessiTwin, AccessiTwinSettings, new_licence_hash
-from .board import SimControllerSettings, SimulatedController
+from .board import SimControllerSettings, SimulatedController, board_reached_q
 from .igtl import IgtlTwin, IgtlTwinSettings
 
 __all__ = [
@@ -271,7 +270,5 @@ def twin_truth(events, seed: int, preset: str = "thesis") -> np.ndarray:
     else:
         errors, draw = RobotErrorModel(), ErrorDraw.nominal()
     scene = default_scene()
-    tips = forward(model.q_from_steps(history), model, check=False)[0]
-    in_tissue = intensity_rbf(scene, tips) > 0
-    q = reached_q(history, errors, draw, in_tissue, model)[-1] + home_residual_q(model)
+    q = board_reached_q(history, scene, errors, draw, model)
     return true_needle(q, scene, errors, model).tip_rbf_mm

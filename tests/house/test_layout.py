@@ -32,7 +32,7 @@ FLOORS = {
     "planning": 3,
     "feedback": 4,
     "hardware": 5,
-    # 6: procedure (the pipeline's spine and the ports the loop and the session call)
+    "procedure": 6,  # the pipeline's spine and the ports the loop and the session call
     "world": 7,
     "twin": 8,
     "session": 9,
@@ -42,7 +42,7 @@ FLOORS = {
     "cli": 10,
 }
 #: the packages whose ``__init__`` hands on their public API (``__all__``)
-EXPORTING = ("feedback", "hardware", "world", "twin", "session", "figures")
+EXPORTING = ("feedback", "hardware", "procedure", "world", "twin", "session", "figures")
 
 
 def _module_name(path: Path) -> str:

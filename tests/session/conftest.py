@@ -27,7 +27,7 @@ def twin_scan(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def workspace():
-    from sunram_lab.studies.closed_loop import workspace_map
+    from sunram_lab.procedure import workspace_map
 
     return workspace_map()
 
