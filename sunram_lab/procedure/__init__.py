@@ -1,6 +1,8 @@
-"""The procedure's spine, between the methods and the world: the devices' ports, the
-pre-operative plan and the evaluation (II-A's envisioned procedure, II-G.5)."""
+"""The procedure's spine, between the methods and the world: the devices' ports
+(``ports``), the pre-operative plan (``preop``) and the evaluation (``evaluate``) (II-A's
+envisioned procedure, II-G.5)."""
 
+from . import evaluate, ports, preop
 from .evaluate import (
     angle_deg,
     evaluation_line,
@@ -11,26 +13,14 @@ from .evaluate import (
     tip_error_mm,
 )
 from .ports import Clock, LinkedRobot, LinkedScanner, Robot, Scanner, Segmenter
-from .preop import LOGGED, Plan, PreopSettings, calibrate_scan, plan, workspace_map
+from .preop import (
+    LOGGED,
+    Plan,
+    PreopSettings,
+    calibrate_scan,
+    plan,
+    residual_refusal,
+    workspace_map,
+)
 
-__all__ = [
-    "Robot",
-    "LinkedRobot",
-    "Scanner",
-    "LinkedScanner",
-    "Segmenter",
-    "Clock",
-    "PreopSettings",
-    "Plan",
-    "LOGGED",
-    "workspace_map",
-    "calibrate_scan",
-    "plan",
-    "angle_deg",
-    "fit_line",
-    "orthogonal_distances_mm",
-    "tip_error_mm",
-    "in_tissue_points",
-    "evaluation_line",
-    "path_error_mm",
-]
+__all__ = [*ports.__all__, *preop.__all__, *evaluate.__all__]
