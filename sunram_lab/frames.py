@@ -67,7 +67,10 @@ def unit(vectors, name: str = "direction", error: type[Exception] = ValueError, 
         raise error(f"{name}: expected a {tuple(shape)} vector, got shape {v.shape}")
     norm = np.linalg.norm(v, axis=-1, keepdims=True)
     if np.any(norm < 1e-12):
-        raise error(f"{name}: has zero length; pass a non-zero direction vector")
+        raise error(
+            f"{name}: expected a non-zero direction, got one of zero length; pass a non-zero "
+            "direction vector"
+        )
     return v / norm
 
 

@@ -234,7 +234,8 @@ def plan(
     if entry_rbf_mm is not None:
         if direction is None:
             raise PlanningError("entry_rbf_mm: a given entry needs the needle direction too")
-        entry = _given_entry(entry_rbf_mm, target, frames.unit(direction, error=PlanningError), model)
+        d = frames.unit(direction, error=PlanningError)
+        entry = _given_entry(entry_rbf_mm, target, d, model)
     else:
         if mesh is None:
             raise PlanningError(

@@ -183,8 +183,8 @@ class Session:
         (``feedback.classical_segmenter``, or the segmentation service's client wrapped).
     log : an ``EventLog`` or the folder to log to.
     settings : ``SessionSettings``.
-    workspace : the IK workspace map of Algorithm 1 (``procedure.workspace_map()``), needed only when
-        no needle direction is given.
+    workspace : the IK workspace map of Algorithm 1 (``procedure.workspace_map()``), needed only
+        when no needle direction is given.
     """
 
     def __init__(

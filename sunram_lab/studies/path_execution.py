@@ -270,13 +270,24 @@ def run_path_execution(
     planned_tips, planned_dirs = forward(steps.q, model)
     insertion = np.arange(path.entry_pose, len(path.q))
     entry_rbf = planned_tips[path.entry_pose]
+    # the plan as ``procedure.plan`` gives it (no calibration: the twin's RBF)
     p = Plan(
-        None, target, entry_rbf, planned_dirs[-1], steps.steps, path.entry_pose, path.q_target,
-        float("nan"), path=path, discrete=steps,
+        rbf_from_pcs=None,
+        target_rbf_mm=target,
+        entry_rbf_mm=entry_rbf,
+        direction=planned_dirs[-1],
+        path_steps=steps.steps,
+        entry_pose=path.entry_pose,
+        q_target=path.q_target,
+        calibration_residual_mm=float("nan"),
+        path=path,
+        discrete=steps,
     )
     # the 10 Hz set-points (II-D.3) from the plan's first pose; the robot error acts tick by
     # tick, J5 loaded in tissue past the planned entry (the rule the preset is fitted with)
-    run = open_loop(p, scene, errors, draw, model=model, stepper_hz=settings.stepper_hz, tissue="plan")
+    run = open_loop(
+        p, scene, errors, draw, model=model, stepper_hz=settings.stepper_hz, tissue="plan"
+    )
     sched, tick_q_true, q_true = run.schedule, run.q_reached, run.q_poses
     tick_q = model.q_from_steps(sched.setpoints)
     tick_tips = forward(tick_q, model)[0]

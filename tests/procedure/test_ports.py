@@ -8,7 +8,12 @@ import pytest
 
 from sunram_lab.feedback.loop import classical_segmenter
 from sunram_lab.procedure import ports
-from sunram_lab.session.devices import AccessiScanner, ControllerRobot, LoggedClock, LoggedSegmenter
+from sunram_lab.session.devices import (
+    AccessiScanner,
+    ControllerRobot,
+    LoggedClock,
+    LoggedSegmenter,
+)
 from sunram_lab.twin.devices import SimClock, SimulatedRobot, SimulatedScanner
 from sunram_lab.world.robot_error import ErrorDraw, RobotErrorModel
 from sunram_lab.world.scene import default_scene

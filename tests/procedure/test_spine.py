@@ -21,7 +21,8 @@ def test_angle_deg_is_exact_at_small_angles():
     tiny = np.radians(1e-7)
     a, b = [1.0, 0.0, 0.0], [np.cos(tiny), np.sin(tiny), 0.0]
     assert float(frames.angle_deg(a, b)) == pytest.approx(1e-7, rel=1e-9)
-    np.testing.assert_allclose(frames.angle_deg([[0, 0, 2.0]] * 2, [[0, 1, 1.0], [0, 0, -3]]), [45, 180])
+    both = frames.angle_deg([[0, 0, 2.0]] * 2, [[0, 1, 1.0], [0, 0, -3]])
+    np.testing.assert_allclose(both, [45, 180])
     assert evaluate.angle_deg is frames.angle_deg and pe.angle_deg is frames.angle_deg
 
 
