@@ -31,23 +31,13 @@ import numpy as np
 from ..errors import ControllerError
 from ..feedback.scanplane import ScanPlane
 from ..planning.path import schedule
-from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
+from ..world.execution import in_tissue_history
 from ..world.realtime import Needle, RealtimeSettings, render_frame, rounded_plane
-from ..world.robot_error import (
-    ErrorDraw,
-    RobotErrorModel,
-    insertion_index,
-    reached_q,
-    true_needle,
-)
-from ..world.scene import Scene, intensity_rbf
+from ..world.robot_error import ErrorDraw, RobotErrorModel, insertion_index, reached_q, true_needle
+from ..world.scene import Scene
 
 __all__ = ["SimClock", "SimulatedRobot", "SimulatedScanner", "SimFrame"]
-
-#: a set-point whose nominal tip has at least this signal is "in tissue" (PVC = 1, air = 0)
-_TISSUE_SIGNAL = 0.35
-
 
 class SimClock:
     """Simulated seconds; ``clock()`` reads it, ``advance_to`` moves it forward only."""
@@ -139,8 +129,7 @@ class SimulatedRobot:
         the whole command history)."""
         if self._q_true is None:
             ticks = self.tick_steps
-            tips = forward(self.model.q_from_steps(ticks), self.model, check=False)[0]
-            in_tissue = intensity_rbf(self.scene, tips) > _TISSUE_SIGNAL
+            in_tissue = in_tissue_history(ticks, self.scene, self.model)
             self._q_true = reached_q(ticks, self.errors, self.draw, in_tissue, self.model)
             self._insertion = insertion_index(in_tissue)
         return self._q_true

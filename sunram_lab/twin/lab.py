@@ -32,17 +32,17 @@ import numpy as np
 
 from .. import frames
 from ..errors import ControllerError
-from ..hardware.controller import home_residual_q, home_steps, steps_from_wire
-from ..robot.kinematics import forward
+from ..hardware.controller import home_steps, steps_from_wire
 from ..robot.model import SUNRAM7
 from ..world.realtime import RealtimeSettings, render_frame
-from ..world.robot_error import ErrorDraw, RobotErrorModel, draw_errors, reached_q, true_needle
+from ..world.robot_error import ErrorDraw, RobotErrorModel, draw_errors, true_needle
 from ..world.scans import ScanRecipe, nominal_pcs_from_rbf, write_scan
+from ..world.execution import in_tissue_history
 from ..world.robot_error import insertion_index
-from ..world.scene import default_scene, intensity_rbf
+from ..world.scene import default_scene
 from ..world.spec import World
 from .accessi import AccessiTwin, AccessiTwinSettings, new_licence_hash
-from .board import SimControllerSettings, SimulatedController
+from .board import SimControllerSettings, SimulatedController, board_reached_q
 from .igtl import IgtlTwin, IgtlTwinSettings
 
 __all__ = [
@@ -302,8 +302,7 @@ def twin_truth(events, seed: int, preset: str = "thesis", world=None) -> np.ndar
         drawn = _lab_draw(LabSettings(preset=preset, seed=seed, world=world))
         errors = drawn.robot_errors(calibration_from=errors)
     scene = default_scene()
-    tips = forward(model.q_from_steps(history), model, check=False)[0]
-    in_tissue = intensity_rbf(scene, tips) > 0
-    q = reached_q(history, errors, draw, in_tissue, model)[-1] + home_residual_q(model)
+    q = board_reached_q(history, scene, errors, draw, model)
+    in_tissue = in_tissue_history(history, scene, model, tissue_signal=0.0)
     k = int(insertion_index(in_tissue)[-1])
     return true_needle(q, scene, errors, model, draw=draw, insertion=k).tip_rbf_mm
