@@ -7,7 +7,9 @@ import time
 
 import numpy as np
 
-from sunram_lab.feedback.loop import LOOP_KALMAN, NeedleTracker, joint_offset_from_estimate
+from sunram_lab.feedback.aim import joint_offset_from_estimate
+from sunram_lab.feedback.kalman import NeedleTracker
+from sunram_lab.feedback.policy import LOOP_KALMAN
 from sunram_lab.feedback.needle import segment_needle
 from sunram_lab.feedback.scanplane import scan_plane
 from sunram_lab.robot.kinematics import forward

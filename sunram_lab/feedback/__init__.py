@@ -1,6 +1,7 @@
 """Image-based feedback (thesis II-F): the scan plane that holds the needle (eq. 23), needle
 segmentation in a real-time slice (eq. 24), the needle-state Kalman filter (eq. 25-31), and the
-closed loop over them (``run_loop``, ``LoopPolicy``)."""
+closed loop's rules and decisions over them (``LoopPolicy`` and ``feedback.policy``'s pure
+functions; the loop's driver, ``run_loop``, is ``procedure.intraop``'s)."""
 
 # the needle filter (issue 10)
 from .kalman import (
@@ -14,11 +15,11 @@ from .kalman import (
     normalised_direction,
 )
 
-# the closed loop (issue 11)
-from .loop import LOOP_KALMAN, LoopPolicy, LoopResult, LoopStage, classical_segmenter, run_loop
-
 # scan plane and needle segmentation (issue 9)
-from .needle import NeedleSegment, SegmenterSettings, segment_needle
+from .needle import NeedleSegment, SegmenterSettings, classical_segmenter, segment_needle
+
+# the closed loop's rules and decisions (issue 11, 17)
+from .policy import LOOP_KALMAN, Decision, LoopCommand, LoopPolicy, LoopResult, LoopStage
 from .scanplane import PREFERRED_AXES_PCS, ScanPlane, plane_through_needle, scan_plane
 
 __all__ = [
@@ -37,10 +38,11 @@ __all__ = [
     "measurement_from_segment",
     "normalised_direction",
     "NeedleTracker",
+    "classical_segmenter",
     "LoopPolicy",
+    "LoopCommand",
     "LoopStage",
     "LoopResult",
+    "Decision",
     "LOOP_KALMAN",
-    "classical_segmenter",
-    "run_loop",
 ]

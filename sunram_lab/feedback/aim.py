@@ -1,8 +1,9 @@
 """Aiming the needle in steps: the joint calibration fitted to an estimate, the tip's Jacobian in
 steps, the bounded integer correction in tissue and the aim at a shifted tip.
 
-The closed loop (``feedback.loop``) uses these; they are pure functions of the robot model and
-the numbers given, and each is tested on its own (``tests/feedback/test_loop.py``).
+The closed loop (``feedback.policy``, ``procedure.intraop``) uses these; they are pure functions
+of the robot model and the numbers given, and each is tested on its own
+(``tests/feedback/test_loop.py``).
 """
 
 from __future__ import annotations

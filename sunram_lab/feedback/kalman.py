@@ -630,23 +630,29 @@ class NeedleTracker:
         mode: str,
         x_planned=None,
         advance_mm: float = 10.0,
+        control=None,
+        settings: KalmanSettings | None = None,
     ) -> KalmanUpdate:
         """Build z from a segmented tip and base (eq. 24), filter it, record the step.
 
-        See ``kalman_step`` for the modes and what is raised.
+        See ``kalman_step`` for the modes and what is raised. ``control`` (6,) is added to the
+        state before the insertion prediction (a control input beyond eq. 28's advance: what a
+        commanded joint change does to the needle); ``settings`` replaces the tracker's noise
+        and gating for this step only (the loop's per-chord direction variance, the still
+        needle's process noise). Without either, this is eq. 24-31 as they stand.
         """
         z = measurement_from_segment(tip_rbf_mm, base_rbf_mm, normalise=self.normalise_measurement)
         base = np.asarray(base_rbf_mm, dtype=float)
         ref = self.reference_base_rbf_mm
         jump = None if ref is None else float(np.linalg.norm(base - ref))
         up = kalman_step(
-            self.x,
+            self._controlled(mode, control),
             self.P,
             z,
             mode=mode,
             x_planned=x_planned,
             advance_mm=advance_mm,
-            settings=self.settings,
+            settings=self._settings(settings),
             base_jump_mm=jump,
         )
         if up.decision.used and up.decision.components == "full":
@@ -661,3 +667,78 @@ class NeedleTracker:
         self.history.save()
         self.updates.append(up)
         return up
+
+    def predict(
+        self,
+        *,
+        mode: str,
+        x_planned=None,
+        advance_mm: float = 10.0,
+        control=None,
+        settings: KalmanSettings | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The prediction alone (eq. 27-29 without the update: no needle was measured); the new
+        state and covariance, recorded in the history like a step (``action`` "no measurement",
+        ``z`` and the update's quantities NaN) but not in ``updates``.
+
+        ``"reorientation"``: x = x_planned, P = C_w (eq. 27, 29), the tracker (re)started at the
+        plan; ``"insertion"``: x = F (x + control), P = F P Fᵀ + C_w (eq. 28-29). ``control``
+        and ``settings`` as in ``step``.
+
+        Raises
+        ------
+        FeedbackError
+            on an unknown mode, a missing ``x_planned`` in re-orientation or a missing state in
+            insertion.
+        """
+        _check_mode(mode)
+        settings = self._settings(settings)
+        C_w = settings.process_covariance
+        if mode == "reorientation":
+            if x_planned is None:
+                raise FeedbackError(
+                    "x_planned: required in 'reorientation' mode (eq. 27: x⁻ = x_planned)"
+                )
+            u = _check_vector(x_planned, "x_planned", STATE_DIM)
+            x, P = kf_predict(np.zeros(STATE_DIM), _I6, F=np.zeros((6, 6)), Q=C_w, u=u, B=_I6)
+        else:
+            if self.x is None or self.P is None:
+                raise FeedbackError(
+                    "x, P: an 'insertion' prediction needs a state; start with a "
+                    "'reorientation' step or predict"
+                )
+            F = _transition(float(advance_mm))
+            x, P = kf_predict(self._controlled(mode, control), self.P, F=F, Q=C_w)
+        self.x, self.P = np.asarray(x, dtype=float), np.asarray(P, dtype=float)
+        rec = self._record
+        rec.x, rec.P, rec.x_prior, rec.P_prior = self.x, self.P, self.x, self.P
+        rec.z = np.full(STATE_DIM, np.nan)
+        rec.base_rbf_mm = np.full(3, np.nan)
+        rec.innovation = np.full(STATE_DIM, np.nan)
+        rec.gain = np.full((STATE_DIM, STATE_DIM), np.nan)
+        rec.mahalanobis_sq = rec.base_jump_mm = np.nan
+        rec.action, rec.components, rec.mode = "no measurement", "", mode
+        self.history.save()
+        return self.x, self.P
+
+    def track(self, measured, **kwargs) -> tuple[np.ndarray, np.ndarray, str]:
+        """``step`` with ``measured = (tip, base)``, ``predict`` with None; (x, P, action), the
+        action the gate's or "no measurement". Keywords as in ``step``."""
+        if measured is None:
+            x, P = self.predict(**kwargs)
+            return x, P, "no measurement"
+        up = self.step(measured[0], measured[1], **kwargs)
+        return up.x, up.P, up.decision.action
+
+    def _settings(self, settings: KalmanSettings | None) -> KalmanSettings:
+        if settings is None:
+            return self.settings
+        if not isinstance(settings, KalmanSettings):
+            raise FeedbackError(f"settings: expected KalmanSettings, got {type(settings)}")
+        return settings
+
+    def _controlled(self, mode: str, control):
+        """The state with the control input added (insertion only; re-orientation ignores x)."""
+        if control is None or mode != "insertion" or self.x is None:
+            return self.x
+        return self.x + _check_vector(control, "control", STATE_DIM)

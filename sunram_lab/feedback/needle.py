@@ -44,7 +44,7 @@ from .. import frames
 from ..errors import FeedbackError
 from .scanplane import ScanPlane
 
-__all__ = ["NeedleSegment", "SegmenterSettings", "segment_needle"]
+__all__ = ["NeedleSegment", "SegmenterSettings", "segment_needle", "classical_segmenter"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -305,3 +305,10 @@ def segment_needle(
         base_px=base_mm / sp,
         confidence=float(1.0 - np.exp(-cnr / 10.0)),
     )
+
+
+def classical_segmenter(frame, hint=None) -> NeedleSegment | None:
+    """``segment_needle`` over a real-time frame (its pixels and its plane's spacing), with the
+    hint: the closed loop's segmenter call (``procedure.intraop``); the segmentation service's
+    client fits behind the same call."""
+    return segment_needle(frame.pixels, frame.plane.pixel_spacing_mm, hint=hint)

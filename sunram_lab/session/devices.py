@@ -1,6 +1,6 @@
 """The devices behind the closed loop's calls, every exchange written to the session's log.
 
-``feedback.run_loop`` asks for ``robot.move_to(steps)``, ``scanner.acquire(plane)``,
+``procedure.intraop.run_loop`` asks for ``robot.move_to(steps)``, ``scanner.acquire(plane)``,
 ``segmenter(frame, hint=...)`` and ``clock()``. Here those calls go to the lab's clients (or
 the twin's, which speak the same protocols) and into the ``EventLog``:
 

@@ -18,7 +18,7 @@ import json
 from pathlib import Path
 
 from ..errors import ScannerError, SessionError
-from ..feedback.loop import classical_segmenter
+from ..feedback.needle import classical_segmenter
 from ..hardware.accessi import DEFAULT_LICENCE, AccessiClient, AccessiSettings
 from ..hardware.controller import Controller, ControllerSettings
 from ..hardware.segmenter_client import SegmenterClient

@@ -13,7 +13,7 @@ Pre-operative (``preop``)
     its integer steps (``discretise_path``).
 Intra-operative (``intraop``)
     the path over the controller and the closed loop over the scanner link and the segmenter
-    (``feedback.run_loop`` with ``session.devices``' adapters).
+    (``procedure.intraop.run_loop`` with ``session.devices``' adapters).
 Post-operative (``postop``)
     fire the biopsy gun or hold (a logged decision: the gun is the clinician's), retract J5 to
     the home stroke (straight back along the needle), bring J1-J4 home, release the scanner.
@@ -58,7 +58,8 @@ from ..errors import (
     SessionError,
     UnreachableError,
 )
-from ..feedback.loop import LOOP_KALMAN, LoopPolicy, run_loop
+from ..feedback.policy import LOOP_KALMAN, LoopPolicy
+from ..procedure.intraop import run_loop
 from ..hardware.controller import home_steps
 from ..imaging.dicom import read_series
 from ..imaging.volume import Volume

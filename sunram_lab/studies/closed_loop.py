@@ -13,8 +13,8 @@ from start to end, seeded by one integer:
    Table II pose sequence, **discretised** (``planning.discretise_path``, exact optimiser).
 4. **Execute** on the twin's robot (``twin.devices.SimulatedRobot``, error model preset
    ``thesis`` by default): open loop (every pose of the plan as commanded) or closed
-   (``feedback.run_loop`` with the twin's scanner: late frames, dropped frames, the classical
-   segmenter).
+   (``procedure.intraop.run_loop`` with the twin's scanner: late frames, dropped frames, the
+   classical segmenter).
 
 The system's calibration is the automatic one, perturbed by the error model's term (f): the
 twin's scans are cleaner than the thesis's (the calibration's own error here is about 0.1 mm
@@ -40,7 +40,9 @@ import pandas as pd
 
 from .. import frames
 from ..calibration.pipeline import calibrate
-from ..feedback.loop import LOOP_KALMAN, LoopPolicy, classical_segmenter, run_loop
+from ..feedback.needle import classical_segmenter
+from ..feedback.policy import LOOP_KALMAN, LoopPolicy
+from ..procedure.intraop import run_loop
 from ..planning.entry import automatic_entry
 from ..planning.mesh import breast_mesh_from_scan
 from ..planning.path import discretise_path, plan_from_entry

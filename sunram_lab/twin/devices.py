@@ -1,4 +1,4 @@
-"""The twin's robot and scanner behind the calls the closed loop makes (``feedback.loop``).
+"""The twin's robot and scanner behind the calls the closed loop makes (``procedure.intraop``).
 
 ``SimClock``
     the simulated time base: the robot's moves and the scanner's frames advance it; the loop

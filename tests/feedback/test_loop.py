@@ -1,4 +1,4 @@
-"""The closed loop (feedback.loop) on the twin's robot and scanner (twin.devices)."""
+"""The closed loop (procedure.intraop) on the twin's robot and scanner (twin.devices)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,9 @@ from sunram_lab.feedback.aim import (
     joint_offset_from_estimate,
     tip_jacobian,
 )
-from sunram_lab.feedback.loop import LoopPolicy, classical_segmenter, run_loop
+from sunram_lab.feedback.needle import classical_segmenter
+from sunram_lab.feedback.policy import LoopPolicy
+from sunram_lab.procedure.intraop import run_loop
 from sunram_lab.robot.kinematics import forward
 from sunram_lab.robot.model import SUNRAM7
 from sunram_lab.studies.path_execution import plan_execution

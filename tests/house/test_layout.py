@@ -32,7 +32,7 @@ FLOORS = {
     "planning": 3,
     "feedback": 4,
     "hardware": 5,
-    # 6: procedure (the pipeline's spine and the ports the loop and the session call)
+    "procedure": 6,  # the pipeline's spine and the ports the loop and the session call
     "world": 7,
     "twin": 8,
     "session": 9,

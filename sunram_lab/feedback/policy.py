@@ -1,0 +1,844 @@
+"""The closed loop's rules and decisions (thesis II-F last paragraph, IV-F), as pure functions.
+
+``procedure.intraop.run_loop`` drives the robot, the scanner and the filter; everything it
+decides is here, a function of what it has seen, with no device, no I/O and no filter object
+changed: the set-points of a stage, a re-orientation and a retraction (``stage_setpoint``,
+``reorient_setpoints``, ``retract_setpoint``, all through ``clip_setpoint``), the slice a frame
+is asked at and whether a frame may be used (``frame_request``, ``cross_plane``,
+``frame_usable``), the expected tip offset (``expected_offset``), the control input between
+estimates (``control_input``), the still needle's estimate (``still_plane``,
+``still_estimate``), the decision table (``decide``) with the in-tissue correction and its bound
+computed once (``correction_plan``), and the re-aim of a re-insertion (``aim_steps``,
+``reaim``). ``LoopPolicy`` holds the rules' numbers; ``LoopCommand``, ``LoopStage`` and
+``LoopResult`` are the loop's record.
+
+The in-tissue bound (documented rule): a change of J1-J4 with the needle inserted pushes the
+shaft sideways through tissue it has already passed, and the deeper the needle the more tissue
+it drags and the more it bends instead of turning. The bound on each joint's change per command
+therefore falls linearly with the commanded depth past the entry, from
+``max_correction_deg_at_entry`` at the skin to zero at ``no_correction_depth_mm``:
+``bound(d) = max_correction · max(0, 1 − d / no_correction_depth)``; beyond that depth only
+J5 moves, and a larger error needs a re-insertion.
+
+Every command is checked against the robot's joint limits before it is sent
+(``RobotModel.step_lower/step_upper``): a set-point outside them is clipped into the range and
+the clip is recorded; nothing outside the limits is ever sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+
+import numpy as np
+
+from .. import frames
+from ..errors import FeedbackError, UnreachableError
+from ..robot.discretise import optimal_steps
+from ..robot.kinematics import forward
+from ..robot.model import RobotModel
+from .aim import aim_by_jacobian, in_tissue_correction, lateral_part, tip_jacobian
+from .kalman import GatingSettings, KalmanSettings, normalised_direction
+from .scanplane import ScanPlane, plane_through_needle
+
+__all__ = [
+    "LOOP_KALMAN",
+    "LoopPolicy",
+    "LoopCommand",
+    "LoopStage",
+    "LoopResult",
+    "LoopSetup",
+    "Decision",
+    "loop_setup",
+    "nominal",
+    "clip_setpoint",
+    "CommandLog",
+    "filter_inputs",
+    "stage_setpoint",
+    "reorient_setpoints",
+    "retract_setpoint",
+    "expected_offset",
+    "frame_request",
+    "cross_plane",
+    "frame_usable",
+    "control_input",
+    "measurement_settings",
+    "still_plane",
+    "still_estimate",
+    "correction_plan",
+    "decide",
+    "aim_steps",
+    "reaim",
+]
+
+#: The filter the loop uses: III-6's variances, unit directions, gating on (base jumps drop the
+#: direction, a Mahalanobis outlier at 0.999 is rejected).
+LOOP_KALMAN = KalmanSettings(gating=GatingSettings(enabled=True))
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopPolicy:
+    """How the closed loop inserts, corrects and re-inserts (``procedure.intraop``, steps 2-8).
+
+    Attributes
+    ----------
+    stage_mm : J5 advance per stage, mm (II-D.3: 10 mm).
+    first_feedback_depth_mm : depth of the first stage past the entry, mm (II-F: 10 mm).
+    max_correction_deg_at_entry : in-tissue bound on each of J1-J4 per command at the skin, deg.
+    no_correction_depth_mm : depth past the entry where the bound reaches zero, mm.
+    reinsert_tolerance_mm : at the target depth, the needle is retracted, re-aimed and
+        re-inserted when the bounded in-tissue corrections left cannot bring the estimated tip
+        within this distance of the target across the needle, mm.
+    early_reinsert_tolerance_mm : before the target depth, a re-insertion's tip offset across
+        the needle differing from the last insertion's at the same stage by more than this
+        re-inserts at once (something changed), mm. Wide on purpose: the offset is learnt at the
+        target depth, and a re-aim that turns the needle changes the offset 10-20 mm into
+        tissue by several millimetres (at 3 mm, 6 of the first 20 thesis-preset procedures
+        re-inserted a second time for that alone, and ended no better).
+    target_tolerance_mm : the estimated tip this close to the target ends the loop, mm.
+    max_reinsertions : re-insertions allowed per procedure.
+    max_final_adjustments : in-tissue corrections (J1-J5) at the target depth per insertion.
+    max_final_adjustment_mm : largest J5 change of one such correction, mm.
+    retract_clearance_mm : J5 retracts this far behind the entry for a re-orientation, mm.
+    max_frame_age_s : staleness bound: a frame acquired longer ago than this when it is used is
+        discarded, s.
+    max_frame_attempts : frames requested per stage before the stage goes on without one.
+    orientation_tolerance_deg : needle-direction tolerance of the discretised corrected pose
+        (``robot.discretise.optimal_steps``), deg.
+    segmentation_sd_mm : one-σ error of a segmented point (tip or base) across the needle, mm.
+        The measured direction of a chord of L mm then has the variance ``2 σ² / L²`` per
+        component, which the loop gives the filter in place of III-6's fixed 0.05 (a value set
+        for its replay; IV-F asks for the variances to be tuned): a 10 mm chord is a poor
+        direction, a 40 mm one a good one. None keeps the filter's own setting.
+    approach_overshoot_steps : a re-orientation that would move a joint against the direction the
+        plan approached it from first overshoots by this many steps and comes back (a joint
+        that stops short of its set-point on the side it came from, as J3 did in III-5, then
+        stops short the same way as when the offset was measured); 0 turns it off.
+    joint_offset_prior_steps : prior SD of the reported joint calibration δ of J1-J4, steps
+        (``joint_offset_from_estimate``): offsets of a few steps are expected (zero offsets of
+        half a step, J4's sag of three, a joint short of its set-point by several).
+    j5_offset_prior_mm : prior SD of δ for J5, mm.
+    one_sided_joints : joints (0-3 for J1-J4) that move in tissue only the way the plan
+        approached them (they cannot overshoot there; default J3, short of its set-point on the
+        side it came from in III-5). Ignored when ``approach_overshoot_steps`` is 0.
+    final_frames : frames taken of the still needle at the target depth (alternately in the
+        cross slice and the first one), >= 1.
+    static_process_variance_mm2 : the filter's process noise between frames of the still
+        needle, mm² (the needle does not move; a little for the tissue relaxing).
+    first_insertion_abort_mm : the first insertion goes to the target depth (the offset there
+        is what the re-insertion needs) unless the tip leaves the planned line by more than
+        this, mm.
+    learning_gain : share of the measured target-depth offset the re-insertion compensates.
+    cross_plane : take the cross slice (``procedure.intraop``'s docstring, 3-4).
+    plane_orientation : "pitch" (the slice holds the needle and the direction J3 moves the
+        tip) or "scanner" (the slice nearest ``plane_settings``' preferred scanner plane).
+    aim_tip_tolerance_mm : the re-aimed nominal tip this close to its aim point is good enough:
+        the orientation tolerance is widened until it is, mm.
+    max_aim_angle_deg : the widest orientation tolerance a re-aimed insertion may use, deg.
+    """
+
+    stage_mm: float = 10.0
+    first_feedback_depth_mm: float = 10.0
+    max_correction_deg_at_entry: float = 1.5
+    no_correction_depth_mm: float = 120.0
+    reinsert_tolerance_mm: float = 1.0
+    early_reinsert_tolerance_mm: float = 10.0
+    target_tolerance_mm: float = 0.6
+    max_reinsertions: int = 3
+    max_final_adjustments: int = 3
+    max_final_adjustment_mm: float = 5.0
+    retract_clearance_mm: float = 10.0
+    max_frame_age_s: float = 1.0
+    max_frame_attempts: int = 8
+    orientation_tolerance_deg: float = 1.0
+    segmentation_sd_mm: float | None = 0.5
+    approach_overshoot_steps: int = 8
+    joint_offset_prior_steps: float = 6.0
+    j5_offset_prior_mm: float = 5.0
+    one_sided_joints: tuple = (2,)
+    final_frames: int = 4
+    static_process_variance_mm2: float = 0.01
+    first_insertion_abort_mm: float = 20.0
+    learning_gain: float = 1.0
+    cross_plane: bool = True
+    plane_orientation: str = "pitch"
+    aim_tip_tolerance_mm: float = 0.25
+    max_aim_angle_deg: float = 8.0
+
+    def __post_init__(self):
+        positive = (
+            "stage_mm",
+            "first_feedback_depth_mm",
+            "no_correction_depth_mm",
+            "reinsert_tolerance_mm",
+            "early_reinsert_tolerance_mm",
+            "target_tolerance_mm",
+            "max_final_adjustment_mm",
+            "retract_clearance_mm",
+            "max_frame_age_s",
+            "orientation_tolerance_deg",
+            "joint_offset_prior_steps",
+            "j5_offset_prior_mm",
+            "static_process_variance_mm2",
+            "first_insertion_abort_mm",
+            "learning_gain",
+            "max_aim_angle_deg",
+            "aim_tip_tolerance_mm",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise FeedbackError(f"LoopPolicy.{name}: expected a finite value > 0, got {v!r}")
+        v = self.max_correction_deg_at_entry
+        if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise FeedbackError(
+                f"LoopPolicy.max_correction_deg_at_entry: expected a finite angle >= 0, got {v!r}"
+            )
+        v = self.segmentation_sd_mm
+        if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise FeedbackError(
+                f"LoopPolicy.segmentation_sd_mm: expected a length > 0 or None, got {v!r}"
+            )
+        for name in (
+            "max_reinsertions",
+            "max_final_adjustments",
+            "max_frame_attempts",
+            "approach_overshoot_steps",
+            "final_frames",
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise FeedbackError(f"LoopPolicy.{name}: expected an integer >= 0, got {v!r}")
+
+        if self.plane_orientation not in ("pitch", "scanner"):
+            raise FeedbackError(
+                "LoopPolicy.plane_orientation: expected 'pitch' or 'scanner', "
+                f"got {self.plane_orientation!r}"
+            )
+        if self.final_frames < 1:
+            raise FeedbackError(f"LoopPolicy.final_frames: expected >= 1, got {self.final_frames}")
+        joints = self.one_sided_joints
+        if not (
+            isinstance(joints, tuple) and all(isinstance(j, int) and 0 <= j <= 3 for j in joints)
+        ):
+            raise FeedbackError(
+                f"LoopPolicy.one_sided_joints: expected a tuple of joint indices 0-3 (J1-J4), "
+                f"got {joints!r}"
+            )
+
+    def direction_variance(self, chord_mm: float, default: float) -> float:
+        """The measured direction's variance for a chord of ``chord_mm`` (see
+        ``segmentation_sd_mm``), never below 1e-6; ``default`` when that is None."""
+        if self.segmentation_sd_mm is None:
+            return default
+        return max(2.0 * self.segmentation_sd_mm**2 / max(chord_mm, 1e-3) ** 2, 1e-6)
+
+    def correction_bound_rad(self, depth_mm: float) -> float:
+        """The largest change of each of J1-J4 per command at ``depth_mm`` past the entry, rad
+        (the module docstring's rule; the full bound in air, ``depth_mm <= 0``)."""
+        full = math.radians(self.max_correction_deg_at_entry)
+        if depth_mm <= 0:
+            return full
+        return full * max(0.0, 1.0 - depth_mm / self.no_correction_depth_mm)
+
+    def correction_bound_steps(self, depth_mm: float, model: RobotModel) -> np.ndarray:
+        """(4,) int: ``correction_bound_rad(depth_mm)`` in whole steps of J1-J4."""
+        bound = self.correction_bound_rad(depth_mm)
+        return np.floor(bound / model.step_size[:4] + 1e-9).astype(np.int64)
+
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopCommand:
+    """One set-point the loop sent.
+
+    Attributes
+    ----------
+    steps : (5,) int, as acknowledged.
+    requested : (5,) int, before clipping into the joint limits.
+    depth_mm : commanded depth of the tip past the entry of the current insertion, mm (<= 0 in
+        air).
+    in_tissue : the needle was inserted (depth > 0) before or after this command.
+    bound_rad : the in-tissue bound that applied to J1-J4 (inf in air).
+    kind : "plan", "stage", "retract", "reorient", "final" (an in-tissue correction at the
+        target depth).
+    time_s : the clock when the command was acknowledged, s.
+    """
+
+    steps: np.ndarray
+    requested: np.ndarray
+    depth_mm: float
+    in_tissue: bool
+    bound_rad: float
+    kind: str
+    time_s: float
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopStage:
+    """What the loop saw and decided at one stage.
+
+    Attributes
+    ----------
+    insertion : 0 for the first insertion, 1 after the first re-insertion, ...
+    depth_mm : commanded depth past the entry, mm.
+    frames_discarded : frames discarded as stale, at another plane or too old.
+    frames_missing : requests that returned no frame.
+    measured : a needle was segmented and filtered.
+    action : the filter gate's action ("accepted", ...) or "no measurement".
+    estimate : (6,) the needle estimate after this stage (tip RBF mm, unit direction).
+    lateral_error_mm : distance of the estimated tip from the planned needle line, mm.
+    tip_error_mm : distance of the estimated tip from the target, mm.
+    decision : "advance", "reinsert", "adjust" (one in-tissue correction), "stop".
+    """
+
+    insertion: int
+    depth_mm: float
+    frames_discarded: int
+    frames_missing: int
+    measured: bool
+    action: str
+    estimate: np.ndarray
+    lateral_error_mm: float
+    tip_error_mm: float
+    decision: str
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LoopResult:
+    """The loop's record.
+
+    Attributes
+    ----------
+    commands : every ``LoopCommand`` in order.
+    stages : every ``LoopStage`` in order.
+    reinsertions : how many times the needle was retracted and re-inserted.
+    estimate : (6,) the last needle estimate (tip RBF mm, unit direction).
+    joint_offset : (5,) the joint calibration δ fitted to the last estimate (true ≈ commanded +
+        δ), rad/mm: reported; the loop steers by the offset it learns at the target depth.
+    trackers : one ``NeedleTracker`` per insertion (its history for notebooks).
+    seconds : clock time from the first to the last command, s.
+    """
+
+    commands: list
+    stages: list
+    reinsertions: int
+    estimate: np.ndarray
+    joint_offset: np.ndarray
+    trackers: list
+    seconds: float
+
+    @property
+    def steps(self) -> np.ndarray:
+        """(n, 5) int: every acknowledged set-point."""
+        return np.array([c.steps for c in self.commands], dtype=np.int64).reshape(-1, 5)
+
+
+
+#: the keywords ``plane_settings`` may hold: those of ``feedback.plane_through_needle``
+PLANE_SETTINGS = tuple(
+    name
+    for name, p in inspect.signature(plane_through_needle).parameters.items()
+    if p.kind is inspect.Parameter.KEYWORD_ONLY
+)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LoopSetup:
+    """What one procedure's loop derives once from its inputs (``loop_setup``).
+
+    Attributes
+    ----------
+    steps : (P, 5) int64, the discretised planned path; ``entry_pose`` its entry.
+    entry_pose : index of the entry pose.
+    model : the robot.
+    rbf_from_pcs, pcs_from_rbf : (4, 4) the calibration and its inverse.
+    plane_kw : keywords of ``plane_through_needle`` (checked, ``PLANE_SETTINGS``).
+    target_tip, target_dir : (3,) the planned needle's tip at the target (RBF mm) and its unit
+        direction: the line the loop steers onto.
+    j5_step : mm per J5 step.
+    depth_steps : J5 steps from the entry to the target depth (>= 1).
+    approach : (4,) the side (-1, 0, +1) each of J1-J4 approaches its set-point from in the plan
+        (the side of its last move up to the entry).
+    tissue_sign : (4,) the side a joint may move in tissue (NaN: both; ``one_sided_joints`` only
+        the way they approached, when ``approach_overshoot_steps`` > 0).
+    prior_sd : (5,) prior SD of the reported joint calibration δ, rad/mm.
+    kalman : the filter's noise and gating while the needle advances.
+    still_kalman : the same with ``static_process_variance_mm2`` as process noise (the still
+        needle at the target depth).
+    """
+
+    steps: np.ndarray
+    entry_pose: int
+    model: RobotModel
+    rbf_from_pcs: np.ndarray
+    pcs_from_rbf: np.ndarray
+    plane_kw: dict
+    target_tip: np.ndarray
+    target_dir: np.ndarray
+    j5_step: float
+    depth_steps: int
+    approach: np.ndarray
+    tissue_sign: np.ndarray
+    prior_sd: np.ndarray
+    kalman: KalmanSettings
+    still_kalman: KalmanSettings
+
+
+def loop_setup(
+    path_steps,
+    entry_pose: int,
+    q_target,
+    rbf_from_pcs,
+    *,
+    policy: LoopPolicy,
+    kalman: KalmanSettings,
+    model: RobotModel,
+    plane_settings: dict | None,
+) -> LoopSetup:
+    """Check the loop's inputs and derive its ``LoopSetup`` (``run_loop``'s parameters).
+
+    Raises
+    ------
+    FeedbackError
+        on a path that is not (P, 5) integer steps, an entry pose outside it, or a
+        ``plane_settings`` key that ``plane_through_needle`` does not take.
+    """
+    steps = np.asarray(path_steps)
+    if steps.ndim != 2 or steps.shape[1] != 5 or not np.issubdtype(steps.dtype, np.integer):
+        raise FeedbackError(f"path_steps: expected (P, 5) integer steps, got {steps.shape}")
+    if not 0 <= entry_pose < len(steps) - 1:
+        raise FeedbackError(f"entry_pose: expected 0..{len(steps) - 2}, got {entry_pose}")
+    q_target = np.asarray(q_target, float).reshape(5)
+    t_cal = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
+    plane_kw = dict(plane_settings or {})
+    unknown = sorted(set(plane_kw) - set(PLANE_SETTINGS))
+    if unknown:
+        raise FeedbackError(
+            f"plane_settings: unknown keys {unknown}; the slice takes only {list(PLANE_SETTINGS)} "
+            "(the robot model is run_loop's own model= argument)"
+        )
+    target_tip, target_dir = forward(q_target, model)
+    j5_step = float(model.step_size[4])
+    entry_j5_plan = float(model.q_from_steps(steps[entry_pose])[4])
+    depth_steps = max(int(round(float(q_target[4] - entry_j5_plan) / j5_step)), 1)
+    steps = steps.astype(np.int64)
+    approach = np.zeros(4)
+    moved = np.sign(np.diff(steps[: entry_pose + 1, :4], axis=0))
+    for j in range(4):
+        nz = moved[:, j][moved[:, j] != 0]
+        approach[j] = nz[-1] if len(nz) else 0
+    # in tissue a one-sided joint only moves the way it approached (it cannot overshoot there)
+    one_sided = set(policy.one_sided_joints) if policy.approach_overshoot_steps > 0 else set()
+    tissue_sign = np.array([approach[j] if j in one_sided else np.nan for j in range(4)])
+    prior_sd = np.r_[
+        policy.joint_offset_prior_steps * model.step_size[:4], policy.j5_offset_prior_mm
+    ]
+    still = dataclasses.replace(
+        kalman,
+        process_position_variance_mm2=policy.static_process_variance_mm2,
+        process_direction_variance=max(policy.static_process_variance_mm2 * 1e-4, 1e-9),
+    )
+    return LoopSetup(
+        steps, int(entry_pose), model, t_cal, frames.invert(t_cal), plane_kw, target_tip,
+        target_dir, j5_step, depth_steps, approach, tissue_sign, prior_sd, kalman, still,
+    )  # fmt: skip
+
+
+def nominal(steps, model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+    """The nominal needle (tip RBF mm, unit direction) at the step vector ``steps``."""
+    return forward(model.q_from_steps(steps), model, check=False)
+
+
+# -- set-points ---------------------------------------------------------------------------------
+
+
+def clip_setpoint(current, steps, depth_before_mm: float, depth_after_mm: float, policy, model):
+    """The set-point that may be sent for ``steps``: inside the joint limits and, in tissue,
+    each of J1-J4 within ``policy.correction_bound_rad`` of ``current`` (None before the first
+    command). Returns (requested (5,) int, clipped (5,) int, in_tissue, bound_rad)."""
+    requested = np.asarray(steps, dtype=np.int64).reshape(5)
+    s = np.clip(requested, model.step_lower, model.step_upper)
+    in_tissue = max(depth_before_mm, depth_after_mm) > 0
+    bound = math.inf
+    if in_tissue and current is not None:
+        bound = policy.correction_bound_rad(max(depth_before_mm, depth_after_mm))
+        max_steps = policy.correction_bound_steps(max(depth_before_mm, depth_after_mm), model)
+        s[:4] = current[:4] + np.clip(s[:4] - current[:4], -max_steps, max_steps)
+    return requested, s, in_tissue, bound
+
+
+class CommandLog:
+    """The loop's command history: every set-point goes through ``clip_setpoint`` before it is
+    sent, and is recorded (``LoopCommand``) once the robot acknowledged it. No device here: the
+    driver sends what ``prepare`` returns and hands the acknowledgement to ``acknowledge``.
+
+    Attributes
+    ----------
+    commands : every ``LoopCommand`` in order.
+    current : (5,) int, the last acknowledged steps (None before the first).
+    settled_s : the clock when the robot last acknowledged, s (-inf before the first).
+    """
+
+    def __init__(self, policy: LoopPolicy, model: RobotModel):
+        self.policy, self.model = policy, model
+        self.commands: list[LoopCommand] = []
+        self.current: np.ndarray | None = None
+        self.settled_s = -math.inf
+        self._pending = None
+
+    def prepare(self, steps, kind: str, depth_before_mm: float, depth_after_mm: float):
+        """The set-point (5,) int to send for ``steps`` (``clip_setpoint``)."""
+        req, s, in_tissue, bound = clip_setpoint(
+            self.current, steps, depth_before_mm, depth_after_mm, self.policy, self.model
+        )
+        self._pending = (req, s, float(depth_after_mm), in_tissue, bound, kind)
+        return s.copy()
+
+    def acknowledge(self, ack, time_s: float) -> np.ndarray:
+        """Record the robot's acknowledgement of the prepared set-point at ``time_s``.
+
+        Raises
+        ------
+        FeedbackError
+            when the robot acknowledged another set-point than the one sent.
+        """
+        req, s, depth, in_tissue, bound, kind = self._pending
+        ack = np.asarray(ack, dtype=np.int64).reshape(5)
+        if not np.array_equal(ack, s):
+            raise FeedbackError(
+                f"the robot acknowledged {ack.tolist()} for the set-point {s.tolist()}; "
+                "stop and check the controller link"
+            )
+        self.current, self.settled_s, self._pending = ack, float(time_s), None
+        self.commands.append(LoopCommand(ack, req, depth, in_tissue, bound, kind, self.settled_s))
+        return ack
+
+
+def stage_setpoint(current, goal, entry_steps, depth_mm: float, stage: int, policy, model):
+    """The next stage along J5 (J1-J4 stay where the insertion aimed them): (set-point, commanded
+    depth past the entry, mm), or None at the target depth. The first stage goes
+    ``first_feedback_depth_mm``, the others ``stage_mm``, the last to the goal exactly."""
+    if int(current[4]) >= int(goal[4]):
+        return None
+    j5_step = float(model.step_size[4])
+    step_mm = policy.first_feedback_depth_mm if stage == 0 else policy.stage_mm
+    pass_depth = float((goal[4] - entry_steps[4]) * j5_step)
+    new_depth = min(depth_mm + step_mm, pass_depth)
+    nxt = np.array(current, dtype=np.int64)
+    nxt[4] = entry_steps[4] + int(round(new_depth / j5_step))
+    if new_depth >= pass_depth - 0.5 * j5_step:
+        nxt[4] = goal[4]
+    return nxt, new_depth
+
+
+def reorient_setpoints(current, entry_steps, approach, policy) -> list:
+    """The re-orientation outside the breast: J1-J4 first (J5 stays retracted), then J5 to the
+    entry; every joint ends its move the way the plan approached it (``approach``), overshooting
+    by ``approach_overshoot_steps`` first when it would come from the other side (II-D.3's
+    pneumatic steppers: one side for every set-point). [(set-point, depth before, after), ...]"""
+    back = -policy.retract_clearance_mm
+    reorient = np.array(current, dtype=np.int64)
+    reorient[:4] = entry_steps[:4]
+    move = np.sign(reorient[:4] - current[:4])
+    reverse = (move == -approach) & (approach != 0)
+    out = []
+    if policy.approach_overshoot_steps > 0 and np.any(reverse):
+        over = reorient.copy()
+        over[:4] = np.where(
+            reverse, reorient[:4] - approach * policy.approach_overshoot_steps, over[:4]
+        )
+        out.append((over, back, back))
+    return out + [(reorient, back, back), (np.array(entry_steps, dtype=np.int64), back, 0.0)]
+
+
+def retract_setpoint(current, pass_entry_j5_mm: float, policy, model) -> np.ndarray:
+    """J5 ``retract_clearance_mm`` behind this insertion's entry (outside the breast)."""
+    back = np.array(current, dtype=np.int64)
+    back[4] = int(
+        math.floor((pass_entry_j5_mm - policy.retract_clearance_mm) / float(model.step_size[4]))
+    )
+    return back
+
+
+# -- frames -------------------------------------------------------------------------------------
+
+
+def expected_offset(stage: int, adjustments: int, offset, previous: dict, seen: dict):
+    """The tip offset (3,) expected at this stage: after a correction the one just seen
+    (``offset``); else the last insertion's at this stage (``previous``), moved by how this
+    insertion's (``seen``) differs from it so far."""
+    guess = previous.get(stage)
+    if adjustments > 0 or guess is None:
+        return offset
+    if (stage - 1) in previous and (stage - 1) in seen:
+        return guess + seen[stage - 1] - previous[stage - 1]
+    return guess
+
+
+def frame_request(steps, offset, depth_mm: float, setup: LoopSetup, policy, plane=None):
+    """The slice to ask for and the segmenter's hint: (plane, (tip pixel, base pixel)).
+
+    The plane goes through the needle the loop expects (the nominal needle at ``steps`` moved by
+    ``offset``) unless ``plane`` is given; with ``plane_orientation="pitch"`` it is turned about
+    the needle to hold the direction J3 moves the tip (J3's shortfall, J4's sag and the bending
+    lie mostly in that plane; a slice measures the needle only in it)."""
+    tip_nom, dir_exp = nominal(steps, setup.model)
+    tip_exp = tip_nom + offset
+    pcs = setup.pcs_from_rbf
+    if plane is None:
+        plane = plane_through_needle(
+            frames.apply(pcs, tip_exp), frames.apply_direction(pcs, dir_exp), **setup.plane_kw
+        )
+        if policy.plane_orientation == "pitch":
+            t3 = tip_jacobian(steps, setup.model)[:, 2]
+            n = np.cross(dir_exp, t3)
+            if np.linalg.norm(n) > 1e-9:
+                n = frames.apply_direction(pcs, n / np.linalg.norm(n))
+                n = n - (n @ plane.read) * plane.read
+                n /= np.linalg.norm(n)
+                plane = ScanPlane(
+                    plane.centre_pcs_mm, plane.read, np.cross(n, plane.read), n,
+                    plane.pixel_spacing_mm, plane.shape, plane.thickness_mm,
+                )  # fmt: skip
+    base_exp = tip_exp - max(depth_mm, 1.0) * dir_exp
+    hint = (
+        plane.pixel_from_rbf(tip_exp, setup.rbf_from_pcs)[0],
+        plane.pixel_from_rbf(base_exp, setup.rbf_from_pcs)[0],
+    )
+    return plane, hint
+
+
+def cross_plane(plane: ScanPlane, tip_rbf_mm, setup: LoopSetup) -> ScanPlane:
+    """The slice through the needle at right angles to ``plane``, centred on ``tip_rbf_mm``: it
+    sees the needle's offset across ``plane``, which ``plane`` cannot."""
+    return ScanPlane(
+        frames.apply(setup.pcs_from_rbf, tip_rbf_mm), plane.read, -plane.normal, plane.phase,
+        plane.pixel_spacing_mm, plane.shape, plane.thickness_mm,
+    )  # fmt: skip
+
+
+def frame_usable(frame, plane: ScanPlane, settled_s: float, now_s: float, policy) -> bool:
+    """Never a frame as if it were current: acquired after the last acknowledged command
+    (``settled_s``), at the plane asked for, and not older than ``max_frame_age_s``."""
+    same_plane = np.allclose(frame.plane.centre_pcs_mm, plane.centre_pcs_mm) and np.allclose(
+        frame.plane.normal, plane.normal
+    )
+    age = now_s - float(frame.acquired_s)
+    return not (frame.acquired_s < settled_s or not same_plane or age > policy.max_frame_age_s)
+
+
+# -- the filter's inputs ------------------------------------------------------------------------
+
+
+def control_input(last_steps, steps, model: RobotModel) -> tuple[float, np.ndarray]:
+    """The command history as control input: the J5 advance since the last estimate (eq. 28's
+    ``advance_mm``) and what the rest of the commanded change does to the needle (6,)."""
+    tip, d = nominal(steps, model)
+    t_old, d_old = nominal(last_steps, model)
+    advance = float(model.q_from_steps(steps)[4] - model.q_from_steps(last_steps)[4])
+    return advance, np.concatenate([tip - t_old - advance * d, d - d_old])
+
+
+def filter_inputs(started: bool, last_steps, steps, offset, z, setup: LoopSetup, policy) -> dict:
+    """The tracker's keywords for this stage: the first of an insertion re-orients at the needle
+    expected (the nominal needle moved by ``offset``; eq. 27's x_planned), the others predict
+    along the J5 advance with the command history since ``last_steps`` as control input; the
+    noise with the chord's direction variance of the measurement ``z`` (``measurement_settings``).
+    """
+    settings = measurement_settings(setup.kalman, z, policy)
+    if not started:
+        tip, d = nominal(steps, setup.model)
+        x_planned = np.concatenate([tip + offset, d])
+        return {"mode": "reorientation", "x_planned": x_planned, "settings": settings}
+    advance, shift = control_input(last_steps, steps, setup.model)
+    return {"mode": "insertion", "advance_mm": advance, "control": shift, "settings": settings}
+
+
+def measurement_settings(base: KalmanSettings, z, policy) -> KalmanSettings:
+    """``base`` with the measured chord's direction variance (``LoopPolicy.direction_variance``)
+    when there is a measurement ``z = (tip, base)``; ``base`` itself without one."""
+    if z is None:
+        return base
+    var = policy.direction_variance(
+        float(np.linalg.norm(z[0] - z[1])), base.measurement_direction_variance
+    )
+    return dataclasses.replace(base, measurement_direction_variance=var)
+
+
+def still_plane(i: int, found: list, plane_a: ScanPlane, x_first, setup: LoopSetup, policy):
+    """The slice of the ``i``-th extra frame of the still needle: alternately the cross slice
+    (through the tip estimated so far) and the first one. Returns (plane, in_a, expected x)."""
+    in_a = i % 2 == 1 or not policy.cross_plane
+    ref = still_estimate(found, plane_a, x_first, setup) if found else x_first
+    return (plane_a if in_a else cross_plane(plane_a, ref[:3], setup)), in_a, ref
+
+
+def still_estimate(found: list, plane_a: ScanPlane, x, setup: LoopSetup) -> np.ndarray:
+    """The needle standing still, from frames ``found`` = [((tip, base), in_a), ...] in
+    ``plane_a`` and its cross plane: each component across the needle from the plane that holds
+    it, along the needle from all (medians); the direction likewise from the bases. ``x`` fills
+    what none saw."""
+    t_cal = setup.rbf_from_pcs
+    r = frames.apply_direction(t_cal, plane_a.read)
+    n_a = frames.apply_direction(t_cal, plane_a.normal)
+    p_a = frames.apply_direction(t_cal, plane_a.phase)
+    tip, base = x[:3].copy(), x[:3] - 20.0 * x[3:]
+    out = []
+    for k, ref in ((0, tip), (1, base)):
+        a = [z[k] for z, in_a in found if in_a]
+        b = [z[k] for z, in_a in found if not in_a]
+        v = ref.copy()
+        pts = np.array(a + b)
+        if len(pts):
+            v = v + np.median((pts - ref) @ r) * r
+        if a:
+            v = v + np.median((np.array(a) - ref) @ p_a) * p_a
+        if b:
+            v = v + np.median((np.array(b) - ref) @ n_a) * n_a
+        out.append(v)
+    return np.concatenate([out[0], normalised_direction(np.r_[out[0], out[0] - out[1]])[3:]])
+
+
+# -- decisions ----------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Decision:
+    """What ``decide`` chose at one stage.
+
+    Attributes
+    ----------
+    action : "advance" (the next stage), "adjust" (one in-tissue correction, ``change``),
+        "reinsert" (retract, re-orient, re-insert), "stop".
+    final_offset : (3,) the tip offset at the target depth the next re-aim compensates.
+    change : (5,) int, the in-tissue correction for "adjust" (may be all zero: nothing left to
+        move within the bound), else None.
+    lateral_error_mm : distance of the estimated tip from the planned needle line, mm.
+    tip_error_mm : distance of the estimated tip from the target, mm.
+    """
+
+    action: str
+    final_offset: np.ndarray
+    change: np.ndarray | None
+    lateral_error_mm: float
+    tip_error_mm: float
+
+
+def correction_plan(steps, error_rbf_mm, corrections: int, depth_mm: float, setup, policy):
+    """The ``corrections`` bounded in-tissue corrections left, chained (each on the error the
+    last leaves, through the tip's Jacobian at ``steps``): (the first change (5,) int or None
+    when none is left, the predicted remaining error (3,) mm). Each joint of J1-J4 within the
+    bound at ``depth_mm + max_final_adjustment_mm`` (J3 one-sided), J5 within
+    ``max_final_adjustment_mm``."""
+    bound = policy.correction_bound_steps(depth_mm + policy.max_final_adjustment_mm, setup.model)
+    max_j5 = int(policy.max_final_adjustment_mm / setup.j5_step)
+    first, residual = None, np.asarray(error_rbf_mm, float).copy()
+    for _ in range(corrections):
+        change, residual = in_tissue_correction(
+            steps, residual, bound, setup.tissue_sign, max_j5_steps=max_j5, model=setup.model
+        )
+        first = change if first is None else first
+    return first, residual
+
+
+def decide(
+    *,
+    steps,
+    at_target: bool,
+    depth_mm: float,
+    estimate,
+    offset,
+    measured: bool,
+    stage: int,
+    previous: dict,
+    final_offset,
+    adjustments: int,
+    reinsertions: int,
+    setup: LoopSetup,
+    policy: LoopPolicy,
+) -> Decision:
+    """The decision table (``procedure.intraop``'s docstring, step 7).
+
+    Before the target depth: the tip's offset across the needle (``offset``, measured at this
+    stage) differs from the one the last insertion saw at this stage (``previous``; the first
+    insertion: from the planned line) by more than ``early_reinsert_tolerance_mm`` (first
+    insertion ``first_insertion_abort_mm``) and re-insertions are left -> "reinsert", with the
+    target-depth offset predicted from this stage's change; a stage without a measurement, here
+    or in the last insertion, compares nothing -> "advance". At the target depth: the estimated
+    tip within ``target_tolerance_mm`` -> "stop"; else if the in-tissue corrections left cannot
+    bring it within ``reinsert_tolerance_mm`` across the needle (``correction_plan``) and
+    re-insertions are left -> "reinsert"; else "adjust" with the first correction, or "stop"
+    when none is left.
+    """
+    err = setup.target_tip - estimate[:3]
+    miss = float(np.linalg.norm(lateral_part(-err, setup.target_dir)))
+    tip_error = float(np.linalg.norm(err))
+    can_reinsert = reinsertions < policy.max_reinsertions
+    if not at_target:
+        expected = previous.get(stage, np.zeros(3))
+        deviation = float(np.linalg.norm(lateral_part(offset - expected, setup.target_dir)))
+        if not measured or (previous and stage not in previous):
+            deviation = 0.0
+        tol = policy.early_reinsert_tolerance_mm if previous else policy.first_insertion_abort_mm
+        if deviation > tol and can_reinsert:
+            predicted = previous.get(-1, np.zeros(3)) + offset - expected
+            return Decision("reinsert", predicted, None, miss, tip_error)
+        return Decision("advance", final_offset, None, miss, tip_error)
+    left = policy.max_final_adjustments - adjustments
+    change, residual = correction_plan(steps, err, left, depth_mm, setup, policy)
+    reach = float(np.linalg.norm(lateral_part(residual, setup.target_dir)))
+    if tip_error <= policy.target_tolerance_mm:
+        action = "stop"
+    elif reach > policy.reinsert_tolerance_mm and can_reinsert:
+        action = "reinsert"
+    else:
+        action = "adjust" if left > 0 else "stop"
+    return Decision(action, offset, change if action == "adjust" else None, miss, tip_error)
+
+
+# -- re-aim -------------------------------------------------------------------------------------
+
+
+def aim_steps(tip_rbf_mm, fallback, setup: LoopSetup, policy) -> np.ndarray:
+    """The step vector whose nominal tip is nearest ``tip_rbf_mm`` with the needle within the
+    orientation tolerance of the plan's (II-E's optimal discretisation, the tolerance widened
+    step by step up to ``max_aim_angle_deg`` while the tip is off by more than
+    ``aim_tip_tolerance_mm``); ``aim_by_jacobian`` from ``fallback`` when no such pose is
+    near enough."""
+    model = setup.model
+    best = None
+    angle = policy.orientation_tolerance_deg
+    while True:
+        try:
+            res = optimal_steps(tip_rbf_mm, setup.target_dir, angle, model)
+            if best is None or res.tip_error_mm < best.tip_error_mm - 1e-9:
+                best = res
+        except UnreachableError:
+            pass
+        if (best is not None and best.tip_error_mm <= policy.aim_tip_tolerance_mm) or (
+            angle >= policy.max_aim_angle_deg
+        ):
+            break
+        angle = min(2.0 * angle, policy.max_aim_angle_deg)
+    if best is not None and best.tip_error_mm <= policy.aim_tip_tolerance_mm:
+        return np.asarray(best.steps, dtype=np.int64)
+    # no pose along a direction near the plan's (the offset line misses a helper circle of the
+    # IK, or a joint limit): turn the needle as little as the tip needs
+    near = aim_by_jacobian(fallback, tip_rbf_mm, model)
+    if best is None:
+        return near
+    near_err = float(np.linalg.norm(nominal(near, model)[0] - tip_rbf_mm))
+    return near if near_err < best.tip_error_mm else np.asarray(best.steps, dtype=np.int64)
+
+
+def reaim(goal, entry_steps, final_offset, setup: LoopSetup, policy) -> np.ndarray:
+    """The next insertion's goal (its pose at the target depth): the nominal tip aimed at
+    ``target − learning_gain · b`` with ``b = final_offset`` the offset measured at the target
+    depth, along the plan's direction (eq. 8-9 via II-E's discretisation, ``aim_steps``)."""
+    at_depth = np.array(goal, dtype=np.int64)
+    at_depth[4] = entry_steps[4] + setup.depth_steps
+    tip = nominal(at_depth, setup.model)[0]
+    aim_tip = tip + policy.learning_gain * (setup.target_tip - tip - final_offset)
+    return aim_steps(aim_tip, goal, setup, policy)

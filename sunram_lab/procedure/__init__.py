@@ -1,0 +1,1 @@
+"""The procedure's spine: the ports the loop and the session call, pre- and intra-operative."""
