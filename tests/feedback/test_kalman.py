@@ -203,6 +203,51 @@ def test_tracker_history_matches_repeated_steps():
     assert list(tracker.history.mode) == ["reorientation"] + ["insertion"] * 3
 
 
+def test_tracker_records_predict_only_steps_in_its_history():
+    """A stage without a measurement is eq. 27-29 without the update, and the Saver has it."""
+    s = KalmanSettings()
+    C_w = s.process_covariance
+    plan = np.array([0.0, 10, 0, 0, 1, 0])
+    tracker = NeedleTracker(s)
+    x, P = tracker.predict(mode="reorientation", x_planned=plan)  # eq. 27: x⁻ = plan, P⁻ = C_w
+    np.testing.assert_array_equal(x, plan)
+    np.testing.assert_array_equal(P, C_w)
+    up = tracker.step([0.3, 20.5, 0.0], [0.0, 0.0, 0.0], mode="insertion", advance_mm=10.0)
+    control = np.array([0.5, 0.0, -0.2, 0.01, 0.0, 0.0])
+    x2, P2 = tracker.predict(mode="insertion", advance_mm=5.0, control=control)
+    F = insertion_transition(5.0)
+    np.testing.assert_allclose(x2, F @ (up.x + control))  # eq. 28 with the control input
+    np.testing.assert_allclose(P2, F @ up.P @ F.T + C_w)  # eq. 29
+    still = KalmanSettings(process_position_variance_mm2=0.01, process_direction_variance=1e-6)
+    x3, P3, action = tracker.track(None, mode="insertion", advance_mm=0.0, settings=still)
+    np.testing.assert_array_equal(x3, x2)
+    np.testing.assert_allclose(P3, P2 + still.process_covariance)
+    assert action == "no measurement" and tracker.settings is s  # the override was for one step
+    tracker.history.to_array()
+    assert tracker.history.x.shape == (4, 6)
+    assert list(tracker.history.action) == ["no measurement", "accepted"] + ["no measurement"] * 2
+    assert list(tracker.history.mode) == ["reorientation"] + ["insertion"] * 3
+    np.testing.assert_array_equal(tracker.history.P[-1], P3)
+    assert np.isnan(tracker.history.z[-1]).all() and not np.isnan(tracker.history.z[1]).any()
+    assert len(tracker.updates) == 1  # the updates are the measurements'
+    with pytest.raises(FeedbackError, match="insertion' prediction needs a state"):
+        NeedleTracker().predict(mode="insertion")
+
+
+def test_tracker_step_with_control_and_settings_is_the_step_from_the_shifted_state():
+    plan = np.array([0.0, 10, 0, 0, 1, 0])
+    a, b = NeedleTracker(), NeedleTracker()
+    for t in (a, b):
+        t.step([0, 10.5, 0], [0, 0, 0], mode="reorientation", x_planned=plan)
+    control = np.array([0.4, 0.0, 0.1, 0.0, 0.0, 0.0])
+    noisy = KalmanSettings(measurement_direction_variance=0.2)
+    got = a.step([0.5, 20.0, 0], [0, 0, 0], mode="insertion", control=control, settings=noisy)
+    z = measurement_from_segment([0.5, 20.0, 0], [0, 0, 0])
+    want = kalman_step(b.x + control, b.P, z, mode="insertion", settings=noisy, base_jump_mm=0.0)
+    np.testing.assert_array_equal(got.x, want.x)
+    np.testing.assert_array_equal(got.P, want.P)
+
+
 # one test per rejected input -------------------------------------------------------------
 
 

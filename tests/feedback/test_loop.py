@@ -231,3 +231,13 @@ def test_loop_rejects_malformed_path():
         run_loop(
             None, None, None, np.zeros((3, 4), int), 1, np.zeros(5), np.eye(4), clock=lambda: 0.0
         )
+
+
+def test_loop_refuses_a_plane_setting_the_slice_does_not_take():
+    """``plane_settings`` used to drop ``"model"`` silently; now it names the key and the remedy."""
+    path, discrete = PLAN
+    with pytest.raises(FeedbackError, match=r"unknown keys \['model'\].*own model= argument"):
+        run_loop(
+            None, None, None, discrete.steps, path.entry_pose, path.q_target, T_TRUE,
+            clock=lambda: 0.0, plane_settings={"model": SUNRAM7, "prefer": "sagittal"},
+        )  # fmt: skip

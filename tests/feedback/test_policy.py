@@ -32,11 +32,12 @@ def _setup(policy=POLICY, plane_settings=None):
 
 SETUP = _setup()
 GOAL = SETUP.steps[-1]
+AT_TARGET = np.r_[SETUP.target_tip, SETUP.target_dir]
 
 
 def _decide(**kw):
     args = dict(
-        steps=GOAL, at_target=True, depth_mm=40.0, estimate=np.r_[SETUP.target_tip, SETUP.target_dir],
+        steps=GOAL, at_target=True, depth_mm=40.0, estimate=AT_TARGET,
         offset=np.zeros(3), measured=True, stage=4, previous={}, final_offset=np.zeros(3),
         adjustments=0, reinsertions=0, setup=SETUP, policy=POLICY,
     )  # fmt: skip
@@ -121,7 +122,7 @@ def test_before_the_target_a_reinsertion_compares_with_the_last_insertion_at_tha
 
 
 def test_decide_changes_none_of_its_inputs():
-    offset, previous, est = _lateral(6.0), {1: _lateral(1.0)}, np.r_[SETUP.target_tip, SETUP.target_dir]
+    offset, previous, est = _lateral(6.0), {1: _lateral(1.0)}, AT_TARGET.copy()
     copies = offset.copy(), {k: v.copy() for k, v in previous.items()}, est.copy(), GOAL.copy()
     _decide(estimate=est + np.r_[offset, 0, 0, 0], offset=offset, previous=previous)
     np.testing.assert_array_equal(offset, copies[0])
@@ -176,7 +177,8 @@ def test_stage_setpoints_go_first_feedback_depth_then_stages_to_the_goal_exactly
         np.testing.assert_array_equal(current[:4], GOAL[:4])
     assert current[4] == GOAL[4]
     assert depths[0] == POLICY.first_feedback_depth_mm
-    assert np.all(np.diff(depths[:-1]) == POLICY.stage_mm) and np.diff(depths)[-1] <= POLICY.stage_mm
+    assert np.all(np.diff(depths[:-1]) == POLICY.stage_mm)
+    assert np.diff(depths)[-1] <= POLICY.stage_mm
 
 
 def test_reorientation_ends_every_joint_from_the_side_the_plan_approached():
@@ -192,7 +194,8 @@ def test_reorientation_ends_every_joint_from_the_side_the_plan_approached():
     np.testing.assert_array_equal(sps[2][0], entry)
     assert [sp[1:] for sp in sps] == [(-10.0, -10.0), (-10.0, -10.0), (-10.0, 0.0)]
     # from the plan's side: no overshoot
-    assert len(rules.reorient_setpoints(np.array([90, 110, 90, 90, 10]), entry, approach, POLICY)) == 2
+    from_the_side = np.array([90, 110, 90, 90, 10])
+    assert len(rules.reorient_setpoints(from_the_side, entry, approach, POLICY)) == 2
 
 
 def test_retract_goes_the_clearance_behind_the_entry():
