@@ -1,8 +1,8 @@
 """The procedure's spine, between the methods and the world: the devices' ports
-(``ports``), the pre-operative plan (``preop``) and the evaluation (``evaluate``) (II-A's
-envisioned procedure, II-G.5)."""
+(``ports``), the pre-operative plan (``preop``), the loop's driver (``intraop``) and the
+evaluation (``evaluate``) (II-A's envisioned procedure, II-F, II-G.5)."""
 
-from . import evaluate, ports, preop
+from . import evaluate, intraop, ports, preop
 from .evaluate import (
     angle_deg,
     evaluation_line,
@@ -12,6 +12,7 @@ from .evaluate import (
     path_error_mm,
     tip_error_mm,
 )
+from .intraop import run_loop
 from .ports import Clock, LinkedRobot, LinkedScanner, Robot, Scanner, Segmenter
 from .preop import (
     LOGGED,
@@ -23,4 +24,4 @@ from .preop import (
     workspace_map,
 )
 
-__all__ = [*ports.__all__, *preop.__all__, *evaluate.__all__]
+__all__ = [*ports.__all__, *preop.__all__, "run_loop", *evaluate.__all__]

@@ -1,8 +1,8 @@
-"""The devices a procedure drives, as protocols: what the loop (``feedback.loop.run_loop``)
+"""The devices a procedure drives, as protocols: what the loop (``procedure.intraop.run_loop``)
 and the session (``session.session.Session``) call on them, and nothing else.
 
 Two families implement them: the in-process twin (``twin.devices``: ``SimulatedRobot``,
-``SimulatedScanner``, ``SimClock``, and ``feedback.loop.classical_segmenter``) and the session's
+``SimulatedScanner``, ``SimClock``, and ``feedback.needle.classical_segmenter``) and the session's
 adapters over the wire (``session.devices``: ``ControllerRobot``, ``AccessiScanner``,
 ``LoggedSegmenter``, ``LoggedClock``). The loop needs ``Robot``, ``Scanner``, ``Segmenter`` and
 ``Clock``; the session also opens and stops its links (``LinkedRobot``, ``LinkedScanner``).

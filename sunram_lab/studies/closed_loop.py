@@ -14,8 +14,8 @@ from start to end, seeded by one integer:
 4. **Execute** on the twin's robot (``twin.devices.SimulatedRobot``, error model preset
    ``thesis`` by default): open loop (``world.open_loop``: every pose of the plan as
    commanded, from home) or closed
-   (``feedback.run_loop`` with the twin's scanner: late frames, dropped frames, the classical
-   segmenter).
+   (``procedure.intraop.run_loop`` with the twin's scanner: late frames, dropped frames, the
+   classical segmenter).
 
 The system's calibration is the automatic one, perturbed by the error model's term (f): the
 twin's scans are cleaner than the thesis's (the calibration's own error here is about 0.1 mm
@@ -40,8 +40,10 @@ import numpy as np
 import pandas as pd
 
 from .. import frames
-from ..feedback.loop import LOOP_KALMAN, LoopPolicy, classical_segmenter, run_loop
+from ..feedback.needle import classical_segmenter
+from ..feedback.policy import LOOP_KALMAN, LoopPolicy
 from ..procedure.evaluate import evaluation_line, path_error_mm, tip_error_mm
+from ..procedure.intraop import run_loop
 from ..procedure.preop import PreopSettings, calibrate_scan, plan, workspace_map
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7

@@ -1,4 +1,4 @@
-"""The closed loop (feedback.loop) on the twin's robot and scanner (twin.devices)."""
+"""The closed loop (procedure.intraop) on the twin's robot and scanner (twin.devices)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,9 @@ from sunram_lab.feedback.aim import (
     joint_offset_from_estimate,
     tip_jacobian,
 )
-from sunram_lab.feedback.loop import LoopPolicy, classical_segmenter, run_loop
+from sunram_lab.feedback.needle import classical_segmenter
+from sunram_lab.feedback.policy import LoopPolicy
+from sunram_lab.procedure.intraop import run_loop
 from sunram_lab.robot.kinematics import forward
 from sunram_lab.robot.model import SUNRAM7
 from sunram_lab.studies.path_execution import plan_execution
@@ -229,3 +231,13 @@ def test_loop_rejects_malformed_path():
         run_loop(
             None, None, None, np.zeros((3, 4), int), 1, np.zeros(5), np.eye(4), clock=lambda: 0.0
         )
+
+
+def test_loop_refuses_a_plane_setting_the_slice_does_not_take():
+    """``plane_settings`` used to drop ``"model"`` silently; now it names the key and the remedy."""
+    path, discrete = PLAN
+    with pytest.raises(FeedbackError, match=r"unknown keys \['model'\].*own model= argument"):
+        run_loop(
+            None, None, None, discrete.steps, path.entry_pose, path.q_target, T_TRUE,
+            clock=lambda: 0.0, plane_settings={"model": SUNRAM7, "prefer": "sagittal"},
+        )  # fmt: skip

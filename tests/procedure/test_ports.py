@@ -6,7 +6,7 @@ import inspect
 import numpy as np
 import pytest
 
-from sunram_lab.feedback.loop import classical_segmenter
+from sunram_lab.feedback.needle import classical_segmenter
 from sunram_lab.procedure import ports
 from sunram_lab.session.devices import (
     AccessiScanner,
