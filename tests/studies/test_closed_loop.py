@@ -89,7 +89,9 @@ def test_the_thesis_world_gives_todays_numbers():
 
     r = run_procedure(3, "closed", ProcedureSettings(world=World.preset("thesis")))
     assert r["final_tip_error_mm"] == 0.10907613668840857
-    assert r["path_error_mm"] == 12.179272814966101
+    # the one II-G.5 evaluation line of procedure.evaluate (arc length along the needle from the
+    # tip); the projection rule the study used before gave 12.179272814966101
+    assert r["path_error_mm"] == 12.169786982228084
     assert r["target_error_mm"] == 0.10907494215028851
     assert (r["reinsertions"], r["seconds"], r["lesion"]) == (1, 69.0803587606951, 2)
 
