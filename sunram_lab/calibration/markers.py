@@ -554,7 +554,7 @@ def _pdf(z):
 
 _SQRT_HALF = np.sqrt(0.5)
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
-_MODEL_TOL = 1e-5  # ftol and xtol of the model fits (1e-8 moved no centre by 0.01 mm more)
+_MODEL_TOL = 1e-8  # ftol, xtol of the model fits (at 1e-5 another CPU moved a noisy case past 0.1°)
 # the flat surface's starting heights above the centre, on the dim side (the 2 mm start
 # alone leaves one meniscus of the uneven set at 0.32 mm instead of 0.17 mm)
 _SURFACE_STARTS_MM = (0.0, 2.0)

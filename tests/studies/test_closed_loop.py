@@ -87,13 +87,15 @@ def test_the_thesis_world_gives_todays_numbers():
     # measured on main before the World existed (the default code path, seed 3)
     from sunram_lab.world.spec import World
 
+    # pinned to 1 µm, not to the last bit: another CPU rounds the fits differently
     r = run_procedure(3, "closed", ProcedureSettings(world=World.preset("thesis")))
-    assert r["final_tip_error_mm"] == 0.10907613668840857
+    assert r["final_tip_error_mm"] == pytest.approx(0.10907613668840857, abs=1e-3)
     # the one II-G.5 evaluation line of procedure.evaluate (arc length along the needle from the
     # tip); the projection rule the study used before gave 12.179272814966101
-    assert r["path_error_mm"] == 12.169786982228084
-    assert r["target_error_mm"] == 0.10907494215028851
-    assert (r["reinsertions"], r["seconds"], r["lesion"]) == (1, 69.0803587606951, 2)
+    assert r["path_error_mm"] == pytest.approx(12.169786982228084, abs=1e-3)
+    assert r["target_error_mm"] == pytest.approx(0.10907494215028851, abs=1e-3)
+    assert (r["reinsertions"], r["lesion"]) == (1, 2)
+    assert r["seconds"] == pytest.approx(69.0803587606951, abs=0.01)
 
 
 def test_a_world_field_changes_the_procedure():
