@@ -24,14 +24,23 @@ centre-region share reproduced      ±0.5   True
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
+from collections.abc import Iterable
 from pathlib import Path
 
 import pandas as pd
 
-__all__ = ["Report", "reports_dir", "VERDICTS", "CHECKED_VERDICTS", "out_of_tolerance"]
+__all__ = [
+    "Report",
+    "Comparison",
+    "reports_dir",
+    "VERDICTS",
+    "CHECKED_VERDICTS",
+    "out_of_tolerance",
+]
 
 #: the kinds of agreement, and what each means
 VERDICTS = {
@@ -59,6 +68,29 @@ COLUMNS = [
     "within",
     "reason",
 ]
+
+
+@dataclasses.dataclass(frozen=True)
+class Comparison:
+    """One number beside the thesis's, with its verdict: what a study hands a notebook.
+
+    The study that computes a number also says what kind of agreement it is (``verdict``),
+    within what (``tolerance``) and why (``reason``); the notebook only passes the list to
+    ``Report.record``. The fields are ``Report.compare``'s parameters.
+
+    >>> Comparison("voxels", 5100, 5094, "voxels", "III-1", verdict="reproduced", tolerance=60)
+    Comparison(quantity='voxels', thesis=5100, ours=5094, unit='voxels', source='III-1', note='', verdict='reproduced', tolerance=60, reason='')
+    """
+
+    quantity: str
+    thesis: float | None
+    ours: float
+    unit: str = ""
+    source: str = ""
+    note: str = ""
+    verdict: str = "beyond the thesis"
+    tolerance: float | tuple[float, float] | None = None
+    reason: str = ""
 
 
 def reports_dir() -> Path:
@@ -194,6 +226,14 @@ class Report:
             }
         )
         pd.DataFrame(self._rows, columns=COLUMNS).to_csv(self._path, index=False)
+
+    def record(self, comparisons: Comparison | Iterable[Comparison]) -> None:
+        """Record a study's ``Comparison`` (or a list of them) through ``compare``."""
+        items = [comparisons] if isinstance(comparisons, Comparison) else list(comparisons)
+        for c in items:
+            if not isinstance(c, Comparison):
+                raise TypeError(f"record: expected Comparison objects, got {type(c).__name__}")
+            self.compare(**dataclasses.asdict(c))
 
     def comparisons(self) -> pd.DataFrame:
         """The comparisons recorded so far, as a table."""

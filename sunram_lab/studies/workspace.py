@@ -13,10 +13,19 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
+from .. import thesis
+from ..report import Comparison
 from ..robot.model import SUNRAM7, RobotModel
 from ..robot.workspace import VoxelGrid, WorkspaceSettings, ik_quality_map, monte_carlo_map
 
-__all__ = ["CENTRE_REGION_MM", "share_in_box", "grid_origin_readings", "ik_cone_readings"]
+__all__ = [
+    "CENTRE_REGION_MM",
+    "share_in_box",
+    "workspace_numbers",
+    "grid_origin_readings",
+    "ik_cone_readings",
+    "ik_comparisons",
+]
 
 #: III-1's centre region p = ([−40, 40], [0, 75], [20, 75]) mm in RBF, as (3, 2) bounds.
 CENTRE_REGION_MM = np.array([[-40.0, 40.0], [0.0, 75.0], [20.0, 75.0]])
@@ -28,6 +37,53 @@ def share_in_box(points_mm, box_mm=CENTRE_REGION_MM) -> float:
     box = np.asarray(box_mm, float)
     inside = np.all((p >= box[:, 0]) & (p <= box[:, 1]), axis=1)
     return float(inside.mean())
+
+
+#: III-1's 4.1 L is not a result of its own analysis: why the volume numbers cannot reproduce
+_VOLUME_REASON = (
+    "the thesis's own 5,100 voxels of 10 mm make 5.1 L; its 4.1 L is cited from [22]"
+)
+
+
+def workspace_numbers(mc_grid: VoxelGrid, mc_tips, settings: WorkspaceSettings = WorkspaceSettings()):
+    """III-1's numbers of the Monte Carlo map beside ours (centre share, voxels, volumes).
+
+    Returns
+    -------
+    table : pandas DataFrame indexed by quantity: ``thesis``, ``ours`` (rounded to 3 digits).
+    comparisons : list of ``report.Comparison``, one per row: the centre-region share (±0.5 %),
+        its sample count (±500) and the voxel count (±60, the spread over seeds and grid
+        origins) reproduce; the box's volume is III-1's printed box (by construction); the
+        workspace volume and the box's share of it are not reproducible (``_VOLUME_REASON``).
+    """
+    centre_share = 100 * share_in_box(mc_tips, CENTRE_REGION_MM)
+    box_volume_l = float(np.prod(np.diff(CENTRE_REGION_MM, axis=1))) / 1e6
+    rows = [  # quantity, thesis key, ours, unit, verdict and its tolerance or reason
+        ("centre-region share (%)", "workspace_centre_share", centre_share, "%",
+         dict(verdict="reproduced", tolerance=0.5)),
+        ("samples in centre region", "workspace_centre_count",
+         int(round(centre_share * settings.n_samples / 100)), "samples",
+         dict(verdict="reproduced", tolerance=500)),
+        ("voxels", "workspace_voxels", len(mc_grid), "voxels",
+         dict(verdict="reproduced", tolerance=60)),
+        ("workspace volume (L)", "workspace_volume", mc_grid.volume_l, "L",
+         dict(verdict="not reproducible", reason=_VOLUME_REASON)),
+        ("centre region volume (L)", "workspace_centre_volume", box_volume_l, "L",
+         dict(verdict="consistent by construction", tolerance=0.005,
+              reason="the volume of III-1's printed box")),
+        ("centre region share of workspace (%)", "workspace_centre_volume_share",
+         100 * box_volume_l / mc_grid.volume_l, "%",
+         dict(verdict="not reproducible", reason="follows from the 4.1 L: " + _VOLUME_REASON)),
+    ]  # fmt: skip
+    table = pd.DataFrame(
+        {"thesis": [thesis.value(k) for _, k, *_ in rows], "ours": [r[2] for r in rows]},
+        index=[r[0] for r in rows],
+    ).round(3)
+    comparisons = [
+        Comparison(name, row["thesis"], row["ours"], unit, "III-1", **kw)
+        for (name, _, _, unit, kw), (_, row) in zip(rows, table.iterrows(), strict=True)
+    ]
+    return table, comparisons
 
 
 def grid_origin_readings(
@@ -98,3 +154,25 @@ def ik_cone_readings(
                 }
             )
     return pd.DataFrame(rows), maps
+
+
+def ik_comparisons(readings: pd.DataFrame) -> list:
+    """What the IK map's readings (``ik_cone_readings``' table) say beside the thesis: the
+    volume reachable from some direction of the 45° cone (max-normalised), a reading of its own
+    and not the 4.1 L the thesis cites from [22]."""
+    reach = readings.loc[
+        (readings["cone half-angle (°)"] == 45.0) & (readings["normalisation"] == "max"),
+        "volume reachable from any direction (L)",
+    ].item()
+    return [
+        Comparison(
+            "volume reachable from some 45° cone direction",
+            None,
+            reach,
+            "L",
+            "II-B.3",
+            verdict="beyond the thesis",
+            reason="a reading of the IK map, a different quantity from the 4.1 L the thesis "
+            "cites from [22]",
+        )
+    ]
