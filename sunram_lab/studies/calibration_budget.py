@@ -33,7 +33,9 @@ from ..errors import CalibrationError
 from ..robot.model import SUNRAM7
 from ..world.calibration_lab import LAB_PRESET, LabPreset, clean_recipe, lab_recipe, manual_picks
 from ..world.scans import render_calibration_scan
+from ..report import Comparison
 from .marker_detection import THESIS_DETECTION
+from .procrustes import residual_anova
 
 __all__ = [
     "LabScan",
@@ -44,6 +46,7 @@ __all__ = [
     "FitResult",
     "fit_lab_preset",
     "error_terms",
+    "lab_table_iii_comparisons",
     "HOLDER_SCAN_SD_MM",
 ]
 
@@ -371,3 +374,69 @@ def error_terms(recipes, preset: LabPreset = LAB_PRESET, robot=None) -> pd.DataF
             }
         )
     return pd.DataFrame(rows).set_index("terms")
+
+
+def lab_table_iii_comparisons(markers: pd.DataFrame, published: pd.DataFrame) -> list:
+    """The lab preset's Table III (``evaluate_lab_scans``' markers) beside the printed one.
+
+    The click jitter of the manual pick is fitted to Table III's mean (by construction); the
+    per-marker means and the SD are predictions (documented deviations: the lab's marker order
+    is noise, and jittered voxel picks spread more than the printed SD allows); the ANOVA over
+    markers reproduces "no significant difference" (p = 0.415 recomputed from Table III).
+    """
+    t3 = published.set_index("marker")
+    overall = t3.loc["all"]
+    per_marker = markers.groupby("marker").thesis_vs_manual_mm.mean().reindex(t3.index.drop("all"))
+    anova, _ = residual_anova(markers.assign(residual_mm=markers.thesis_vs_manual_mm))
+    return [
+        Comparison(
+            "lab: localisation error, thesis pipeline vs manual pick, all markers",
+            overall.mean_mm,
+            markers.thesis_vs_manual_mm.mean(),
+            "mm",
+            "Table III",
+            verdict="consistent by construction",
+            tolerance=0.1,
+            reason="the pick's click jitter is fitted to this mean",
+        ),
+        Comparison(
+            "lab: largest |per-marker mean - Table III| (thesis pipeline vs pick)",
+            0.0,
+            (per_marker - t3.mean_mm.drop("all")).abs().max(),
+            "mm",
+            "Table III",
+            verdict="documented deviation",
+            reason="a prediction: per-marker means within 0.35 mm, but the lab's marker order "
+            "is noise, not the thesis's",
+        ),
+        Comparison(
+            "lab: SD of the localisation error, thesis pipeline vs pick",
+            overall.sd_mm,
+            markers.thesis_vs_manual_mm.std(),
+            "mm",
+            "Table III",
+            verdict="documented deviation",
+            reason="a prediction: jittered voxel picks spread ~1.1 mm; the thesis's 0.65 mm "
+            "needs steadier picks than its mean allows",
+        ),
+        Comparison(
+            "lab: ANOVA p across markers of Table III's error",
+            None,
+            anova.pvalue,
+            "p",
+            "Table III (recomputed from its printed values: p = 0.415)",
+            verdict="reproduced",
+            tolerance=(0.05, 1.0),
+            reason="a prediction: no significant marker difference, as Table III's printed "
+            "per-marker values give",
+        ),
+        Comparison(
+            "lab: our localisation error vs the true sphere centre",
+            None,
+            markers.error_mm.mean(),
+            "mm",
+            "lab preset",
+            verdict="beyond the thesis",
+            reason="what our pipeline does in the lab: distortion and chemical shift included",
+        ),
+    ]

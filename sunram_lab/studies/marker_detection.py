@@ -3,7 +3,13 @@
 ``evaluate_scans`` renders and calibrates a set of recipes; ``table_iii`` tabulates the
 localisation errors beside the thesis's; ``otsu_alone_study`` reruns "Otsu worked for 27 of
 32 scans"; ``calibrate_series`` calibrates real DICOM series (the live half of notebooks 02
-and 03). Table IV and the ANOVA are in ``procrustes``.
+and 03). Table IV and the ANOVA are in ``procrustes``; the lab preset's Table III in
+``calibration_budget``.
+
+What each set's numbers say beside the thesis (``report.Comparison`` lists, with their
+verdicts and reasons) is here too: ``clean_comparisons``, ``stress_comparisons``,
+``uneven_comparisons``, ``otsu_comparisons``; ``MarkerTargets`` holds the accuracy targets
+they are held to (``meets_targets`` says what a table misses).
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from ..calibration.markers import DetectionSettings, detect_markers
 from ..calibration.pipeline import calibrate, manual_pick_dcs_mm
 from ..errors import CalibrationError, SunramError
 from ..imaging.dicom import read_series
+from ..report import Comparison
 from ..robot.model import SUNRAM7
 from ..world.scans import render_calibration_scan
 
@@ -32,7 +39,31 @@ __all__ = [
     "otsu_alone_study",
     "calibrate_series",
     "THESIS_DETECTION",
+    "MarkerTargets",
+    "clean_comparisons",
+    "stress_comparisons",
+    "uneven_comparisons",
+    "otsu_summary",
+    "otsu_comparisons",
+    "meets_targets",
 ]
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkerTargets:
+    """The localisation accuracy the automatic calibration is held to (ours vs the true
+    sphere centre, simulated scans; the thesis has no such numbers).
+
+    Attributes
+    ----------
+    clean_mm : mean error on clean scans (the Table IV trials), mm.
+    noisy_mm : mean error per scan at SNR 8 with uneven markers, mm.
+    worst_mm : no marker further off, mm.
+    """
+
+    clean_mm: float = 0.1
+    noisy_mm: float = 0.3
+    worst_mm: float = 0.6
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -303,3 +334,153 @@ def calibrate_series(paths, robot=None):
                 }
             )
     return pd.DataFrame(rows)
+
+
+# -- what the numbers say beside the thesis --------------------------------------------------
+
+
+def clean_comparisons(markers, thesis_mean_mm: float, targets: MarkerTargets = MarkerTargets()):
+    """The clean trials (``evaluate_scans`` of the Table IV recipes) beside Table III's mean."""
+    return [
+        Comparison(
+            "clean: localisation error, all markers (vs manual pick)",
+            thesis_mean_mm,
+            markers.vs_manual_mm.mean(),
+            "mm",
+            "Table III",
+            verdict="not reproducible",
+            reason="the clean twin: ideal spheres at nominal positions, manual pick = truth "
+            "snapped to voxels; the lab's marker build and picks are not printed",
+        ),
+        Comparison(
+            "clean: localisation error, all markers (vs truth)",
+            None,
+            markers.error_mm.mean(),
+            "mm",
+            "Table III, simulated truth",
+            verdict="beyond the thesis",
+            reason=f"target < {targets.clean_mm:g} mm mean on clean scans",
+        ),
+    ]
+
+
+def stress_comparisons(
+    markers, scans, otsu_ok_scans: float, n_scans: float, targets: MarkerTargets = MarkerTargets()
+):
+    """The stress set: how many scans calibrate without hand tuning, and the error of the
+    markers found (III-2 prints only how often Otsu alone worked)."""
+    return [
+        Comparison(
+            "stress set calibrated without hand tuning",
+            None,
+            100 * scans.calibrated.mean(),
+            "%",
+            f"III-2 (thesis: {otsu_ok_scans:g} of {n_scans:g} with Otsu alone)",
+            verdict="beyond the thesis",
+        ),
+        Comparison(
+            "stress set mean localisation error (markers found)",
+            None,
+            markers[markers.found].error_mm.mean(),
+            "mm",
+            "stress set",
+            verdict="beyond the thesis",
+            reason=f"target < {targets.noisy_mm:g} mm at SNR 8 with uneven markers",
+        ),
+    ]
+
+
+def uneven_comparisons(markers, targets: MarkerTargets = MarkerTargets()):
+    """Every marker uneven at SNR 8: the mean and worst error against the targets."""
+    mean, worst = markers.error_mm.mean(), markers.error_mm.max()
+    return [
+        Comparison(
+            "uneven markers at SNR 8: mean localisation error",
+            None,
+            mean,
+            "mm",
+            "uneven set",
+            verdict="beyond the thesis",
+            reason=f"target < {targets.clean_mm:g} mm ({'met' if mean < targets.clean_mm else 'missed'})",
+        ),
+        Comparison(
+            "uneven markers at SNR 8: worst localisation error",
+            None,
+            worst,
+            "mm",
+            "uneven set",
+            verdict="beyond the thesis",
+            reason=f"target < {targets.noisy_mm:g} mm ({'met' if worst < targets.noisy_mm else 'missed'})",
+        ),
+    ]
+
+
+def otsu_summary(otsu, thesis_ok_scans: float, n_scans: float, thesis_debris: float):
+    """III-2's counts of the 32-scan run (``otsu_alone_study``): the thesis's, its pipeline's
+    on the simulated scans, and ours."""
+    import pandas as pd
+
+    return pd.DataFrame(
+        {
+            "thesis": [thesis_ok_scans, n_scans - thesis_ok_scans, thesis_debris, None],
+            "thesis pipeline, simulated": [
+                int(otsu.thesis_otsu_ok.sum()),
+                int((~otsu.thesis_otsu_ok).sum()),
+                int((otsu.thesis_candidates > 6).sum()),
+                int(otsu.thesis_ok.sum()),
+            ],
+            "ours": [
+                int((otsu.ours_threshold_factor == 1.0).sum()),
+                int((otsu.ours_threshold_factor < 1.0).sum()),
+                int((otsu.ours_candidates > 6).sum()),
+                int(otsu.ours_calibrated.sum()),
+            ],
+        },
+        index=[
+            f"Otsu's threshold worked (of {n_scans:g})",
+            "needed a lower threshold",
+            "more than six candidates (debris)",
+            "calibrated without hand tuning",
+        ],
+    )
+
+
+def otsu_comparisons(otsu, thesis_ok_scans: float):
+    """The 32-scan run beside III-2's "27 of 32": by construction (the set is built as 25
+    plain + 5 dim + 2 debris scans to rerun it), and what ours calibrates."""
+    return [
+        Comparison(
+            "scans where Otsu alone worked (of 32)",
+            thesis_ok_scans,
+            otsu.thesis_otsu_ok.sum(),
+            "scans",
+            "III-2",
+            "thesis pipeline on the 32 simulated scans",
+            verdict="consistent by construction",
+            tolerance=0,
+            reason="the 32-scan set is built as 25 plain + 5 dim + 2 debris to rerun III-2",
+        ),
+        Comparison(
+            "scans calibrated without hand tuning (of 32)",
+            None,
+            otsu.ours_calibrated.sum(),
+            "scans",
+            "III-2",
+            "ours",
+            verdict="beyond the thesis",
+            reason="automatic threshold recovery and geometric correspondence",
+        ),
+    ]
+
+
+def meets_targets(markers, mean_below_mm: float, worst_below_mm: float) -> list:
+    """What a marker table misses of its targets (empty: all met): every marker found, the
+    mean error under ``mean_below_mm``, none at or over ``worst_below_mm``."""
+    missed = []
+    if not markers.found.all():
+        missed.append(f"{int((~markers.found).sum())} marker(s) not found")
+    if not markers.error_mm.mean() < mean_below_mm:
+        missed.append(f"mean {markers.error_mm.mean():.3f} mm >= {mean_below_mm:g} mm")
+    if not markers.error_mm.max() < worst_below_mm:
+        missed.append(f"worst {markers.error_mm.max():.3f} mm >= {worst_below_mm:g} mm")
+    return missed

@@ -53,3 +53,17 @@ def test_record_refuses_what_is_not_a_comparison(report):
         report.record([{"quantity": "x"}])
     report.record(Comparison("x", None, 1.0, verdict="beyond the thesis"))
     assert report.comparisons()["quantity"].tolist() == ["x"]
+
+
+def test_marker_targets_name_what_a_table_misses():
+    import pandas as pd
+
+    from sunram_lab.studies.marker_detection import meets_targets, uneven_comparisons
+
+    good = pd.DataFrame({"found": [True, True], "error_mm": [0.05, 0.08]})
+    assert meets_targets(good, 0.1, 0.3) == []
+    bad = pd.DataFrame({"found": [True, False], "error_mm": [0.05, 0.45]})
+    missed = meets_targets(bad, 0.1, 0.3)
+    assert any("not found" in m for m in missed) and any("worst 0.450" in m for m in missed)
+    reasons = [c.reason for c in uneven_comparisons(bad)]
+    assert reasons == ["target < 0.1 mm (missed)", "target < 0.3 mm (missed)"]
