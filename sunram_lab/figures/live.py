@@ -7,7 +7,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-__all__ = ["session_needle_vs_plan", "session_phase_times"]
+__all__ = ["session_needle_vs_plan", "session_phase_times", "LiveNeedlePlot"]
 
 
 def session_needle_vs_plan(track: dict, ax=None):
@@ -94,3 +94,50 @@ def session_phase_times(runs: dict, thesis_total_s: float, thesis_scan_s: float,
     ax.set_title("phase times beside the thesis's operation time")
     ax.legend(loc="lower right", fontsize=8, ncol=5)
     return fig
+
+
+class LiveNeedlePlot:
+    """``session_needle_vs_plan`` redrawn while a session's log is written (notebook 07).
+
+    Pass it to ``EventLog.observe``: every event is kept, and on a segmented frame or a loop
+    stage, at most every ``min_interval_s`` of the log's clock, the figure is redrawn from the
+    events so far and pushed to ``handle`` (IPython's ``display(fig, display_id=True)``; None:
+    no display, e.g. in a script). ``finish`` draws the whole log once more and closes the
+    figure.
+
+    Parameters
+    ----------
+    track : events -> the track ``session_needle_vs_plan`` draws (``session.session.needle_track``).
+    events : the log's events before observing starts (the plan's).
+    handle : a display handle with ``update(fig)``, or None.
+    min_interval_s : the shortest time between two redraws, s of the log's monotonic clock.
+    """
+
+    def __init__(self, track, events=(), handle=None, min_interval_s: float = 0.5, ax=None):
+        if ax is None:
+            self.figure, self.ax = plt.subplots(figsize=(8, 3.6))
+        else:
+            self.figure, self.ax = ax.figure, ax
+        self.track, self.handle, self.min_interval_s = track, handle, float(min_interval_s)
+        self.events = list(events)
+        self.redraws = 0
+        self._drawn_at = -np.inf
+
+    def __call__(self, event: dict) -> None:
+        self.events.append(event)
+        if event["kind"] in ("segment", "loop") and (
+            event["t_mono_s"] - self._drawn_at > self.min_interval_s
+        ):
+            self._drawn_at = event["t_mono_s"]
+            self._draw(self.events)
+
+    def _draw(self, events) -> None:
+        session_needle_vs_plan(self.track(events), ax=self.ax)
+        self.redraws += 1
+        if self.handle is not None:
+            self.handle.update(self.figure)
+
+    def finish(self, events=None) -> None:
+        """Draw ``events`` (default: all observed) once more and close the figure."""
+        self._draw(self.events if events is None else list(events))
+        plt.close(self.figure)
