@@ -20,10 +20,17 @@ from .needle import NeedleSegment, SegmenterSettings, classical_segmenter, segme
 
 # the closed loop's rules and decisions (issue 11, 17)
 from .policy import LOOP_KALMAN, Decision, LoopCommand, LoopPolicy, LoopResult, LoopStage
-from .scanplane import PREFERRED_AXES_PCS, ScanPlane, plane_through_needle, scan_plane
+from .scanplane import (
+    PREFERRED_AXES_PCS,
+    ScanPlane,
+    SliceSettings,
+    plane_through_needle,
+    scan_plane,
+)
 
 __all__ = [
     "ScanPlane",
+    "SliceSettings",
     "scan_plane",
     "plane_through_needle",
     "PREFERRED_AXES_PCS",

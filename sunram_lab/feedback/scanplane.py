@@ -47,6 +47,7 @@ from ..robot.model import SUNRAM7, RobotModel
 
 __all__ = [
     "ScanPlane",
+    "SliceSettings",
     "scan_plane",
     "plane_through_needle",
     "PREFERRED_AXES_PCS",
@@ -388,3 +389,80 @@ def scan_plane(
         thickness_mm=thickness_mm,
         centre_offset_mm=centre_offset_mm,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class SliceSettings:
+    """The real-time slice's geometry: the one settings class for it (the loop, the session,
+    the studies and the scanner links all take this).
+
+    Attributes
+    ----------
+    prefer : "sagittal", "coronal" or "axial": the scanner plane the slice is turned towards
+        (``plane_through_needle``'s rule; the loop's ``plane_orientation="pitch"`` turns it
+        about the needle instead).
+    fov_mm : (phase FOV, read FOV), mm (square for Access-i).
+    matrix : (rows, columns).
+    thickness_mm : slice thickness, mm.
+    centre_offset_mm : the slice-group centre this far from the tip along the needle, mm.
+
+    >>> SliceSettings().keywords()["matrix"]
+    (256, 256)
+    >>> SliceSettings.of({"fov_mm": (200, 200), "model": 1})
+    Traceback (most recent call last):
+    ...
+    sunram_lab.errors.FeedbackError: slice settings: unknown keys ['model']; the slice takes only ['prefer', 'fov_mm', 'matrix', 'thickness_mm', 'centre_offset_mm'] (SliceSettings)
+    """
+
+    prefer: str = "sagittal"
+    fov_mm: tuple = (300.0, 300.0)
+    matrix: tuple = (256, 256)
+    thickness_mm: float = 5.0
+    centre_offset_mm: float = 0.0
+
+    def __post_init__(self):
+        if self.prefer not in PREFERRED_AXES_PCS:
+            raise FeedbackError(
+                f"SliceSettings.prefer: expected one of {sorted(PREFERRED_AXES_PCS)}, "
+                f"got {self.prefer!r}"
+            )
+        fov = tuple(float(v) for v in np.ravel(self.fov_mm))
+        mat = tuple(int(v) for v in np.ravel(self.matrix))
+        if len(fov) != 2 or len(mat) != 2 or min(fov) <= 0 or min(mat) <= 0:
+            raise FeedbackError(
+                f"SliceSettings: fov_mm and matrix take 2 positive values each, got "
+                f"{self.fov_mm!r}, {self.matrix!r}"
+            )
+        if not (np.isfinite(self.thickness_mm) and self.thickness_mm > 0):
+            raise FeedbackError(
+                f"SliceSettings.thickness_mm: expected a finite value > 0, got {self.thickness_mm!r}"
+            )
+        object.__setattr__(self, "fov_mm", fov)
+        object.__setattr__(self, "matrix", mat)
+        object.__setattr__(self, "thickness_mm", float(self.thickness_mm))
+        object.__setattr__(self, "centre_offset_mm", float(self.centre_offset_mm))
+
+    @classmethod
+    def of(cls, value) -> SliceSettings:
+        """``value`` as ``SliceSettings``: itself, None (the defaults) or a dict of its fields
+        (an unknown key is refused, naming it)."""
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            names = [f.name for f in dataclasses.fields(cls)]
+            unknown = sorted(set(value) - set(names))
+            if unknown:
+                raise FeedbackError(
+                    f"slice settings: unknown keys {unknown}; the slice takes only {names} "
+                    "(SliceSettings)"
+                )
+            return cls(**value)
+        raise FeedbackError(
+            f"slice settings: expected SliceSettings, a dict or None, got {type(value).__name__}"
+        )
+
+    def keywords(self) -> dict:
+        """The keywords of ``plane_through_needle`` / ``scan_plane``."""
+        return dataclasses.asdict(self)
