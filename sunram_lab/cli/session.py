@@ -19,6 +19,7 @@ from ..session.log import LOG_NAME, EventLog, read_events
 from ..session.session import Session, SessionSettings, phase_times
 from ..twin.lab import twin_calibration_scan, twin_lesion_pcs_mm, twin_truth
 from ..twin.process import PACES, TwinProcess
+from ..world.spec import World, preset_and_world
 
 __all__ = ["HELP", "EXIT_CODES", "add_arguments", "run", "THESIS_KEYS"]
 
@@ -72,6 +73,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the needle direction, RBF (default: the planner's, Algorithm 1)",
     )
     parser.add_argument("--seed", type=int, default=0, help="the twin's seed (default 0)")
+    from ..world.spec import PRESET_NAMES
+
+    parser.add_argument(
+        "--world",
+        default=None,
+        metavar="NAME|FILE",
+        help=f"the twin's world (with --twin): one of {', '.join(PRESET_NAMES)} (default "
+        "thesis) or a world JSON file; the log and the result echo it",
+    )
+    parser.add_argument(
+        "--preset",
+        choices=PRESET_NAMES,
+        default=None,
+        help="alias of --world for the presets",
+    )
     parser.add_argument(
         "--pace",
         choices=PACES,
@@ -108,7 +124,7 @@ def _result(log: EventLog, session: Session | None, status: str, message: str | 
             if e["kind"] == "phase" and e["phase"] == "intraop" and e["state"] == "end"
         ]
         upto = events[: ends[-1] + 1] if ends else events
-        tip = twin_truth(upto, twin["seed"], twin["preset"])
+        tip = twin_truth(upto, twin["seed"], twin["preset"], twin.get("world"))
         final = float(np.linalg.norm(tip - session.plan.target_rbf_mm))
         source = "twin truth"
     cycles = sum(
@@ -117,7 +133,11 @@ def _result(log: EventLog, session: Session | None, status: str, message: str | 
         if e["kind"] == "wire" and e.get("direction") == "tx" and e.get("frame") == "MOVE"
     )
     loop = None if session is None else session.loop
+    world = None
+    if twin:
+        world = twin.get("world") or World.preset(twin.get("preset", "thesis")).to_dict()
     return {
+        "world": world,
         "final_tip_error_mm": final,
         "estimated_tip_error_mm": None if session is None else session.estimated_tip_error_mm,
         "tip_error_source": source,
@@ -142,6 +162,8 @@ def _print(out: dict, as_json: bool) -> None:
             f"final tip error {out['final_tip_error_mm']:.2f} mm ({out['tip_error_source']}), "
             f"{out['reinsertions']} re-insertion(s)"
         )
+    if out.get("world"):
+        print(f"world {out['world']['name']}")
     phases = out["phases"]
     total = sum(phases.values())
     for name, seconds in phases.items():
@@ -264,6 +286,11 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 f"{folder} holds {len(configs)} sessions (a log folder reused): it cannot tell "
                 "which to resume; give each session its own --log folder"
             )
+        if args.world is not None or args.preset is not None:
+            return _fail(
+                f"--world/--preset: a resumed session runs in the world its log names "
+                f"({folder}); leave them out"
+            )
         cfg_event = configs[0]
         try:
             config = LabConfig.from_dict(cfg_event)
@@ -289,6 +316,13 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
         pace = args.pace or ("fast" if args.twin else "realtime")
         if not args.twin and pace != "realtime":
             return _fail("the lab runs at --pace realtime only")
+        named = args.world or args.preset
+        if named is not None and not args.twin:
+            return _fail("--world/--preset set the twin's world: give them with --twin")
+        try:
+            preset, world = preset_and_world(named or "thesis")
+        except SunramError as err:
+            return _fail(f"--world: {err}")
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         folder = args.log or Path(f"sunram-session-{stamp}")
         if (Path(folder) / LOG_NAME).exists():
@@ -303,7 +337,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
         log = EventLog(folder)
         state["log"] = log
         if args.twin:
-            twin_proc = TwinProcess(Path(folder) / "twin", args.seed, "thesis", pace)
+            twin_proc = TwinProcess(Path(folder) / "twin", args.seed, preset, pace, world=world)
             state["twin_proc"] = twin_proc
             try:
                 twin_proc.start()  # a signal meanwhile: start() stops it

@@ -41,7 +41,8 @@ class LabConfig:
         ``insecure`` must say so).
     accessi_licence : the licence ``Hash`` to register with ("": ``DEFAULT_LICENCE``'s).
     segmenter : ``host:port`` of the segmentation service, or "" for the classical one.
-    twin : the twin's settings when the devices are the twin (``seed``, ``preset``, ``pid``,
+    twin : the twin's settings when the devices are the twin (``seed``, ``preset``, ``world``
+        (the world's dict, ``world.spec.World.to_dict``, or None for ``preset``'s own), ``pid``,
         and ``token``, ``start_time`` by which ``--resume`` knows the process is that twin).
     insecure : True to connect to Access-i without verifying its certificate (no
         ``accessi_certificate``): only when given explicitly, and every scanner event of the
@@ -112,6 +113,7 @@ class LabConfig:
         twin = {
             "seed": process.seed,
             "preset": process.preset,
+            "world": None if process.world is None else process.world.to_dict(),
             "pid": process.pid,
             "pace": process.pace,
             "token": process.token,

@@ -96,6 +96,9 @@ class TwinProcess:
     ----------
     folder : where its tty symlink and output files go (the session's log folder).
     seed, preset : the twin's.
+    world : the twin's world (``world.spec.World``, its dict, a preset name or a world file;
+        ``sunram-lab twin --world``): None runs ``preset``'s own; a world is written to
+        ``folder/world.json`` and the twin reads it from there.
     pace : "fast" or "realtime" (the board's step rate).
     stop_at_exit : stop the twin when this Python process exits (a notebook's kernel, so a cell
         that fails halfway leaves no twin behind). Off for ``sunram-lab session --twin``, whose
@@ -109,9 +112,16 @@ class TwinProcess:
         preset: str = "thesis",
         pace: str = "fast",
         stop_at_exit: bool = False,
+        world=None,
     ):
         self.folder = Path(folder)
         self.seed, self.preset, self.pace = int(seed), preset, pace
+        self.world = None
+        if world is not None:
+            from ..world.spec import World
+
+            w = World.from_json(world) if isinstance(world, dict) else World.named(world)
+            self.world = w.require_modelled()
         self.stop_at_exit = stop_at_exit
         self.proc: subprocess.Popen | None = None
         self.pid: int | None = None
@@ -126,7 +136,12 @@ class TwinProcess:
         cmd = [sys.executable, "-c", _TWIN_BOOT]
         cmd += ["twin", "--serial-link", str(self.folder / "sunram-tty")]
         cmd += ["--accessi-port", "0", "--accessi-ws-port", "0", "--igtl-port", "0"]
-        cmd += ["--preset", self.preset, "--seed", str(self.seed), "--stepper-hz", str(hz)]
+        if self.world is None:
+            cmd += ["--preset", self.preset]
+        else:
+            self.world.to_json(self.folder / "world.json")
+            cmd += ["--world", str(self.folder / "world.json")]
+        cmd += ["--seed", str(self.seed), "--stepper-hz", str(hz)]
         env = {k: v for k, v in os.environ.items() if "proxy" not in k.lower()}
         env[TWIN_TOKEN_VAR] = self.token
         env["SUNRAM_LAB_TWIN_PARENT"] = str(os.getpid())
