@@ -403,7 +403,9 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
             if args.target is not None:
                 target["target_rbf_mm"] = np.array(args.target)
             elif twin:
-                target["target_pcs_mm"] = twin_lesion_pcs_mm(int(twin["seed"]))
+                target["target_pcs_mm"] = twin_lesion_pcs_mm(
+                    int(twin["seed"]), twin.get("world"), twin.get("preset", "thesis")
+                )
             if args.direction is not None:
                 target["direction"] = np.array(args.direction)
             session.run(scan, **target)

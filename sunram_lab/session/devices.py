@@ -19,7 +19,9 @@ the twin's, which speak the same protocols) and into the ``EventLog``:
     ``acquire(plane)``: sets the slice when the plane changes (a ``slice`` event), waits for the
     newest frame, logs its geometry and timestamps (``frame``, pixels in the side file) and
     returns it with ``acquired_s`` on the session's clock (the scanner's acquisition time). A
-    frame from another plane than commanded (``hardware.accessi.check_plane``), one older than
+    frame acquired after the slice was set from another plane than commanded
+    (``hardware.accessi.check_plane``; one acquired before it was in flight, a frame of the
+    old plane arriving late, and goes to the loop, which discards it), one older than
     ``max_frame_age_s``, an unreadable one and a stalled stream are ``frame_rejected`` events;
     the loop discards such frames itself (it checks plane and age), and after
     ``max_bad_frames`` of them in a row the scanner is faulty: ``DeviceFault``. An unreadable
@@ -386,6 +388,7 @@ class AccessiScanner:
         self.tol_mm, self.tol_rad = float(plane_tolerance_mm), float(plane_tolerance_rad)
         self.save_pixels = save_pixels
         self._plane: ScanPlane | None = None
+        self._plane_set_s = -float("inf")  # when the slice was last set (session clock)
         self._bad_run = 0
         self._bad_numbers: list = []  # the frame numbers of the run (None: not readable)
         self.frames = 0
@@ -426,6 +429,7 @@ class AccessiScanner:
             except ScannerError as err:
                 raise DeviceFault("scanner", "stalled", f"{err}. {ADVICE['stalled']}") from err
             self._plane = plane
+            self._plane_set_s = self.clock()
             self.log.append("slice", **plane_fields(plane))
         try:
             self._ensure_running()
@@ -468,7 +472,8 @@ class AccessiScanner:
         try:
             check_plane(f, plane, self.tol_mm, self.tol_rad)
         except ScannerError as err:
-            self._reject("wrong_plane", str(err), f.number)
+            if acquired >= self._plane_set_s:  # acquired before: in flight, not the scanner's fault
+                self._reject("wrong_plane", str(err), f.number)
         else:
             age = now_mono - acquired
             if age > self.max_frame_age_s:

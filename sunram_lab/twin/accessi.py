@@ -190,6 +190,12 @@ class AccessiTwinSettings:
     max_ws_message_bytes : the largest websocket message a client may send (larger: closed, 1009).
     reported_plane_decimals : the image messages report the slice position rounded to this
         many decimals of a mm (None: exact; world field ``imaging.reported_plane_decimals``).
+    latency : True: each frame is sent ``sequence``'s latency after its acquisition (drawn
+        per frame, uniform in ``[latency_min_s, latency_max_s]``; frames stay in order; world
+        field ``imaging.latency_s``), stamped with its acquisition time; False: sent when
+        acquired.
+    drop_rate : probability that a frame is lost (never sent; its number is skipped; world
+        field ``imaging.drop_rate``).
     """
 
     host: str = "127.0.0.1"
@@ -208,6 +214,12 @@ class AccessiTwinSettings:
     max_body_bytes: int = 1 << 20
     max_ws_message_bytes: int = 1 << 16
     reported_plane_decimals: int | None = None
+    latency: bool = False
+    drop_rate: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.drop_rate < 1.0:
+            raise ValueError(f"drop_rate: expected a probability in [0, 1), got {self.drop_rate}")
 
 
 def new_licence_hash() -> str:
@@ -315,6 +327,8 @@ class AccessiTwin:
     scanner_device_from_pcs : (4, 4) PCS mm -> the scanner's device frame (Siemens' "DCS"),
         for the ``...Dcs`` calls; identity: a head-first supine patient with the table at
         the isocentre, where the two coincide.
+    rng : the frames' latencies and losses (``settings.latency``, ``settings.drop_rate``;
+        default: a fresh generator).
 
     ``licence_hash`` is the one licence hash ``register`` accepts (the settings', or a fresh
     random one). ``start()`` / ``close()`` or a ``with`` block; ``close`` ends within 3 s
@@ -327,6 +341,7 @@ class AccessiTwin:
         render,
         settings: AccessiTwinSettings = AccessiTwinSettings(),
         scanner_device_from_pcs=None,
+        rng: np.random.Generator | None = None,
     ):
         self.render = render
         self.settings = settings
@@ -366,6 +381,9 @@ class AccessiTwin:
         self.calls: collections.deque = collections.deque(maxlen=100_000)
         self.refusals: collections.deque = collections.deque(maxlen=100_000)
         self.frames_sent = 0
+        self.frames_acquired = 0  # the frames' numbers (a lost frame leaves a gap)
+        self.frames_lost = 0
+        self.rng = np.random.default_rng() if rng is None else rng
         self._ws: dict[str, object] = {}
         self._pending_ws: list[tuple[object, str]] = []  # (conn, text) to send outside the lock
         self._stall = False
@@ -1004,7 +1022,9 @@ class AccessiTwin:
             },
         }
 
-    def _message(self, plane: ScanPlane, pixels: np.ndarray, number: int) -> str:
+    def _message(
+        self, plane: ScanPlane, pixels: np.ndarray, number: int, acquired_wall: float | None = None
+    ) -> str:
         raw = np.clip(np.rint(pixels * PIXEL_SCALE), 0, 65535).astype("<u2")
         rows, cols = raw.shape
         dr, dc = plane.pixel_spacing_mm
@@ -1034,7 +1054,8 @@ class AccessiTwin:
                 "thickness": plane.thickness_mm,
             },
             "frameNumber": number,
-            "acquisitionTime": time.time() - self._backdate_s,
+            "acquisitionTime": (time.time() if acquired_wall is None else acquired_wall)
+            - self._backdate_s,
         }
         with self._lock:
             damage = self._corrupt_left is None or self._corrupt_left > 0
@@ -1060,13 +1081,21 @@ class AccessiTwin:
     def _frames_loop(self) -> None:
         interval = self.settings.sequence.frame_interval_s
         next_t = time.monotonic()
-        while not self._stop.wait(max(0.0, next_t - time.monotonic())):
+        in_flight: collections.deque = collections.deque()  # (due, text, targets), in order
+        while True:
+            wake = next_t if not in_flight else min(next_t, in_flight[0][0])
+            if self._stop.wait(max(0.0, wake - time.monotonic())):
+                return
+            self._deliver(in_flight)
+            if time.monotonic() < next_t:
+                continue
             next_t += interval
             if time.monotonic() - next_t > 5 * interval:
                 next_t = time.monotonic() + interval  # rendering fell behind: skip, never queue
             self._flush_pending()
             with self._lock:
                 if self.running_template is None or self._stall or self.paused:
+                    in_flight.clear()  # a stopped stream delivers nothing more
                     continue
                 targets = [
                     (sid, conn)
@@ -1085,10 +1114,42 @@ class AccessiTwin:
                     acquired = dataclasses.replace(
                         plane, centre_pcs_mm=plane.centre_pcs_mm + self._misplace_mm * plane.normal
                     )
+            self.frames_acquired += 1
+            latency = self._latency()  # drawn for every frame, lost or not (one stream)
+            lost = self.settings.drop_rate > 0 and self.rng.random() < self.settings.drop_rate
+            if lost:
+                self.frames_lost += 1
+                continue
+            # the acquisition's time is taken before the scene is read: a frame stamped after
+            # a move was acknowledged shows the robot where that move left it
+            acquired_wall, acquired_mono = time.time(), time.monotonic()
             pixels = self.render(acquired)
-            self.frames_sent += 1
             reported = rounded_plane(acquired, self.settings.reported_plane_decimals)
-            text = self._message(reported, np.asarray(pixels, dtype=float), self.frames_sent)
+            text = self._message(
+                reported, np.asarray(pixels, dtype=float), self.frames_acquired, acquired_wall
+            )
+            due = acquired_mono + latency
+            if in_flight:
+                due = max(due, in_flight[-1][0])  # a frame never overtakes the one before
+            in_flight.append((due, text, targets))
+            self._deliver(in_flight)
+
+    def _latency(self) -> float:
+        """This frame's acquisition-to-delivery latency, s (0 without ``settings.latency``)."""
+        if not self.settings.latency:
+            return 0.0
+        seq = self.settings.sequence
+        return float(self.rng.uniform(seq.latency_min_s, seq.latency_max_s))
+
+    def _deliver(self, in_flight) -> None:
+        """Send the frames in flight whose delivery time has come."""
+        while in_flight and in_flight[0][0] <= time.monotonic():
+            _, text, targets = in_flight.popleft()
+            with self._lock:
+                if self.running_template is None:
+                    in_flight.clear()
+                    return
+            self.frames_sent += 1
             for _, conn in targets:
                 try:
                     conn.send(text)

@@ -51,12 +51,13 @@ __all__ = ["SimControllerSettings", "LogEntry", "SimulatedController", "board_re
 
 def board_reached_q(history, scene, errors, draw, model: RobotModel = SUNRAM7) -> np.ndarray:
     """(5,) rad/mm where the board's robot really is after a history of set-points reached
-    (P, 5): the error model over them, each in tissue where its nominal tip has any signal in
-    ``scene`` (None: none in tissue), plus the home residual of the zero convention."""
+    (P, 5): the error model over them, each in tissue by the in-process twin's rule
+    (``world.execution.in_tissue_history``: the nominal tip's signal in ``scene`` above
+    ``TISSUE_SIGNAL``; None: none in tissue), plus the home residual of the zero convention."""
     if scene is None:
         q = reached_q(np.asarray(history, dtype=np.int64), errors, draw, None, model)[-1]
     else:
-        q = reached_history(history, scene, errors, draw, model, tissue_signal=0.0)[-1]
+        q = reached_history(history, scene, errors, draw, model)[-1]
     return q + home_residual_q(model)
 
 _log = logging.getLogger(__name__)
@@ -254,19 +255,31 @@ class SimulatedController:
         q = board_reached_q(history, self.scene, self.errors, self.draw, self.model)
         self._insertion = 0
         if self.scene is not None:
-            in_tissue = in_tissue_history(history, self.scene, self.model, tissue_signal=0.0)
+            in_tissue = in_tissue_history(history, self.scene, self.model)
             self._insertion = int(insertion_index(in_tissue)[-1])
         self._true_q_cache = (len(history), q)
         return q.copy()
 
+    @property
+    def state(self) -> int:
+        """How many set-points the board has reached (0: none since it started)."""
+        with self._lock:
+            return len(self._history) - 1
+
     def true_needle(self, scene: Scene | None = None):
         """The physical needle at ``true_q`` (``world.realtime.Needle``, RBF)."""
+        return self.true_state(scene)[1]
+
+    def true_state(self, scene: Scene | None = None):
+        """``(state, needle)``: the set-points reached (``state``) and the physical needle
+        there, of one snapshot of the history (one caller at a time: the lab's render lock)."""
         scene = self.scene if scene is None else scene
         if scene is None:
             raise ControllerError("true_needle: pass the scene (the controller was built without)")
-        q = self.true_q()
+        q = self.true_q()  # one snapshot of the history: the cache holds its length
+        state = self._true_q_cache[0] - 1
         k = getattr(self, "_insertion", 0)  # the insertion the tip is in (per-insertion draws)
-        return true_needle(q, scene, self.errors, self.model, draw=self.draw, insertion=k)
+        return state, true_needle(q, scene, self.errors, self.model, draw=self.draw, insertion=k)
 
     # ------------------------------------------------------------------ the board
 

@@ -18,6 +18,12 @@
     probability, or a callable of the frame index, e.g. every other frame); when none arrives
     within ``timeout_s`` the call returns None. Frames are rendered lazily (``SimFrame``): a
     frame the loop discards by its timestamp costs no rendering.
+``frame_noise_rng``
+    the noise of a frame keyed by what it shows instead of when it was taken: the lab's seed,
+    the robot's state (how many set-points it has reached) and the plane. The wire twin
+    (``twin.lab.DigitalLab`` with ``frame_noise="state"``) and the in-process twin of the same
+    lab (``twin.lab.in_process_devices``) draw it so: whichever frame of a stream the loop
+    takes after a move (a wall clock decides that on the wire), it holds the same pixels.
 """
 
 from __future__ import annotations
@@ -37,7 +43,49 @@ from ..world.realtime import Needle, RealtimeSettings, render_frame, rounded_pla
 from ..world.robot_error import ErrorDraw, RobotErrorModel, insertion_index, reached_q, true_needle
 from ..world.scene import Scene
 
-__all__ = ["SimClock", "SimulatedRobot", "SimulatedScanner", "SimFrame"]
+__all__ = [
+    "SimClock",
+    "SimulatedRobot",
+    "SimulatedScanner",
+    "SimFrame",
+    "frame_noise_rng",
+    "raw16_pixels",
+]
+
+
+def _plane_key(plane: ScanPlane) -> list[int]:
+    """The plane as integers (its geometry to 1 nm / 1e-9): the same plane after a JSON
+    round trip and the scanner's re-normalisation of its axes gives the same key."""
+    import hashlib
+
+    values = np.concatenate(
+        [
+            np.round(np.asarray(plane.centre_pcs_mm, float), 6),
+            np.round(np.asarray(plane.normal, float), 9),
+            np.round(np.asarray(plane.read, float), 9),
+            np.round(np.asarray(plane.pixel_spacing_mm, float), 9),
+            np.asarray(plane.shape, float),
+            [round(float(plane.thickness_mm), 6)],
+        ]
+    )
+    values = values + 0.0  # -0.0 and 0.0 alike
+    digest = hashlib.blake2b(values.tobytes(), digest_size=16).digest()
+    return [int.from_bytes(digest[i : i + 4], "little") for i in range(0, 16, 4)]
+
+
+def raw16_pixels(pixels, scale: float) -> np.ndarray:
+    """(rows, cols) float32: ``pixels`` through a scanner's raw 16-bit image at ``scale``
+    (what ``hardware.accessi`` reads from the Access-i twin's image messages)."""
+    raw = np.clip(np.rint(np.asarray(pixels, dtype=float) * scale), 0, 65535).astype("<u2")
+    return raw.astype(np.float32) / np.float32(scale)
+
+
+def frame_noise_rng(seed: int, state: int, plane: ScanPlane) -> np.random.Generator:
+    """The noise generator of a frame of ``plane`` taken while the robot stands at its
+    ``state``-th reached set-point (0: the start), for the lab's noise ``seed`` (module
+    docstring)."""
+    return np.random.default_rng([int(seed), int(state), *_plane_key(plane)])
+
 
 class SimClock:
     """Simulated seconds; ``clock()`` reads it, ``advance_to`` moves it forward only."""
@@ -63,6 +111,10 @@ class SimulatedRobot:
     model : the robot.
     start_steps : (5,) int where the robot starts (default: home).
     stepper_hz : set-point ticks per second (II-D.3: 10 Hz).
+    offset_q : (5,) rad/mm added to every reached configuration (None: none); the board of
+        the wire twin is homed through the wire's zero convention and stands off the step
+        lattice by ``hardware.controller.home_residual_q`` (J5 +0.293 mm): the in-process twin
+        of a lab (``twin.lab.in_process_devices``) passes it.
     """
 
     def __init__(
@@ -74,7 +126,9 @@ class SimulatedRobot:
         model: RobotModel = SUNRAM7,
         start_steps=None,
         stepper_hz: float = 10.0,
+        offset_q=None,
     ):
+        self.offset_q = None if offset_q is None else np.asarray(offset_q, float).reshape(5)
         self.scene, self.errors, self.draw, self.clock, self.model = (
             scene,
             errors,
@@ -130,14 +184,18 @@ class SimulatedRobot:
         if self._q_true is None:
             ticks = self.tick_steps
             in_tissue = in_tissue_history(ticks, self.scene, self.model)
-            self._q_true = reached_q(ticks, self.errors, self.draw, in_tissue, self.model)
+            q = reached_q(ticks, self.errors, self.draw, in_tissue, self.model)
+            self._q_true = q if self.offset_q is None else q + self.offset_q
             self._insertion = insertion_index(in_tissue)
         return self._q_true
 
+    def state_at(self, t_s: float) -> int:
+        """How many set-points (ticks) the robot had reached at time ``t_s`` (0: the start)."""
+        return max(int(np.searchsorted(self._times, t_s, side="right")) - 1, 0)
+
     def q_at(self, t_s: float) -> np.ndarray:
         """(5,) the reached configuration at time ``t_s`` (the last tick at or before it)."""
-        i = int(np.searchsorted(self._times, t_s, side="right")) - 1
-        return self.reached_q()[max(i, 0)]
+        return self.reached_q()[self.state_at(t_s)]
 
     def needle_at(self, t_s: float) -> Needle:
         """The physical needle (RBF, true frame) at time ``t_s`` (its deflection that of the
@@ -210,6 +268,12 @@ class SimulatedScanner:
     timeout_s : how long ``acquire`` waits for a frame before returning None, s.
     reported_plane_decimals : the frame reports its slice position rounded to this many
         decimals of a mm (None: exact; world field ``imaging.reported_plane_decimals``).
+    noise_seed : None: each frame's noise is its own (keyed by the frame's index and a seed
+        drawn from ``rng``); a seed: keyed by what the frame shows (``frame_noise_rng``: the
+        seed, the robot's state at acquisition, the plane), as the wire twin draws it.
+    pixel_scale : None: the rendered signal as it is; a scale: the pixels as a scanner
+        delivers them in raw 16-bit at that scale (``round(scale · signal)`` clipped to
+        0-65535, then / scale in float32: Access-i's, ``twin.accessi.PIXEL_SCALE``).
     """
 
     def __init__(
@@ -223,7 +287,11 @@ class SimulatedScanner:
         drop=0.0,
         timeout_s: float = 1.0,
         reported_plane_decimals: int | None = None,
+        noise_seed: int | None = None,
+        pixel_scale: float | None = None,
     ):
+        self.noise_seed = noise_seed
+        self.pixel_scale = pixel_scale
         self.scene, self.t_true, self.robot, self.clock, self.rng = (
             scene,
             np.asarray(rbf_from_pcs_true, float),
@@ -258,18 +326,25 @@ class SimulatedScanner:
 
     def _render(self, frame: SimFrame) -> np.ndarray:
         self.rendered += 1
+        plane = frame.plane if frame.acquired_plane is None else frame.acquired_plane
+        if self.noise_seed is None:
+            rng = np.random.default_rng([frame.index, self._seed])
+        else:
+            rng = frame_noise_rng(self.noise_seed, self.robot.state_at(frame.acquired_s), plane)
         out = render_frame(
             self.scene,
-            frame.plane if frame.acquired_plane is None else frame.acquired_plane,
+            plane,
             self.t_true,
             frame.needle,
-            np.random.default_rng([frame.index, self._seed]),
+            rng,
             self.settings,
             acquired_s=frame.acquired_s,
             delivered_s=frame.delivered_s,
             with_truth=False,
         )
-        return out.pixels
+        if self.pixel_scale is None:
+            return out.pixels
+        return raw16_pixels(out.pixels, self.pixel_scale)
 
     @functools.cached_property
     def _seed(self) -> int:

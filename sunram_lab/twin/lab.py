@@ -41,13 +41,19 @@ from ..world.execution import in_tissue_history
 from ..world.robot_error import insertion_index
 from ..world.scene import default_scene
 from ..world.spec import World
-from .accessi import AccessiTwin, AccessiTwinSettings, new_licence_hash
+from .accessi import PIXEL_SCALE, AccessiTwin, AccessiTwinSettings, new_licence_hash
 from .board import SimControllerSettings, SimulatedController, board_reached_q
+from .devices import SimClock, SimulatedRobot, SimulatedScanner, frame_noise_rng
 from .igtl import IgtlTwin, IgtlTwinSettings
 
 __all__ = [
     "PRESETS",
+    "FRAME_NOISE",
     "LabSettings",
+    "LabPhysics",
+    "lab_physics",
+    "LabDevices",
+    "in_process_devices",
     "DigitalLab",
     "twin_calibration_scan",
     "twin_lesion_pcs_mm",
@@ -55,6 +61,8 @@ __all__ = [
 ]
 
 PRESETS = ("thesis", "ideal")
+#: how a lab's frames draw their noise (``LabSettings.frame_noise``)
+FRAME_NOISE = ("stream", "state")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,12 +80,17 @@ class LabSettings:
     accessi_licence : the licence hash the Access-i twin accepts (None: a fresh random one,
         in ``endpoints()["accessi_licence"]``).
     world : the twin's ``world.spec.World`` (or a preset name / world file); None: the
-        world of ``preset``. It sets the robot's errors, the frames (SNR, artefact, latency
-        on top of ``realtime``), the Access-i twin's reported plane and the table shift of
-        the live frames; its per-procedure ranges are drawn from ``[seed, 18]`` (the robot's
-        draw stays the lab's first draw from ``seed``). The session picks its own target, and
-        the wire twin drops no frames: ``target_pick_sd_mm`` and ``drop_rate`` apply to the
-        in-process twin (``studies.closed_loop``) only.
+        world of ``preset``. It sets the robot's errors, the frames (SNR, artefact, the
+        latency of every Access-i frame, the frames lost at ``drop_rate``), the Access-i
+        twin's reported plane, the table shift of the live frames and the scatter of the
+        target the session picks (``twin_lesion_pcs_mm``); its per-procedure ranges are drawn
+        from ``[seed, 18]`` (the robot's draw stays the lab's first draw from ``seed``), the
+        frames' latencies and losses from ``[seed, 20]``.
+    frame_noise : "stream": every frame rendered has noise of its own (the lab's generator,
+        in the order frames are rendered); "state": a frame's noise is keyed by the robot's
+        state and the plane (``twin.devices.frame_noise_rng``, seeded by ``[seed, 19]``), so
+        the frames the loop uses do not depend on the wall clock (the wire twin then agrees
+        with its in-process twin, ``in_process_devices``, frame for frame).
     """
 
     serial_link: Path = Path("sunram-tty")
@@ -93,6 +106,13 @@ class LabSettings:
     fov_mm: float = 300.0
     accessi_licence: str | None = None
     world: World | str | None = None
+    frame_noise: str = "stream"
+
+    def __post_init__(self):
+        if self.frame_noise not in FRAME_NOISE:
+            raise ControllerError(
+                f"frame_noise: expected one of {FRAME_NOISE}, got {self.frame_noise!r}"
+            )
 
     def the_world(self) -> World:
         """The world the lab runs (``world``, else ``preset``'s), checked as modelled."""
@@ -105,31 +125,86 @@ def _lab_draw(settings: LabSettings):
     return settings.the_world().draw(np.random.default_rng([int(settings.seed), 18]))
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class LabPhysics:
+    """What one lab's settings and seed make of the world: the same for the wire twin
+    (``DigitalLab``) and its in-process twin (``in_process_devices``).
+
+    Attributes
+    ----------
+    scene : the phantom.
+    drawn : the world's draw (``world.spec.Drawn``), ``world`` its ``World``.
+    errors, draw : the robot's error model and its random parts.
+    rbf_from_pcs : (4, 4) the live frames' true PCS -> RBF (the table shift applied).
+    realtime : the frames' ``RealtimeSettings``.
+    rng : the lab's generator after the robot's draw (the "stream" frame noise).
+    noise_seed : the "state" frame noise's seed (``twin.devices.frame_noise_rng``).
+    frames_rng : the frames' latencies and losses.
+    """
+
+    scene: object
+    drawn: object
+    errors: RobotErrorModel
+    draw: ErrorDraw
+    rbf_from_pcs: np.ndarray
+    realtime: RealtimeSettings
+    rng: np.random.Generator
+    noise_seed: int
+    frames_rng: np.random.Generator
+
+    @property
+    def world(self) -> World:
+        return self.drawn.world
+
+    @property
+    def drop_rate(self) -> float:
+        return self.drawn.drop_rate
+
+
+def lab_physics(settings: LabSettings) -> LabPhysics:
+    """The world of ``settings`` drawn from its seed (``LabPhysics``)."""
+    if settings.preset not in PRESETS:
+        raise ControllerError(f"preset: expected one of {PRESETS}, got {settings.preset!r}")
+    seed = int(settings.seed)
+    rng = np.random.default_rng(seed)
+    drawn = _lab_draw(settings)
+    if settings.preset == "thesis":
+        errors, draw = RobotErrorModel.thesis(), draw_errors(rng)
+    else:
+        errors, draw = RobotErrorModel(), ErrorDraw.nominal()
+    if settings.world is not None:
+        errors = drawn.robot_errors(calibration_from=errors)
+    return LabPhysics(
+        scene=default_scene(),
+        drawn=drawn,
+        errors=errors,
+        draw=draw,
+        # the live frames' PCS -> RBF (the table shift moves them off the calibration scan's)
+        rbf_from_pcs=drawn.live_rbf_from_pcs(frames.invert(nominal_pcs_from_rbf())),
+        realtime=drawn.realtime_settings(settings.realtime),
+        rng=rng,
+        noise_seed=int(np.random.SeedSequence([seed, 19]).generate_state(1)[0]),
+        frames_rng=np.random.default_rng([seed, 20]),
+    )
+
+
 class DigitalLab:
     """The three twins on real links; ``start()`` / ``close()`` or a ``with`` block."""
 
     def __init__(self, settings: LabSettings = LabSettings()):
-        if settings.preset not in PRESETS:
-            raise ControllerError(f"preset: expected one of {PRESETS}, got {settings.preset!r}")
         self.settings = settings
-        self.rng = np.random.default_rng(settings.seed)
-        self.scene = default_scene()
-        self.drawn = _lab_draw(settings)
-        self.world = self.drawn.world
-        # the live frames' PCS -> RBF (the table shift moves them off the calibration scan's)
-        self.rbf_from_pcs = self.drawn.live_rbf_from_pcs(frames.invert(nominal_pcs_from_rbf()))
-        if settings.preset == "thesis":
-            errors, draw = RobotErrorModel.thesis(), draw_errors(self.rng)
-        else:
-            errors, draw = RobotErrorModel(), ErrorDraw.nominal()
-        if settings.world is not None:
-            errors = self.drawn.robot_errors(calibration_from=errors)
-        self.realtime = self.drawn.realtime_settings(settings.realtime)
+        self.physics = physics = lab_physics(settings)
+        self.rng = physics.rng
+        self.scene = physics.scene
+        self.drawn = physics.drawn
+        self.world = physics.world
+        self.rbf_from_pcs = physics.rbf_from_pcs
+        self.realtime = physics.realtime
         self.controller = SimulatedController(
             settings.serial_link,
             SimControllerSettings(stepper_hz=settings.stepper_hz),
-            errors=errors,
-            draw=draw,
+            errors=physics.errors,
+            draw=physics.draw,
             scene=self.scene,
         )
         self._render_lock = threading.Lock()
@@ -146,7 +221,10 @@ class DigitalLab:
                 base_resolution=settings.matrix,
                 licence_hash=settings.accessi_licence or new_licence_hash(),
                 reported_plane_decimals=self.drawn.reported_plane_decimals,
+                latency=True,
+                drop_rate=physics.drop_rate,
             ),
+            rng=physics.frames_rng,
         )
         self.igtl = IgtlTwin(
             self.render,
@@ -162,23 +240,31 @@ class DigitalLab:
 
     def needle(self):
         """The physical needle now (RBF), recomputed only after the robot moved."""
-        q = self.controller.true_q()
+        return self._state()[1]
+
+    def _state(self):
+        """``(state, needle)``: the board's set-points reached and the physical needle."""
+        state = self.controller.state
         cached = self._needle_cache
-        if cached is not None and np.array_equal(cached[0], q):
-            return cached[1]
-        needle = self.controller.true_needle(self.scene)
-        self._needle_cache = (q, needle)
-        return needle
+        if cached is not None and cached[0] == state:
+            return cached
+        self._needle_cache = self.controller.true_state(self.scene)
+        return self._needle_cache
 
     def render(self, plane) -> np.ndarray:
-        """(rows, cols) float32: the phantom and the needle at ``plane`` (thread-safe)."""
+        """(rows, cols) float32: the phantom and the needle at ``plane`` (thread-safe); the
+        noise as ``settings.frame_noise`` says."""
         with self._render_lock:
+            state, needle = self._state()
+            rng = self.rng
+            if self.settings.frame_noise == "state":
+                rng = frame_noise_rng(self.physics.noise_seed, state, plane)
             frame = render_frame(
                 self.scene,
                 plane,
                 self.rbf_from_pcs,
-                self.needle(),
-                self.rng,
+                needle,
+                rng,
                 self.realtime,
                 with_truth=False,
             )
@@ -271,14 +357,19 @@ def twin_calibration_scan(folder, seed: int = 0, *, pace: str = "fast") -> Path:
     return out / "dicom"
 
 
-def twin_lesion_pcs_mm(seed: int = 0) -> np.ndarray:
+def twin_lesion_pcs_mm(seed: int = 0, world=None, preset: str = "thesis") -> np.ndarray:
     """(3,) a lesion of the twin's phantom (drawn by ``seed``) at the twin's pose, PCS mm: the
-    target a radiologist would pick in the twin's scan."""
+    target a radiologist would pick in the twin's scan; with a ``world`` (as
+    ``LabSettings.world``) picked with its ``calibration.target_pick_sd_mm`` scatter, drawn
+    as the lab draws its world."""
 
     scene = default_scene()
     lesions = np.asarray(scene.lesions.centres_rbf_mm, float)
     k = int(np.random.default_rng([int(seed), 7]).integers(len(lesions)))
-    return frames.apply(nominal_pcs_from_rbf(), lesions[k])
+    centre = frames.apply(nominal_pcs_from_rbf(), lesions[k])
+    if world is None:
+        return centre
+    return _lab_draw(LabSettings(preset=preset, seed=seed, world=world)).picked_target_pcs(centre)
 
 
 def twin_truth(events, seed: int, preset: str = "thesis", world=None) -> np.ndarray:
@@ -293,16 +384,66 @@ def twin_truth(events, seed: int, preset: str = "thesis", world=None) -> np.ndar
         if e["kind"] == "wire" and e.get("direction") == "rx" and e.get("frame") == "DONE":
             rows.append(steps_from_wire(e["values"], model))
     history = np.array(rows, dtype=np.int64)
-    if preset == "thesis":
-        rng = np.random.default_rng(seed)  # the lab's first draw from its seed
-        errors, draw = RobotErrorModel.thesis(), draw_errors(rng)
-    else:
-        errors, draw = RobotErrorModel(), ErrorDraw.nominal()
-    if world is not None:
-        drawn = _lab_draw(LabSettings(preset=preset, seed=seed, world=world))
-        errors = drawn.robot_errors(calibration_from=errors)
-    scene = default_scene()
+    physics = lab_physics(LabSettings(preset=preset, seed=seed, world=world))
+    scene, errors, draw = physics.scene, physics.errors, physics.draw
     q = board_reached_q(history, scene, errors, draw, model)
-    in_tissue = in_tissue_history(history, scene, model, tissue_signal=0.0)
+    in_tissue = in_tissue_history(history, scene, model)
     k = int(insertion_index(in_tissue)[-1])
     return true_needle(q, scene, errors, model, draw=draw, insertion=k).tip_rbf_mm
+
+
+# ------------------------------------------------------------- the same lab, in this process
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LabDevices:
+    """The in-process twin of a lab (``in_process_devices``): the loop's four ports and the
+    physics they share with the wire twin of the same settings."""
+
+    robot: SimulatedRobot
+    scanner: SimulatedScanner
+    segmenter: object
+    clock: SimClock
+    physics: LabPhysics
+
+
+def in_process_devices(settings: LabSettings = LabSettings()) -> LabDevices:
+    """The devices of ``DigitalLab(settings)`` as in-process ports (``procedure.ports``): one
+    world, one seed, one behaviour.
+
+    The same draws (the robot's errors, the world's values, the frames' latencies and losses
+    from the lab's streams), the same physics (the robot homed at the wire's zero, J5
+    ``home_residual_q`` off the lattice, as the board; the in-tissue rule of
+    ``world.execution``; the live frames' PCS -> RBF; the reported plane), on a simulated
+    clock at the lab's 10 Hz (``settings.stepper_hz`` is the board's wall rate). With
+    ``settings.frame_noise == "state"`` a frame's pixels are those the wire twin renders for
+    the same robot state and plane; with "stream" each frame has noise of its own, in
+    another order than on the wire. The frames' pixels come as the Access-i twin sends them
+    (raw 16-bit at ``PIXEL_SCALE``)."""
+    from ..feedback.needle import classical_segmenter
+    from ..hardware.controller import home_residual_q
+
+    physics = lab_physics(settings)
+    clock = SimClock()
+    robot = SimulatedRobot(
+        physics.scene,
+        physics.errors,
+        physics.draw,
+        clock,
+        SUNRAM7,
+        start_steps=home_steps(SUNRAM7),
+        offset_q=home_residual_q(SUNRAM7),
+    )
+    scanner = SimulatedScanner(
+        physics.scene,
+        physics.rbf_from_pcs,
+        robot,
+        clock,
+        physics.frames_rng,
+        physics.realtime,
+        physics.drop_rate,
+        reported_plane_decimals=physics.drawn.reported_plane_decimals,
+        noise_seed=physics.noise_seed if settings.frame_noise == "state" else None,
+        pixel_scale=PIXEL_SCALE,
+    )
+    return LabDevices(robot, scanner, classical_segmenter, clock, physics)
