@@ -18,10 +18,12 @@ the twin's, which speak the same protocols) and into the ``EventLog``:
 ``AccessiScanner``
     ``acquire(plane)``: sets the slice when the plane changes (a ``slice`` event), waits for the
     newest frame, logs its geometry and timestamps (``frame``, pixels in the side file) and
-    returns it with ``acquired_s`` on the session's clock (the scanner's acquisition time). A
-    frame acquired after the slice was set from another plane than commanded
-    (``hardware.accessi.check_plane``; one acquired before it was in flight, a frame of the
-    old plane arriving late, and goes to the loop, which discards it), one older than
+    returns it with ``acquired_s`` on the session's clock (the scanner's acquisition time).
+    A frame acquired before the slice was set is in flight (the old plane arriving late, or
+    one the scanner had set only in part: Access-i sets orientation, position, field of view,
+    resolution one call at a time): a ``frame_in_flight`` event, and the next frame is
+    awaited (within ``frame_timeout_s``). A frame from another plane than commanded
+    (``hardware.accessi.check_plane``), one older than
     ``max_frame_age_s``, an unreadable one and a stalled stream are ``frame_rejected`` events;
     the loop discards such frames itself (it checks plane and age), and after
     ``max_bad_frames`` of them in a row the scanner is faulty: ``DeviceFault``. An unreadable
@@ -431,28 +433,35 @@ class AccessiScanner:
             self._plane = plane
             self._plane_set_s = self.clock()
             self.log.append("slice", **plane_fields(plane))
-        try:
-            self._ensure_running()
-            f = self.client.next_frame(self.frame_timeout_s)
-        except ImageMessageError as err:  # a corrupted message: discarded, never a frame
-            self._reject("unreadable", str(err), err.number)
-            self.log.append("frame_missing", sync=False)
-            return None
-        except ScannerError as err:
-            self._reject("stalled", str(err))
-            self.log.append("frame_missing", sync=False)
-            return None
-        except DECODE_ERRORS as err:  # a malformed message the parser did not name
-            text = (
-                f"image stream: an unreadable image message ({err.__class__.__name__}: "
-                f"{str(err)[:200]}): discarded"
-            )
-            self._reject("unreadable", text)
-            self.log.append("frame_missing", sync=False)
-            return None
-        now_mono, now_wall = self.clock(), time.time()
-        wall = f.acquired_wall_s if f.acquired_wall_s is not None else now_wall
-        acquired = now_mono - (now_wall - wall)  # the scanner's time on the session's clock
+        deadline = time.monotonic() + self.frame_timeout_s
+        while True:
+            try:
+                self._ensure_running()
+                f = self.client.next_frame(max(deadline - time.monotonic(), 1e-3))
+            except ImageMessageError as err:  # a corrupted message: discarded, never a frame
+                self._reject("unreadable", str(err), err.number)
+                self.log.append("frame_missing", sync=False)
+                return None
+            except ScannerError as err:
+                self._reject("stalled", str(err))
+                self.log.append("frame_missing", sync=False)
+                return None
+            except DECODE_ERRORS as err:  # a malformed message the parser did not name
+                text = (
+                    f"image stream: an unreadable image message ({err.__class__.__name__}: "
+                    f"{str(err)[:200]}): discarded"
+                )
+                self._reject("unreadable", text)
+                self.log.append("frame_missing", sync=False)
+                return None
+            now_mono, now_wall = self.clock(), time.time()
+            wall = f.acquired_wall_s if f.acquired_wall_s is not None else now_wall
+            acquired = now_mono - (now_wall - wall)  # the scanner's time on the session's clock
+            if acquired >= self._plane_set_s or time.monotonic() >= deadline:
+                break
+            # acquired before the slice was set (in flight: the old plane, or one the scanner
+            # had set only in part): never the loop's, not the scanner's fault; the next one
+            self.log.append("frame_in_flight", sync=False, number=f.number, acquired_s=acquired)
         if f.plane is None:
             self._reject("wrong_plane", f"frame {f.number} reports no slice geometry", f.number)
             self.log.append("frame_missing", sync=False)
@@ -472,7 +481,7 @@ class AccessiScanner:
         try:
             check_plane(f, plane, self.tol_mm, self.tol_rad)
         except ScannerError as err:
-            if acquired >= self._plane_set_s:  # acquired before: in flight, not the scanner's fault
+            if acquired >= self._plane_set_s:  # one in flight (the timeout came) is no fault
                 self._reject("wrong_plane", str(err), f.number)
         else:
             age = now_mono - acquired

@@ -36,6 +36,7 @@ import numpy as np
 
 from ..errors import ControllerError
 from ..feedback.scanplane import ScanPlane
+from ..hardware.controller import split_move
 from ..planning.path import schedule
 from ..robot.model import SUNRAM7, RobotModel
 from ..world.execution import in_tissue_history
@@ -71,6 +72,13 @@ def _plane_key(plane: ScanPlane) -> list[int]:
     values = values + 0.0  # -0.0 and 0.0 alike
     digest = hashlib.blake2b(values.tobytes(), digest_size=16).digest()
     return [int.from_bytes(digest[i : i + 4], "little") for i in range(0, 16, 4)]
+
+
+def _same_plane(a: ScanPlane, b: ScanPlane) -> bool:
+    return all(
+        np.array_equal(getattr(a, f), getattr(b, f))
+        for f in ("centre_pcs_mm", "normal", "read", "phase", "pixel_spacing_mm", "shape")
+    )
 
 
 def raw16_pixels(pixels, scale: float) -> np.ndarray:
@@ -115,6 +123,10 @@ class SimulatedRobot:
         the wire twin is homed through the wire's zero convention and stands off the step
         lattice by ``hardware.controller.home_residual_q`` (J5 +0.293 mm): the in-process twin
         of a lab (``twin.lab.in_process_devices``) passes it.
+    ticks : how a move is cut into ticks: "schedule" (``planning.schedule``: every joint
+        interpolated, rounded half up) or "controller" (``hardware.controller.split_move`` at
+        one step per cycle, rounded towards the start: the set-points the controller sends the
+        board, so the tick history is the board's).
     """
 
     def __init__(
@@ -127,7 +139,11 @@ class SimulatedRobot:
         start_steps=None,
         stepper_hz: float = 10.0,
         offset_q=None,
+        ticks: str = "schedule",
     ):
+        if ticks not in ("schedule", "controller"):
+            raise ControllerError(f"ticks: expected 'schedule' or 'controller', got {ticks!r}")
+        self.ticks = ticks
         self.offset_q = None if offset_q is None else np.asarray(offset_q, float).reshape(5)
         self.scene, self.errors, self.draw, self.clock, self.model = (
             scene,
@@ -160,13 +176,17 @@ class SimulatedRobot:
                 f"[{self.model.step_lower.tolist()}, {self.model.step_upper.tolist()}]: refused"
             )
         self.sent.append(s.astype(np.int64).copy())
-        sched = schedule(np.stack([self._ticks[-1], s.astype(np.int64)]), self.stepper_hz)
+        if self.ticks == "schedule":
+            rows = schedule(np.stack([self._ticks[-1], s.astype(np.int64)]), self.stepper_hz)
+            rows = rows.setpoints[1:]
+        else:
+            rows = split_move(s.astype(np.int64), self._ticks[-1], 1)
         t0 = self.clock()
-        for k, row in enumerate(sched.setpoints[1:], start=1):
-            self._ticks.append(row)
+        for k, row in enumerate(rows, start=1):
+            self._ticks.append(np.asarray(row, dtype=np.int64))
             self._times.append(t0 + k / self.stepper_hz)
         self._q_true = None
-        self.clock.advance_to(t0 + (len(sched.setpoints) - 1) / self.stepper_hz)
+        self.clock.advance_to(t0 + len(rows) / self.stepper_hz)
         return s.astype(np.int64).copy()
 
     @property
@@ -271,6 +291,10 @@ class SimulatedScanner:
     noise_seed : None: each frame's noise is its own (keyed by the frame's index and a seed
         drawn from ``rng``); a seed: keyed by what the frame shows (``frame_noise_rng``: the
         seed, the robot's state at acquisition, the plane), as the wire twin draws it.
+    skip_in_flight : True: when a request changes the plane, the frames acquired before it
+        (in flight: the old plane, arriving late) are skipped, as the session's scanner
+        adapter skips them on the wire (``session.devices.AccessiScanner``); False: they are
+        returned, and the loop discards them.
     pixel_scale : None: the rendered signal as it is; a scale: the pixels as a scanner
         delivers them in raw 16-bit at that scale (``round(scale · signal)`` clipped to
         0-65535, then / scale in float32: Access-i's, ``twin.accessi.PIXEL_SCALE``).
@@ -289,7 +313,10 @@ class SimulatedScanner:
         reported_plane_decimals: int | None = None,
         noise_seed: int | None = None,
         pixel_scale: float | None = None,
+        skip_in_flight: bool = False,
     ):
+        self.skip_in_flight = bool(skip_in_flight)
+        self._plane_set_s = -math.inf
         self.noise_seed = noise_seed
         self.pixel_scale = pixel_scale
         self.scene, self.t_true, self.robot, self.clock, self.rng = (
@@ -355,6 +382,8 @@ class SimulatedScanner:
         when none arrives within ``timeout_s`` (the clock then stands at the timeout)."""
         now = self.clock()
         _ = self._seed
+        if not self._requests or not _same_plane(self._requests[-1][1], plane):
+            self._plane_set_s = now
         self._requests.append((now, plane))
         seq = self.settings.sequence
         dt = seq.frame_interval_s
@@ -371,6 +400,8 @@ class SimulatedScanner:
                 return None
             lost = self._dropped(k)
             k += 1
+            if self.skip_in_flight and acquired < self._plane_set_s:
+                continue  # the old plane's, in flight: skipped (never the loop's)
             if delivered <= now or lost:
                 if lost and delivered > now:
                     self.dropped += 1

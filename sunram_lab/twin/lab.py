@@ -419,7 +419,8 @@ def in_process_devices(settings: LabSettings = LabSettings()) -> LabDevices:
     ``settings.frame_noise == "state"`` a frame's pixels are those the wire twin renders for
     the same robot state and plane; with "stream" each frame has noise of its own, in
     another order than on the wire. The frames' pixels come as the Access-i twin sends them
-    (raw 16-bit at ``PIXEL_SCALE``)."""
+    (raw 16-bit at ``PIXEL_SCALE``); frames of the old plane still in flight after a slice
+    change are skipped, as the session's adapter skips them."""
     from ..feedback.needle import classical_segmenter
     from ..hardware.controller import home_residual_q
 
@@ -433,6 +434,7 @@ def in_process_devices(settings: LabSettings = LabSettings()) -> LabDevices:
         SUNRAM7,
         start_steps=home_steps(SUNRAM7),
         offset_q=home_residual_q(SUNRAM7),
+        ticks="controller",
     )
     scanner = SimulatedScanner(
         physics.scene,
@@ -445,5 +447,6 @@ def in_process_devices(settings: LabSettings = LabSettings()) -> LabDevices:
         reported_plane_decimals=physics.drawn.reported_plane_decimals,
         noise_seed=physics.noise_seed if settings.frame_noise == "state" else None,
         pixel_scale=PIXEL_SCALE,
+        skip_in_flight=True,
     )
     return LabDevices(robot, scanner, classical_segmenter, clock, physics)
