@@ -261,6 +261,12 @@ class SimulatedController:
         return q.copy()
 
     @property
+    def history(self) -> np.ndarray:
+        """(P, 5) int: every set-point reached, library steps, the start first."""
+        with self._lock:
+            return np.array(self._history, dtype=np.int64)
+
+    @property
     def state(self) -> int:
         """How many set-points the board has reached (0: none since it started)."""
         with self._lock:
