@@ -19,7 +19,8 @@ the twin's, which speak the same protocols) and into the ``EventLog``:
     ``acquire(plane)``: sets the slice when the plane changes (a ``slice`` event), waits for the
     newest frame, logs its geometry and timestamps (``frame``, pixels in the side file) and
     returns it with ``acquired_s`` on the session's clock (the scanner's acquisition time).
-    A frame acquired before the slice was set is in flight (the old plane arriving late, or
+    A frame acquired before the slice was set, and not older than ``max_frame_age_s``, is in
+    flight (the old plane arriving late, or
     one the scanner had set only in part: Access-i sets orientation, position, field of view,
     resolution one call at a time): a ``frame_in_flight`` event, and the next frame is
     awaited (within ``frame_timeout_s``). A frame from another plane than commanded
@@ -457,10 +458,11 @@ class AccessiScanner:
             now_mono, now_wall = self.clock(), time.time()
             wall = f.acquired_wall_s if f.acquired_wall_s is not None else now_wall
             acquired = now_mono - (now_wall - wall)  # the scanner's time on the session's clock
-            if acquired >= self._plane_set_s or time.monotonic() >= deadline:
+            in_flight = acquired < self._plane_set_s and now_mono - acquired <= self.max_frame_age_s
+            if not in_flight or time.monotonic() >= deadline:
                 break
-            # acquired before the slice was set (in flight: the old plane, or one the scanner
-            # had set only in part): never the loop's, not the scanner's fault; the next one
+            # acquired before the slice was set, and not stale (in flight: the old plane, or one
+            # the scanner had set only in part): never the loop's, not the scanner's fault
             self.log.append("frame_in_flight", sync=False, number=f.number, acquired_s=acquired)
         if f.plane is None:
             self._reject("wrong_plane", f"frame {f.number} reports no slice geometry", f.number)
