@@ -189,3 +189,40 @@ def test_one_procedure_through_the_in_process_and_the_wire_twin_agrees(tmp_path)
     err_wire = np.linalg.norm(wire_tip - plan.target_rbf_mm)
     err_local = np.linalg.norm(local_tip - plan.target_rbf_mm)
     assert abs(err_wire - err_local) <= 1e-9
+
+
+def test_the_session_target_on_the_twin_is_picked_with_the_worlds_scatter():
+    picky = World.preset("thesis").replace(**{"calibration.target_pick_sd_mm": 1.0})
+    centre = twin_lesion_pcs_mm(SEED)
+    picked = twin_lesion_pcs_mm(SEED, picky)
+    offset = in_process_devices(LabSettings(seed=SEED, world=picky)).physics.drawn
+    np.testing.assert_allclose(picked - centre, offset.target_pick_offset_pcs_mm, atol=1e-12)
+    assert np.linalg.norm(picked - centre) > 0
+    np.testing.assert_array_equal(twin_lesion_pcs_mm(SEED, World.preset("thesis")), centre)
+
+
+def test_a_frames_noise_is_keyed_by_what_it_shows_not_by_the_wire():
+    """The same plane sent through Access-i (JSON, axes re-normalised by the scanner twin) keys
+    the same noise; another robot state or another plane keys other noise."""
+    import dataclasses
+    import json
+
+    from sunram_lab.feedback.scanplane import plane_through_needle
+    from sunram_lab.twin.devices import frame_noise_rng
+
+    d = np.array([0.1, 0.2, 0.97])
+    plane = plane_through_needle(np.array([10.0, 120.0, 30.0]), d / np.linalg.norm(d))
+    sent = {k: json.loads(json.dumps(getattr(plane, k).tolist())) for k in ("normal", "read")}
+    back = dataclasses.replace(
+        plane,
+        normal=np.array(sent["normal"]) / np.linalg.norm(sent["normal"]),
+        read=np.array(sent["read"]) / np.linalg.norm(sent["read"]),
+    )
+
+    def draw(state, p):
+        return frame_noise_rng(7, state, p).standard_normal(4)
+
+    np.testing.assert_array_equal(draw(5, plane), draw(5, back))
+    assert not np.array_equal(draw(5, plane), draw(6, plane))
+    moved = dataclasses.replace(plane, centre_pcs_mm=plane.centre_pcs_mm + [0.0, 0.0, 0.01])
+    assert not np.array_equal(draw(5, plane), draw(5, moved))
