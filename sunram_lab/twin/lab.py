@@ -9,13 +9,21 @@ frames show where the needle really is, not where it was commanded) at the comma
 calibration scans (``world.scans.nominal_pcs_from_rbf``).
 
 Presets: ``"thesis"`` (``RobotErrorModel.thesis()``, the random parts drawn from ``seed``) or
-``"ideal"`` (no robot error). Randomness (error draw, image noise) comes from one
-``np.random.default_rng(seed)``.
+``"ideal"`` (no robot error), or a ``world``. Randomness comes from ``seed`` alone
+(``lab_physics``): the robot's draw and the "stream" image noise from
+``np.random.default_rng(seed)``, the world's values from ``[seed, 18]``, the "state" image
+noise from ``[seed, 19]``, the Access-i frames' latencies and losses from ``[seed, 20]``.
+
+The same lab in this process: ``in_process_devices(settings)`` gives the loop's ports
+(``procedure.ports``) over the same physics and draws, on a simulated clock; with
+``frame_noise="state"`` one procedure through it and through ``DigitalLab(settings)`` (the
+session's adapters over the wire) commands the same set-points and ends at the same tip
+(``tests/twin/test_wire_agrees.py``).
 
 For a session on the twin (``twin.process.TwinProcess``, or ``DigitalLab`` itself):
 ``twin_calibration_scan`` writes the twin's calibration scan (the phantom at
 the twin's pose, DICOM through ``world.scans.write_scan``), ``twin_lesion_pcs_mm`` a lesion to
-target, and ``twin_truth`` the physical needle tip, rebuilt from a session log's wire frames
+target (picked with the world's scatter), and ``twin_truth`` the physical needle tip, rebuilt from a session log's wire frames
 (every DONE is one set-point the twin's board reached) through the twin's error model drawn
 from its seed, as ``DigitalLab`` does.
 """
