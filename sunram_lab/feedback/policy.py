@@ -12,6 +12,21 @@ computed once (``correction_plan``), and the re-aim of a re-insertion (``aim_ste
 ``reaim``). ``LoopPolicy`` holds the rules' numbers; ``LoopCommand``, ``LoopStage`` and
 ``LoopResult`` are the loop's record.
 
+Never a claim without a measurement (issue 19): a procedure ends in one of ``OUTCOMES``.
+``"at_target_verified"``: at the target depth the needle was measured in the first slice *and*
+in the cross slice (at right angles to it: a slice measures the needle only in itself), and the
+95 % bound on the tip's distance from the target (``tip_bound_mm``, from the tracker's P) is
+under ``verify_tolerance_mm``. ``"unverified"``: it could not be measured well enough; the loop
+re-imaged (``max_reimages`` rounds of ``final_frames`` frames), widened its search (slices
+shifted by ``widen_offsets_mm``, ``look_plane``) and then held (decision ``"hold"``): it never
+stops "at the target" on a prediction. ``"aborted"``: a device fault (the session records it;
+the loop itself raises). The evidence of one pose is ``Evidence``; ``decide`` stops only on it.
+
+The scanner's reported plane (``frame_check``): within ``plane_tolerance_mm`` and
+``plane_tolerance_deg`` of the slice asked for it is used *as reported* (the segmented points go
+to RBF through the frame's own plane); beyond it the frame is a ``"plane_mismatch"``, counted in
+``LoopStage.plane_mismatch``, not used.
+
 The in-tissue bound (documented rule): a change of J1-J4 with the needle inserted pushes the
 shaft sideways through tissue it has already passed, and the deeper the needle the more tissue
 it drags and the more it bends instead of turning. The bound on each joint's change per command
@@ -44,6 +59,8 @@ from .scanplane import ScanPlane, plane_through_needle
 
 __all__ = [
     "LOOP_KALMAN",
+    "OUTCOMES",
+    "CHI2_3D_95",
     "LoopPolicy",
     "LoopCommand",
     "LoopStage",
@@ -62,11 +79,20 @@ __all__ = [
     "frame_request",
     "cross_plane",
     "frame_usable",
+    "frame_check",
+    "LOST_COUNTS",
+    "plane_mismatch",
+    "Evidence",
+    "tip_bound_mm",
+    "look_frames",
+    "look_plane",
+    "outcome_of",
     "control_input",
     "measurement_settings",
     "still_plane",
     "still_estimate",
     "correction_plan",
+    "look_further",
     "decide",
     "aim_steps",
     "reaim",
@@ -75,6 +101,12 @@ __all__ = [
 #: The filter the loop uses: III-6's variances, unit directions, gating on (base jumps drop the
 #: direction, a Mahalanobis outlier at 0.999 is rejected).
 LOOP_KALMAN = KalmanSettings(gating=GatingSettings(enabled=True))
+
+#: how a procedure ends (module docstring)
+OUTCOMES = ("at_target_verified", "unverified", "aborted")
+
+#: the chi-square quantile of 3 degrees of freedom at 0.95 (scipy.stats.chi2.ppf(0.95, 3))
+CHI2_3D_95 = 7.814727903251178
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +168,20 @@ class LoopPolicy:
     aim_tip_tolerance_mm : the re-aimed nominal tip this close to its aim point is good enough:
         the orientation tolerance is widened until it is, mm.
     max_aim_angle_deg : the widest orientation tolerance a re-aimed insertion may use, deg.
+    verify_tolerance_mm : the 95 % bound on the tip's distance from the target
+        (``tip_bound_mm``) under which a tip measured in both slices is verified at the target,
+        mm. 1.5 mm: the radius of the smallest lesion the thesis names (IV-E: "average lesion
+        size ranging from 3 mm to 70 mm"), and the studies' success threshold.
+    max_reimages : at the target depth, rounds of ``final_frames`` more frames of the still
+        needle (alternately across and in the first slice) before the search is widened, when
+        the tip is not verified.
+    widen_offsets_mm : the widened search: the first slice shifted along its normal and the
+        cross slice along its own by each of these, mm (a needle off both slices by more than
+        half their 5 mm thickness); empty: no widened search.
+    plane_tolerance_mm, plane_tolerance_deg : a frame whose reported slice centre is farther
+        than this from the one asked for, or whose axes (read, phase, normal) turn by more, is a
+        plane mismatch (not used); within them it is used as reported, mm and deg (a scanner
+        that reports its position rounded to 0.01 mm is within them).
     """
 
     stage_mm: float = 10.0
@@ -165,6 +211,11 @@ class LoopPolicy:
     plane_orientation: str = "pitch"
     aim_tip_tolerance_mm: float = 0.25
     max_aim_angle_deg: float = 8.0
+    verify_tolerance_mm: float = 1.5
+    max_reimages: int = 2
+    widen_offsets_mm: tuple = (-5.0, 5.0, -10.0, 10.0)
+    plane_tolerance_mm: float = 0.5
+    plane_tolerance_deg: float = 0.5
 
     def __post_init__(self):
         positive = (
@@ -185,6 +236,9 @@ class LoopPolicy:
             "learning_gain",
             "max_aim_angle_deg",
             "aim_tip_tolerance_mm",
+            "verify_tolerance_mm",
+            "plane_tolerance_mm",
+            "plane_tolerance_deg",
         )
         for name in positive:
             v = getattr(self, name)
@@ -206,6 +260,7 @@ class LoopPolicy:
             "max_frame_attempts",
             "approach_overshoot_steps",
             "final_frames",
+            "max_reimages",
         ):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
@@ -218,6 +273,15 @@ class LoopPolicy:
             )
         if self.final_frames < 1:
             raise FeedbackError(f"LoopPolicy.final_frames: expected >= 1, got {self.final_frames}")
+        w = self.widen_offsets_mm
+        if not (
+            isinstance(w, tuple)
+            and all(isinstance(v, int | float) and math.isfinite(v) and v != 0 for v in w)
+        ):
+            raise FeedbackError(
+                "LoopPolicy.widen_offsets_mm: expected a tuple of finite non-zero offsets in mm "
+                f"(e.g. (-5.0, 5.0)), or () for no widened search; got {w!r}"
+            )
         joints = self.one_sided_joints
         if not (
             isinstance(joints, tuple) and all(isinstance(j, int) and 0 <= j <= 3 for j in joints)
@@ -283,26 +347,35 @@ class LoopStage:
     ----------
     insertion : 0 for the first insertion, 1 after the first re-insertion, ...
     depth_mm : commanded depth past the entry, mm.
-    frames_discarded : frames discarded as stale, at another plane or too old.
+    frames_discarded : frames discarded: acquired before the last command, at another plane
+        (``plane_mismatch`` of them) or too old.
     frames_missing : requests that returned no frame.
+    plane_mismatch : frames whose reported plane was beyond ``plane_tolerance_mm`` /
+        ``plane_tolerance_deg`` of the one asked for (``frame_check``), not used.
     measured : a needle was segmented and filtered.
     action : the filter gate's action ("accepted", ...) or "no measurement".
     estimate : (6,) the needle estimate after this stage (tip RBF mm, unit direction).
     lateral_error_mm : distance of the estimated tip from the planned needle line, mm.
     tip_error_mm : distance of the estimated tip from the target, mm.
-    decision : "advance", "reinsert", "adjust" (one in-tissue correction), "stop".
+    decision : ``decide``'s action: "advance", "reinsert", "adjust" (one in-tissue
+        correction), "reimage", "widen", "stop" (verified at the target), "hold" (ends
+        unverified).
+    estimate_bound_mm : at the target depth, the 95 % bound on the tip's distance from the
+        target (``tip_bound_mm``), mm; NaN before it.
     """
 
     insertion: int
     depth_mm: float
     frames_discarded: int
     frames_missing: int
+    plane_mismatch: int
     measured: bool
     action: str
     estimate: np.ndarray
     lateral_error_mm: float
     tip_error_mm: float
     decision: str
+    estimate_bound_mm: float = math.nan
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -319,6 +392,8 @@ class LoopResult:
         δ), rad/mm: reported; the loop steers by the offset it learns at the target depth.
     trackers : one ``NeedleTracker`` per insertion (its history for notebooks).
     seconds : clock time from the first to the last command, s.
+    outcome : ``"at_target_verified"`` or ``"unverified"`` (``OUTCOMES``; a loop that raised
+        has no result: the session records ``"aborted"``).
     """
 
     commands: list
@@ -328,6 +403,38 @@ class LoopResult:
     joint_offset: np.ndarray
     trackers: list
     seconds: float
+    outcome: str = "unverified"
+
+    @property
+    def verified(self) -> bool:
+        """The tip was verified at the target (module docstring)."""
+        return self.outcome == "at_target_verified"
+
+    @property
+    def measured_stages(self) -> int:
+        """Stages at which a needle was segmented and filtered."""
+        return sum(bool(s.measured) for s in self.stages)
+
+    @property
+    def estimated_error_mm(self) -> float:
+        """The last estimated tip's distance from the target, mm (NaN without a stage)."""
+        return float(self.stages[-1].tip_error_mm) if self.stages else math.nan
+
+    @property
+    def estimate_bound_mm(self) -> float:
+        """The last stage's 95 % bound on the tip's distance from the target, mm."""
+        return float(self.stages[-1].estimate_bound_mm) if self.stages else math.nan
+
+    def outcome_fields(self) -> dict:
+        """``{"outcome", "verified", "measured_stages", "estimated_error_mm",
+        "estimate_bound_mm"}`` (for tables, JSON and the session's log)."""
+        return {
+            "outcome": self.outcome,
+            "verified": self.verified,
+            "measured_stages": self.measured_stages,
+            "estimated_error_mm": self.estimated_error_mm,
+            "estimate_bound_mm": self.estimate_bound_mm,
+        }
 
     @property
     def steps(self) -> np.ndarray:
@@ -619,14 +726,151 @@ def cross_plane(plane: ScanPlane, tip_rbf_mm, setup: LoopSetup) -> ScanPlane:
     )  # fmt: skip
 
 
+def plane_mismatch(reported: ScanPlane, requested: ScanPlane) -> tuple[float, float]:
+    """``(distance_mm, angle_deg)`` between a frame's reported slice and the one asked for: the
+    distance between their centres and the largest angle between their read, phase and
+    normal."""
+    dist = float(np.linalg.norm(np.asarray(reported.centre_pcs_mm) - requested.centre_pcs_mm))
+    cosines = [
+        float(np.clip(np.dot(u, v), -1.0, 1.0))
+        for u, v in (
+            (reported.read, requested.read),
+            (reported.phase, requested.phase),
+            (reported.normal, requested.normal),
+        )
+    ]
+    return dist, math.degrees(max(math.acos(c) for c in cosines))
+
+
+def frame_check(frame, plane: ScanPlane, settled_s: float, now_s: float, policy) -> str | None:
+    """Why a frame may not be used, or None when it may: never a frame as if it were current.
+    ``"missing"``: no frame came (None); ``"stale"``: acquired before the last acknowledged
+    command (``settled_s``); ``"plane_mismatch"``: its reported plane beyond
+    ``plane_tolerance_mm`` / ``plane_tolerance_deg`` of ``plane`` (within them it is used as
+    reported: a scanner that rounds its slice position to 0.01 mm measures); ``"too_old"``:
+    older than ``max_frame_age_s`` now."""
+    if frame is None:
+        return "missing"
+    if frame.acquired_s < settled_s:
+        return "stale"
+    dist, angle = plane_mismatch(frame.plane, plane)
+    if dist > policy.plane_tolerance_mm or angle > policy.plane_tolerance_deg:
+        return "plane_mismatch"
+    if now_s - float(frame.acquired_s) > policy.max_frame_age_s:
+        return "too_old"
+    return None
+
+
+#: what each of ``frame_check``'s reasons adds to a stage's (frames discarded, requests with no
+#: frame, plane mismatches)
+LOST_COUNTS = {
+    "missing": np.array([0, 1, 0]),
+    "stale": np.array([1, 0, 0]),
+    "too_old": np.array([1, 0, 0]),
+    "plane_mismatch": np.array([1, 0, 1]),
+}
+
+
 def frame_usable(frame, plane: ScanPlane, settled_s: float, now_s: float, policy) -> bool:
-    """Never a frame as if it were current: acquired after the last acknowledged command
-    (``settled_s``), at the plane asked for, and not older than ``max_frame_age_s``."""
-    same_plane = np.allclose(frame.plane.centre_pcs_mm, plane.centre_pcs_mm) and np.allclose(
-        frame.plane.normal, plane.normal
-    )
-    age = now_s - float(frame.acquired_s)
-    return not (frame.acquired_s < settled_s or not same_plane or age > policy.max_frame_age_s)
+    """``frame_check`` finds nothing against the frame."""
+    return frame_check(frame, plane, settled_s, now_s, policy) is None
+
+
+# -- the evidence at the target -----------------------------------------------------------------
+
+
+def tip_bound_mm(estimate, P, target_tip) -> float:
+    """The 95 % bound on the tip's distance from ``target_tip``: ``|e| + sqrt(χ²₃(0.95) ·
+    λ_max(P_tip))`` with ``e`` the estimated tip's error and ``P_tip`` the tracker's (3, 3) tip
+    block, mm.
+
+    Why the chi-square 3-D bound and not ``|e| + 1.96 σ`` along ``e``: the true tip lies in the
+    95 % ellipsoid of P about the estimate, and every point of it is within this bound of the
+    target, whatever the direction of the error and however small it is. The bound along
+    ``e`` linearises the distance, which fails exactly where verification is decided, near
+    the target: at ``e = 0`` with an isotropic P the distance is σ·χ₃, and 1.96 σ covers only
+    72 % of it (2.80 σ covers 95 %). Away from the target it is conservative, where nothing is
+    verified anyway."""
+    e = np.asarray(target_tip, float) - np.asarray(estimate, float)[:3]
+    P_tip = np.asarray(P, float)[:3, :3]
+    lam = float(np.max(np.linalg.eigvalsh(0.5 * (P_tip + P_tip.T))))
+    return float(np.linalg.norm(e)) + math.sqrt(CHI2_3D_95 * max(lam, 0.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class Evidence:
+    """What the loop has measured of the still needle at its current pose at the target depth.
+
+    Attributes
+    ----------
+    in_plane : frames in which the needle was found in the first slice's orientation (and
+        the filter's gate did not reject it).
+    cross : the same in the cross slice's orientation.
+    bound_mm : ``tip_bound_mm`` of the estimate, mm.
+    reimages : re-imaging rounds taken at this pose.
+    widened : the widened search was taken at this pose.
+    """
+
+    in_plane: int = 0
+    cross: int = 0
+    bound_mm: float = math.inf
+    reimages: int = 0
+    widened: bool = False
+
+    @property
+    def measured(self) -> bool:
+        """The needle was found in a frame at this pose."""
+        return self.in_plane + self.cross > 0
+
+    def verified(self, policy) -> bool:
+        """Measured in both slices, the bound under ``verify_tolerance_mm``."""
+        return self.in_plane > 0 and self.cross > 0 and self.bound_mm < policy.verify_tolerance_mm
+
+    @classmethod
+    def of(cls, found: list, estimate, P, setup, looked: list) -> Evidence:
+        """From ``found = [((tip, base), in_a), ...]``, the estimate and its P, and the rounds
+        ``looked`` at this pose ("reimage", "widen")."""
+        n_a = sum(1 for _, in_a in found if in_a)
+        return cls(
+            n_a, len(found) - n_a, tip_bound_mm(estimate, P, setup.target_tip),
+            looked.count("reimage"), "widen" in looked,
+        )  # fmt: skip
+
+
+def look_frames(kind: str | None, policy) -> int:
+    """How many frames of the still needle a round takes: the first (``kind`` None, after the
+    stage's own frame) ``final_frames - 1``, a re-imaging ``final_frames``, the widened search
+    one per offset and slice."""
+    if kind is None:
+        return policy.final_frames - 1
+    if kind == "reimage":
+        return policy.final_frames
+    if kind == "widen":
+        return len(policy.widen_offsets_mm) * (2 if policy.cross_plane else 1)
+    raise FeedbackError(f"look: expected None, 'reimage' or 'widen', got {kind!r}")
+
+
+def look_plane(kind, i: int, found: list, plane_a: ScanPlane, x_first, setup, policy):
+    """The slice of the ``i``-th frame of a round (``look_frames``): the first round and a
+    re-imaging alternately across and in the first slice (``still_plane``); the widened search
+    the first slice shifted along its normal and the cross slice along its own (the first
+    slice's phase) by each of ``widen_offsets_mm``. Returns (plane, in_a, expected x)."""
+    if kind != "widen":
+        return still_plane(i, found, plane_a, x_first, setup, policy)
+    ref = still_estimate(found, plane_a, x_first, setup) if found else x_first
+    per = 2 if policy.cross_plane else 1
+    o = float(policy.widen_offsets_mm[i // per])
+    if i % per == 0:
+        centre = plane_a.centre_pcs_mm + o * plane_a.normal
+        return dataclasses.replace(plane_a, centre_pcs_mm=centre), True, ref
+    p_a = frames.apply_direction(setup.rbf_from_pcs, plane_a.phase)
+    return cross_plane(plane_a, ref[:3] + o * p_a, setup), False, ref
+
+
+def outcome_of(action: str) -> str:
+    """The outcome of a loop that ended on ``action``: only a "stop" (``decide`` stops only on
+    a verified tip) is ``"at_target_verified"``."""
+    return "at_target_verified" if action == "stop" else "unverified"
 
 
 # -- the filter's inputs ------------------------------------------------------------------------
@@ -711,12 +955,17 @@ class Decision:
     Attributes
     ----------
     action : "advance" (the next stage), "adjust" (one in-tissue correction, ``change``),
-        "reinsert" (retract, re-orient, re-insert), "stop".
+        "reinsert" (retract, re-orient, re-insert), "reimage" (more frames of the still
+        needle), "widen" (frames in shifted slices), "stop" (verified at the target: the loop
+        ends ``"at_target_verified"``), "hold" (the loop ends ``"unverified"``).
     final_offset : (3,) the tip offset at the target depth the next re-aim compensates.
     change : (5,) int, the in-tissue correction for "adjust" (may be all zero: nothing left to
         move within the bound), else None.
     lateral_error_mm : distance of the estimated tip from the planned needle line, mm.
     tip_error_mm : distance of the estimated tip from the target, mm.
+    verified : at the target, ``Evidence.verified`` (False before it).
+    bound_mm : at the target, the evidence's 95 % bound on the tip's distance from the
+        target (``tip_bound_mm``), mm; NaN before it.
     """
 
     action: str
@@ -724,6 +973,13 @@ class Decision:
     change: np.ndarray | None
     lateral_error_mm: float
     tip_error_mm: float
+    verified: bool = False
+    bound_mm: float = math.nan
+
+    @property
+    def record(self) -> tuple:
+        """``(lateral_error_mm, tip_error_mm, action, bound_mm)``: the stage record's part."""
+        return self.lateral_error_mm, self.tip_error_mm, self.action, self.bound_mm
 
 
 def correction_plan(steps, error_rbf_mm, corrections: int, depth_mm: float, setup, policy):
@@ -743,6 +999,16 @@ def correction_plan(steps, error_rbf_mm, corrections: int, depth_mm: float, setu
     return first, residual
 
 
+def look_further(evidence: Evidence, policy) -> str:
+    """What the loop does when the tip is not verified: "reimage" while re-imaging rounds are
+    left, then "widen" once (when ``widen_offsets_mm`` has offsets), then "hold"."""
+    if evidence.reimages < policy.max_reimages:
+        return "reimage"
+    if policy.widen_offsets_mm and not evidence.widened:
+        return "widen"
+    return "hold"
+
+
 def decide(
     *,
     steps,
@@ -758,6 +1024,7 @@ def decide(
     reinsertions: int,
     setup: LoopSetup,
     policy: LoopPolicy,
+    evidence: Evidence | None = None,
 ) -> Decision:
     """The decision table (``procedure.intraop``'s docstring, step 7).
 
@@ -766,11 +1033,22 @@ def decide(
     insertion: from the planned line) by more than ``early_reinsert_tolerance_mm`` (first
     insertion ``first_insertion_abort_mm``) and re-insertions are left -> "reinsert", with the
     target-depth offset predicted from this stage's change; a stage without a measurement, here
-    or in the last insertion, compares nothing -> "advance". At the target depth: the estimated
-    tip within ``target_tolerance_mm`` -> "stop"; else if the in-tissue corrections left cannot
-    bring it within ``reinsert_tolerance_mm`` across the needle (``correction_plan``) and
-    re-insertions are left -> "reinsert"; else "adjust" with the first correction, or "stop"
-    when none is left.
+    or in the last insertion, compares nothing -> "advance".
+
+    At the target depth, on the ``evidence`` of this pose (None: nothing measured), never on a
+    prediction alone (issue 19):
+
+    ============================================  ==============================================
+    nothing of the needle found at this pose       look further (``look_further``: "reimage",
+                                                   then "widen", then "hold")
+    estimate within ``target_tolerance_mm``        "stop" when verified (both slices, the 95 %
+                                                   bound under ``verify_tolerance_mm``), else
+                                                   look further
+    the corrections left cannot bring the tip      "reinsert" (while re-insertions are left)
+    within ``reinsert_tolerance_mm`` across
+    a correction left that moves a joint           "adjust" with it
+    nothing left to correct                        "stop" when verified, else look further
+    ============================================  ==============================================
     """
     err = setup.target_tip - estimate[:3]
     miss = float(np.linalg.norm(lateral_part(-err, setup.target_dir)))
@@ -786,16 +1064,24 @@ def decide(
             predicted = previous.get(-1, np.zeros(3)) + offset - expected
             return Decision("reinsert", predicted, None, miss, tip_error)
         return Decision("advance", final_offset, None, miss, tip_error)
+    ev = Evidence() if evidence is None else evidence
+    verified = ev.verified(policy)
+    settled = "stop" if verified else look_further(ev, policy)
     left = policy.max_final_adjustments - adjustments
     change, residual = correction_plan(steps, err, left, depth_mm, setup, policy)
     reach = float(np.linalg.norm(lateral_part(residual, setup.target_dir)))
-    if tip_error <= policy.target_tolerance_mm:
-        action = "stop"
+    if not ev.measured:
+        action = look_further(ev, policy)
+    elif tip_error <= policy.target_tolerance_mm:
+        action = settled
     elif reach > policy.reinsert_tolerance_mm and can_reinsert:
         action = "reinsert"
+    elif change is not None and np.any(change):
+        action = "adjust"
     else:
-        action = "adjust" if left > 0 else "stop"
-    return Decision(action, offset, change if action == "adjust" else None, miss, tip_error)
+        action = settled
+    change = change if action == "adjust" else None
+    return Decision(action, offset, change, miss, tip_error, verified, ev.bound_mm)
 
 
 # -- re-aim -------------------------------------------------------------------------------------

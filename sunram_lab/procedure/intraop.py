@@ -146,17 +146,15 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
         send(p, "plan", 0.0, 0.0)
 
     def measure(depth, offset, lost, plane=None):
-        """Frames until one is usable, segmented: ((tip, base) RBF or None, plane); counts the
-        frames discarded and the requests with no frame in ``lost``."""
+        """Frames until one is usable, segmented: ((tip, base) RBF or None, plane); counts in
+        ``lost`` the frames discarded, the requests with no frame, the plane mismatches."""
         plane, hint = rules.frame_request(cmd.current, offset, depth, s, policy, plane)
         for _ in range(policy.max_frame_attempts):
             frame = scanner.acquire(plane)
-            if frame is None or not rules.frame_usable(frame, plane, cmd.settled_s, clock(),
-                                                       policy):
-                lost[int(frame is None)] += 1
-                continue
-            seg = segmenter(frame, hint=hint)
-            return None if seg is None else seg.to_rbf(frame.plane, s.rbf_from_pcs), plane
+            if (why := rules.frame_check(frame, plane, cmd.settled_s, clock(), policy)) is None:
+                seg = segmenter(frame, hint=hint)  # through the plane as the scanner reports it
+                return None if seg is None else seg.to_rbf(frame.plane, s.rbf_from_pcs), plane
+            lost += rules.LOST_COUNTS[why]
         return None, plane
 
     stages, trackers, previous, final, reinsertions = [], [], {}, np.zeros(3), 0
@@ -165,54 +163,56 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
     while True:  # 2. one insertion: from the entry of this pass, in stages
         pass_entry = float(model.q_from_steps(entry)[4])
         trackers.append(tracker := NeedleTracker(kalman))
-        depth, stage, adjustments, seen = 0.0, 0, 0, {}
+        depth, stage, adjustments, seen, look = 0.0, 0, 0, {}, None
         offset, last = previous.get(0, np.zeros(3)).copy(), cmd.current.copy()
         while True:
-            nxt = rules.stage_setpoint(cmd.current, goal, entry, depth, stage, policy, model)
-            if nxt is not None:  # 3. the next stage along J5
-                send(nxt[0], "stage", depth, nxt[1])
-                depth = float(model.q_from_steps(cmd.current)[4] - pass_entry)
-            q_now, at_target = model.q_from_steps(cmd.current), cmd.current[4] >= goal[4]
-            guess = rules.expected_offset(stage, adjustments, offset, previous, seen)
-            lost = np.zeros(2, dtype=int)  # frames discarded, requests with no frame
-            z, plane_a = measure(depth, guess, lost)
-            if z is None and policy.cross_plane:  # the needle may be off the slice: look across
-                tip_guess = rules.nominal(cmd.current, model)[0] + guess
-                z = measure(depth, guess, lost, rules.cross_plane(plane_a, tip_guess, s))[0]
-            tip_nom = rules.nominal(cmd.current, model)[0]
-            kw = rules.filter_inputs(tracker.x is not None, last, cmd.current, guess, z, s, policy)
-            x, P, action = tracker.track(z, **kw)
-            last = cmd.current.copy()
-            if at_target:  # 4. the still needle: more frames, alternately across and in the first
-                found, x_first = ([] if z is None else [(z, True)]), normalised_direction(x)
-                for i in range(policy.final_frames - 1):
-                    plane, in_a, ref = rules.still_plane(i, found, plane_a, x_first, s, policy)
-                    z2 = measure(depth, ref[:3] - tip_nom, lost, plane)[0]
-                    found += [] if z2 is None else [(z2, in_a)]
-                    still = rules.measurement_settings(s.still_kalman, z2, policy)
-                    x, P, a2 = tracker.track(z2, mode="insertion", advance_mm=0.0, settings=still)
-                    action = a2 if action == "no measurement" else action
-                    z = z if z is not None else z2
-                x = rules.still_estimate(found, plane_a, x_first, s) if found else x
-            x_est, P_est = normalised_direction(x), P
+            lost = np.zeros(3, dtype=int)  # frames discarded, requests with no frame, mismatches
+            if look is None:  # a new pose: 3. the next stage along J5 and its frame
+                nxt = rules.stage_setpoint(cmd.current, goal, entry, depth, stage, policy, model)
+                if nxt is not None:
+                    send(nxt[0], "stage", depth, nxt[1])
+                    depth = float(model.q_from_steps(cmd.current)[4] - pass_entry)
+                at_target, tip_nom = cmd.current[4] >= goal[4], rules.nominal(cmd.current, model)[0]
+                guess = rules.expected_offset(stage, adjustments, offset, previous, seen)
+                z, plane_a = measure(depth, guess, lost)
+                across, in_a = rules.cross_plane(plane_a, tip_nom + guess, s), z is not None
+                if z is None and policy.cross_plane:  # the needle may be off the slice: across
+                    z = measure(depth, guess, lost, across)[0]
+                x, P, action = tracker.track(z, **rules.filter_inputs(
+                    tracker.x is not None, last, cmd.current, guess, z, s, policy))
+                last, x_first = cmd.current.copy(), normalised_direction(x)
+                found, looked = [] if z is None or action == "rejected" else [(z, in_a)], []
+            else:  # the same still pose: another round of frames (re-image, widened search)
+                z, action = None, "no measurement"
+            for i in range(rules.look_frames(look, policy) if at_target else 0):  # 4. still needle
+                plane, in_a, ref = rules.look_plane(look, i, found, plane_a, x_first, s, policy)
+                z2 = measure(depth, ref[:3] - tip_nom, lost, plane)[0]
+                still = rules.measurement_settings(s.still_kalman, z2, policy)
+                x, P, a2 = tracker.track(z2, mode="insertion", advance_mm=0.0, settings=still)
+                found += [] if z2 is None or a2 == "rejected" else [(z2, in_a)]
+                action, z = (a2 if action == "no measurement" else action), z or z2
+            x_est = rules.still_estimate(found, plane_a, x_first, s) if at_target and found else x
+            x_est = normalised_direction(x_est)
             offset = x_est[:3] - tip_nom
-            if z is not None:
-                seen[stage] = offset.copy()
+            seen |= {} if z is None else {stage: offset.copy()}
+            ev = rules.Evidence.of(found, x_est, P, s, looked) if at_target else None
             d = rules.decide(steps=cmd.current, at_target=at_target, depth_mm=depth,
                              estimate=x_est, offset=offset, measured=z is not None, stage=stage,
                              previous=previous, final_offset=final, adjustments=adjustments,
-                             reinsertions=reinsertions, setup=s, policy=policy)
+                             reinsertions=reinsertions, setup=s, policy=policy, evidence=ev)
             final = d.final_offset
             stages.append(LoopStage(reinsertions, depth, *map(int, lost), z is not None, action,
-                                    x_est.copy(), d.lateral_error_mm, d.tip_error_mm, d.action))
-            if d.action == "adjust" and np.any(d.change):  # 8. one bounded correction in tissue
+                                    x_est.copy(), *d.record))
+            look = d.action if d.action in ("reimage", "widen") else None
+            looked += [look] if look else []
+            if d.action == "adjust":  # 8. one bounded correction in tissue
                 adjustments += 1
                 send(cmd.current + d.change, "final", depth, depth + d.change[4] * s.j5_step)
                 depth = float(model.q_from_steps(cmd.current)[4] - pass_entry)
                 goal = cmd.current.copy()
             elif d.action == "advance":
                 stage += 1
-            else:
+            elif look is None:  # "stop" (verified) or "hold"; a "reinsert" goes on below
                 break
         if d.action != "reinsert":
             break
@@ -226,7 +226,8 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
         entry = np.r_[goal[:4], goal[4] - s.depth_steps]
         for p, d0, d1 in rules.reorient_setpoints(cmd.current, entry, s.approach, policy):
             send(p, "reorient", d0, d1)
-    delta = joint_offset_from_estimate(q_now, x_est, P_est, s.prior_sd, q_start=q_now, model=model)
-    seconds = float(clock()) - t0
-    return LoopResult(cmd.commands, stages, reinsertions, x_est, delta, trackers, seconds)
+    q_now = model.q_from_steps(cmd.current)
+    delta = joint_offset_from_estimate(q_now, x_est, P, s.prior_sd, q_start=q_now, model=model)
+    return LoopResult(cmd.commands, stages, reinsertions, x_est, delta, trackers,  # the outcome:
+                      float(clock()) - t0, rules.outcome_of(d.action))  # only on a measurement
 # fmt: on

@@ -33,6 +33,9 @@ def _setup(policy=POLICY, plane_settings=None):
 SETUP = _setup()
 GOAL = SETUP.steps[-1]
 AT_TARGET = np.r_[SETUP.target_tip, SETUP.target_dir]
+#: the still needle found in both slices, its 95 % bound well under the tolerance (the decision
+#: table's measured rows; tests/feedback/test_outcome.py has the rest)
+MEASURED = rules.Evidence(in_plane=2, cross=2, bound_mm=0.8)
 
 
 def _decide(**kw):
@@ -40,6 +43,7 @@ def _decide(**kw):
         steps=GOAL, at_target=True, depth_mm=40.0, estimate=AT_TARGET,
         offset=np.zeros(3), measured=True, stage=4, previous={}, final_offset=np.zeros(3),
         adjustments=0, reinsertions=0, setup=SETUP, policy=POLICY,
+        evidence=MEASURED,
     )  # fmt: skip
     args.update(kw)
     return rules.decide(**args)
@@ -86,12 +90,16 @@ def test_at_the_target_an_error_the_corrections_cannot_reach_reinserts():
     d = _decide(estimate=est, offset=offset, depth_mm=deep)
     assert d.action == "reinsert" and d.change is None
     np.testing.assert_array_equal(d.final_offset, offset)
-    # no re-insertion left: the corrections that are left; none left either: stop
-    out = _decide(estimate=est, depth_mm=deep, reinsertions=POLICY.max_reinsertions)
-    assert out.action == "adjust" and not np.any(out.change[:4])
+    # no re-insertion left and nothing the bounded corrections can move: the bound is at least
+    # the 3 mm error, not verified, so the loop looks again and then holds, never "stop"
+    off = rules.Evidence(2, 2, 3.0 + 0.8)
+    out = _decide(estimate=est, depth_mm=deep, reinsertions=POLICY.max_reinsertions,
+                  evidence=off)  # fmt: skip
+    assert out.action == "reimage" and out.change is None and not out.verified
+    spent = rules.Evidence(2, 2, 3.8, reimages=POLICY.max_reimages, widened=True)
     last = _decide(estimate=est, depth_mm=deep, reinsertions=POLICY.max_reinsertions,
-                   adjustments=POLICY.max_final_adjustments)  # fmt: skip
-    assert last.action == "stop"
+                   adjustments=POLICY.max_final_adjustments, evidence=spent)  # fmt: skip
+    assert last.action == "hold"
 
 
 def test_before_the_target_the_first_insertion_aborts_only_far_off_the_planned_line():
