@@ -128,6 +128,7 @@ def _result(log: EventLog, session: Session | None, status: str, message: str | 
         "events": len(events),
         "status": status,
         "message": message,
+        **({} if session is None else session.outcome_fields()),  # issue 19: outcome, fire
     }
 
 
@@ -142,6 +143,9 @@ def _print(out: dict, as_json: bool) -> None:
             f"final tip error {out['final_tip_error_mm']:.2f} mm ({out['tip_error_source']}), "
             f"{out['reinsertions']} re-insertion(s)"
         )
+    if out.get("outcome") is not None:
+        refused = out.get("fire_refused")
+        print(f"outcome {out['outcome']}" + (f"; {refused}" if refused else ""))
     phases = out["phases"]
     total = sum(phases.values())
     for name, seconds in phases.items():

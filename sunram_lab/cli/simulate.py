@@ -5,11 +5,17 @@ calibration -> a lesion as target -> plan -> discretise -> execute. With ``--jso
 
     {"world": {...},
      "procedures": [{"seed", "final_tip_error_mm", "path_error_mm", "reinsertions",
-                     "seconds", "drawn": {...}}, ...],
-     "summary": {"median_mm", "p95_mm", "max_mm"}}
+                     "seconds", "outcome", "verified", "measured_stages",
+                     "estimated_error_mm", "estimate_bound_mm", "drawn": {...}}, ...],
+     "summary": {"median_mm", "p95_mm", "max_mm", "verified_share", "success_share",
+                 "false_verified"}}
 
 ``world`` is the world it ran (``world.spec.World.to_dict``, ``--world NAME|FILE``;
 ``--preset`` is its alias for the presets), ``drawn`` the values each procedure drew from it.
+``outcome`` is how the procedure ended (``"at_target_verified"``: the tip measured in both
+slices at the target, its 95 % bound ``estimate_bound_mm`` under the loop's tolerance;
+``"unverified"`` otherwise, always for the open loop, which measures nothing; its estimate's
+error and bound are then null). ``success_share`` counts only verified procedures under 1.5 mm.
 
 ``seconds`` is the simulated procedure time (the robot's 10 Hz moves and the frames' latency),
 so the same seeds give the same numbers whatever ``--workers`` or ``--scheduler``.
@@ -19,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from ..errors import SunramError
@@ -82,9 +89,13 @@ def run(args: argparse.Namespace) -> int:
         if "executor" in locals() and hasattr(executor, "close"):
             executor.close()
     keys = ["seed", "final_tip_error_mm", "path_error_mm", "reinsertions", "seconds"]
+    keys += ["outcome", "verified", "measured_stages", "estimated_error_mm", "estimate_bound_mm"]
     procedures = [{k: row[k] for k in keys} for row in table[keys].to_dict("records")]
     for p, drawn in zip(procedures, table["drawn"], strict=True):
         p["seed"], p["reinsertions"] = int(p["seed"]), int(p["reinsertions"])
+        p["verified"], p["measured_stages"] = bool(p["verified"]), int(p["measured_stages"])
+        for k in ("estimated_error_mm", "estimate_bound_mm"):  # no estimate (open loop): null
+            p[k] = None if not math.isfinite(p[k]) else float(p[k])
         p["drawn"] = drawn
     out = {
         "world": settings.the_world.to_dict(),
@@ -94,15 +105,19 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"{'seed':>6} {'tip error mm':>13} {'path error mm':>14} {'reinsert':>9} {'s':>7}")
+    print(
+        f"{'seed':>6} {'tip error mm':>13} {'path error mm':>14} {'reinsert':>9} {'s':>7}  outcome"
+    )
     for p in procedures:
         print(
             f"{p['seed']:>6} {p['final_tip_error_mm']:>13.2f} {p['path_error_mm']:>14.2f} "
-            f"{p['reinsertions']:>9d} {p['seconds']:>7.1f}"
+            f"{p['reinsertions']:>9d} {p['seconds']:>7.1f}  {p['outcome']}"
         )
     s = out["summary"]
     print(
         f"final tip error ({args.loop} loop): median {s['median_mm']:.2f} mm, "
-        f"95th percentile {s['p95_mm']:.2f} mm, max {s['max_mm']:.2f} mm"
+        f"95th percentile {s['p95_mm']:.2f} mm, max {s['max_mm']:.2f} mm; verified "
+        f"{100 * s['verified_share']:.0f} %, verified and under 1.5 mm "
+        f"{100 * s['success_share']:.0f} %, falsely verified (over 2 mm) {s['false_verified']}"
     )
     return 0

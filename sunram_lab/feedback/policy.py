@@ -1001,10 +1001,12 @@ def correction_plan(steps, error_rbf_mm, corrections: int, depth_mm: float, setu
 
 def look_further(evidence: Evidence, policy) -> str:
     """What the loop does when the tip is not verified: "reimage" while re-imaging rounds are
-    left, then "widen" once (when ``widen_offsets_mm`` has offsets), then "hold"."""
+    left, then "widen" once when a slice has not found the needle (``widen_offsets_mm``; a
+    needle found in both is not lost, its bound is what is short), then "hold"."""
     if evidence.reimages < policy.max_reimages:
         return "reimage"
-    if policy.widen_offsets_mm and not evidence.widened:
+    both = evidence.in_plane > 0 and evidence.cross > 0
+    if policy.widen_offsets_mm and not evidence.widened and not both:
         return "widen"
     return "hold"
 
@@ -1042,8 +1044,12 @@ def decide(
     nothing of the needle found at this pose       look further (``look_further``: "reimage",
                                                    then "widen", then "hold")
     estimate within ``target_tolerance_mm``        "stop" when verified (both slices, the 95 %
-                                                   bound under ``verify_tolerance_mm``), else
-                                                   look further
+                                                   bound under ``verify_tolerance_mm``); else,
+                                                   found in both slices with the re-imaging
+                                                   spent, "adjust" when a correction moves a
+                                                   joint (the bound is held up by the error
+                                                   itself: bring the tip nearer); else look
+                                                   further
     the corrections left cannot bring the tip      "reinsert" (while re-insertions are left)
     within ``reinsert_tolerance_mm`` across
     a correction left that moves a joint           "adjust" with it
@@ -1070,13 +1076,16 @@ def decide(
     left = policy.max_final_adjustments - adjustments
     change, residual = correction_plan(steps, err, left, depth_mm, setup, policy)
     reach = float(np.linalg.norm(lateral_part(residual, setup.target_dir)))
+    movable = change is not None and bool(np.any(change))
+    both = ev.in_plane > 0 and ev.cross > 0
     if not ev.measured:
         action = look_further(ev, policy)
     elif tip_error <= policy.target_tolerance_mm:
-        action = settled
+        nearer = both and ev.reimages >= policy.max_reimages and movable
+        action = "adjust" if not verified and nearer else settled
     elif reach > policy.reinsert_tolerance_mm and can_reinsert:
         action = "reinsert"
-    elif change is not None and np.any(change):
+    elif movable:
         action = "adjust"
     else:
         action = settled

@@ -17,6 +17,13 @@ Intra-operative (``intraop``)
 Post-operative (``postop``)
     fire the biopsy gun or hold (a logged decision: the gun is the clinician's), retract J5 to
     the home stroke (straight back along the needle), bring J1-J4 home, release the scanner.
+    The gun is fired only on a loop whose outcome is ``"at_target_verified"``: asked to fire
+    otherwise, the session holds and logs the ``decision`` with the reason.
+
+Never a claim without a measurement (issue 19): the loop's outcome (``feedback.policy.OUTCOMES``)
+is on the ``loop`` event with ``verified``, ``measured_stages``, ``estimated_error_mm`` and
+``estimate_bound_mm``, and in ``summary()``; a safe stop makes it ``"aborted"`` (on the
+``abort`` event too).
 
 A phase whose inputs are missing is refused with a ``SessionError`` naming them (no calibration,
 target unreachable, a link not connected). A device that fails mid-procedure ends in a **safe
@@ -211,6 +218,9 @@ class Session:
         self.stopped: str | None = None
         self._replayer: Replayer | None = None
         self._postop_done = 0
+        self.aborted = False
+        self.fired: bool | None = None
+        self.fire_refused: str | None = None
 
     # ------------------------------------------------------------------ helpers
 
@@ -396,7 +406,7 @@ class Session:
         position = None
         if self.controller is not None:
             position = self.controller.position_steps
-        self.stopped = str(fault)
+        self.stopped, self.aborted = str(fault), True
         extra = {}
         if getattr(fault, "signal_name", None):
             extra["signal"] = fault.signal_name
@@ -411,6 +421,7 @@ class Session:
             scanner_released=released,
             position_steps=position,
             message=str(fault),
+            outcome="aborted",
             **extra,
         )
 
@@ -509,7 +520,10 @@ class Session:
                 decision=st.decision,
                 frames_discarded=st.frames_discarded,
                 frames_missing=st.frames_missing,
+                plane_mismatch=st.plane_mismatch,
+                estimate_bound_mm=_finite(st.estimate_bound_mm),
             )
+        fields = result.outcome_fields()
         self.log.append(
             "loop",
             reinsertions=result.reinsertions,
@@ -517,9 +531,45 @@ class Session:
             joint_offset=result.joint_offset,
             commands=len(result.commands),
             estimated_tip_error_mm=self.estimated_tip_error_mm,
+            **{**fields, "estimate_bound_mm": _finite(fields["estimate_bound_mm"])},
         )
         self._phase("intraop", "end")
         return result
+
+    @property
+    def outcome(self) -> str | None:
+        """How the procedure ended (``feedback.policy.OUTCOMES``): ``"aborted"`` after a safe
+        stop, else the loop's outcome; None before the loop ended."""
+        if self.aborted:
+            return "aborted"
+        return None if self.loop is None else self.loop.outcome
+
+    def outcome_fields(self) -> dict:
+        """``{"outcome", "verified", "measured_stages", "estimated_error_mm",
+        "estimate_bound_mm", "fired", "fire_refused"}`` (None where there is no loop)."""
+        loop = {} if self.loop is None else self.loop.outcome_fields()
+        return {
+            "outcome": self.outcome,
+            "verified": self.outcome == "at_target_verified",
+            "measured_stages": loop.get("measured_stages"),
+            "estimated_error_mm": _finite(loop.get("estimated_error_mm")),
+            "estimate_bound_mm": _finite(loop.get("estimate_bound_mm")),
+            "fired": self.fired,
+            "fire_refused": self.fire_refused,
+        }
+
+    def fire_refusal(self, fire: bool) -> str | None:
+        """Why the gun may not be fired now (None: it may, or it was not asked to): only a
+        loop that ended ``"at_target_verified"`` fires (issue 19)."""
+        if not fire or self.outcome == "at_target_verified":
+            return None
+        tol = self.settings.policy.verify_tolerance_mm
+        return (
+            f"fire refused: the loop's outcome is {self.outcome or 'none (no loop ran)'!r}, not "
+            "'at_target_verified' (the tip measured at the target in the first and the cross "
+            f"slice, its 95 % bound under {tol} mm); the gun holds. Image the needle and decide "
+            "by hand, or run the procedure again"
+        )
 
     @property
     def estimated_tip_error_mm(self) -> float | None:
@@ -531,14 +581,25 @@ class Session:
     # ------------------------------------------------------------------ post-operative
 
     def postop(self, fire: bool | None = None) -> None:
-        """Fire or hold (logged), retract J5 to the home stroke, J1-J4 home, release."""
+        """Fire or hold (logged), retract J5 to the home stroke, J1-J4 home, release. Asked to
+        fire on a loop that did not end ``"at_target_verified"``, it holds (``fire_refusal``:
+        the ``decision`` event and ``fire_refused`` say why)."""
         self._require_links("postop")
-        fire = self.settings.fire if fire is None else bool(fire)
+        requested = self.settings.fire if fire is None else bool(fire)
+        self.fire_refused = self.fire_refusal(requested)
+        fire = requested and self.fire_refused is None
         self._phase("postop", "start")
         robot = ControllerRobot(self.controller, self.log, "postop")
         try:
             position = robot.connect()
-            self.log.append("decision", decision="fire" if fire else "hold")
+            self.fired = fire
+            self.log.append(
+                "decision",
+                decision="fire" if fire else "hold",
+                requested="fire" if requested else "hold",
+                outcome=self.outcome,
+                reason=self.fire_refused,
+            )
             home = home_steps()
             back = position.copy()
             back[4] = min(int(position[4]), int(home[4]))
@@ -579,9 +640,10 @@ class Session:
 
     def summary(self) -> dict:
         """``{"estimated_tip_error_mm", "reinsertions", "phases", "log", "events",
-        "completed", "stopped"}``."""
+        "completed", "stopped"}`` and ``outcome_fields()``."""
         events = read_events(self.log.folder)
         return {
+            **self.outcome_fields(),
             "estimated_tip_error_mm": self.estimated_tip_error_mm,
             "reinsertions": None if self.loop is None else int(self.loop.reinsertions),
             "phases": phase_times(events),
@@ -695,6 +757,13 @@ def _block_signals():
 def _unblock_signals(mask) -> None:
     if mask is not None:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def _finite(value):
+    """``value`` as a float, None when it is None or not finite (JSON has no NaN)."""
+    if value is None or not np.isfinite(value):
+        return None
+    return float(value)
 
 
 def tip_error_to_target(tip_rbf_mm, plan: Plan) -> float:

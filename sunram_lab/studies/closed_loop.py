@@ -29,6 +29,14 @@ measure; the same for both loops
 of one seed), ``reinsertions``, ``seconds`` (simulated procedure time: the robot's 10 Hz moves
 and the frames' latency, so it does not depend on the machine) and ``compute_s`` (wall time, not
 part of the reproducible numbers).
+
+Never a claim without a measurement (issue 19): every row also carries the loop's ``outcome``
+(``feedback.policy.OUTCOMES``), ``verified``, ``measured_stages``, ``estimated_error_mm`` (the
+estimated tip's distance from the target) and ``estimate_bound_mm`` (its 95 % bound). The open
+loop measures nothing: its outcome is ``"unverified"``, ``verified`` False, no stage measured and
+no estimate (NaN). A procedure counts as a success (``summary``, ``paired_table``) only when it is
+verified *and* its true tip error is within the threshold; ``false_verified`` counts the
+verified ones whose true error is over 2 mm (issue 19's targets: none).
 """
 
 from __future__ import annotations
@@ -64,7 +72,12 @@ __all__ = [
     "summary",
     "paired_table",
     "share_below",
+    "FALSE_VERIFIED_MM",
 ]
+
+#: a verified procedure whose true tip error is larger than this is a false verification, mm
+#: (issue 19's targets table)
+FALSE_VERIFIED_MM = 2.0
 
 #: the robot error presets by name (``sunram-lab simulate --preset``)
 PRESETS = {
@@ -144,8 +157,11 @@ def run_procedure(
     Returns
     -------
     dict with ``seed, loop, lesion, final_tip_error_mm, target_error_mm, path_error_mm,
-    reinsertions, seconds, compute_s, drawn`` (``drawn``: the world's values this procedure
-    drew, ``world.spec.Drawn.to_dict``; and ``run`` with ``keep``).
+    reinsertions, seconds, compute_s, outcome, verified, measured_stages, estimated_error_mm,
+    estimate_bound_mm, drawn`` (``drawn``: the world's values this procedure drew,
+    ``world.spec.Drawn.to_dict``; and ``run`` with ``keep``). The open loop measures nothing:
+    ``outcome`` "unverified", ``verified`` False, ``measured_stages`` 0, the estimate's error
+    and bound NaN.
     """
     if loop not in LOOPS:
         raise ValueError(f"loop: expected one of {LOOPS}, got {loop!r}")
@@ -244,6 +260,7 @@ def run_procedure(
         "reinsertions": int(reinsertions),
         "seconds": float(seconds),
         "compute_s": time.perf_counter() - wall,
+        **(OPEN_LOOP_OUTCOME if result is None else result.outcome_fields()),
         "drawn": drawn.to_dict(),
     }
     if keep:
@@ -260,6 +277,16 @@ def run_procedure(
             "target_system_rbf_mm": target_sys,
         }
     return out
+
+
+#: the open loop's outcome: it measures nothing, so it claims nothing
+OPEN_LOOP_OUTCOME = {
+    "outcome": "unverified",
+    "verified": False,
+    "measured_stages": 0,
+    "estimated_error_mm": float("nan"),
+    "estimate_bound_mm": float("nan"),
+}
 
 
 def _task(args):
@@ -283,29 +310,57 @@ def run_procedures(
     return pd.DataFrame(rows)
 
 
-def share_below(errors_mm, threshold_mm: float) -> float:
-    """Share (0-1) of the errors below ``threshold_mm``."""
+def share_below(errors_mm, threshold_mm: float, verified=None) -> float:
+    """Share (0-1) of the errors below ``threshold_mm``; with ``verified`` (bools, one per
+    error) the share of procedures that are verified *and* below it (a success: an unverified
+    procedure never counts, whatever its true error)."""
     e = np.asarray(errors_mm, float)
-    return float(np.mean(e < threshold_mm)) if len(e) else float("nan")
+    below = e < threshold_mm
+    if verified is not None:
+        v = np.asarray(verified, bool)
+        if v.shape != e.shape:
+            raise ValueError(f"verified: expected {e.shape} flags, one per error, got {v.shape}")
+        below &= v
+    return float(np.mean(below)) if len(e) else float("nan")
+
+
+def _verified(table: pd.DataFrame) -> np.ndarray:
+    if "verified" not in table:
+        raise ValueError(
+            "the table has no 'verified' column (a table from before issue 19's outcomes): "
+            "run the procedures again with run_procedures"
+        )
+    return table["verified"].to_numpy(bool)
 
 
 def summary(table: pd.DataFrame, column: str = "final_tip_error_mm") -> dict:
-    """``{"median_mm", "p95_mm", "max_mm"}`` of a column of ``run_procedures``' table."""
+    """``{"median_mm", "p95_mm", "max_mm"}`` of a column of ``run_procedures``' table (all
+    procedures), with ``"verified_share"`` (0-1), ``"success_share"`` (verified and under
+    1.5 mm, 0-1) and ``"false_verified"`` (verified with a true tip error over
+    ``FALSE_VERIFIED_MM``, a count)."""
     e = table[column].to_numpy(float)
+    verified = _verified(table)
+    true_error = table["final_tip_error_mm"].to_numpy(float)
     return {
         "median_mm": float(np.median(e)),
         "p95_mm": float(np.percentile(e, 95)),
         "max_mm": float(np.max(e)),
+        "verified_share": float(np.mean(verified)) if len(verified) else float("nan"),
+        "success_share": share_below(true_error, 1.5, verified),
+        "false_verified": int(np.sum(verified & (true_error > FALSE_VERIFIED_MM))),
     }
 
 
 def paired_table(open_table: pd.DataFrame, closed_table: pd.DataFrame) -> pd.DataFrame:
     """Open and closed loop side by side: per loop the median, 95th percentile and largest
-    final tip error, the shares under 1.5 mm and 3 mm, the mean feed-forward path error and the
-    re-insertions per procedure (mean, max)."""
+    final tip error (all procedures), the verified share, the success shares under 1.5 mm and
+    3 mm (verified *and* under: ``share_below`` with ``verified``; the open loop, which
+    measures nothing, has none), the false verifications, the mean feed-forward path error and
+    the re-insertions per procedure (mean, max)."""
     rows = []
     for name, t in (("open", open_table), ("closed", closed_table)):
         s = summary(t)
+        verified = _verified(t)
         rows.append(
             {
                 "loop": name,
@@ -313,8 +368,10 @@ def paired_table(open_table: pd.DataFrame, closed_table: pd.DataFrame) -> pd.Dat
                 "median_mm": s["median_mm"],
                 "p95_mm": s["p95_mm"],
                 "max_mm": s["max_mm"],
-                "share_below_1.5mm": share_below(t["final_tip_error_mm"], 1.5),
-                "share_below_3mm": share_below(t["final_tip_error_mm"], 3.0),
+                "verified_share": s["verified_share"],
+                "share_below_1.5mm": share_below(t["final_tip_error_mm"], 1.5, verified),
+                "share_below_3mm": share_below(t["final_tip_error_mm"], 3.0, verified),
+                "false_verified": s["false_verified"],
                 "path_error_mm": float(t["path_error_mm"].mean()),
                 "reinsertions_mean": float(t["reinsertions"].mean()),
                 "reinsertions_max": int(t["reinsertions"].max()),
