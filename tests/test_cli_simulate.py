@@ -23,16 +23,40 @@ def test_simulate_json_same_for_one_and_two_workers(capsys):
         "path_error_mm",
         "reinsertions",
         "seconds",
+        "outcome",
+        "verified",
+        "measured_stages",
+        "estimated_error_mm",
+        "estimate_bound_mm",
         "drawn",
     }
+    # the open loop measures nothing: it claims nothing
+    assert {(p["outcome"], p["verified"], p["measured_stages"]) for p in one["procedures"]} == {
+        ("unverified", False, 0)
+    }
+    assert one["procedures"][0]["estimate_bound_mm"] is None
     assert one["world"]["name"] == "thesis"
-    assert set(one["summary"]) == {"median_mm", "p95_mm", "max_mm"}
+    assert set(one["summary"]) == {
+        "median_mm",
+        "p95_mm",
+        "max_mm",
+        "verified_share",
+        "success_share",
+        "false_verified",
+    }
+    assert one["summary"]["success_share"] == one["summary"]["verified_share"] == 0.0
 
 
 def test_simulate_closed_json_parses(capsys):
     out = _json(capsys, "--loop", "closed", "--workers", "2")
     assert len(out["procedures"]) == 2
     assert all(p["reinsertions"] >= 0 for p in out["procedures"])
+    for p in out["procedures"]:  # every outcome in the JSON, a verified one with its bound
+        assert p["outcome"] in ("at_target_verified", "unverified")
+        assert p["verified"] == (p["outcome"] == "at_target_verified")
+        assert p["measured_stages"] > 0
+        if p["verified"]:
+            assert p["estimate_bound_mm"] < 1.5
 
 
 def test_simulate_rejects_zero_procedures(capsys):

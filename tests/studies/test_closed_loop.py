@@ -67,13 +67,18 @@ def test_summary_and_shares():
             "path_error_mm": [8.0] * 4,
             "reinsertions": [0, 1, 1, 2],
             "seconds": [40.0] * 4,
+            "verified": [True, False, True, True],
         }
     )
     s = summary(t)
     assert s["median_mm"] == 1.5 and s["max_mm"] == 4.0
     assert share_below(t["final_tip_error_mm"], 1.5) == 0.5
+    # a success is verified and within: the unverified 1.0 mm procedure is none
+    assert s["verified_share"] == 0.75 and s["success_share"] == 0.25
+    assert s["false_verified"] == 1  # the verified 4.0 mm one
     table = paired_table(t, t)
-    assert np.isclose(table.loc["closed", "share_below_3mm"], 0.75)
+    assert np.isclose(table.loc["closed", "share_below_3mm"], 0.5)
+    assert np.isclose(table.loc["closed", "verified_share"], 0.75)
 
 
 def test_rejects_unknown_preset_and_loop():
@@ -95,7 +100,10 @@ def test_the_thesis_world_gives_todays_numbers():
     assert r["path_error_mm"] == pytest.approx(12.169786982228084, abs=1e-3)
     assert r["target_error_mm"] == pytest.approx(0.10907494215028851, abs=1e-3)
     assert (r["reinsertions"], r["lesion"]) == (1, 2)
-    assert r["seconds"] == pytest.approx(69.0803587606951, abs=0.01)
+    # issue 19: the same needle, verified after one more round of four still frames (its first
+    # round's 95 % bound was over 1.5 mm): 0.94 s later than the 69.0803587606951 s before
+    assert r["seconds"] == pytest.approx(70.01830302869882, abs=0.01)
+    assert r["outcome"] == "at_target_verified"
 
 
 def test_a_world_field_changes_the_procedure():
