@@ -491,7 +491,8 @@ def fig14_kalman_replay(mset, result, axes=None):
 
 def final_tip_error_distribution(open_table, closed_table, ax=None, thresholds_mm=(1.5, 3.0)):
     """The final tip error of seeded procedures, open loop against closed (beyond the thesis):
-    empirical distribution functions with the 1.5 mm and 3 mm marks.
+    empirical distribution functions with the 1.5 mm and 3 mm marks; the legend counts the
+    verified procedures (issue 19: an unverified one is no success, whatever its error).
 
     ``open_table`` and ``closed_table`` are ``studies.closed_loop.run_procedures`` tables.
     """
@@ -504,12 +505,13 @@ def final_tip_error_distribution(open_table, closed_table, ax=None, thresholds_m
         (closed_table, "closed loop", "tab:blue"),
     ):
         e = np.sort(table["final_tip_error_mm"].to_numpy(float))
+        verified = int(table["verified"].sum()) if "verified" in table else 0
         ax.step(
             e,
             np.arange(1, len(e) + 1) / len(e),
             where="post",
             color=color,
-            label=f"{label}, n = {len(e)}",
+            label=f"{label}, n = {len(e)}, {verified} verified",
         )
     for t in thresholds_mm:
         ax.axvline(t, color="grey", ls=":", lw=1)

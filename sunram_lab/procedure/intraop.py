@@ -35,8 +35,11 @@ The procedure (thesis II-D.3 and II-F):
    the slice's own position). Frames arrive late and some never arrive: a frame is used only if
    it was **acquired after the robot acknowledged its last command**, is at the requested
    plane, and is not older than ``max_frame_age_s`` when it is used; otherwise it is discarded
-   and the next one requested (up to ``max_frame_attempts``). When the slice shows no needle
-   the cross slice (below) is tried; without a usable frame the stage goes on with the
+   and the next one requested (up to ``max_frame_attempts``). The plane the scanner reports is
+   compared with the one asked for within ``plane_tolerance_mm`` and ``plane_tolerance_deg``
+   and then used as reported (the segmented points go to RBF through it); beyond them the
+   frame is a plane mismatch, counted in ``LoopStage.plane_mismatch``. When the slice shows no
+   needle the cross slice (below) is tried; without a usable frame the stage goes on with the
    prediction alone (eq. 28-29 without the update).
 4. The segmented tip and base go through the calibration to RBF, into the filter
    (``NeedleTracker`` with gating): the first stage of an insertion in ``"reorientation"`` mode
@@ -72,12 +75,18 @@ The procedure (thesis II-D.3 and II-F):
    one the last insertion saw at this stage (the first insertion: from the planned line) by
    more than ``early_reinsert_tolerance_mm`` (first insertion ``first_insertion_abort_mm``) ->
    retract and re-insert now (the target-depth offset predicted from this stage's change). At
-   the target depth: the estimated tip within ``target_tolerance_mm`` of the target -> stop;
-   else if the bounded in-tissue corrections left (``max_final_adjustments``) cannot bring
-   the tip within ``reinsert_tolerance_mm`` across the needle (predicted through the tip's
-   Jacobian) and re-insertions are left (``max_reinsertions``) -> retract J5
-   ``retract_clearance_mm`` behind the entry (outside the breast), re-aim (5, 6), re-insert;
-   else one in-tissue correction.
+   the target depth, **never a claim without a measurement** (``feedback.policy.decide`` on
+   the pose's ``Evidence``): the tip found in the first *and* the cross slice, its 95 % bound
+   on the distance to the target (``tip_bound_mm``, from the filter's P) under
+   ``verify_tolerance_mm`` and the estimate within ``target_tolerance_mm`` -> stop, outcome
+   ``"at_target_verified"``; the needle not found, or not well enough -> re-image the still
+   needle (``max_reimages`` rounds), widen the search (slices shifted by
+   ``widen_offsets_mm``) when a slice has not found it, and then hold (outcome
+   ``"unverified"``); else if the bounded in-tissue corrections left
+   (``max_final_adjustments``) cannot bring the tip within ``reinsert_tolerance_mm`` across
+   the needle (predicted through the tip's Jacobian) and re-insertions are left
+   (``max_reinsertions``) -> retract J5 ``retract_clearance_mm`` behind the entry (outside
+   the breast), re-aim (5, 6), re-insert; else one in-tissue correction.
 8. **In-tissue correction at the target** (``in_tissue_correction``): the integer change of
    J1-J4, **each joint within the in-tissue bound** ``correction_bound_rad(depth)`` (J3 one-
    sided), and of J5 (within ``max_final_adjustment_mm``) that brings the estimated tip
