@@ -128,7 +128,8 @@ class LoopPolicy:
         target depth, and a re-aim that turns the needle changes the offset 10-20 mm into
         tissue by several millimetres (at 3 mm, 6 of the first 20 thesis-preset procedures
         re-inserted a second time for that alone, and ended no better).
-    target_tolerance_mm : the estimated tip this close to the target ends the loop, mm.
+    target_tolerance_mm : the estimated tip this close to the target ends the loop, mm, once it
+        is verified (``verify_tolerance_mm``); a prediction alone never ends it.
     max_reinsertions : re-insertions allowed per procedure.
     max_final_adjustments : in-tissue corrections (J1-J5) at the target depth per insertion.
     max_final_adjustment_mm : largest J5 change of one such correction, mm.
