@@ -48,7 +48,8 @@ def test_fire_is_refused_when_the_loop_could_not_verify_the_tip(
     assert all("plane_mismatch" in e for e in estimates)
 
 
-def _Loop(outcome):  # noqa: N802 - a loop record with nothing but its outcome
+def _loop(outcome):
+    """A loop record with nothing but its outcome."""
     return LoopResult([], [], 0, np.zeros(6), np.zeros(5), [], 0.0, outcome)
 
 
@@ -57,9 +58,9 @@ def test_fire_refusal_follows_the_outcome_and_a_safe_stop_is_aborted(tmp_path):
         s = Session(None, None, None, log)
         assert s.outcome is None and "no loop ran" in s.fire_refusal(True)
         assert s.fire_refusal(False) is None  # asked to hold: nothing to refuse
-        s.loop = _Loop("unverified")
+        s.loop = _loop("unverified")
         assert "'unverified'" in s.fire_refusal(True)
-        s.loop = _Loop("at_target_verified")
+        s.loop = _loop("at_target_verified")
         assert s.fire_refusal(True) is None and s.outcome_fields()["verified"] is True
         s._safe_stop(None, DeviceFault("scanner", "stalled", "drill: no frames"), "intraop")
         assert s.outcome == "aborted" and "'aborted'" in s.fire_refusal(True)
