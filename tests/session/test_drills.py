@@ -202,7 +202,9 @@ def test_one_corrupted_image_message_is_discarded_and_the_procedure_ends_at_the_
     # is pinned deterministically by the in-process tests (tests/studies/test_closed_loop.py)
     assert np.isfinite(session.estimated_tip_error_mm)
     assert any(st.measured for st in loop.stages)
-    assert loop.stages[-1].decision in ("stop", "adjust")  # at the target, or corrections spent
+    # at the target: verified ("stop"), or holding unverified once its looks and corrections
+    # are spent (issue 19: a spent correction no longer ends on "adjust")
+    assert loop.stages[-1].decision in ("stop", "hold")
     assert tip_error_mm < 2.0, tip_error_mm
     np.testing.assert_array_equal(lab.controller.position_steps, home_steps())
     assert lab.accessi.control is None and not lab.accessi.sessions
