@@ -791,7 +791,12 @@ def tip_bound_mm(estimate, P, target_tip) -> float:
     ``e`` linearises the distance, which fails exactly where verification is decided, near
     the target: at ``e = 0`` with an isotropic P the distance is σ·χ₃, and 1.96 σ covers only
     72 % of it (2.80 σ covers 95 %). Away from the target it is conservative, where nothing is
-    verified anyway."""
+    verified anyway.
+
+    The loop takes ``P`` from its ``NeedleTracker`` (which fused the same frames as the still
+    estimate). Until the filter measures per slice (issue 19.2), that P takes a slice's
+    across coordinate as measured; the verification therefore also asks for the cross slice,
+    which does measure it (``Evidence.verified``)."""
     e = np.asarray(target_tip, float) - np.asarray(estimate, float)[:3]
     P_tip = np.asarray(P, float)[:3, :3]
     lam = float(np.max(np.linalg.eigvalsh(0.5 * (P_tip + P_tip.T))))
