@@ -148,6 +148,7 @@ def _result(log: EventLog, session: Session | None, status: str, message: str | 
         "events": len(events),
         "status": status,
         "message": message,
+        **({} if session is None else session.outcome_fields()),  # issue 19: outcome, fire
     }
 
 
@@ -164,6 +165,9 @@ def _print(out: dict, as_json: bool) -> None:
         )
     if out.get("world"):
         print(f"world {out['world']['name']}")
+    if out.get("outcome") is not None:
+        refused = out.get("fire_refused")
+        print(f"outcome {out['outcome']}" + (f"; {refused}" if refused else ""))
     phases = out["phases"]
     total = sum(phases.values())
     for name, seconds in phases.items():
