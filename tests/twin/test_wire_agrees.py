@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sunram_lab.feedback.policy import LOOP_KALMAN
+from sunram_lab.feedback.policy import LOOP_KALMAN, LoopPolicy
 from sunram_lab.procedure import ports
 from sunram_lab.procedure.intraop import run_loop
 from sunram_lab.session.lab import open_devices
@@ -98,7 +98,15 @@ def test_one_procedure_through_the_in_process_and_the_wire_twin_agrees(tmp_path)
         world=WORLD,
         frame_noise="state",
     )
-    settings = SessionSettings(matrix=(MATRIX, MATRIX), fov_mm=(FOV_MM, FOV_MM))
+    # the wall clock's own rules (a frame's staleness bound, the adapter's stall bound) are the
+    # wire's alone: on a loaded machine they would discard a frame the in-process twin uses;
+    # they are drilled elsewhere (tests/session/test_drills.py), here they are set out of reach
+    settings = SessionSettings(
+        matrix=(MATRIX, MATRIX),
+        fov_mm=(FOV_MM, FOV_MM),
+        policy=LoopPolicy(max_frame_age_s=60.0),
+        frame_timeout_s=10.0,
+    )
     scan = twin_calibration_scan(tmp_path / "scan", SEED)
     target = twin_lesion_pcs_mm(SEED, WORLD)
 
