@@ -1,0 +1,214 @@
+"""The closed loop across worlds (issues 18-19): the same procedures in the ``thesis``, ``lab``
+and ``harsh`` worlds, open and closed, against issue 19's targets; and what each part of the loop
+contributes (one ``LoopPolicy`` field changed at a time).
+
+The seeds are stated and split: the loop was tuned on seeds below 2000 (the tests pin seeds
+0-19 of the thesis world; the loop's engineers tuned on 1000-1019); the numbers reported here
+come from ``REPORT_SEED`` on (5000, 5001, ...), which no one tuned on.
+
+A *success* is a procedure that is verified at the target (``outcome ==
+"at_target_verified"``) *and* whose true tip is within 1.5 mm of the lesion where the lesion is
+at that moment; an unverified procedure never counts (``closed_loop.summary``). A *false
+verification* is a verified procedure whose true tip is more than 2 mm off: the one number that
+must be zero in every world.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+
+from ..report import Comparison
+from .closed_loop import ProcedureSettings, run_procedures, summary
+
+__all__ = [
+    "REPORT_SEED",
+    "WORLDS",
+    "TARGETS",
+    "ABLATIONS",
+    "AcrossWorldsSettings",
+    "run_worlds",
+    "world_table",
+    "against_targets",
+    "run_ablation",
+    "ablation_table",
+    "world_comparisons",
+]
+
+#: the first seed of the reported procedures (the loop was tuned below 2000)
+REPORT_SEED = 5000
+WORLDS = ("thesis", "lab", "harsh")
+
+#: issue 19's targets per world: the closed loop's median and 95th percentile of the true tip
+#: error (mm), the verified share (0-1) and the false verifications (a count); None: report only
+TARGETS = {
+    "thesis": {"median_mm": 0.6, "p95_mm": 1.2, "verified_share": 0.99, "false_verified": 0},
+    "lab": {"median_mm": 1.0, "p95_mm": 2.0, "verified_share": 0.95, "false_verified": 0},
+    "harsh": {"median_mm": None, "p95_mm": None, "verified_share": None, "false_verified": 0},
+}
+
+#: the loop with one part taken out at a time (``LoopPolicy`` fields)
+ABLATIONS = {
+    "as built": {},
+    "no one-sided approach": {"approach_overshoot_steps": 0},
+    "slice nearest sagittal": {"plane_orientation": "scanner"},
+    "no in-tissue corrections": {"max_final_adjustments": 0},
+    "no cross slice": {"cross_plane": False},
+    "one frame at the target": {"final_frames": 1},
+    "early re-insertion at 3 mm": {"early_reinsert_tolerance_mm": 3.0},
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class AcrossWorldsSettings:
+    """The experiment's settings.
+
+    Attributes
+    ----------
+    worlds : world names or ``World`` objects.
+    procedures : procedures per world and loop (seeds ``first_seed`` on).
+    first_seed : the first reported seed (``REPORT_SEED``: not tuned on).
+    ablation_procedures : procedures per ablated loop (thesis world, the same seeds).
+    procedure : the rest of each procedure's settings (its ``world`` is replaced per world).
+    """
+
+    worlds: tuple = WORLDS
+    procedures: int = 200
+    first_seed: int = REPORT_SEED
+    ablation_procedures: int = 20
+    procedure: ProcedureSettings = ProcedureSettings()
+
+    @property
+    def seeds(self) -> range:
+        return range(self.first_seed, self.first_seed + self.procedures)
+
+
+def _name(world) -> str:
+    return world if isinstance(world, str) else world.name
+
+
+def run_worlds(
+    settings: AcrossWorldsSettings = AcrossWorldsSettings(),  # noqa: B008 (frozen)
+    loops=("open", "closed"),
+    executor=None,
+) -> pd.DataFrame:
+    """Every world and loop over ``settings.seeds``: ``run_procedures``' rows with a ``world``
+    column (the same seeds in every world and loop)."""
+    tables = []
+    for world in settings.worlds:
+        ps = dataclasses.replace(settings.procedure, world=world)
+        for loop in loops:
+            t = run_procedures(settings.seeds, loop, ps, executor=executor)
+            tables.append(t.assign(world=_name(world)))
+    return pd.concat(tables, ignore_index=True)
+
+
+def world_table(table: pd.DataFrame) -> pd.DataFrame:
+    """Per world and loop: procedures, distinct lesions, median / p95 / largest true tip error,
+    verified share, success share (verified and under 1.5 mm), false verifications, re-insertions
+    per procedure; the lesion's movement (mean, mm) where the world moves it."""
+    rows = []
+    for (world, loop), t in table.groupby(["world", "loop"], sort=False):
+        s = summary(t)
+        row = {
+            "world": world,
+            "loop": loop,
+            "procedures": len(t),
+            "lesions": int(t["lesion"].nunique()),
+            "median_mm": s["median_mm"],
+            "p95_mm": s["p95_mm"],
+            "max_mm": s["max_mm"],
+            "verified_share": s["verified_share"],
+            "success_share": s["success_share"],
+            "false_verified": s["false_verified"],
+            "reinsertions_mean": float(t["reinsertions"].mean()),
+        }
+        if "lesion_moved_mm" in t:
+            row["lesion_moved_mm"] = float(np.nanmean(t["lesion_moved_mm"].to_numpy(float)))
+        rows.append(row)
+    return pd.DataFrame(rows).set_index(["world", "loop"])
+
+
+def against_targets(worlds: pd.DataFrame) -> pd.DataFrame:
+    """Issue 19's targets beside the closed loop's numbers (``world_table``), one row per world
+    and target: ``target``, ``measured``, ``met`` (None where the target is report-only)."""
+    upper = ("median_mm", "p95_mm", "false_verified")
+    rows = []
+    for world, targets in TARGETS.items():
+        if (world, "closed") not in worlds.index:
+            continue
+        got = worlds.loc[(world, "closed")]
+        for key, target in targets.items():
+            measured = float(got[key])
+            if target is None:
+                met = None
+            else:
+                met = bool(measured <= target if key in upper else measured >= target)
+            rows.append(
+                {"world": world, "quantity": key, "target": target, "measured": measured, "met": met}
+            )
+    return pd.DataFrame(rows)
+
+
+def run_ablation(
+    settings: AcrossWorldsSettings = AcrossWorldsSettings(),  # noqa: B008 (frozen)
+    variants: dict = ABLATIONS,  # noqa: B006 (read only)
+    world="thesis",
+    executor=None,
+) -> pd.DataFrame:
+    """The closed loop with each variant's ``LoopPolicy`` fields, on the first
+    ``ablation_procedures`` reported seeds of ``world``: rows with a ``variant`` column."""
+    seeds = range(settings.first_seed, settings.first_seed + settings.ablation_procedures)
+    tables = []
+    for name, change in variants.items():
+        policy = dataclasses.replace(settings.procedure.policy, **change)
+        ps = dataclasses.replace(settings.procedure, world=world, policy=policy)
+        tables.append(run_procedures(seeds, "closed", ps, executor=executor).assign(variant=name))
+    return pd.concat(tables, ignore_index=True)
+
+
+def ablation_table(table: pd.DataFrame) -> pd.DataFrame:
+    """Per variant: successes (verified and under 1.5 mm) of the procedures, median and largest
+    true tip error, verified share, false verifications, re-insertions per procedure."""
+    rows = []
+    for name, t in table.groupby("variant", sort=False):
+        s = summary(t)
+        rows.append(
+            {
+                "variant": name,
+                "successes": f"{round(s['success_share'] * len(t))} of {len(t)}",
+                "median_mm": s["median_mm"],
+                "max_mm": s["max_mm"],
+                "verified_share": s["verified_share"],
+                "false_verified": s["false_verified"],
+                "reinsertions_mean": float(t["reinsertions"].mean()),
+            }
+        )
+    return pd.DataFrame(rows).set_index("variant")
+
+
+def world_comparisons(worlds: pd.DataFrame) -> list:
+    """The closed and open loop's numbers per world (beyond the thesis: it does not close the
+    loop), each with issue 19's target in its reason where there is one."""
+    out = []
+    for (world, loop), row in worlds.iterrows():
+        targets = TARGETS.get(world, {}) if loop == "closed" else {}
+
+        def reason(key, unit="", scale=1.0, _t=targets):
+            t = _t.get(key)
+            return "" if t is None else f"issue 19's target: {'≤' if key != 'verified_share' else '≥'} {scale * t:g}{unit}"
+
+        out += [
+            Comparison(f"{world}, {loop} loop: median true tip error", None, row["median_mm"],
+                       "mm", "IV-F", reason=reason("median_mm", " mm")),
+            Comparison(f"{world}, {loop} loop: 95th percentile", None, row["p95_mm"], "mm",
+                       "IV-F", reason=reason("p95_mm", " mm")),
+            Comparison(f"{world}, {loop} loop: verified", None, 100 * row["verified_share"], "%",
+                       "issue 19", reason=reason("verified_share", " %", 100.0)),
+            Comparison(f"{world}, {loop} loop: false verifications", None,
+                       row["false_verified"], "procedures", "issue 19",
+                       reason=reason("false_verified")),
+        ]  # fmt: skip
+    return out

@@ -1,0 +1,70 @@
+"""The loop across worlds: tables and targets from procedure rows (issues 18-19)."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sunram_lab.report import Report
+from sunram_lab.studies.across_worlds import (
+    REPORT_SEED,
+    AcrossWorldsSettings,
+    ablation_table,
+    against_targets,
+    world_comparisons,
+    world_table,
+)
+
+
+def rows(world, loop, errors, verified, lesions=None):
+    n = len(errors)
+    return pd.DataFrame(
+        {
+            "world": world,
+            "loop": loop,
+            "seed": range(n),
+            "lesion": lesions if lesions is not None else [i % 3 for i in range(n)],
+            "final_tip_error_mm": errors,
+            "verified": verified,
+            "reinsertions": 1,
+        }
+    )
+
+
+def test_an_unverified_procedure_is_never_a_success_and_a_wrong_claim_is_counted():
+    t = pd.concat(
+        [
+            rows("thesis", "closed", [0.3, 0.4, 0.5, 2.5], [True, True, False, True]),
+            rows("thesis", "open", [9.0, 12.0, 15.0, 20.0], [False] * 4),
+        ]
+    )
+    w = world_table(t)
+    closed = w.loc[("thesis", "closed")]
+    assert closed["success_share"] == pytest.approx(0.5)  # 0.5 mm unverified does not count
+    assert closed["false_verified"] == 1  # verified at 2.5 mm
+    assert w.loc[("thesis", "open"), "verified_share"] == 0.0
+    met = against_targets(w).set_index("quantity")["met"]
+    assert not met["false_verified"] and not met["verified_share"]
+
+
+def test_targets_met_on_a_good_world_and_report_only_on_harsh():
+    good = rows("thesis", "closed", np.full(100, 0.3), np.ones(100, bool))
+    harsh = rows("harsh", "closed", np.full(10, 8.0), np.zeros(10, bool))
+    checks = against_targets(world_table(pd.concat([good, harsh])))
+    assert checks[checks.world == "thesis"]["met"].all()
+    h = checks[checks.world == "harsh"].set_index("quantity")
+    assert h.loc["median_mm", "met"] is None and bool(h.loc["false_verified", "met"])
+
+
+def test_the_comparisons_record_and_the_ablation_counts(tmp_path, monkeypatch):
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    t = rows("lab", "closed", [0.8, 1.6], [True, True])
+    report = Report("00_test")
+    report.record(world_comparisons(world_table(t)))
+    assert len(report.comparisons()) == 4
+    ab = ablation_table(t.assign(variant="as built"))
+    assert ab.loc["as built", "successes"] == "1 of 2"
+
+
+def test_the_reported_seeds_are_the_untuned_ones():
+    s = AcrossWorldsSettings(procedures=3)
+    assert list(s.seeds) == [REPORT_SEED, REPORT_SEED + 1, REPORT_SEED + 2] and REPORT_SEED >= 2000
