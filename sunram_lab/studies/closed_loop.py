@@ -184,6 +184,7 @@ def run_procedure(
         model=model,
     )
     path, discrete, entry = p.path, p.discrete, p.entry
+    tissue = drawn.tissue(scene, seed, (p.entry_rbf_mm, p.target_rbf_mm))  # None: today's twin
 
     # the feed-forward run (open loop) from home: its path error is II-G.5's measure
     home = model.steps_from_q(model.home_q)
@@ -199,7 +200,8 @@ def run_procedure(
         reinsertions = 0
     else:
         clock = SimClock()
-        robot = SimulatedRobot(scene, errors, draw, clock, model, stepper_hz=settings.stepper_hz)
+        robot = SimulatedRobot(scene, errors, draw, clock, model, stepper_hz=settings.stepper_hz,
+                               tissue=tissue)
         drop = settings.drop_rate if settings.world is None else drawn.drop_rate
         drop = drop if frame_drop is None else frame_drop
         scanner = SimulatedScanner(
@@ -234,11 +236,16 @@ def run_procedure(
         seconds = clock()
         reinsertions = result.reinsertions
     tip_true = needle.tip_rbf_mm
+    lesion_rbf = truth.lesions_rbf_mm[lesion]
+    if tissue is not None:  # world.tissue: the lesion where it is at that moment
+        moved = (tissue.lesion_centres(scene, needle) if loop == "open"
+                 else tissue.lesions_at(robot, clock(), needle))
+        lesion_rbf = lesion_rbf + moved[lesion] - scene.lesions.centres_rbf_mm[lesion]
     out = {
         "seed": int(seed),
         "loop": loop,
         "lesion": lesion,
-        "final_tip_error_mm": tip_error_mm(tip_true, truth.lesions_rbf_mm[lesion]),
+        "final_tip_error_mm": tip_error_mm(tip_true, lesion_rbf),
         "target_error_mm": tip_error_mm(frames.apply(to_system, tip_true), target_sys),
         "path_error_mm": path_error,
         "reinsertions": int(reinsertions),
@@ -258,6 +265,7 @@ def run_procedure(
             "truth": truth,
             "rbf_from_pcs_system": t_sys,
             "target_system_rbf_mm": target_sys,
+            "tissue": tissue,
         }
     return out
 

@@ -63,6 +63,8 @@ class SimulatedRobot:
     model : the robot.
     start_steps : (5,) int where the robot starts (default: home).
     stepper_hz : set-point ticks per second (II-D.3: 10 Hz).
+    tissue : ``world.tissue.Tissue`` (bending in tissue, the lesion's motion, tracks, bubbles);
+        None: a rigid needle in a still phantom.
     """
 
     def __init__(
@@ -74,7 +76,9 @@ class SimulatedRobot:
         model: RobotModel = SUNRAM7,
         start_steps=None,
         stepper_hz: float = 10.0,
+        tissue=None,
     ):
+        self.tissue = tissue
         self.scene, self.errors, self.draw, self.clock, self.model = (
             scene,
             errors,
@@ -148,6 +152,8 @@ class SimulatedRobot:
         if e.deflection_per_insertion is not None or e.deflection_azimuth_sd_deg > 0:
             i = int(np.searchsorted(self._times, t_s, side="right")) - 1
             k = int(self._insertion[max(i, 0)])
+        if self.tissue is not None:  # world.tissue: the shaft bends under in-tissue moves
+            return self.tissue.needle_at(self, t_s, _needle(self, q, k))
         return _needle(self, q, k)
 
 
@@ -258,8 +264,11 @@ class SimulatedScanner:
 
     def _render(self, frame: SimFrame) -> np.ndarray:
         self.rendered += 1
+        scene, air, tissue = self.scene, None, getattr(self.robot, "tissue", None)
+        if tissue is not None:  # world.tissue: the lesion where it is then, bubbles, tracks
+            scene, air = tissue.frame_world(self.robot, frame.acquired_s, frame.needle)
         out = render_frame(
-            self.scene,
+            scene,
             frame.plane if frame.acquired_plane is None else frame.acquired_plane,
             self.t_true,
             frame.needle,
@@ -268,6 +277,7 @@ class SimulatedScanner:
             acquired_s=frame.acquired_s,
             delivered_s=frame.delivered_s,
             with_truth=False,
+            air=air,
         )
         return out.pixels
 

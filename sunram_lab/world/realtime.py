@@ -133,6 +133,8 @@ class NeedleArtefact:
     bloom_offset_mm : (along, across) the bloom's centre from the physical tip, mm: along the
         tip's direction, and across it towards the scanner's +z (B0; PCS x when the needle
         runs along B0). World fields ``imaging.bloom_offset_along_mm`` / ``_across_mm``.
+    b0_dependent : the void's radius and the bloom's scale with the sine of the needle's angle
+        to B0 (``world.artefacts.b0_scaled``; world field ``imaging.artefact_width_b0_dependent``).
     """
 
     void_radius_mm: float = 1.5
@@ -141,6 +143,7 @@ class NeedleArtefact:
     offset_mm: tuple = (0.0, 0.0)
     contrast: float = 1.0
     bloom_offset_mm: tuple = (0.0, 0.0)
+    b0_dependent: bool = False
 
     def __post_init__(self):
         if not 0.0 <= self.contrast <= 1.0:
@@ -353,6 +356,7 @@ def render_frame(
     acquired_s: float = 0.0,
     delivered_s: float | None = None,
     with_truth: bool = True,
+    air=None,
 ) -> RealtimeFrame:
     """A real-time frame of ``scene`` at ``plane`` with the needle's artefact and noise.
 
@@ -368,6 +372,7 @@ def render_frame(
     acquired_s, delivered_s : timestamps (``render_frames`` draws them from the sequence);
         ``delivered_s`` defaults to acquisition + the mean latency.
     with_truth : also compute the ``FrameTruth`` (tissue entry by ray sampling, ~1 ms).
+    air : ``world.artefacts.Air`` (bubbles, old tracks) darkening the tissue, or None.
 
     Returns
     -------
@@ -378,6 +383,8 @@ def render_frame(
     tissue = intensity_rbf(scene, _pixel_grid(t @ plane.pcs_from_ics, plane, (0, 0), (rows, cols)))
     if settings.psf_sigma_px > 0:
         tissue = cv2.GaussianBlur(tissue, (0, 0), settings.psf_sigma_px)
+    if air:  # world.artefacts: bubbles and the tracks of earlier insertions
+        tissue = air.darken(tissue, plane, t)
     signal = tissue
     if needle is not None:
         art = settings.artefact
@@ -385,6 +392,10 @@ def render_frame(
         needle_pcs = frames.apply(pcs_from_rbf, needle.points_rbf_mm)
         shift = art.offset_mm[0] * plane.read + art.offset_mm[1] * plane.phase
         needle_pcs = needle_pcs + shift
+        if art.b0_dependent:  # world.artefacts: the void and bloom scale with sin(angle to B0)
+            from .artefacts import b0_scaled
+
+            art = b0_scaled(art, needle_pcs)
         # only pixels near the needle's projection can be touched: a bounding box in pixels
         rc, _ = plane.pixel_from_pcs(needle_pcs)
         reach = max(art.void_radius_mm, art.bloom_radius_mm + np.hypot(*art.bloom_offset_mm))

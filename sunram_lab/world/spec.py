@@ -9,9 +9,12 @@ the field says so (``World.draw(rng) -> Drawn`` makes the per-procedure draws an
 rest as ranges for the physics to draw; ``Drawn.to_dict()`` is the JSON echo).
 
 ``World.preset("thesis")`` is today's twin exactly (``RobotErrorModel.thesis()``, the default
-``RealtimeSettings``, the 10 % frame drop, the default scene): every pinned number keeps its
-value. ``"ideal"`` is the thesis world with a perfect robot (the old ``--preset ideal``);
-``"lab"`` and ``"harsh"`` use only the fields the twin models, at plausible and at edge ranges.
+``RealtimeSettings``, the 10 % frame drop, the default scene, a rigid needle, a still lesion, no
+air): every pinned number keeps its value. ``"ideal"`` is the thesis world with a perfect robot
+(the old ``--preset ideal``); ``"lab"`` and ``"harsh"`` set every field, at plausible and at edge
+ranges (each field's ``presets`` say where a value comes from). The tissue fields and the
+bubbles reach the twin through ``Drawn.tissue`` (``world.tissue``, ``world.artefacts``), the
+B0-dependent artefact through ``Drawn.realtime_settings``.
 
 Fields whose physics the twin does not have yet (``FIELDS[...]["modelled"]`` False) are
 accepted by the spec, but a twin built from a world where any of them is not neutral is
@@ -185,39 +188,56 @@ class RobotWorld:
 
 @dataclasses.dataclass(frozen=True)
 class TissueWorld:
-    """The needle-tissue interaction (none of it is modelled yet: only neutral values run)."""
+    """The needle-tissue interaction (``world.tissue``: bending, the lesion's motion, tracks)."""
 
     tip_response_in_tissue: object = _f(
         1.0,
         "fraction of an in-tissue J1-J4 change that moves the tip (the rest bends the shaft); "
-        "1 is a rigid pivot",
+        "1 is a rigid pivot. The tip goes r times the rigid pivot's way from where the needle "
+        "went in; the shaft in tissue curves (offset ∝ depth²), so the frames show a curve "
+        "(world.tissue)",
         "1",
         _UNIT,
-        modelled=False,
+        presets=_sources(
+            (0.5, 0.9), "thesis IV-F: in-tissue adjustments 'led to significant bending'; "
+            "the share is a guess",
+            (0.2, 0.6), "guess: most of an in-tissue move goes into bending",
+        ),
     )
     target_push_mm_per_10mm: object = _f(
         0.0,
         "the lesion is pushed along the needle while the tip is within 15 mm of it, this many "
-        "mm per 10 mm of advance (recovers on retraction)",
+        "mm per 10 mm of advance (recovers on retraction; world.tissue)",
         "mm/10 mm",
         _NONNEG,
-        modelled=False,
+        presets=_sources(
+            (0.5, 1.5), "issue 18: a lesion that moves 1-3 mm (0.75-2.25 mm pushed by the time "
+            "the tip is level with it); thesis IV: lesion movement by deformation",
+            (1.5, 3.0), "guess: 2.25-4.5 mm at the lesion (REFERENCES.md: targets move)",
+        ),
     )
     target_lateral_shift_mm: object = _f(
         0.0,
         "the lesion moves across the needle by up to this much during an insertion "
-        "(direction per insertion; recovers on retraction)",
+        "(direction per insertion; recovers on retraction; world.tissue)",
         "mm",
         _NONNEG,
-        modelled=False,
+        presets=_sources(
+            (0.5, 1.5), "issue 18: a lesion that moves 1-3 mm (with the push); guess",
+            (1.5, 3.0), "guess (REFERENCES.md: deformation-aware steering reached 2.3 mm)",
+        ),
     )
     track_after_retraction: bool = _f(
         False,
-        "true: an insertion leaves an air-filled track, dark in every later frame through it",
+        "true: an insertion leaves an air-filled track, dark in every later frame through it "
+        "(the needle's radius, along its path at its deepest; world.tissue)",
         "-",
         None,
         kind="bool",
-        modelled=False,
+        presets=_sources(
+            True, "REFERENCES.md: tracks of earlier insertions show dark in gel phantoms",
+            True, "REFERENCES.md",
+        ),
     )
 
 
@@ -289,19 +309,29 @@ class ImagingWorld:
     )
     artefact_width_b0_dependent: bool = _f(
         False,
-        "true: the void's width and the bloom scale with the sine of the needle's angle to B0",
+        "true: the void's width and the bloom scale with the sine of the needle's angle to B0 "
+        "(the scanner's z; today's sizes at right angles, the void never below the needle's "
+        "Ø 2.1 mm; world.artefacts)",
         "-",
         None,
         kind="bool",
-        modelled=False,
+        presets=_sources(
+            True, "REFERENCES.md: width and bloom grow with the angle between needle and B0",
+            True, "REFERENCES.md",
+        ),
     )
     bubbles_per_frame: object = _f(
         0,
-        "dark round air bubbles in the phantom (1-4 mm, fixed in the phantom)",
+        "dark round air bubbles in the phantom (1-4 mm, fixed in the phantom, drawn once per "
+        "procedure): half on the planned needle path, so a frame through the needle cuts "
+        "about this many, the rest within 15 mm of it (world.artefacts)",
         "count",
         _NONNEG,
         kind="count",
-        modelled=False,
+        presets=_sources(
+            (0, 2), "REFERENCES.md: air bubbles show dark in gel phantoms; the count is a guess",
+            (3, 6), "guess",
+        ),
     )
     reported_plane_decimals: object = _f(
         None,
@@ -700,6 +730,8 @@ class Drawn:
             changes["contrast"] = im.needle_contrast
         if (im.bloom_offset_along_mm, im.bloom_offset_across_mm) != (0.0, 0.0):
             changes["bloom_offset_mm"] = (im.bloom_offset_along_mm, im.bloom_offset_across_mm)
+        if im.artefact_width_b0_dependent:
+            changes["b0_dependent"] = True
         seq = base.sequence
         if (seq.latency_min_s, seq.latency_max_s) != lat:
             seq = RealtimeSequence(seq.frame_interval_s, lat[0], lat[1])
@@ -709,6 +741,14 @@ class Drawn:
             return base
         assert isinstance(artefact, NeedleArtefact)
         return dataclasses.replace(base, snr=snr, artefact=artefact, sequence=seq)
+
+    def tissue(self, scene, seed, path_rbf=None):
+        """The ``world.tissue.Tissue`` of this draw (bending, the lesion's motion, tracks and
+        the bubbles, drawn from ``seed`` about the planned ``path_rbf`` = (entry, target) RBF),
+        or None in a world where all of it is neutral (today's twin)."""
+        from .tissue import tissue_from_world
+
+        return tissue_from_world(self.world, scene, seed, path_rbf)
 
     @property
     def drop_rate(self) -> float:

@@ -124,18 +124,29 @@ def test_numbers_draw_nothing_ranges_draw_within_bounds_from_the_seed():
     json.dumps(a.to_dict())  # the echo is JSON
 
 
-def test_unmodelled_fields_are_accepted_but_a_twin_built_on_them_is_refused():
+def test_every_field_is_modelled_now_and_the_refusal_still_names_an_unmodelled_one():
+    import dataclasses as dc
+
     from sunram_lab.studies.closed_loop import ProcedureSettings
     from sunram_lab.twin.lab import LabSettings
+    from sunram_lab.world import spec
 
+    assert all(meta["modelled"] for meta in FIELDS.values())
     w = World.from_json({"tissue": {"tip_response_in_tissue": 0.8}, "imaging": {"bubbles_per_frame": 2}})
-    assert w.unmodelled() == ["tissue.tip_response_in_tissue", "imaging.bubbles_per_frame"]
-    with pytest.raises(NotModelledError, match="tissue.tip_response_in_tissue = 0.8.*not modelled yet"):
-        ProcedureSettings(world=w)
-    with pytest.raises(NotImplementedError, match="imaging.bubbles_per_frame"):
-        LabSettings(world=w).the_world()
-    for name in PRESET_NAMES:  # the presets use only what the twin models
-        assert World.preset(name).unmodelled() == []
+    assert w.unmodelled() == []
+    ProcedureSettings(world=w)
+    LabSettings(world=w).the_world()
+    for name in PRESET_NAMES:
+        assert World.preset(name).require_modelled().unmodelled() == []
+    # the mechanism stays for physics still to come: a field flagged unmodelled is refused
+    f = next(f for f in dc.fields(spec.TissueWorld) if f.name == "tip_response_in_tissue")
+    meta = dict(f.metadata, modelled=False)
+    try:
+        object.__setattr__(f, "metadata", meta)
+        with pytest.raises(NotModelledError, match="tissue.tip_response_in_tissue = 0.8.*not modelled yet"):
+            w.require_modelled()
+    finally:
+        object.__setattr__(f, "metadata", dict(meta, modelled=True))
 
 
 def test_every_field_is_documented_and_the_readme_has_the_table():

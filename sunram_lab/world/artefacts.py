@@ -1,0 +1,211 @@
+"""Air and the field in the twin's real-time frames (issue 18): bubbles, the tracks of earlier
+insertions, and the needle artefact's dependence on its angle to B0.
+
+In gel and PVC phantoms air shows dark in every real-time frame that cuts it: round bubbles
+trapped when the phantom was cast, and the air-filled track a needle leaves behind when it is
+retracted (REFERENCES.md, "What the lab does that a clean simulator does not": "air bubbles
+and the tracks of earlier insertions show as dark lines and blobs like the needle").
+
+``Bubbles``
+    round air bubbles fixed in the phantom (RBF), drawn once per procedure by
+    ``draw_bubbles`` from the procedure's seed: Ø 1-4 mm, about half of them on the planned
+    needle path (so the in-plane frames through the needle cut them), the rest within 15 mm of
+    it, all inside the breast. World field ``imaging.bubbles_per_frame``.
+``Air``
+    what a frame darkens besides the needle: the bubbles and the tracks (polylines, RBF, the
+    needle's radius). ``Air.darken`` multiplies the tissue signal of the frame by one minus the
+    fraction of the slab that air fills along the normal through each pixel (exact chords of
+    spheres and, through ``realtime._void_fraction``, of cylinders), so a bubble is the same in
+    every frame through it and fades as a plane leaves it. The tracks come from
+    ``world.tissue.Tissue`` (world field ``tissue.track_after_retraction``).
+``b0_scaled``
+    the needle artefact at its angle θ to B0 (the scanner's z, PCS): the susceptibility field of
+    a cylinder scales with sin θ (its dipole term ∝ Δχ·B0·sin²θ·a²/ρ², so the radius where it
+    passes a threshold ∝ a·sin θ), so the void's radius and the bloom's scale with sin θ of the
+    needle's tip segment, today's sizes being those of a needle at right angles to B0. The void
+    is never narrower than the needle itself (Ø 2.1 mm titanium gives no signal, thesis II-B).
+    World field ``imaging.artefact_width_b0_dependent``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .. import frames
+from .realtime import NeedleArtefact, _pixel_grid, _slab_overlap, _void_fraction
+from .scene import Scene
+
+__all__ = [
+    "NEEDLE_RADIUS_MM",
+    "BUBBLE_DIAMETER_MM",
+    "Bubbles",
+    "draw_bubbles",
+    "Air",
+    "b0_sine",
+    "b0_scaled",
+]
+
+#: the 14 G titanium needle's radius (thesis II-B: Ø 2.1 mm), mm: the narrowest void, and a
+#: track's radius
+NEEDLE_RADIUS_MM = 1.05
+#: the bubbles' diameters, mm (issue 18: 1-4 mm)
+BUBBLE_DIAMETER_MM = (1.0, 4.0)
+#: the bubbles off the path lie within this distance of it, mm
+BUBBLE_SPREAD_MM = 15.0
+B0_PCS = np.array([0.0, 0.0, 1.0])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Bubbles:
+    """Round air bubbles fixed in the phantom.
+
+    Attributes
+    ----------
+    centres_rbf_mm : (n, 3) RBF mm.
+    radii_mm : (n,) mm.
+    """
+
+    centres_rbf_mm: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    radii_mm: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self):
+        c = np.array(self.centres_rbf_mm, float).reshape(-1, 3)
+        r = np.array(self.radii_mm, float).reshape(-1)
+        if len(c) != len(r):
+            raise ValueError(f"bubbles: {len(c)} centres for {len(r)} radii")
+        c.setflags(write=False)
+        r.setflags(write=False)
+        object.__setattr__(self, "centres_rbf_mm", c)
+        object.__setattr__(self, "radii_mm", r)
+
+    def __len__(self) -> int:
+        return len(self.radii_mm)
+
+
+def draw_bubbles(rng: np.random.Generator, scene: Scene, count: int, path_rbf=None) -> Bubbles:
+    """``count`` bubbles in the scene's breast (module docstring), drawn from ``rng``.
+
+    Parameters
+    ----------
+    path_rbf : ((3,), (3,)) the planned needle path, entry then target, RBF mm: ⌈count/2⌉
+        bubbles are centred on it (between 15 % and 85 % of the way, within 0.5 mm of the
+        line), the rest within ``BUBBLE_SPREAD_MM`` of it. None: all uniform in the breast.
+    """
+    count = int(count)
+    if count <= 0:
+        return Bubbles()
+    br = scene.breast
+    if br is None:
+        raise ValueError("bubbles: the scene has no breast to hold them")
+    radii = rng.uniform(*BUBBLE_DIAMETER_MM, size=count) / 2.0
+    on_path = (count + 1) // 2 if path_rbf is not None else 0
+    centres = []
+    for k in range(count):
+        for _ in range(1000):
+            if path_rbf is not None:
+                a, b = (np.asarray(p, float) for p in path_rbf)
+                c = a + rng.uniform(0.15, 0.85) * (b - a)
+                spread = 0.5 if k < on_path else BUBBLE_SPREAD_MM
+                v = rng.standard_normal(3)
+                c = c + spread * rng.uniform(0.0, 1.0) ** (1 / 3) * v / np.linalg.norm(v)
+            else:
+                c = rng.uniform(br.centre_rbf_mm - br.semi_axes_mm, br.centre_rbf_mm + br.semi_axes_mm)
+            if _in_breast(br, c):
+                break
+        centres.append(c)
+    return Bubbles(np.array(centres), radii)
+
+
+def _in_breast(br, c) -> bool:
+    return bool(
+        np.sum(((c - br.centre_rbf_mm) / br.semi_axes_mm) ** 2) < 1.0 and c[1] <= br.base_y_mm
+    )
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Air:
+    """The air a frame shows besides the needle (module docstring).
+
+    Attributes
+    ----------
+    bubbles : ``Bubbles`` (RBF).
+    tracks : tuple of (m, 3) polylines, RBF mm: the tracks of earlier insertions.
+    track_radius_mm : a track's radius (the needle's, ``NEEDLE_RADIUS_MM``).
+    """
+
+    bubbles: Bubbles = Bubbles()
+    tracks: tuple = ()
+    track_radius_mm: float = NEEDLE_RADIUS_MM
+
+    def __bool__(self) -> bool:
+        return bool(len(self.bubbles) or self.tracks)
+
+    def darken(self, tissue: np.ndarray, plane, rbf_from_pcs) -> np.ndarray:
+        """``tissue`` (rows, cols), the frame's tissue signal at ``plane`` (PCS, the true
+        ``rbf_from_pcs``), with the air's share of each pixel's slab removed (in place)."""
+        if not self:
+            return tissue
+        pcs_from_rbf = frames.invert(frames.check_transform(rbf_from_pcs, "rbf_from_pcs"))
+        half = max(plane.thickness_mm, 1e-9) / 2.0
+        if len(self.bubbles):
+            centres = frames.apply(pcs_from_rbf, self.bubbles.centres_rbf_mm)
+            rc, off = plane.pixel_from_pcs(centres)
+            for c, r, px, u in zip(centres, self.bubbles.radii_mm, rc, off, strict=True):
+                if abs(u) >= r + half:
+                    continue
+                box = _box(plane, px[None], r + 1.0)
+                if box is None:
+                    continue
+                lo, hi = box
+                pts = _pixel_grid(plane.pcs_from_ics, plane, lo, hi).reshape(-1, 3)
+                w = pts - c
+                u0 = -(w @ plane.normal)
+                perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
+                ok = perp2 < r * r
+                h = np.sqrt(np.where(ok, r * r - perp2, 0.0))
+                frac = np.where(ok, _slab_overlap(u0 - h, u0 + h, half), 0.0) / (2 * half)
+                tissue[lo[0] : hi[0], lo[1] : hi[1]] *= (1.0 - frac).reshape(hi - lo)
+        art = NeedleArtefact(void_radius_mm=self.track_radius_mm, bloom_radius_mm=0.0)
+        for track in self.tracks:
+            pts_pcs = frames.apply(pcs_from_rbf, np.asarray(track, float))
+            rc, off = plane.pixel_from_pcs(pts_pcs)
+            if np.all(off > self.track_radius_mm + half) or np.all(off < -self.track_radius_mm - half):
+                continue
+            box = _box(plane, rc, self.track_radius_mm + plane.thickness_mm)
+            if box is None:
+                continue
+            lo, hi = box
+            pts = _pixel_grid(plane.pcs_from_ics, plane, lo, hi).reshape(-1, 3)
+            frac = _void_fraction(pts, plane.normal, pts_pcs, art, plane.thickness_mm)
+            tissue[lo[0] : hi[0], lo[1] : hi[1]] *= (1.0 - frac).reshape(hi - lo)
+        return tissue
+
+
+def _box(plane, rc, reach_mm):
+    """(lo, hi) pixel rows/cols about the pixel positions ``rc`` (k, 2), clipped; None if
+    empty."""
+    rows, cols = plane.shape
+    pad = reach_mm / plane.pixel_spacing_mm + 2
+    lo = np.clip(np.floor(rc.min(axis=0) - pad).astype(int), 0, [rows, cols])
+    hi = np.clip(np.ceil(rc.max(axis=0) + pad).astype(int) + 1, 0, [rows, cols])
+    return (lo, hi) if np.all(hi > lo) else None
+
+
+def b0_sine(needle_pcs) -> float:
+    """sin of the angle between the needle's tip segment (a PCS polyline (m, 3)) and B0."""
+    d = np.asarray(needle_pcs[-1], float) - np.asarray(needle_pcs[-2], float)
+    d = d / np.linalg.norm(d)
+    return float(np.linalg.norm(np.cross(d, B0_PCS)))
+
+
+def b0_scaled(artefact: NeedleArtefact, needle_pcs) -> NeedleArtefact:
+    """``artefact`` at the needle's angle to B0 (module docstring): the void's radius and the
+    bloom's times sin θ, the void never below ``NEEDLE_RADIUS_MM``."""
+    s = b0_sine(needle_pcs)
+    void = max(min(NEEDLE_RADIUS_MM, artefact.void_radius_mm), artefact.void_radius_mm * s)
+    return dataclasses.replace(
+        artefact, void_radius_mm=void, bloom_radius_mm=artefact.bloom_radius_mm * s,
+        b0_dependent=False,
+    )

@@ -1,0 +1,286 @@
+"""The tissue and air fields of the World change what the twin produces (issue 18: a test per
+field): bending in tissue, the lesion pushed and shifted, tracks after retraction, bubbles, the
+artefact's dependence on the angle to B0."""
+
+import numpy as np
+import pytest
+
+from sunram_lab import frames
+from sunram_lab.feedback import plane_through_needle
+from sunram_lab.robot.kinematics import forward
+from sunram_lab.robot.model import SUNRAM7 as M
+from sunram_lab.twin.devices import SimClock, SimulatedRobot, SimulatedScanner
+from sunram_lab.world.artefacts import Bubbles, b0_scaled, b0_sine, draw_bubbles
+from sunram_lab.world.realtime import Needle, NeedleArtefact, RealtimeSettings, render_frame
+from sunram_lab.world.robot_error import ErrorDraw, RobotErrorModel
+from sunram_lab.world.scans import nominal_pcs_from_rbf
+from sunram_lab.world.scene import Lesions, default_scene
+from sunram_lab.world.spec import World
+from sunram_lab.world.tissue import Tissue
+
+SCENE = default_scene()
+PCS_FROM_RBF = nominal_pcs_from_rbf()
+RBF_FROM_PCS = frames.invert(PCS_FROM_RBF)
+HOME = M.steps_from_q(M.home_q)
+DEEP = HOME + [0, 0, 0, 0, 106]  # tip ~39 mm into the phantom, along +y at x 13.5, z 41
+QUIET = RealtimeSettings(snr=None)
+
+
+def _robot(tissue, scene=SCENE):
+    return SimulatedRobot(scene, RobotErrorModel(), ErrorDraw.nominal(), SimClock(), tissue=tissue)
+
+
+def _plane_along(tip_rbf, d_rbf, **kw):
+    return plane_through_needle(
+        frames.apply(PCS_FROM_RBF, tip_rbf), frames.apply_direction(PCS_FROM_RBF, d_rbf), **kw
+    )
+
+
+def _scanner(robot, settings=QUIET):
+    return SimulatedScanner(SCENE, RBF_FROM_PCS, robot, robot.clock, np.random.default_rng(0),
+                            settings, 0.0)
+
+
+# ------------------------------------------------------------------ tip_response_in_tissue
+
+
+@pytest.mark.parametrize("r", [0.3, 0.7])
+def test_an_in_tissue_move_moves_the_tip_by_its_share_and_bends_the_shaft(r):
+    robot = _robot(Tissue(tip_response=r))
+    robot.move_to(DEEP)
+    anchor = robot.needle_at(robot.clock()).tip_rbf_mm
+    robot.move_to(DEEP + [0, 0, 12, 0, 0])  # J3 in tissue
+    q = robot.q_at(robot.clock())
+    rigid = forward(q, M)[0]
+    bent = robot.needle_at(robot.clock())
+    np.testing.assert_allclose(bent.tip_rbf_mm - anchor, r * (rigid - anchor), atol=1e-9)
+    assert np.linalg.norm(rigid - anchor) > 1.0
+    # the shaft is a curve: its middle in tissue is off the chord from the hub's line
+    pts = bent.points_rbf_mm
+    assert len(pts) > 10
+    d = forward(q, M)[1]
+    off = (pts - pts[0]) - ((pts - pts[0]) @ d)[:, None] * d
+    assert np.linalg.norm(off[-1]) > 0.5 and np.linalg.norm(off[len(pts) // 2]) < np.linalg.norm(off[-1])
+    # rigid (r = 1): the twin's needle, unchanged
+    rigid_robot = _robot(Tissue(tip_response=1.0))
+    rigid_robot.move_to(DEEP)
+    rigid_robot.move_to(DEEP + [0, 0, 12, 0, 0])
+    np.testing.assert_array_equal(rigid_robot.needle_at(rigid_robot.clock()).tip_rbf_mm, rigid)
+
+
+def test_the_frames_render_the_bent_needle():
+    robots = {r: _robot(Tissue(tip_response=r)) for r in (1.0, 0.3)}
+    for rb in robots.values():
+        rb.move_to(DEEP)
+        rb.move_to(DEEP + [0, 0, 12, 0, 0])
+    n1 = robots[1.0].needle_at(robots[1.0].clock())
+    plane = _plane_along(n1.tip_rbf_mm, n1.tip_direction_rbf, fov_mm=(100.0, 100.0))
+    px = {r: _scanner(rb).acquire(plane).pixels for r, rb in robots.items()}
+    assert np.abs(px[1.0] - px[0.3]).max() > 0.3  # the void is elsewhere: the shaft curves
+
+
+# ------------------------------------------------------------------ the lesion's motion
+
+LESION_Y = 100.0
+LESION_SCENE = SCENE.replace(
+    lesions=Lesions([(13.5, LESION_Y, 41.0)], [4.0], [1.25])
+)
+
+
+def test_a_pushed_lesion_moves_along_the_needle_and_recovers_on_retraction():
+    t = Tissue(push_mm_per_10mm=1.0)
+    rest = LESION_SCENE.lesions.centres_rbf_mm[0]
+    d = np.array([0.0, 1.0, 0.0])
+    for tip_y, push in ((80.0, 0.0), (90.0, 0.5), (95.0, 1.0), (LESION_Y, 1.5)):
+        c = t.lesion_centres(LESION_SCENE, Needle.straight((13.5, tip_y, 41.0), d))[0]
+        np.testing.assert_allclose(c - rest, push * d, atol=1e-9)
+    # through the twin's robot: found displaced while inserted, back at rest once retracted
+    robot = _robot(t, LESION_SCENE)
+    steps = HOME.copy()
+    steps[4] += int(round((LESION_Y - 5.0 - forward(M.q_from_steps(HOME), M)[0][1]) / M.step_size[4]))
+    robot.move_to(steps)
+    inserted = robot.clock()
+    moved = t.lesions_at(robot, inserted)[0]
+    assert moved[1] - rest[1] == pytest.approx(1.0, abs=0.1) and abs(moved[0] - rest[0]) < 1e-9
+    robot.move_to(HOME)
+    np.testing.assert_allclose(t.lesions_at(robot, robot.clock())[0], rest)
+    np.testing.assert_allclose(t.lesions_at(robot, inserted)[0], moved)  # queryable at a time
+    # the live frame draws it where it is: the frame through it differs from the rest scene's
+    plane = _plane_along(rest, d, fov_mm=(60.0, 60.0))
+    scene, _ = t.frame_world(robot, inserted, robot.needle_at(inserted))
+    np.testing.assert_allclose(scene.lesions.centres_rbf_mm[0], moved)
+    a = render_frame(scene, plane, RBF_FROM_PCS, None, np.random.default_rng(0), QUIET).pixels
+    b = render_frame(LESION_SCENE, plane, RBF_FROM_PCS, None, np.random.default_rng(0), QUIET).pixels
+    assert np.abs(a - b).max() > 0.2
+    # ... and its bright blob is found 1 mm deeper along the needle (the image's read axis)
+    cols = np.arange(a.shape[1]) * plane.pixel_spacing_mm[1]
+    centroid = [((p > 1.1) * cols).sum() / (p > 1.1).sum() for p in (a, b)]
+    assert abs(abs(centroid[0] - centroid[1]) - 1.0) < 0.25
+
+
+def test_the_lateral_shift_moves_the_lesion_across_the_needle_per_insertion():
+    t = Tissue(lateral_shift_mm=2.0, seed=3)
+    rest = LESION_SCENE.lesions.centres_rbf_mm[0]
+    d = np.array([0.0, 1.0, 0.0])
+    needle = Needle.straight((13.5, LESION_Y, 41.0), d)  # level with the lesion: the whole shift
+    shifts = [t.lesion_centres(LESION_SCENE, needle, insertion=k)[0] - rest for k in range(3)]
+    for s in shifts:
+        assert np.linalg.norm(s) == pytest.approx(2.0) and abs(s @ d) < 1e-9
+    assert np.linalg.norm(shifts[0] - shifts[1]) > 0.1  # a direction per insertion
+    half = t.lesion_centres(LESION_SCENE, Needle.straight((13.5, LESION_Y - 7.5, 41.0), d))[0]
+    assert np.linalg.norm(half - rest) == pytest.approx(1.0)
+    out = t.lesion_centres(LESION_SCENE, Needle.straight((13.5, 40.0, 41.0), d))[0]  # in air
+    np.testing.assert_array_equal(out, rest)
+
+
+def test_the_procedure_scores_the_tip_against_the_moved_lesion():
+    from sunram_lab.studies.closed_loop import ProcedureSettings, run_procedure
+
+    base = run_procedure(11, "open", ProcedureSettings(world="thesis"), keep=True)
+    pushed = run_procedure(
+        11, "open",
+        ProcedureSettings(world=World.preset("thesis").replace(**{"tissue.target_push_mm_per_10mm": 2.0})),
+        keep=True,
+    )
+    assert pushed["final_tip_error_mm"] != pytest.approx(base["final_tip_error_mm"], abs=0.05)
+    assert pushed["path_error_mm"] == base["path_error_mm"]  # the robot did the same
+
+
+# ------------------------------------------------------------------ tracks
+
+
+def _track_frames(tracks: bool):
+    robot = _robot(Tissue(tracks=tracks))
+    sc = _scanner(robot)
+    n = forward(M.q_from_steps(DEEP), M)
+    plane = _plane_along(n[0], n[1], fov_mm=(100.0, 100.0))
+    robot.move_to(DEEP)
+    during = sc.acquire(plane).pixels
+    robot.move_to(HOME)  # retracted out of the phantom
+    robot.move_to(HOME + [0, 0, 0, 0, 30])  # still in air, clock on
+    after = sc.acquire(plane)
+    later = sc.acquire(plane)
+    return plane, n, during, after.pixels, later.pixels
+
+
+def test_a_retracted_insertion_leaves_a_dark_track_in_later_frames():
+    plane, n, _, after, later = _track_frames(True)
+    _, _, _, clean, _ = _track_frames(False)
+    mid = n[0] - 15.0 * n[1]  # on the path, in tissue
+    rc = np.round(plane.pixel_from_pcs(frames.apply(PCS_FROM_RBF, mid))[0]).astype(int)
+    assert clean[rc[0], rc[1]] > 0.9  # no field: tissue
+    assert after[rc[0], rc[1]] < 0.6 and later[rc[0], rc[1]] < 0.6  # dark in every later frame
+    # off the path and beyond the deepest tip: untouched
+    beyond = n[0] + 8.0 * n[1]
+    rb = np.round(plane.pixel_from_pcs(frames.apply(PCS_FROM_RBF, beyond))[0]).astype(int)
+    assert after[rb[0], rb[1]] == pytest.approx(clean[rb[0], rb[1]])
+
+
+def test_no_track_while_the_needle_is_still_in():
+    robot = _robot(Tissue(tracks=True))
+    robot.move_to(DEEP)
+    assert robot.tissue.tracks_at(robot, robot.clock()) == ()
+    robot.move_to(HOME)
+    (track,) = robot.tissue.tracks_at(robot, robot.clock())
+    np.testing.assert_allclose(track[-1], forward(M.q_from_steps(DEEP), M)[0], atol=1e-9)
+
+
+# ------------------------------------------------------------------ bubbles
+
+
+def test_bubbles_are_fixed_in_the_phantom_and_dark_in_every_frame_through_them():
+    path = (np.array([13.5, 51.4, 41.0]), np.array([13.5, 100.0, 41.0]))
+    b = draw_bubbles(np.random.default_rng(5), SCENE, 4, path)
+    again = draw_bubbles(np.random.default_rng(5), SCENE, 4, path)
+    np.testing.assert_array_equal(b.centres_rbf_mm, again.centres_rbf_mm)  # from the seed
+    assert np.all((b.radii_mm >= 0.5) & (b.radii_mm <= 2.0))
+    a, e = path
+    u = (e - a) / np.linalg.norm(e - a)
+    off = b.centres_rbf_mm - a - ((b.centres_rbf_mm - a) @ u)[:, None] * u
+    assert np.sum(np.linalg.norm(off, axis=1) <= 0.5) >= 2  # some on the needle's path
+    one = Bubbles([b.centres_rbf_mm[0]], [1.5])
+    robot = _robot(Tissue(bubbles=one))
+    sc = _scanner(robot, RealtimeSettings(snr=10.0))
+    plane = _plane_along(one.centres_rbf_mm[0], u, fov_mm=(100.0, 100.0))
+    robot.move_to(HOME + [0, 0, 0, 0, 40])
+    f1 = sc.acquire(plane).pixels
+    robot.move_to(DEEP)
+    f2 = sc.acquire(plane).pixels
+    rc = np.round(plane.pixel_from_pcs(frames.apply(PCS_FROM_RBF, one.centres_rbf_mm[0]))[0]).astype(int)
+    for f in (f1, f2):  # the same dark blob in both frames (noise apart)
+        assert f[rc[0] - 1 : rc[0] + 2, rc[1] - 1 : rc[1] + 2].mean() < 0.6  # 3 of 5 mm air
+    clean = render_frame(SCENE, plane, RBF_FROM_PCS, None, np.random.default_rng(0), QUIET).pixels
+    assert clean[rc[0], rc[1]] > 0.9
+    quiet = [render_frame(SCENE, plane, RBF_FROM_PCS, None, np.random.default_rng(k), QUIET,
+                          air=robot.tissue.frame_world(robot, 0.0, None)[1]).pixels for k in (1, 2)]
+    np.testing.assert_array_equal(quiet[0], quiet[1])
+
+
+def test_the_world_draws_the_bubbles_from_the_procedure_seed():
+    w = World.preset("thesis").replace(**{"imaging.bubbles_per_frame": 3})
+    d = w.draw(np.random.default_rng(0))
+    path = (np.array([13.5, 51.4, 41.0]), np.array([13.5, 100.0, 41.0]))
+    t1, t2, t3 = (d.tissue(SCENE, s, path) for s in (7, 7, 8))
+    assert len(t1.bubbles) == 3
+    np.testing.assert_array_equal(t1.bubbles.centres_rbf_mm, t2.bubbles.centres_rbf_mm)
+    assert not np.array_equal(t1.bubbles.centres_rbf_mm, t3.bubbles.centres_rbf_mm)
+    assert World.preset("thesis").draw(np.random.default_rng(0)).tissue(SCENE, 7, path) is None
+
+
+# ------------------------------------------------------------------ B0
+
+
+def _void_half_width(theta_deg, b0_dependent):
+    """The dark band's half-width (mm) of a needle at ``theta_deg`` to B0 (PCS z)."""
+    th = np.radians(theta_deg)
+    d_pcs = np.array([np.sin(th), 0.0, np.cos(th)])
+    d = frames.apply_direction(RBF_FROM_PCS, d_pcs)
+    tip = np.array([0.0, 110.0, 60.0])
+    plane = _plane_along(tip, d, fov_mm=(64.0, 64.0), matrix=(256, 256), thickness_mm=1.0)
+    art = NeedleArtefact(void_radius_mm=3.0, bloom_radius_mm=0.0, b0_dependent=b0_dependent)
+    f = render_frame(SCENE, plane, RBF_FROM_PCS, Needle.straight(tip, d), np.random.default_rng(0),
+                     RealtimeSettings(snr=None, psf_sigma_px=0.0, artefact=art))
+    empty = render_frame(SCENE, plane, RBF_FROM_PCS, None, np.random.default_rng(0),
+                         RealtimeSettings(snr=None, psf_sigma_px=0.0)).pixels
+    rows, cols = np.indices(plane.shape)
+    pts = frames.apply(RBF_FROM_PCS, plane.pcs_from_pixel(np.stack([rows, cols], -1).reshape(-1, 2)))
+    rel = pts - tip
+    along = rel @ d
+    dist = np.linalg.norm(rel - along[:, None] * d, axis=1)
+    dark = (f.pixels.reshape(-1) < 0.5 * empty.reshape(-1)) & (along < -10) & (along > -20)
+    return float(dist[dark].max())
+
+
+@pytest.mark.parametrize("theta", [90.0, 50.0, 30.0])
+def test_the_void_width_follows_the_sine_of_the_angle_to_b0(theta):
+    assert _void_half_width(theta, True) == pytest.approx(3.0 * np.sin(np.radians(theta)), abs=0.3)
+    assert _void_half_width(theta, False) == pytest.approx(3.0, abs=0.3)
+
+
+def test_b0_scaling_of_the_bloom_and_the_needle_floor():
+    along_b0 = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 10.0]])
+    across = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    art = NeedleArtefact(void_radius_mm=1.5, bloom_radius_mm=3.0, b0_dependent=True)
+    assert b0_sine(across) == pytest.approx(1.0) and b0_sine(along_b0) == pytest.approx(0.0)
+    a = b0_scaled(art, across)
+    assert (a.void_radius_mm, a.bloom_radius_mm) == pytest.approx((1.5, 3.0))
+    b = b0_scaled(art, along_b0)
+    assert (b.void_radius_mm, b.bloom_radius_mm) == pytest.approx((1.05, 0.0))  # the needle stays
+    d = World.preset("thesis").replace(**{"imaging.artefact_width_b0_dependent": True})
+    assert d.draw(np.random.default_rng(0)).realtime_settings().artefact.b0_dependent
+
+
+# ------------------------------------------------------------------ presets
+
+
+@pytest.mark.parametrize("name", ["lab", "harsh"])
+def test_lab_and_harsh_set_every_tissue_and_air_field_and_are_modelled(name):
+    w = World.preset(name).require_modelled()
+    thesis = World.preset("thesis")
+    for key in ("tissue.tip_response_in_tissue", "tissue.target_push_mm_per_10mm",
+                "tissue.target_lateral_shift_mm", "tissue.track_after_retraction",
+                "imaging.bubbles_per_frame", "imaging.artefact_width_b0_dependent"):
+        assert w._get(key) != thesis._get(key), key
+    d = w.draw(np.random.default_rng(2))
+    t = d.tissue(SCENE, 2, (np.array([13.5, 51.4, 41.0]), np.array([13.5, 100.0, 41.0])))
+    assert t is not None and t.tracks and t.tip_response < 1 and t.moves_lesions
