@@ -15,7 +15,7 @@ and the tracks of earlier insertions show as dark lines and blobs like the needl
     what a frame darkens besides the needle: the bubbles and the tracks (polylines, RBF, the
     needle's radius). ``Air.darken`` multiplies the tissue signal of the frame by one minus the
     fraction of the slab that air fills along the normal through each pixel (exact chords of
-    spheres and, through ``realtime._void_fraction``, of cylinders), so a bubble is the same in
+    spheres and of cylinders, as the needle's void in ``world.realtime``), so a bubble is the same in
     every frame through it and fades as a plane leaves it. The tracks come from
     ``world.tissue.Tissue`` (world field ``tissue.track_after_retraction``).
 ``b0_scaled``
@@ -34,7 +34,6 @@ import dataclasses
 import numpy as np
 
 from .. import frames
-from .realtime import NeedleArtefact, _pixel_grid, _slab_overlap, _void_fraction
 from .scene import Scene
 
 __all__ = [
@@ -159,15 +158,14 @@ class Air:
                 if box is None:
                     continue
                 lo, hi = box
-                pts = _pixel_grid(plane.pcs_from_ics, plane, lo, hi).reshape(-1, 3)
+                pts = _grid(plane, lo, hi)
                 w = pts - c
                 u0 = -(w @ plane.normal)
                 perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
                 ok = perp2 < r * r
                 h = np.sqrt(np.where(ok, r * r - perp2, 0.0))
-                frac = np.where(ok, _slab_overlap(u0 - h, u0 + h, half), 0.0) / (2 * half)
+                frac = np.where(ok, _overlap(u0 - h, u0 + h, half), 0.0) / (2 * half)
                 tissue[lo[0] : hi[0], lo[1] : hi[1]] *= (1.0 - frac).reshape(hi - lo)
-        art = NeedleArtefact(void_radius_mm=self.track_radius_mm, bloom_radius_mm=0.0)
         for track in self.tracks:
             pts_pcs = frames.apply(pcs_from_rbf, np.asarray(track, float))
             rc, off = plane.pixel_from_pcs(pts_pcs)
@@ -177,10 +175,59 @@ class Air:
             if box is None:
                 continue
             lo, hi = box
-            pts = _pixel_grid(plane.pcs_from_ics, plane, lo, hi).reshape(-1, 3)
-            frac = _void_fraction(pts, plane.normal, pts_pcs, art, plane.thickness_mm)
+            frac = _cylinders_fraction(_grid(plane, lo, hi), plane.normal, pts_pcs,
+                                       self.track_radius_mm, half)
             tissue[lo[0] : hi[0], lo[1] : hi[1]] *= (1.0 - frac).reshape(hi - lo)
         return tissue
+
+
+def _overlap(u_lo, u_hi, half):
+    """Length of [u_lo, u_hi] ∩ [−half, half] (0 if empty)."""
+    return np.clip(np.minimum(u_hi, half) - np.maximum(u_lo, -half), 0.0, None)
+
+
+def _grid(plane, lo, hi) -> np.ndarray:
+    """(n, 3) PCS points of the pixels rows lo[0]:hi[0], cols lo[1]:hi[1] (row-major)."""
+    dr, dc = plane.pixel_spacing_mm
+    m = plane.pcs_from_ics
+    rows = np.arange(lo[0], hi[0], dtype=float) * dr
+    cols = np.arange(lo[1], hi[1], dtype=float) * dc
+    g = m[:3, 3] + rows[:, None, None] * m[:3, 1] + cols[None, :, None] * m[:3, 0]
+    return g.reshape(-1, 3)
+
+
+def _cylinders_fraction(points, normal, polyline, radius, half) -> np.ndarray:
+    """Fraction (n,) of the slab [−half, half] along ``normal`` through each point that the
+    cylinders of ``radius`` about the polyline's segments fill (the largest over segments):
+    along p + u·n the squared distance to a segment's axis is a quadratic in u; its roots bound
+    the chord."""
+    frac = np.zeros(len(points))
+    r2 = radius * radius
+    for a, b in zip(polyline[:-1], polyline[1:], strict=True):
+        seg = b - a
+        length = float(np.linalg.norm(seg))
+        if length < 1e-9:
+            continue
+        d = seg / length
+        w = points - a
+        t = w @ d
+        on = (t >= 0.0) & (t <= length)
+        if not on.any():
+            continue
+        rv = w[on] - t[on, None] * d
+        m = normal - (normal @ d) * d
+        mm = m @ m
+        rr = np.einsum("ij,ij->i", rv, rv)
+        if mm < 1e-12:  # along the normal: a disc
+            frac[on] = np.maximum(frac[on], np.where(rr <= r2, 1.0, 0.0))
+            continue
+        rm = rv @ m
+        disc = rm * rm - mm * (rr - r2)
+        ok = disc > 0
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        ov = np.where(ok, _overlap((-rm - sq) / mm, (-rm + sq) / mm, half), 0.0)
+        frac[on] = np.maximum(frac[on], ov / (2 * half))
+    return np.minimum(frac, 1.0)
 
 
 def _box(plane, rc, reach_mm):
@@ -200,9 +247,10 @@ def b0_sine(needle_pcs) -> float:
     return float(np.linalg.norm(np.cross(d, B0_PCS)))
 
 
-def b0_scaled(artefact: NeedleArtefact, needle_pcs) -> NeedleArtefact:
-    """``artefact`` at the needle's angle to B0 (module docstring): the void's radius and the
-    bloom's times sin θ, the void never below ``NEEDLE_RADIUS_MM``."""
+def b0_scaled(artefact, needle_pcs):
+    """``artefact`` (a ``world.realtime.NeedleArtefact``) at the needle's angle to B0 (module
+    docstring): the void's radius and the bloom's times sin θ, the void never below
+    ``NEEDLE_RADIUS_MM`` (nor above its own)."""
     s = b0_sine(needle_pcs)
     void = max(min(NEEDLE_RADIUS_MM, artefact.void_radius_mm), artefact.void_radius_mm * s)
     return dataclasses.replace(
