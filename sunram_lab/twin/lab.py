@@ -125,6 +125,7 @@ class DigitalLab:
         if settings.world is not None:
             errors = self.drawn.robot_errors(calibration_from=errors)
         self.realtime = self.drawn.realtime_settings(settings.realtime)
+        self.tissue = self.drawn.tissue(self.scene, settings.seed)  # world.tissue; None: neutral
         self.controller = SimulatedController(
             settings.serial_link,
             SimControllerSettings(stepper_hz=settings.stepper_hz),
@@ -173,14 +174,18 @@ class DigitalLab:
     def render(self, plane) -> np.ndarray:
         """(rows, cols) float32: the phantom and the needle at ``plane`` (thread-safe)."""
         with self._render_lock:
+            needle, scene, air, c = self.needle(), self.scene, None, self.controller
+            if self.tissue is not None:  # world.tissue: the bent needle, the lesion, air
+                needle, scene, air = self.tissue.on_board(list(c._history), c.errors, c.draw, scene)
             frame = render_frame(
-                self.scene,
+                scene,
                 plane,
                 self.rbf_from_pcs,
-                self.needle(),
+                needle,
                 self.rng,
                 self.realtime,
                 with_truth=False,
+                air=air,
             )
         return frame.pixels
 
@@ -305,4 +310,7 @@ def twin_truth(events, seed: int, preset: str = "thesis", world=None) -> np.ndar
     q = board_reached_q(history, scene, errors, draw, model)
     in_tissue = in_tissue_history(history, scene, model, tissue_signal=0.0)
     k = int(insertion_index(in_tissue)[-1])
+    tissue = None if world is None else drawn.tissue(scene, seed)  # world.tissue: bending
+    if tissue is not None:
+        return tissue.on_board(history, errors, draw, scene, model)[0].tip_rbf_mm
     return true_needle(q, scene, errors, model, draw=draw, insertion=k).tip_rbf_mm

@@ -35,8 +35,10 @@ needle has left that insertion (retracted out of tissue, or a later insertion), 
 through it shows it dark (``world.artefacts.Air``, radius the needle's).
 
 The robot's history is read duck-typed (the world knows no device): an object with
-``tick_steps`` (T, 5), ``tick_times_s`` (T,), ``reached_q()`` (T, 5), ``scene``, ``model`` and
-``needle_at(t)`` (``twin.devices.SimulatedRobot``).
+``tick_steps`` (T, 5), ``tick_times_s`` (T,), ``reached_q()`` (T, 5), ``scene``, ``model``,
+``needle_at(t)`` and optionally ``tissue_signal`` (``twin.devices.SimulatedRobot``: every 10 Hz
+tick). The wire twin's board keeps only the set-points it reached: ``Tissue.on_board`` reads
+those (``SetpointHistory``) and gives the needle, the frame's scene and its air at once.
 """
 
 from __future__ import annotations
@@ -45,14 +47,16 @@ import dataclasses
 
 import numpy as np
 
+from ..hardware.controller import home_residual_q
 from ..robot.kinematics import forward
+from ..robot.model import SUNRAM7
 from .artefacts import NEEDLE_RADIUS_MM, Air, Bubbles
-from .execution import in_tissue_history
+from .execution import TISSUE_SIGNAL, in_tissue_history, reached_history
 from .realtime import Needle, tissue_entry_rbf
-from .robot_error import insertion_index
+from .robot_error import insertion_index, true_needle
 from .scene import Lesions, Scene
 
-__all__ = ["PUSH_ZONE_MM", "Tissue", "bent_needle"]
+__all__ = ["PUSH_ZONE_MM", "Tissue", "SetpointHistory", "bent_needle", "tissue_from_world"]
 
 #: the lesion is pushed while the tip is within this distance of it, mm (issue 18)
 PUSH_ZONE_MM = 15.0
@@ -180,7 +184,8 @@ class Tissue:
         h = self._cache.get("history")
         if h is not None and h[0] == key:
             return h[1]
-        in_tissue = in_tissue_history(ticks, robot.scene, robot.model)
+        signal = getattr(robot, "tissue_signal", TISSUE_SIGNAL)
+        in_tissue = in_tissue_history(ticks, robot.scene, robot.model, signal)
         ins = insertion_index(in_tissue)
         # the tick each insertion's run in tissue began at (for every tick in tissue)
         starts = np.flatnonzero(in_tissue & ~np.r_[False, in_tissue[:-1]])
@@ -279,6 +284,43 @@ class Tissue:
             scene = self.scene_with_lesions(scene, self.lesion_centres(scene, needle, ins))
         air = Air(self.bubbles, self.tracks_at(robot, t_s), self.track_radius_mm)
         return scene, (air if air else None)
+
+    def on_board(self, setpoints, errors, draw, scene: Scene, model=SUNRAM7):
+        """``(needle, scene, air)`` now, for the wire twin's board after the set-points it
+        reached (P, 5) (``SetpointHistory``: as ``twin.board.board_reached_q``): the physical
+        needle (bent), the scene with the lesions where they are, and the frame's air."""
+        h = SetpointHistory(self, setpoints, scene, errors, draw, model)
+        t = float(len(h.tick_steps) - 1)
+        needle = h.needle_at(t)
+        return (needle, *self.frame_world(h, t, needle))
+
+
+class SetpointHistory:
+    """A history of set-points reached as ``Tissue`` reads a robot's: set-point i is tick i at
+    time i s; in tissue where the nominal tip has any signal (``tissue_signal`` 0, the board's
+    rule), reached through the error model plus the zero convention's home residual
+    (``hardware.controller.home_residual_q``), as the wire twin's board does."""
+
+    def __init__(self, tissue: Tissue, setpoints, scene: Scene, errors, draw, model=SUNRAM7,
+                 tissue_signal: float = 0.0):
+        self.tissue, self.scene, self.errors, self.draw, self.model = (
+            tissue, scene, errors, draw, model)
+        self.tissue_signal = float(tissue_signal)
+        self.tick_steps = np.asarray(setpoints, dtype=np.int64).reshape(-1, 5)
+        self.tick_times_s = np.arange(len(self.tick_steps), dtype=float)
+        self._q = reached_history(self.tick_steps, scene, errors, draw, model, self.tissue_signal)
+        self._q = self._q + home_residual_q(model)
+        self._insertion = insertion_index(
+            in_tissue_history(self.tick_steps, scene, model, self.tissue_signal))
+
+    def reached_q(self) -> np.ndarray:
+        return self._q
+
+    def needle_at(self, t_s: float) -> Needle:
+        i = int(np.clip(np.floor(t_s), 0, len(self._q) - 1))
+        rigid = true_needle(self._q[i], self.scene, self.errors, self.model, draw=self.draw,
+                            insertion=int(self._insertion[i]))
+        return self.tissue.needle_at(self, float(i), rigid)
 
 
 def tissue_from_world(world, scene: Scene, seed: int, path_rbf=None) -> Tissue | None:

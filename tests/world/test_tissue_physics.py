@@ -284,3 +284,35 @@ def test_lab_and_harsh_set_every_tissue_and_air_field_and_are_modelled(name):
     d = w.draw(np.random.default_rng(2))
     t = d.tissue(SCENE, 2, (np.array([13.5, 51.4, 41.0]), np.array([13.5, 100.0, 41.0])))
     assert t is not None and t.tracks and t.tip_response < 1 and t.moves_lesions
+
+
+# ------------------------------------------------------------------ the wire twin
+
+
+def test_the_wire_twin_takes_the_bending_and_its_board_history():
+    from sunram_lab.hardware.controller import home_steps, wire_from_steps
+    from sunram_lab.twin.lab import twin_truth
+
+    def done(steps):
+        return {"kind": "wire", "direction": "rx", "frame": "DONE",
+                "values": list(wire_from_steps(np.asarray(steps), M))}
+
+    home = home_steps(M)
+    deep = home + [0, 0, 0, 0, 106]
+    events = [done(deep), done(deep + [0, 0, 12, 0, 0])]
+    ideal = World.preset("ideal")
+    rigid = twin_truth(events, 4, preset="ideal", world=ideal)
+    bent = twin_truth(events, 4, preset="ideal",
+                      world=ideal.replace(**{"tissue.tip_response_in_tissue": 0.5}))
+    anchor = twin_truth(events[:1], 4, preset="ideal", world=ideal)
+    np.testing.assert_allclose(bent - anchor, 0.5 * (rigid - anchor), atol=1e-6)
+    # the frame world of the board: the lesion moved by the needle, the track after retraction
+    t = Tissue(push_mm_per_10mm=1.0, tracks=True)
+    history = np.array([home, deep, home], dtype=np.int64)
+    e, dr = RobotErrorModel(), ErrorDraw.nominal()
+    needle, scene, air = t.on_board(history[:2], e, dr, LESION_SCENE)
+    assert np.linalg.norm(scene.lesions.centres_rbf_mm[0] - LESION_SCENE.lesions.centres_rbf_mm[0]) > 0.5
+    assert air is None
+    _, scene, air = t.on_board(history, e, dr, LESION_SCENE)
+    np.testing.assert_allclose(scene.lesions.centres_rbf_mm, LESION_SCENE.lesions.centres_rbf_mm)
+    assert len(air.tracks) == 1
