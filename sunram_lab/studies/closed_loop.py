@@ -143,9 +143,11 @@ def run_procedure(
 
     Returns
     -------
-    dict with ``seed, loop, lesion, final_tip_error_mm, target_error_mm, path_error_mm,
-    reinsertions, seconds, compute_s, drawn`` (``drawn``: the world's values this procedure
-    drew, ``world.spec.Drawn.to_dict``; and ``run`` with ``keep``).
+    dict with ``seed, loop, lesion, final_tip_error_mm, lesion_moved_mm, target_error_mm,
+    path_error_mm, reinsertions, seconds, compute_s, drawn`` (``final_tip_error_mm`` to the
+    lesion where it is at the end, ``lesion_moved_mm`` how far the needle moved it there,
+    ``world.tissue``; ``drawn``: the world's values this procedure drew,
+    ``world.spec.Drawn.to_dict``; and ``run`` with ``keep``).
     """
     if loop not in LOOPS:
         raise ValueError(f"loop: expected one of {LOOPS}, got {loop!r}")
@@ -246,6 +248,7 @@ def run_procedure(
         "loop": loop,
         "lesion": lesion,
         "final_tip_error_mm": tip_error_mm(tip_true, lesion_rbf),
+        "lesion_moved_mm": float(np.linalg.norm(lesion_rbf - truth.lesions_rbf_mm[lesion])),
         "target_error_mm": tip_error_mm(frames.apply(to_system, tip_true), target_sys),
         "path_error_mm": path_error,
         "reinsertions": int(reinsertions),

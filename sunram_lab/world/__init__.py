@@ -1,7 +1,9 @@
 """The simulated world, what the lab's physics does: the phantom scene (``scene``), 3D
 calibration scans and their recipes (``scans``, ``calibration_lab`` for the lab-like preset,
 ``datasets`` for the recipe sets of ``sunram_lab/data/recipes`` and ``sunram-lab datasets``),
-real-time frames (``realtime``), the robot's errors (``robot_error``) and the whole world as
+real-time frames (``realtime``), the robot's errors (``robot_error``), the needle in tissue
+(``tissue``: bending, the lesion pushed and shifted, tracks), air and the field in the frames
+(``artefacts``: bubbles, tracks, the B0-dependent artefact) and the whole world as
 one seeded spec of ranges (``spec``: ``World``, loadable from JSON, presets thesis, ideal,
 lab, harsh).
 
@@ -46,6 +48,9 @@ _WHERE = {
     "reached_q": "robot_error",
     "true_needle": "robot_error",
     "estimated_calibration": "robot_error",
+    "Tissue": "tissue",
+    "Air": "artefacts",
+    "Bubbles": "artefacts",
     "World": "spec",
     "Drawn": "spec",
     "WorldError": "spec",
