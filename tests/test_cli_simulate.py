@@ -57,11 +57,15 @@ def test_simulate_world_file_is_echoed_with_each_procedures_draws(capsys, tmp_pa
     )
 
 
-def test_simulate_refuses_an_unmodelled_world_naming_the_field(capsys, tmp_path):
+def test_simulate_runs_a_bent_world_and_refuses_a_bad_one_naming_the_field(capsys, tmp_path):
     path = tmp_path / "bent.json"
     path.write_text(json.dumps({"tissue": {"tip_response_in_tissue": 0.7}}))
+    assert main(["simulate", "--procedures", "1", "--loop", "open", "--world", str(path),
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["world"]["tissue"]["tip_response_in_tissue"] == 0.7
+    path.write_text(json.dumps({"tissue": {"tip_response_in_tissue": 1.5}}))
     assert main(["simulate", "--procedures", "1", "--world", str(path)]) == 2
-    err = capsys.readouterr().err
-    assert "tissue.tip_response_in_tissue" in err and "not modelled yet" in err
+    assert "tissue.tip_response_in_tissue" in capsys.readouterr().err
     assert main(["simulate", "--procedures", "1", "--world", "nowhere.json"]) == 2
     assert "not found" in capsys.readouterr().err
