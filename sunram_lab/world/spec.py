@@ -224,7 +224,7 @@ class TissueWorld:
         _NONNEG,
         presets=_sources(
             (0.5, 1.5), "issue 18: a lesion that moves 1-3 mm (with the push); guess",
-            (1.5, 3.0), "guess (REFERENCES.md: deformation-aware steering reached 2.3 mm)",
+            (1.5, 3.0), "guess: the lab's top to twice it (REFERENCES.md: targets move)",
         ),
     )
     track_after_retraction: bool = _f(
