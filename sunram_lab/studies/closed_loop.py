@@ -156,12 +156,13 @@ def run_procedure(
 
     Returns
     -------
-    dict with ``seed, loop, lesion, final_tip_error_mm, target_error_mm, path_error_mm,
-    reinsertions, seconds, compute_s, outcome, verified, measured_stages, estimated_error_mm,
-    estimate_bound_mm, drawn`` (``drawn``: the world's values this procedure drew,
-    ``world.spec.Drawn.to_dict``; and ``run`` with ``keep``). The open loop measures nothing:
-    ``outcome`` "unverified", ``verified`` False, ``measured_stages`` 0, the estimate's error
-    and bound NaN.
+    dict with ``seed, loop, lesion, final_tip_error_mm, lesion_moved_mm, target_error_mm,
+    path_error_mm, reinsertions, seconds, compute_s, outcome, verified, measured_stages,
+    estimated_error_mm, estimate_bound_mm, drawn`` (``final_tip_error_mm`` to the lesion where
+    it is at the end, ``lesion_moved_mm`` how far the needle moved it there, ``world.tissue``;
+    ``drawn``: the world's values this procedure drew, ``world.spec.Drawn.to_dict``; and
+    ``run`` with ``keep``). The open loop measures nothing: ``outcome`` "unverified",
+    ``verified`` False, ``measured_stages`` 0, the estimate's error and bound NaN.
     """
     if loop not in LOOPS:
         raise ValueError(f"loop: expected one of {LOOPS}, got {loop!r}")
@@ -200,6 +201,7 @@ def run_procedure(
         model=model,
     )
     path, discrete, entry = p.path, p.discrete, p.entry
+    tissue = drawn.tissue(scene, seed, (p.entry_rbf_mm, p.target_rbf_mm))  # None: today's twin
 
     # the feed-forward run (open loop) from home: its path error is II-G.5's measure
     home = model.steps_from_q(model.home_q)
@@ -215,7 +217,8 @@ def run_procedure(
         reinsertions = 0
     else:
         clock = SimClock()
-        robot = SimulatedRobot(scene, errors, draw, clock, model, stepper_hz=settings.stepper_hz)
+        robot = SimulatedRobot(scene, errors, draw, clock, model, stepper_hz=settings.stepper_hz,
+                               tissue=tissue)
         drop = settings.drop_rate if settings.world is None else drawn.drop_rate
         drop = drop if frame_drop is None else frame_drop
         scanner = SimulatedScanner(
@@ -250,11 +253,17 @@ def run_procedure(
         seconds = clock()
         reinsertions = result.reinsertions
     tip_true = needle.tip_rbf_mm
+    lesion_rbf = truth.lesions_rbf_mm[lesion]
+    if tissue is not None:  # world.tissue: the lesion where it is at that moment
+        moved = (tissue.lesion_centres(scene, needle) if loop == "open"
+                 else tissue.lesions_at(robot, clock(), needle))
+        lesion_rbf = lesion_rbf + moved[lesion] - scene.lesions.centres_rbf_mm[lesion]
     out = {
         "seed": int(seed),
         "loop": loop,
         "lesion": lesion,
-        "final_tip_error_mm": tip_error_mm(tip_true, truth.lesions_rbf_mm[lesion]),
+        "final_tip_error_mm": tip_error_mm(tip_true, lesion_rbf),
+        "lesion_moved_mm": float(np.linalg.norm(lesion_rbf - truth.lesions_rbf_mm[lesion])),
         "target_error_mm": tip_error_mm(frames.apply(to_system, tip_true), target_sys),
         "path_error_mm": path_error,
         "reinsertions": int(reinsertions),
@@ -275,6 +284,7 @@ def run_procedure(
             "truth": truth,
             "rbf_from_pcs_system": t_sys,
             "target_system_rbf_mm": target_sys,
+            "tissue": tissue,
         }
     return out
 

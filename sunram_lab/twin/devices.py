@@ -127,6 +127,8 @@ class SimulatedRobot:
         interpolated, rounded half up) or "controller" (``hardware.controller.split_move`` at
         one step per cycle, rounded towards the start: the set-points the controller sends the
         board, so the tick history is the board's).
+    tissue : ``world.tissue.Tissue`` (bending in tissue, the lesion's motion, tracks, bubbles);
+        None: a rigid needle in a still phantom.
     """
 
     def __init__(
@@ -140,11 +142,13 @@ class SimulatedRobot:
         stepper_hz: float = 10.0,
         offset_q=None,
         ticks: str = "schedule",
+        tissue=None,
     ):
         if ticks not in ("schedule", "controller"):
             raise ControllerError(f"ticks: expected 'schedule' or 'controller', got {ticks!r}")
         self.ticks = ticks
         self.offset_q = None if offset_q is None else np.asarray(offset_q, float).reshape(5)
+        self.tissue = tissue
         self.scene, self.errors, self.draw, self.clock, self.model = (
             scene,
             errors,
@@ -226,6 +230,8 @@ class SimulatedRobot:
         if e.deflection_per_insertion is not None or e.deflection_azimuth_sd_deg > 0:
             i = int(np.searchsorted(self._times, t_s, side="right")) - 1
             k = int(self._insertion[max(i, 0)])
+        if self.tissue is not None:  # world.tissue: the shaft bends under in-tissue moves
+            return self.tissue.needle_at(self, t_s, _needle(self, q, k))
         return _needle(self, q, k)
 
 
@@ -358,8 +364,11 @@ class SimulatedScanner:
             rng = np.random.default_rng([frame.index, self._seed])
         else:
             rng = frame_noise_rng(self.noise_seed, self.robot.state_at(frame.acquired_s), plane)
+        scene, air, tissue = self.scene, None, getattr(self.robot, "tissue", None)
+        if tissue is not None:  # world.tissue: the lesion where it is then, bubbles, tracks
+            scene, air = tissue.frame_world(self.robot, frame.acquired_s, frame.needle)
         out = render_frame(
-            self.scene,
+            scene,
             plane,
             self.t_true,
             frame.needle,
@@ -368,6 +377,7 @@ class SimulatedScanner:
             acquired_s=frame.acquired_s,
             delivered_s=frame.delivered_s,
             with_truth=False,
+            air=air,
         )
         if self.pixel_scale is None:
             return out.pixels

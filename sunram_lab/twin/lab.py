@@ -208,6 +208,7 @@ class DigitalLab:
         self.world = physics.world
         self.rbf_from_pcs = physics.rbf_from_pcs
         self.realtime = physics.realtime
+        self.tissue = self.drawn.tissue(self.scene, settings.seed)  # world.tissue; None: neutral
         self.controller = SimulatedController(
             settings.serial_link,
             SimControllerSettings(stepper_hz=settings.stepper_hz),
@@ -251,30 +252,40 @@ class DigitalLab:
         return self._state()[1]
 
     def _state(self):
-        """``(state, needle)``: the board's set-points reached and the physical needle."""
+        """``(state, needle, scene, air)``: the board's set-points reached, the physical needle
+        (bent by ``world.tissue`` where the world bends it), the scene with the lesion where it
+        is and the frame's air (None in a still phantom); recomputed only after the robot
+        moved."""
         state = self.controller.state
         cached = self._needle_cache
         if cached is not None and cached[0] == state:
             return cached
-        self._needle_cache = self.controller.true_state(self.scene)
+        state, needle = self.controller.true_state(self.scene)
+        scene, air = self.scene, None
+        if self.tissue is not None:  # world.tissue: the bent needle, the lesion, air
+            needle, scene, air = self.tissue.on_board(
+                self.controller.history, self.physics.errors, self.physics.draw, self.scene
+            )
+        self._needle_cache = (state, needle, scene, air)
         return self._needle_cache
 
     def render(self, plane) -> np.ndarray:
         """(rows, cols) float32: the phantom and the needle at ``plane`` (thread-safe); the
         noise as ``settings.frame_noise`` says."""
         with self._render_lock:
-            state, needle = self._state()
+            state, needle, scene, air = self._state()
             rng = self.rng
             if self.settings.frame_noise == "state":
                 rng = frame_noise_rng(self.physics.noise_seed, state, plane)
             frame = render_frame(
-                self.scene,
+                scene,
                 plane,
                 self.rbf_from_pcs,
                 needle,
                 rng,
                 self.realtime,
                 with_truth=False,
+                air=air,
             )
         return frame.pixels
 
@@ -397,6 +408,9 @@ def twin_truth(events, seed: int, preset: str = "thesis", world=None) -> np.ndar
     q = board_reached_q(history, scene, errors, draw, model)
     in_tissue = in_tissue_history(history, scene, model)
     k = int(insertion_index(in_tissue)[-1])
+    tissue = physics.drawn.tissue(scene, seed)  # world.tissue: bending (None: neutral)
+    if tissue is not None:
+        return tissue.on_board(history, errors, draw, scene, model)[0].tip_rbf_mm
     return true_needle(q, scene, errors, model, draw=draw, insertion=k).tip_rbf_mm
 
 
@@ -443,6 +457,7 @@ def in_process_devices(settings: LabSettings = LabSettings()) -> LabDevices:
         start_steps=home_steps(SUNRAM7),
         offset_q=home_residual_q(SUNRAM7),
         ticks="controller",
+        tissue=physics.drawn.tissue(physics.scene, settings.seed),  # as DigitalLab's
     )
     scanner = SimulatedScanner(
         physics.scene,

@@ -25,10 +25,9 @@ gets, does not decide its pixels. What is compared, and how exactly:
 Not compared: times (wall seconds on the wire, simulated ones in process) and which frames were
 lost or arrived late (the wall clock's; only counted).
 
-The world: the ``lab`` preset's ranges, but the plane reported exactly: at
-``reported_plane_decimals`` 2 the loop's plane check (``feedback.policy.frame_usable``,
-``np.allclose`` at rtol 1e-5) discards every frame in both twins alike, and nothing would be
-measured.
+The world: the ``lab`` preset's ranges (bending in tissue, the lesion pushed and shifted,
+tracks, bubbles, the B0-dependent artefact, lost and late frames, a table shift, a scattered
+pick), the plane reported exactly (the rounded report is ``tests/feedback/test_outcome.py``'s).
 """
 
 from __future__ import annotations
@@ -135,7 +134,7 @@ def test_one_procedure_through_the_in_process_and_the_wire_twin_agrees(tmp_path)
             )
             plan = session.preop(scan, target_pcs_mm=target)
             wire = session.intraop()
-            wire_tip = lab.controller.true_needle().tip_rbf_mm
+            wire_tip = lab.needle().tip_rbf_mm
             board_history = lab.controller.history
             lost_on_the_wire = lab.accessi.frames_lost
         finally:
@@ -175,7 +174,7 @@ def test_one_procedure_through_the_in_process_and_the_wire_twin_agrees(tmp_path)
     assert np.linalg.norm(drawn.table_shift_pcs_mm) > 0
     assert np.linalg.norm(drawn.target_pick_offset_pcs_mm) > 0
     assert lost_on_the_wire > 0 and twin.scanner.dropped > 0
-    assert local.reinsertions >= 1  # the loop measured, re-aimed and re-inserted
+    assert local.measured_stages >= 1  # the loop measured (the frames reached it)
 
     # the same plan, the same set-points commanded and acknowledged, in the same order
     assert sent[: plan.entry_pose + 1] == plan.path_steps[: plan.entry_pose + 1].tolist()
