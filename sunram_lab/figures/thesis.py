@@ -29,6 +29,7 @@ __all__ = [
     "fig13_path_vs_needle",
     "fig14_kalman_replay",
     "final_tip_error_distribution",
+    "final_tip_error_by_world",
 ]
 
 #: Display colours of the six markers (Table III, Fig. 6).
@@ -486,6 +487,19 @@ def fig14_kalman_replay(mset, result, axes=None):
         ax.set_zlabel("z (mm)")
         ax.set_title(f"Fig. 14{letter}: {strategy}")
     axes[0].legend(fontsize=7, loc="upper left")
+    return fig
+
+
+def final_tip_error_by_world(table, worlds=None):
+    """``final_tip_error_distribution`` for every world of a ``studies.across_worlds.run_worlds``
+    table, side by side (one panel a world, open and closed loop in each)."""
+    worlds = list(dict.fromkeys(table["world"])) if worlds is None else list(worlds)
+    fig, axes = plt.subplots(1, len(worlds), figsize=(4.6 * len(worlds), 4.2), sharey=True)
+    for ax, world in zip(np.atleast_1d(axes), worlds, strict=True):
+        t = table[table["world"] == world]
+        final_tip_error_distribution(t[t["loop"] == "open"], t[t["loop"] == "closed"], ax=ax)
+        ax.set_title(f"world {world!r}")
+    fig.tight_layout()
     return fig
 
 
