@@ -274,23 +274,55 @@ def _pixel_grid(x_from_ics, plane: ScanPlane, lo, hi) -> np.ndarray:
     )
 
 
-def _void_fraction(points_pcs, normal, needle_pcs, artefact: NeedleArtefact, thickness_mm):
+def _void_fraction(
+    points_pcs, normal, needle_pcs, artefact: NeedleArtefact, thickness_mm, *, grid=None
+):
     """Fraction (n,) of the slab through each pixel (points (n, 3)) that the artefact fills.
 
     Each needle segment is a cylinder of radius r: along the normal line p + u·n the squared
     distance to the axis is a quadratic in u; its roots bound the chord. The tip ball the same
     way. With a zero thickness the pixel's own point decides (fraction 0 or 1).
+
+    ``grid`` (optional): ``(shape, rc, offset, spacing, bloom_rc)`` when the points are a
+    (h, w) block of pixel centres of the plane (row-major, ``shape`` = (h, w)): ``rc``
+    (len(needle_pcs), 2) and ``bloom_rc`` (2,) the fractional pixels of the needle points and
+    the bloom's centre in that block, ``offset`` (len(needle_pcs),) the needle points' distances
+    from the plane, ``spacing`` (row, col) mm. Then each shape is evaluated only on the pixels
+    within r + thickness/2 (+ one pixel) of its projection, and a segment farther than r +
+    thickness/2 (+ 0.5 mm) from the plane on one side not at all: a chord of the slab through
+    any other pixel is empty (the normal line through it never comes within r of the shape
+    inside the slab), so the fractions are the same, value for value, as over every pixel.
     """
     half = max(thickness_mm, 1e-9) / 2.0
     frac = np.zeros(len(points_pcs))
     r = artefact.void_radius_mm
-    for a, b in zip(needle_pcs[:-1], needle_pcs[1:], strict=True):
+    n_seg = len(needle_pcs) - 1
+    if grid is not None:
+        shape, rc, offset, spacing, bloom_rc = grid
+        pts = np.asarray(points_pcs).reshape(*shape, 3)
+        frac2 = frac.reshape(shape)
+        reach_px = (r + half) / np.asarray(spacing, float) + 1.0
+        blocks = _grid_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
+                              np.maximum(rc[:-1], rc[1:]) + reach_px)  # fmt: skip
+        clear = r + half + 0.5
+        off = np.asarray(offset, float)
+        away = ((off[:-1] > clear) & (off[1:] > clear)) | ((off[:-1] < -clear) & (off[1:] < -clear))
+        todo = [i for i in range(n_seg) if blocks[i] is not None and not away[i]]
+    else:
+        todo = range(n_seg)
+    for i in todo:
+        a, b = needle_pcs[i], needle_pcs[i + 1]
         seg = b - a
         length = np.linalg.norm(seg)
         if length < 1e-9:
             continue
         d = seg / length
-        w = points_pcs - a
+        if grid is None:
+            sub, out = points_pcs, frac
+        else:
+            cut = blocks[i]
+            sub, out = pts[cut].reshape(-1, 3), frac2[cut].reshape(-1)
+        w = sub - a
         t = w @ d
         on = (t >= 0.0) & (t <= length)
         if not on.any():
@@ -302,24 +334,60 @@ def _void_fraction(points_pcs, normal, needle_pcs, artefact: NeedleArtefact, thi
         rr = np.einsum("ij,ij->i", rv, rv)
         if mm < 1e-12:  # the needle runs along the normal: a disc in the plane
             chord = np.where(rr <= r * r, 2 * half, 0.0)
-            frac[on] = np.maximum(frac[on], chord / (2 * half))
-            continue
-        disc = rm * rm - mm * (rr - r * r)
-        ok = disc > 0
-        sq = np.sqrt(np.where(ok, disc, 0.0))
-        u_lo, u_hi = (-rm - sq) / mm, (-rm + sq) / mm
-        ov = np.where(ok, _slab_overlap(u_lo, u_hi, half), 0.0)
-        frac[on] = np.maximum(frac[on], ov / (2 * half))
+            out[on] = np.maximum(out[on], chord / (2 * half))
+        else:
+            disc = rm * rm - mm * (rr - r * r)
+            ok = disc > 0
+            sq = np.sqrt(np.where(ok, disc, 0.0))
+            u_lo, u_hi = (-rm - sq) / mm, (-rm + sq) / mm
+            ov = np.where(ok, _slab_overlap(u_lo, u_hi, half), 0.0)
+            out[on] = np.maximum(out[on], ov / (2 * half))
+        if grid is not None:
+            frac2[cut] = out.reshape(frac2[cut].shape)
     rb = artefact.bloom_radius_mm
     if rb > 0:
-        w = points_pcs - artefact.bloom_centre_pcs(needle_pcs)
-        u0 = -(w @ normal)
-        perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
-        ok = perp2 < rb * rb
-        h = np.sqrt(np.where(ok, rb * rb - perp2, 0.0))
-        ov = np.where(ok, _slab_overlap(u0 - h, u0 + h, half), 0.0)
-        frac = np.maximum(frac, ov / (2 * half))
+        sub, out, cut = points_pcs, frac, None
+        if grid is not None:
+            reach_b = (rb + half) / np.asarray(spacing, float) + 1.0
+            cut = _grid_blocks(shape, (bloom_rc - reach_b)[None], (bloom_rc + reach_b)[None])[0]
+            sub = None if cut is None else pts[cut].reshape(-1, 3)
+        if sub is not None:
+            w = sub - artefact.bloom_centre_pcs(needle_pcs)
+            u0 = -(w @ normal)
+            perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
+            ok = perp2 < rb * rb
+            h = np.sqrt(np.where(ok, rb * rb - perp2, 0.0))
+            ov = np.where(ok, _slab_overlap(u0 - h, u0 + h, half), 0.0)
+            if cut is None:
+                frac = np.maximum(frac, ov / (2 * half))
+            else:
+                frac2[cut] = np.maximum(frac2[cut], ov.reshape(frac2[cut].shape) / (2 * half))
     return np.minimum(frac, 1.0)
+
+
+def _grid_blocks(shape, lo, hi) -> list:
+    """The (row, col) slices of a (h, w) block covering fractional pixels [lo, hi] (k, 2) each
+    (None: outside), each at least two pixels (numpy's matrix-vector product of one row rounds
+    otherwise than of several: two keep every value as it is over the whole block)."""
+    h, w = int(shape[0]), int(shape[1])
+    first = np.maximum(np.floor(lo).astype(int), 0).tolist()
+    last = np.minimum(np.ceil(hi).astype(int) + 1, [h, w]).tolist()
+    out = []
+    for (r0, c0), (r1, c1) in zip(first, last, strict=True):
+        if r1 <= r0 or c1 <= c0:
+            out.append(None)
+            continue
+        if (r1 - r0) * (c1 - c0) < 2:
+            if c1 < w:
+                c1 += 1
+            elif c0 > 0:
+                c0 -= 1
+            elif r1 < h:
+                r1 += 1
+            elif r0 > 0:
+                r0 -= 1
+        out.append((slice(r0, r1), slice(c0, c1)))
+    return out
 
 
 def _project_truth(plane, pcs_from_rbf, needle, scene) -> FrameTruth:
@@ -386,7 +454,7 @@ def render_frame(
         shift = art.offset_mm[0] * plane.read + art.offset_mm[1] * plane.phase
         needle_pcs = needle_pcs + shift
         # only pixels near the needle's projection can be touched: a bounding box in pixels
-        rc, _ = plane.pixel_from_pcs(needle_pcs)
+        rc, offset = plane.pixel_from_pcs(needle_pcs)
         reach = max(art.void_radius_mm, art.bloom_radius_mm + np.hypot(*art.bloom_offset_mm))
         reach += plane.thickness_mm
         pad = reach / plane.pixel_spacing_mm + 2
@@ -396,7 +464,11 @@ def render_frame(
         hi = np.clip(hi, 0, [rows, cols])
         if np.all(hi > lo):
             box = _pixel_grid(plane.pcs_from_ics, plane, lo, hi).reshape(-1, 3)
-            frac = _void_fraction(box, plane.normal, needle_pcs, art, plane.thickness_mm)
+            bloom_rc = plane.pixel_from_pcs(art.bloom_centre_pcs(needle_pcs))[0]
+            grid = (tuple(hi - lo), rc - lo, offset, plane.pixel_spacing_mm, bloom_rc - lo)
+            frac = _void_fraction(
+                box, plane.normal, needle_pcs, art, plane.thickness_mm, grid=grid
+            )
             signal = tissue.copy()
             sub = signal[lo[0] : hi[0], lo[1] : hi[1]]
             depth = 1.0 - art.void_signal

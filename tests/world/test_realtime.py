@@ -126,3 +126,42 @@ def test_timestamps_interval_and_latency():
 def test_needle_validation():
     with pytest.raises(FeedbackError, match="needle points"):
         Needle(np.zeros((1, 3)))
+
+
+@pytest.mark.parametrize(
+    "d, prefer, kw",
+    [
+        (D, "sagittal", {}),  # the needle in the slice
+        ([0.3, 0.9, 0.3], "sagittal", {"thickness_mm": 2.0}),  # oblique, partly out of it
+        ([0.0, 0.0, 1.0], "sagittal", {}),  # along the slice's normal: a disc
+        ([0.2, 0.95, -0.1], "coronal", {"thickness_mm": 0.0}),
+        ([0.6, 0.6, 0.5], "axial", {}),
+    ],
+)
+def test_void_near_the_needle_only_is_the_void_over_the_whole_box(monkeypatch, d, prefer, kw):
+    """render_frame evaluates each needle segment (and the bloom) only on the pixels near its
+    projection and skips segments far off the slab: value for value the fractions over the whole
+    bounding box (the speed-up changes no pixel)."""
+    import sunram_lab.world.realtime as realtime
+
+    full = realtime._void_fraction
+    seen = []
+
+    def both(points, normal, needle_pcs, art, thickness, *, grid=None):
+        near = full(points, normal, needle_pcs, art, thickness, grid=grid)
+        np.testing.assert_array_equal(near, full(points, normal, needle_pcs, art, thickness))
+        seen.append(grid is not None and np.count_nonzero(near))
+        return near
+
+    monkeypatch.setattr(realtime, "_void_fraction", both)
+    d = np.asarray(d, float) / np.linalg.norm(d)
+    s_mm = np.linspace(150.0, 0.0, 61)[:, None]  # 60 segments, bending by up to 4.5 mm
+    bent = Needle(TIP - s_mm * d + 2e-4 * (150.0 - s_mm) ** 2 * np.array([0.0, 0.0, 1.0]) * 0.5
+                  - 2e-4 * 150.0**2 * np.array([0.0, 0.0, 0.5]))  # fmt: skip
+    for art in (NeedleArtefact(), NeedleArtefact(bloom_radius_mm=0.0),
+                NeedleArtefact(bloom_offset_mm=(1.0, 1.5), offset_mm=(0.7, -0.4))):  # fmt: skip
+        s = RealtimeSettings(snr=None, artefact=art)
+        for needle in (Needle.straight(TIP, d), bent):
+            plane = _plane(TIP + [1.0, 0.0, 0.5], D, prefer=prefer, **kw)
+            render_frame(SCENE, plane, RBF_FROM_PCS, needle, np.random.default_rng(0), s)
+    assert len(seen) == 6 and all(seen)
