@@ -113,14 +113,33 @@ def surface_nets(field, level: float, spacing_mm=(1.0, 1.0, 1.0)) -> trimesh.Tri
     f = np.asarray(field, dtype=float)
     if f.ndim != 3:
         raise ValueError(f"field: expected a 3D array, got shape {f.shape}")
+    return _surface_nets(f, level, spacing_mm)
+
+
+def _surface_nets(f, level, spacing_mm, offset=(0, 0, 0), field_min=None, edges=None):
+    """``surface_nets`` of the block ``f`` of a larger field that starts at voxel ``offset``,
+    whose minimum is ``field_min`` (default: the block's) and which is below the level outside
+    the block. ``edges`` (3, 2) bool: which faces of the block are the field's own border.
+
+    The mesh is the whole field's, value for value, as long as the inside (after bridging the
+    diagonal squares) keeps two voxels from the block's other faces: None when it does not
+    (then run it on the whole field)."""
+    f = np.asarray(f, dtype=float)
     inside = f > level
     if not inside.any():
         raise PlanningError(
             f"surface_nets: no voxel above the level {level:g}; lower the level or check the scan"
         )
-    low = min(float(f.min()), level) - 1.0
+    low = min(float(f.min() if field_min is None else field_min), level) - 1.0
     f = np.pad(f, 1, constant_values=low)
     inside = _without_diagonal_squares(f > level)
+    if edges is not None:  # the block's inner faces: nothing inside within two voxels
+        for axis in range(3):
+            for side, at_border in enumerate(edges[axis]):
+                cut = [slice(None)] * 3
+                cut[axis] = slice(0, 3) if side == 0 else slice(-3, None)
+                if not at_border and inside[tuple(cut)].any():
+                    return None
     # voxels added to keep the surface manifold sit just above the level
     added = inside & ~(f > level)
     f[added] = level + 1e-6 * max(abs(level), 1.0)
@@ -150,7 +169,7 @@ def surface_nets(field, level: float, spacing_mm=(1.0, 1.0, 1.0)) -> trimesh.Tri
         p = _CORNERS[m] + t[:, None] * (_CORNERS[n] - _CORNERS[m])
         acc += np.where(cross[:, None], p, 0.0)
         cnt += cross
-    verts_index = cells + acc / cnt[:, None]  # padded index space
+    verts_index = (cells + np.asarray(offset, dtype=np.int64)) + acc / cnt[:, None]  # padded
     lookup = -np.ones(cell_shape, dtype=np.int64)
     lookup[tuple(cells.T)] = np.arange(len(cells))
 
@@ -239,8 +258,21 @@ def breast_mask(
             "give a lower tissue threshold (threshold=... in breast_mask / breast_mesh_from_scan)"
         )
     sizes = np.bincount(labels.ravel())[1:]
-    mask = ndi.binary_fill_holes(labels == (1 + int(np.argmax(sizes))))
+    biggest = 1 + int(np.argmax(sizes))
+    # the holes are filled in the component's box (and a voxel around it): the background
+    # outside it is connected to the scan's border anyway, so the mask is the same
+    box = _box(ndi.find_objects(labels, max_label=biggest)[biggest - 1], labels.shape, 1)
+    mask = np.zeros(labels.shape, dtype=bool)
+    mask[box] = ndi.binary_fill_holes(labels[box] == biggest)
     return mask, smoothed, level
+
+
+def _box(slices, shape, margin: int) -> tuple:
+    """``slices`` widened by ``margin`` voxels on every side, within ``shape``."""
+    return tuple(
+        slice(max(sl.start - margin, 0), min(sl.stop + margin, n))
+        for sl, n in zip(slices, shape, strict=True)
+    )
 
 
 def breast_mesh_from_scan(
@@ -280,14 +312,34 @@ def breast_mesh_from_scan(
         volume, markers_dcs_mm, sigma_mm=sigma_mm, threshold=threshold
     )
     n_dilate = max(int(np.ceil(dilate_mm / volume.spacing_mm.min())), 1)
-    region = ndi.binary_dilation(mask, iterations=n_dilate)
+    # all of it in the breast's box, widened past the dilation: outside, the field is below
+    # the level everywhere, so the mesh is the whole scan's (``_surface_nets``)
+    box = _box(ndi.find_objects(mask.astype(np.int8))[0], mask.shape, n_dilate + 3)
+    m_box, s_box = mask[box], smoothed[box]
+    region = ndi.binary_dilation(m_box, iterations=n_dilate)
     # the breast and its edge's intensity; everything else below the level; holes inside
     # the breast (dark lesions) raised above it so the surface has no inner shells
-    field = np.where(region, smoothed, min(float(smoothed.min()), level) - 1.0)
-    field = np.where(mask & (smoothed <= level), level + 1.0, field)  # filled holes
-    dcs_mesh = surface_nets(field, level, volume.spacing_mm)
-    parts = dcs_mesh.split(only_watertight=False)
-    if len(parts) > 1:  # remnants of a neighbour inside the dilation: keep the largest shell
+    below = min(float(smoothed.min()), level) - 1.0
+    field = np.where(region, s_box, below)
+    field = np.where(m_box & (s_box <= level), level + 1.0, field)  # filled holes
+    whole = all(sl.start == 0 and sl.stop == n for sl, n in zip(box, mask.shape, strict=True))
+    edges = np.array([[sl.start == 0, sl.stop == n] for sl, n in zip(box, mask.shape, strict=True)])
+    dcs_mesh = _surface_nets(
+        field, level, volume.spacing_mm, offset=[sl.start for sl in box],
+        field_min=field.min() if whole else min(field.min(), field.dtype.type(below)),
+        edges=edges,
+    )  # fmt: skip
+    if dcs_mesh is None:  # the bridging reached the box's faces: the whole scan's field
+        full = np.full(mask.shape, below)
+        full[box] = field
+        dcs_mesh = surface_nets(full, level, volume.spacing_mm)
+    # remnants of a neighbour inside the dilation: keep the largest shell (``split``'s parts
+    # are made only when there is more than one)
+    parts = trimesh.graph.connected_components(
+        dcs_mesh.face_adjacency, nodes=np.arange(len(dcs_mesh.faces)), min_len=1
+    )
+    if len(parts) > 1:
+        parts = dcs_mesh.split(only_watertight=False)
         dcs_mesh = max(parts, key=lambda m: len(m.faces))
     return transform_mesh(dcs_mesh, rbf_from_dcs)
 

@@ -128,3 +128,34 @@ def test_surface_nets_bridges_diagonal_voxels():
     field[1, 1, 1] = field[1, 2, 2] = 1.0  # touching along an edge only
     mesh = surface_nets(field, 0.5)
     assert mesh.is_watertight
+
+
+def _mesh_over_the_whole_scan(volume, rbf_from_dcs, markers_dcs_mm=None, dilate_mm=3.0):
+    """breast_mesh_from_scan as its docstring says it, on the whole scan's arrays."""
+    import scipy.ndimage as ndi
+
+    from sunram_lab.planning import breast_mask, transform_mesh
+
+    mask, smoothed, level = breast_mask(volume, markers_dcs_mm)
+    region = ndi.binary_dilation(mask, iterations=int(np.ceil(dilate_mm / volume.spacing_mm.min())))
+    field = np.where(region, smoothed, min(float(smoothed.min()), level) - 1.0)
+    field = np.where(mask & (smoothed <= level), level + 1.0, field)
+    mesh = surface_nets(field, level, volume.spacing_mm)
+    parts = mesh.split(only_watertight=False)
+    mesh = max(parts, key=lambda m: len(m.faces)) if len(parts) > 1 else mesh
+    return transform_mesh(mesh, rbf_from_dcs)
+
+
+@pytest.mark.parametrize("recipe", [{"seed": 7, "snr": None}, {"seed": 12, "snr": 8},
+                                    {"seed": 11, "snr": 30, "breast_touches_marker": "green"}])
+def test_the_mesh_made_in_the_breasts_box_is_the_whole_scans(recipe):
+    """breast_mesh_from_scan works in the breast's box (and makes split's parts only when there
+    are several): vertex for vertex and face for face the mesh of the whole scan's field."""
+    from sunram_lab.world.scans import ScanRecipe, render_calibration_scan
+
+    volume, truth = render_calibration_scan(ScanRecipe(name="box", **recipe))
+    for markers in (None, truth.markers_dcs_mm):
+        got = breast_mesh_from_scan(volume, truth.rbf_from_dcs, markers)
+        want = _mesh_over_the_whole_scan(volume, truth.rbf_from_dcs, markers)
+        np.testing.assert_array_equal(got.vertices, want.vertices)
+        np.testing.assert_array_equal(got.faces, want.faces)
