@@ -35,7 +35,7 @@ import numpy as np
 from .. import frames
 from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
-from .scene import Scene, intensity_rbf
+from .scene import Scene, intensity_rbf, intensity_xyz
 
 __all__ = [
     "REALTIME_SNR",
@@ -274,6 +274,18 @@ def _pixel_grid(x_from_ics, plane: ScanPlane, lo, hi) -> np.ndarray:
     )
 
 
+def _pixel_axes(x_from_ics, plane: ScanPlane, rows: int, cols: int) -> tuple:
+    """``_pixel_grid`` of the whole frame as three contiguous coordinate arrays (rows·cols,):
+    the same sums, axis by axis (``scene.intensity_xyz``)."""
+    dr, dc = plane.pixel_spacing_mm
+    r = np.arange(0, rows, dtype=float) * dr
+    c = np.arange(0, cols, dtype=float) * dc
+    m = x_from_ics
+    return tuple(
+        (m[a, 3] + r[:, None] * m[a, 1] + c[None, :] * m[a, 0]).reshape(-1) for a in range(3)
+    )
+
+
 def _void_fraction(
     points_pcs, normal, needle_pcs, artefact: NeedleArtefact, thickness_mm, *, grid=None
 ):
@@ -443,7 +455,8 @@ def render_frame(
     """
     t = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
     rows, cols = plane.shape
-    tissue = intensity_rbf(scene, _pixel_grid(t @ plane.pcs_from_ics, plane, (0, 0), (rows, cols)))
+    tissue = intensity_xyz(scene, _pixel_axes(t @ plane.pcs_from_ics, plane, rows, cols))
+    tissue = tissue.reshape(rows, cols)
     if settings.psf_sigma_px > 0:
         tissue = cv2.GaussianBlur(tissue, (0, 0), settings.psf_sigma_px)
     signal = tissue

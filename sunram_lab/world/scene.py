@@ -394,6 +394,12 @@ def intensity_rbf(scene: Scene, points_rbf) -> np.ndarray:
     1.1
     """
     xyz, shape = _split(points_rbf)
+    return intensity_xyz(scene, xyz).reshape(shape)
+
+
+def intensity_xyz(scene: Scene, xyz) -> np.ndarray:
+    """``intensity_rbf`` of points given as three contiguous coordinate arrays (n,) each (RBF
+    mm): (n,) float64. A renderer that makes its points axis by axis skips the (n, 3) array."""
     out = np.zeros(len(xyz[0]))
     br = scene.breast
     if br is not None:
@@ -423,7 +429,7 @@ def intensity_rbf(scene: Scene, points_rbf) -> np.ndarray:
         d = np.sqrt(np.einsum("ij,ij->i", rel, rel))
         hit = d <= r
         out[cand[hit]] = _marker_signal(d[hit], rel[hit], r, look, mk.signal)
-    return out.reshape(shape)
+    return out
 
 
 def edge_distance_bound_rbf(scene: Scene, points_rbf) -> np.ndarray:

@@ -165,3 +165,22 @@ def test_void_near_the_needle_only_is_the_void_over_the_whole_box(monkeypatch, d
             plane = _plane(TIP + [1.0, 0.0, 0.5], D, prefer=prefer, **kw)
             render_frame(SCENE, plane, RBF_FROM_PCS, needle, np.random.default_rng(0), s)
     assert len(seen) == 6 and all(seen)
+
+
+@pytest.mark.parametrize("prefer", ["sagittal", "axial", "coronal"])
+def test_the_frames_pixels_axis_by_axis_are_the_pixel_grid(prefer):
+    """render_frame makes the frame's points axis by axis (no (n, 3) array): the same points
+    and the same tissue signal, value for value."""
+    import sunram_lab.world.realtime as realtime
+    from sunram_lab.world.scene import intensity_xyz
+
+    plane = _plane(TIP, np.array([0.3, 0.9, 0.3]) / np.linalg.norm([0.3, 0.9, 0.3]), prefer=prefer)
+    rows, cols = plane.shape
+    m = RBF_FROM_PCS @ plane.pcs_from_ics
+    grid = realtime._pixel_grid(m, plane, (0, 0), (rows, cols))
+    axes = realtime._pixel_axes(m, plane, rows, cols)
+    for a in range(3):
+        np.testing.assert_array_equal(axes[a], grid[..., a].reshape(-1))
+    np.testing.assert_array_equal(
+        intensity_xyz(SCENE, axes).reshape(rows, cols), intensity_rbf(SCENE, grid)
+    )
