@@ -140,3 +140,14 @@ def test_the_report_names_installed_versions_that_differ_from_the_lock(tmp_path)
     assert lock_differences(lock) == {"numpy": ("0.0.1", numpy_version)}
     assert lock_differences(tmp_path / "missing.txt") is None
     assert CONSTRAINTS.name == "constraints.txt" and CONSTRAINTS.exists()
+
+
+def test_the_longest_notebooks_start_first(tmp_path):
+    """Two notebooks run at once, the longest first: by the last run's timings.json, else the
+    three measured longest (06, 02, 03); the report lists them in order whatever the start."""
+    paths = [tmp_path / f"0{i}_x.ipynb" for i in range(1, 8)]
+    assert [p.stem[:2] for p in reproduce._start_order(paths, tmp_path)] == [
+        "06", "02", "03", "01", "04", "05", "07"
+    ]  # fmt: skip
+    (tmp_path / "timings.json").write_text('{"05_x": 90.0, "01_x": 5.0, "07_x": 120.0}')
+    assert [p.stem[:2] for p in reproduce._start_order(paths, tmp_path)][:3] == ["07", "05", "01"]

@@ -8,7 +8,8 @@ saved executed and as HTML; its tables (CSV), figures (PNG) and comparisons land
 grouped by notebook, every reproduced figure inline beside its thesis caption, the run's time,
 seeds and package versions. ``--check`` exits non-zero when a number marked *reproduced* or
 *consistent by construction* left its tolerance; ``--check-only DIR`` checks a report already
-written without running anything.
+written without running anything. Two notebooks run at once (``--jobs``), each in its own process
+and kernel, the longest first (by the last run's ``reports/timings.json``).
 """
 
 from __future__ import annotations
@@ -67,6 +68,10 @@ VERSIONED = (
     "matplotlib",
     "nbclient",
 )
+#: the notebooks started first when two run at once and no earlier run's times are in the
+#: output folder (``timings.json``): the longest (measured: 06 ~330 s, 02 ~210 s, 03 ~130 s of
+#: a ~650 s run), so the other core works through the short ones meanwhile
+LONGEST_FIRST = ("06", "02", "03")
 
 
 def notebook_paths(folder: Path = NOTEBOOKS_DIR, only=None) -> list[Path]:
@@ -371,18 +376,23 @@ def reproduce(
     timeout_s: int = 1800,
     notebooks: Path = NOTEBOOKS_DIR,
     check_tolerances: bool = False,
+    jobs: int = 2,
 ) -> int:
-    """Run the notebooks, write the reports, print the closing table; the exit status."""
+    """Run the notebooks, write the reports, print the closing table; the exit status.
+
+    ``jobs`` notebooks run at once (each in its own process and kernel, so their numbers do
+    not depend on it), the longest first (``_start_order``); the report lists them in order.
+    """
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
     from tqdm import tqdm
 
     out_dir = Path(out_dir).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = notebook_paths(notebooks, only=only)
-    runs = []
     start = time.perf_counter()
-    bar = tqdm(paths, desc="notebooks", unit="nb", file=sys.stderr, dynamic_ncols=True)
-    for path in bar:
-        bar.set_postfix_str(path.stem)
+
+    def one(path):
         t0 = time.perf_counter()
         run = {"notebook": path.stem, "status": "ok", "traceback": ""}
         try:
@@ -394,8 +404,20 @@ def reproduce(
             (out_dir / path.stem).mkdir(exist_ok=True)
             (out_dir / path.stem / "failure.txt").write_text(run["traceback"])
         run["seconds"] = time.perf_counter() - t0
-        runs.append(run)
+        return run
+
+    done = {}
+    bar = tqdm(total=len(paths), desc="notebooks", unit="nb", file=sys.stderr, dynamic_ncols=True)
+    with ThreadPoolExecutor(max_workers=max(1, int(jobs))) as pool:
+        futures = {pool.submit(one, p): p for p in _start_order(paths, out_dir)}
+        for future in as_completed(futures):
+            done[futures[future]] = future.result()
+            bar.set_postfix_str(futures[future].stem)
+            bar.update()
     bar.close()
+    runs = [done[p] for p in paths]
+    timings = {r["notebook"]: round(r["seconds"], 1) for r in runs if r["status"] == "ok"}
+    (out_dir / "timings.json").write_text(json.dumps(timings, indent=1))
     table = collect_comparisons(out_dir)
     table = table[table["notebook"].isin([r["notebook"] for r in runs])].reset_index(drop=True)
     table.to_csv(out_dir / "comparisons.csv", index=False)
@@ -418,6 +440,19 @@ def reproduce(
     return 0
 
 
+def _start_order(paths: list[Path], out_dir: Path) -> list[Path]:
+    """The notebooks longest first: by an earlier run's times in ``out_dir/timings.json``,
+    else ``LONGEST_FIRST`` and then the rest in order."""
+    try:
+        seconds = json.loads((out_dir / "timings.json").read_text())
+    except (OSError, ValueError):
+        seconds = {}
+    if seconds:
+        return sorted(paths, key=lambda p: -float(seconds.get(p.stem, 0.0)))
+    rank = {prefix: i for i, prefix in enumerate(LONGEST_FIRST)}
+    return sorted(paths, key=lambda p: rank.get(p.stem[:2], len(rank)))
+
+
 def _report_check(table: pd.DataFrame) -> int:
     problems = check(table)
     if problems:
@@ -432,6 +467,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="reports", help="output folder (default: reports/)")
     parser.add_argument("--only", nargs="*", help="notebook prefixes to run, e.g. 01 04")
     parser.add_argument("--timeout", type=int, default=1800, help="seconds per notebook cell")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=2,
+        help="notebooks run at once, each in its own kernel (default 2: the machine's cores)",
+    )
     parser.add_argument(
         "--notebooks", type=Path, default=NOTEBOOKS_DIR, help="folder of the numbered notebooks"
     )
@@ -464,4 +505,5 @@ def run(args) -> int:
         timeout_s=args.timeout,
         notebooks=args.notebooks,
         check_tolerances=args.check,
+        jobs=args.jobs,
     )
