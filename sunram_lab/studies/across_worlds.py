@@ -97,11 +97,10 @@ def run_worlds(
     """Every world and loop over ``settings.seeds``: ``run_procedures``' rows with a ``world``
     column (the same seeds in every world and loop)."""
     tables = []
-    for world in settings.worlds:
+    for world in settings.worlds:  # one task a seed: its loops share the scan and the plan
         ps = dataclasses.replace(settings.procedure, world=world)
-        for loop in loops:
-            t = run_procedures(settings.seeds, loop, ps, executor=executor)
-            tables.append(t.assign(world=_name(world)))
+        t = run_procedures(settings.seeds, tuple(loops), ps, executor=executor)
+        tables.append(t.assign(world=_name(world)))
     return pd.concat(tables, ignore_index=True)
 
 

@@ -68,6 +68,7 @@ __all__ = [
     "LOOPS",
     "ProcedureSettings",
     "run_procedure",
+    "run_seed",
     "run_procedures",
     "summary",
     "paired_table",
@@ -166,6 +167,28 @@ def run_procedure(
     """
     if loop not in LOOPS:
         raise ValueError(f"loop: expected one of {LOOPS}, got {loop!r}")
+    return _execute(_prepare(seed, settings), loop, frame_drop=frame_drop, keep=keep)
+
+
+def run_seed(
+    seed: int,
+    loops=LOOPS,
+    settings: ProcedureSettings = ProcedureSettings(),  # noqa: B008 (frozen)
+) -> list:
+    """``run_procedure`` of one seed for each of ``loops``, the scan, calibration, plan and
+    feed-forward run made once and shared (they do not depend on the loop): the rows are
+    those ``run_procedure`` gives loop by loop."""
+    loops = (loops,) if isinstance(loops, str) else tuple(loops)
+    bad = [lp for lp in loops if lp not in LOOPS]
+    if bad:
+        raise ValueError(f"loops: expected some of {LOOPS}, got {bad}")
+    prep = _prepare(seed, settings)
+    return [_execute(prep, lp) for lp in loops]
+
+
+def _prepare(seed: int, settings: ProcedureSettings) -> dict:
+    """Everything of one seed's procedure before the robot moves (module docstring, 1-3, and
+    the feed-forward run that II-G.5's path error is measured on)."""
     wall = time.perf_counter()
     model = SUNRAM7
     ss = np.random.SeedSequence(int(seed))
@@ -201,7 +224,6 @@ def run_procedure(
         model=model,
     )
     path, discrete, entry = p.path, p.discrete, p.entry
-    tissue = drawn.tissue(scene, seed, (p.entry_rbf_mm, p.target_rbf_mm))  # None: today's twin
 
     # the feed-forward run (open loop) from home: its path error is II-G.5's measure
     home = model.steps_from_q(model.home_q)
@@ -210,6 +232,27 @@ def run_procedure(
     )
     line = evaluation_line(ff.needle.sample(0.5), tissue_entry_rbf(scene, ff.needle), to_system)
     path_error = path_error_mm(forward(discrete.q[path.entry_pose :], model)[0], line)
+
+    return dict(
+        seed=int(seed), settings=settings, wall=wall, model=model, s_image=s_image,
+        drawn=drawn, scene=scene, volume=volume, truth=truth, cal=cal, errors=errors,
+        draw=draw, lesion=lesion, t_true=t_true, t_sys=t_sys, to_system=to_system,
+        target_sys=target_sys, p=p, path=path, discrete=discrete, entry=entry, ff=ff,
+        path_error=path_error, prep_s=time.perf_counter() - wall,
+    )  # fmt: skip
+
+
+def _execute(prep: dict, loop: str, *, frame_drop=None, keep: bool = False) -> dict:
+    """One loop of a prepared procedure (module docstring, 4): its row."""
+    wall = time.perf_counter()
+    settings, model, seed = prep["settings"], prep["model"], prep["seed"]
+    drawn, scene, truth, lesion = prep["drawn"], prep["scene"], prep["truth"], prep["lesion"]
+    errors, draw, t_true, t_sys = prep["errors"], prep["draw"], prep["t_true"], prep["t_sys"]
+    to_system, target_sys, p, ff = prep["to_system"], prep["target_sys"], prep["p"], prep["ff"]
+    path, discrete, entry, cal = prep["path"], prep["discrete"], prep["entry"], prep["cal"]
+    path_error, s_image = prep["path_error"], prep["s_image"]
+    # world.tissue (None: today's twin), made anew for each loop: it holds the insertions' tracks
+    tissue = drawn.tissue(scene, seed, (p.entry_rbf_mm, p.target_rbf_mm))
 
     result = None
     if loop == "open":
@@ -268,7 +311,7 @@ def run_procedure(
         "path_error_mm": path_error,
         "reinsertions": int(reinsertions),
         "seconds": float(seconds),
-        "compute_s": time.perf_counter() - wall,
+        "compute_s": prep["prep_s"] + time.perf_counter() - wall,
         **(OPEN_LOOP_OUTCOME if result is None else result.outcome_fields()),
         "drawn": drawn.to_dict(),
     }
@@ -300,8 +343,8 @@ OPEN_LOOP_OUTCOME = {
 
 
 def _task(args):
-    seed, loop, settings = args
-    return run_procedure(seed, loop, settings)
+    seed, loops, settings = args
+    return run_seed(seed, loops, settings)
 
 
 def run_procedures(
@@ -312,12 +355,14 @@ def run_procedures(
     executor=None,
 ) -> pd.DataFrame:
     """``run_procedure`` for every seed, through an executor (``studies.sweep``; default: in
-    this process). One row per seed, in the order of ``seeds``."""
+    this process). One row per seed, in the order of ``seeds``; ``loop`` may be a tuple of
+    loops (``("open", "closed")``): then one row per seed and loop, seed by seed, each seed's
+    preparation shared by its loops (``run_seed``)."""
     from .sweep import LocalExecutor
 
     executor = LocalExecutor(workers=1) if executor is None else executor
     rows = executor.map(_task, [(int(s), loop, settings) for s in seeds])
-    return pd.DataFrame(rows)
+    return pd.DataFrame([r for seed_rows in rows for r in seed_rows])
 
 
 def share_below(errors_mm, threshold_mm: float, verified=None) -> float:

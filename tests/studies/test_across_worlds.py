@@ -68,3 +68,13 @@ def test_the_comparisons_record_and_the_ablation_counts(tmp_path, monkeypatch):
 def test_the_reported_seeds_are_the_untuned_ones():
     s = AcrossWorldsSettings(procedures=3)
     assert list(s.seeds) == [REPORT_SEED, REPORT_SEED + 1, REPORT_SEED + 2] and REPORT_SEED >= 2000
+
+
+def test_one_seeds_loops_share_their_preparation_and_give_run_procedures_rows():
+    from sunram_lab.studies.closed_loop import run_procedure, run_seed
+
+    both = run_seed(3, ("open", "closed"))
+    for row in both:
+        alone = run_procedure(3, row["loop"])
+        for key in ("final_tip_error_mm", "path_error_mm", "reinsertions", "seconds", "outcome"):
+            assert row[key] == alone[key], key
