@@ -66,6 +66,7 @@ from ..errors import (
     UnreachableError,
 )
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy
+from ..feedback.scanplane import SliceSettings
 from ..procedure.intraop import run_loop
 from ..hardware.controller import home_steps
 from ..imaging.dicom import read_series
@@ -101,7 +102,7 @@ class SessionSettings:
     max_residual_mm : a calibration with a larger marker residual is refused, mm.
     workspace_threshold : Algorithm 1's IK quality mask (IV-A: 0.4).
     max_angle_deg : orientation tolerance of the discretised path (II-E), deg.
-    fov_mm, matrix, prefer : the real-time slice (``feedback.scan_plane``; square for Access-i).
+    slice : the real-time slice (``feedback.SliceSettings``; square for Access-i).
     frame_timeout_s, max_bad_frames : the scanner adapter's stall bound and fault count.
     fire : post-operative decision: fire the biopsy gun (True) or hold (False).
     save_pixels : keep frame pixels in the log (replay needs them only to re-segment).
@@ -111,9 +112,7 @@ class SessionSettings:
     max_residual_mm: float = 1.5
     workspace_threshold: float = 0.4
     max_angle_deg: float = 2.0
-    fov_mm: tuple = (300.0, 300.0)
-    matrix: tuple = (256, 256)
-    prefer: str = "sagittal"
+    slice: SliceSettings = SliceSettings()
     frame_timeout_s: float = 0.5
     max_bad_frames: int = 6
     fire: bool = False
@@ -128,7 +127,7 @@ class SessionSettings:
         )
 
     def plane_settings(self) -> dict:
-        return {"fov_mm": tuple(self.fov_mm), "matrix": tuple(self.matrix), "prefer": self.prefer}
+        return self.slice.keywords()
 
 
 def phase_times(events) -> dict:

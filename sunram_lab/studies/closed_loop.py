@@ -50,6 +50,7 @@ import pandas as pd
 from .. import frames
 from ..feedback.needle import classical_segmenter
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy
+from ..feedback.scanplane import SliceSettings
 from ..procedure.evaluate import evaluation_line, path_error_mm, tip_error_mm
 from ..procedure.intraop import run_loop
 from ..procedure.preop import PreopSettings, calibrate_scan, plan, workspace_map
@@ -100,7 +101,7 @@ class ProcedureSettings:
     max_angle_deg : orientation tolerance of the discretised target pose (II-E).
     policy : the closed loop's ``LoopPolicy``.
     drop_rate : probability that a real-time frame is lost.
-    fov_mm, matrix, prefer : the real-time slice (``feedback.scan_plane``).
+    slice : the real-time slice (``feedback.SliceSettings``).
     realtime : the twin's ``RealtimeSettings`` (SNR, artefact, 30 Hz, 150-350 ms latency).
     stepper_hz : the controller's set-point rate (II-D.3: 10 Hz).
     world : the twin's ``world.spec.World`` (or a preset name / world file): None is the
@@ -116,9 +117,7 @@ class ProcedureSettings:
     max_angle_deg: float = 2.0
     policy: LoopPolicy = LoopPolicy()
     drop_rate: float = 0.1
-    fov_mm: tuple = (300.0, 300.0)
-    matrix: tuple = (256, 256)
-    prefer: str = "sagittal"
+    slice: SliceSettings = SliceSettings()
     realtime: RealtimeSettings = RealtimeSettings()
     stepper_hz: float = 10.0
     world: World | str | None = None
@@ -286,11 +285,7 @@ def _execute(prep: dict, loop: str, *, frame_drop=None, keep: bool = False) -> d
             policy=settings.policy,
             kalman=LOOP_KALMAN,
             model=model,
-            plane_settings={
-                "fov_mm": settings.fov_mm,
-                "matrix": settings.matrix,
-                "prefer": settings.prefer,
-            },
+            plane_settings=settings.slice.keywords(),
         )
         needle = robot.needle_at(clock())
         seconds = clock()

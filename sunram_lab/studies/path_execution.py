@@ -46,7 +46,7 @@ from scipy import optimize
 
 from .. import frames, thesis
 from ..feedback.needle import NeedleSegment, segment_needle
-from ..feedback.scanplane import ScanPlane, scan_plane
+from ..feedback.scanplane import ScanPlane, SliceSettings, scan_plane
 from ..planning.path import DiscretePath, PlannedPath
 from ..procedure.evaluate import angle_deg, evaluation_line, fit_line, orthogonal_distances_mm
 from ..procedure.preop import Plan, PreopSettings, plan
@@ -110,8 +110,8 @@ class ExecutionSettings:
     max_angle_deg : orientation tolerance of the discretised target pose (II-E).
     feedback_depth_mm : ticks with the tip at least this deep in tissue are imaged (II-F: 10).
     stepper_hz : the controller's set-point rate (II-D.3: 10 Hz); one frame per tick.
-    fov_mm, matrix : the real-time slice.
-    prefer : the scanner plane the slice is turned towards (``feedback.scanplane``).
+    slice : the real-time slice (``feedback.SliceSettings``: the scanner plane it is turned
+        towards, FOV, matrix, thickness).
     realtime : the twin's ``RealtimeSettings`` (SNR ``REALTIME_SNR``).
     """
 
@@ -122,9 +122,7 @@ class ExecutionSettings:
     max_angle_deg: float = 2.0
     feedback_depth_mm: float = 10.0
     stepper_hz: float = 10.0
-    fov_mm: tuple = (300.0, 300.0)
-    matrix: tuple = (256, 256)
-    prefer: str = "sagittal"
+    slice: SliceSettings = SliceSettings()
     realtime: RealtimeSettings = RealtimeSettings()
 
 
@@ -308,9 +306,7 @@ def run_path_execution(
                 tick_q[i],
                 t_est,
                 model=model,
-                fov_mm=settings.fov_mm,
-                matrix=settings.matrix,
-                prefer=settings.prefer,
+                **settings.slice.keywords(),
             )
             acquired = float(sched.times_s[i])
             frame = render_frame(
@@ -648,9 +644,7 @@ def segmentation_accuracy(
         needle = true_needle(q_true, scene, errors)
         t_est = estimated_calibration(t_true, errors, draw, target)
         q_cmd = SUNRAM7.q_from_steps(steps)
-        plane = scan_plane(
-            q_cmd, t_est, fov_mm=settings.fov_mm, matrix=settings.matrix, prefer=settings.prefer
-        )
+        plane = scan_plane(q_cmd, t_est, **settings.slice.keywords())
         frame = render_frame(scene, plane, t_true, needle, rng, rt)
         if not frame.truth.needle_in_tissue:
             continue

@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 
+from sunram_lab.feedback import SliceSettings
 from sunram_lab.session.lab import LabConfig
 from sunram_lab.session.log import EventLog
 from sunram_lab.session.session import SessionSettings
@@ -76,7 +77,7 @@ def later(seconds: float, action):
 
 
 def settings(**kw) -> SessionSettings:
-    return SessionSettings(matrix=(MATRIX, MATRIX), fov_mm=(FOV_MM, FOV_MM), **kw)
+    return SessionSettings(slice=SliceSettings(fov_mm=(FOV_MM, FOV_MM), matrix=(MATRIX, MATRIX)), **kw)
 
 
 def target_pcs() -> np.ndarray:

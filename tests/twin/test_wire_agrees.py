@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sunram_lab.feedback import SliceSettings
 from sunram_lab.feedback.policy import LOOP_KALMAN, LoopPolicy
 from sunram_lab.procedure import ports
 from sunram_lab.procedure.intraop import run_loop
@@ -101,8 +102,7 @@ def test_one_procedure_through_the_in_process_and_the_wire_twin_agrees(tmp_path)
     # wire's alone: on a loaded machine they would discard a frame the in-process twin uses;
     # they are drilled elsewhere (tests/session/test_drills.py), here they are set out of reach
     settings = SessionSettings(
-        matrix=(MATRIX, MATRIX),
-        fov_mm=(FOV_MM, FOV_MM),
+        slice=SliceSettings(fov_mm=(FOV_MM, FOV_MM), matrix=(MATRIX, MATRIX)),
         policy=LoopPolicy(max_frame_age_s=60.0),
         frame_timeout_s=10.0,
     )
