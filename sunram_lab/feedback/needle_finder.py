@@ -1,0 +1,899 @@
+"""Needle finding that does not depend on one artefact (issue 19, item 4; thesis II-F eq. 24).
+
+``segment_needle`` (``feedback.needle``) takes the nearest elongated dark component and puts
+the tip at the centroid of the bloom bump: a bloom that sits off the tip moves the tip with it,
+an old track or a row of bubbles near the hinted line is taken for the needle, and a frame with
+no needle but with a track near the hint reports one. This module keeps ``segment_needle``'s
+darkness map (grey closing, normalised black top-hat, the same settings) and changes what is
+made of it:
+
+1. **Candidates.** The elongated dark components, each analysed *alone* (the other components
+   masked out of its strip, so a parallel track or a bubble beside it does not enter its
+   profile): the darkness profile along its axis, integrated across it; its plateau (the
+   shaft); the **contiguous void**: the run of the profile above half the plateau (gaps up to
+   ``gap_mm`` bridged) that holds the component.
+2. **Shaft and tip.** The shaft's axis is a line fitted to the across-centroids of the void
+   *outside* the bloom (so a bloom beside the needle does not tilt or shift it). The void's far
+   end is where the shaft's void ends. A **bloom** is a bump of the profile at that end (worth
+   ``bloom_min_excess_mm`` of the plateau, its centre within ``bloom_max_radius_mm`` of the end;
+   a bump in the middle of the shaft, e.g. a bubble touching it, is not a bloom). The tip is
+   on the shaft's axis: at the bloom's centre along the axis when there is a bloom (its offset
+   across the needle is dropped: the tip lies on the shaft), else at the end of the void
+   (``tip_source`` "bloom" or "shaft end"). The base is where the tissue signal along the axis,
+   from the tip towards the air, falls to half the tissue level (the entry, as before).
+3. **Artefact offset.** A bloom centred ahead of the physical tip puts every bloom-based tip
+   ahead by the same amount, and inside the ball the shaft's end cannot be seen (the ball is
+   darker and wider than the shaft). ``calibrate_artefact`` measures, from one frame of the
+   needle at a known depth in air-free tissue (the true tip known), the offset of the found tip
+   from the true one along and across the needle, the bloom's radius and the shaft's darkness;
+   ``ArtefactCalibration`` is then applied to every tip found *the same way* (the same
+   ``tip_source``); it also says whether this needle has a bloom.
+4. **Distractors.** A candidate counts only when (a) it is flanked by tissue on both sides (an
+   edge sliver is not), (b) its void starts within ``max_entry_gap_mm`` of the entry into
+   tissue along its axis (continuity along the shaft from the base: a piece of a track
+   crossing the slice, a row of bubbles, is not), (c) with a hint: within ``hint_angle_deg``,
+   its tip within ``hint_across_mm`` of the hinted line and ``hint_along_mm`` of the hinted tip
+   along it, (d) with a calibration that says the needle blooms: it has a bloom of that
+   radius (± ``bloom_radius_tol_mm``) at its end (a track has none), and its shaft is about
+   as dark as the calibrated one, (e) with the previous frame through the same plane
+   (``NeedleFinder``): when the hint moved by ``min_motion_mm`` or more since then, something
+   along it changed (a bubble or a track does not move; the needle does). Among the candidates
+   left, the one nearest the hint (a χ²-like cost across, along and in angle; a bloom lowers
+   it) wins, unless the next is within ``ambiguity_margin`` of it: then the frame is
+   **ambiguous** and no needle is reported. A frame with no candidate left gives none, with
+   the reason.
+
+``find_needle`` works on one frame; ``NeedleFinder`` is the loop's segmenter (``finder(frame,
+hint=...)`` like ``classical_segmenter``), with the per-plane history of (e) and the counts of
+found / none / ambiguous frames; ``finder.last`` is the last ``NeedleFinding`` with its reason.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from ..errors import FeedbackError
+from .needle import NeedleSegment, SegmenterSettings, segment_needle
+from .scanplane import ScanPlane
+
+__all__ = [
+    "FinderSettings",
+    "ArtefactCalibration",
+    "NeedleFinding",
+    "find_needle",
+    "calibrate_artefact",
+    "NeedleFinder",
+]
+
+_ = segment_needle  # the method this one builds on (module docstring)
+
+
+@dataclasses.dataclass(frozen=True)
+class FinderSettings:
+    """Fixed settings of the needle finder (no per-frame tuning).
+
+    Attributes
+    ----------
+    segmenter : ``SegmenterSettings`` for the darkness map and the candidates (smoothing,
+        closing, noise threshold, shortest line, elongation, strip half width).
+    gap_mm : gaps in the void along the shaft bridged, mm.
+    max_entry_gap_mm : the void must start this close to the entry into tissue, mm.
+    flank_mm : (inner, outer) distance across the axis where tissue must be on both sides, mm.
+    flank_share : share of the shaft where both sides must be tissue.
+    hint_across_mm, hint_along_mm, hint_angle_deg : the hint's gates (tip across the hinted
+        line, tip along it from the hinted tip, direction).
+    sd_across_mm, sd_along_mm, sd_angle_deg : the hint's scatter in the cost.
+    ambiguity_margin : the runner-up within this cost of the best: ambiguous.
+    bloom_min_excess_mm : a bloom is a bump worth at least this many mm of the plateau.
+    bloom_max_radius_mm : its centre at most this far from its far end, mm.
+    bloom_tail_mm : at most this much void beyond the bloom (a bubble touching it), mm.
+    bloom_bonus : a candidate with a bloom: its cost lowered by this much.
+    bloom_radius_tol_mm : with a calibrated bloom, the found one within this of its radius.
+    darkness_ratio : with a calibration, the shaft's darkness within (1/r, r) of the
+        calibrated one.
+    same_plane_mm, same_plane_deg : two frames are through the same plane within these.
+    min_motion_mm : the hint moved at least this much: the needle is expected to move.
+    min_new_mm : a moving candidate has at least this much of new void along it, mm.
+    history_planes : planes remembered.
+    """
+
+    segmenter: SegmenterSettings = SegmenterSettings()
+    gap_mm: float = 1.5
+    max_entry_gap_mm: float = 15.0
+    flank_mm: tuple = (2.5, 5.5)
+    flank_share: float = 0.6
+    hint_across_mm: float = 10.0
+    hint_along_mm: float = 15.0
+    hint_angle_deg: float = 20.0
+    sd_across_mm: float = 3.0
+    sd_along_mm: float = 5.0
+    sd_angle_deg: float = 6.0
+    ambiguity_margin: float = 4.0
+    bloom_min_excess_mm: float = 1.0
+    bloom_max_radius_mm: float = 5.0
+    bloom_bonus: float = 4.0
+    bloom_tail_mm: float = 4.0
+    bloom_radius_tol_mm: float = 1.5
+    darkness_ratio: float = 2.0
+    same_plane_mm: float = 1.0
+    same_plane_deg: float = 1.0
+    min_motion_mm: float = 3.0
+    min_new_mm: float = 2.0
+    history_planes: int = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class ArtefactCalibration:
+    """This needle's artefact, measured once (``calibrate_artefact``).
+
+    Attributes
+    ----------
+    along_mm, across_mm : the found tip minus the true tip, along the needle (towards the tip)
+        and across it (the in-plane normal: the needle's direction turned by +90° in (row,
+        col) mm, ``(−u_col, u_row)``), mm. Subtracted from every tip found the same way.
+    tip_source : how the calibration frame's tip was found ("bloom" or "shaft end"); the
+        offset applies to tips found that way only.
+    bloom_radius_mm : the bloom's apparent radius (0: this needle shows no bloom).
+    shaft_darkness_mm : the shaft's plateau (darkness integrated across it, mm).
+    """
+
+    along_mm: float = 0.0
+    across_mm: float = 0.0
+    tip_source: str = "bloom"
+    bloom_radius_mm: float | None = None
+    shaft_darkness_mm: float | None = None
+
+    @property
+    def calibrated(self) -> bool:
+        return self.bloom_radius_mm is not None
+
+    @property
+    def blooms(self) -> bool:
+        """The calibrated needle shows a bloom (then a candidate without one is not it)."""
+        return self.bloom_radius_mm is not None and self.bloom_radius_mm >= 1.5
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class NeedleFinding:
+    """What the finder made of one frame.
+
+    Attributes
+    ----------
+    status : "found", "none" (no needle in the frame) or "ambiguous" (a needle and a
+        distractor it cannot be told from: nothing reported).
+    reason : why, in words (for the log).
+    segment : the ``NeedleSegment`` when found, else None.
+    tip_source : "bloom" or "shaft end" (found only).
+    bloom : the found needle has a bloom at its end.
+    calibrated : the artefact offset was applied to its tip.
+    candidates : one dict per elongated dark component: its tip and base (px), whether it was
+        kept, and the reason when not.
+    """
+
+    status: str
+    reason: str
+    segment: NeedleSegment | None = None
+    tip_source: str | None = None
+    bloom: bool = False
+    calibrated: bool = False
+    candidates: tuple = ()
+
+    @property
+    def found(self) -> bool:
+        return self.status == "found"
+
+    @property
+    def ambiguous(self) -> bool:
+        return self.status == "ambiguous"
+
+
+# ------------------------------------------------------------------------------ the image
+
+
+def _check(pixels, spacing_mm):
+    img = np.asarray(pixels)
+    if img.ndim != 2:
+        raise FeedbackError(
+            f"pixels: expected a 2D slice (rows, columns), got an array of shape {img.shape}; "
+            "pass one frame"
+        )
+    if min(img.shape) < 8:
+        raise FeedbackError(f"pixels: expected at least 8 × 8 pixels, got {img.shape}")
+    if not np.issubdtype(img.dtype, np.number) or not np.all(np.isfinite(img)):
+        raise FeedbackError("pixels: expected finite numbers (no NaN or inf)")
+    sp = np.asarray(spacing_mm, dtype=float).reshape(-1)
+    if sp.size == 1:
+        sp = np.repeat(sp, 2)
+    if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
+        raise FeedbackError(
+            f"spacing_mm: expected a positive (Δrow, Δcol) in mm, got {np.asarray(spacing_mm)!r}"
+        )
+    return img.astype(np.float32, copy=False), sp
+
+
+def _check_hint(hint):
+    if hint is None:
+        return None
+    try:
+        tip, base = (np.asarray(h, dtype=float).reshape(2) for h in hint)
+    except (TypeError, ValueError) as err:
+        raise FeedbackError(f"hint: expected (tip_px, base_px), each (row, col); got {hint!r}") from err
+    if not (np.all(np.isfinite(tip)) and np.all(np.isfinite(base))):
+        raise FeedbackError(f"hint: expected finite pixels, got {hint!r}")
+    return tip, base
+
+
+@dataclasses.dataclass(eq=False)
+class _Prep:
+    sm: np.ndarray
+    closed: np.ndarray
+    level: float
+    darkness: np.ndarray
+    sigma: float
+    labels: np.ndarray | None
+    n: int
+
+
+def _prepare(img, sp, st: SegmenterSettings) -> _Prep | None:
+    """``segment_needle``'s darkness map: smoothing, grey closing, tissue level, darkness."""
+    sm = cv2.GaussianBlur(img, (0, 0), st.smooth_sigma_mm / sp[1], sigmaY=st.smooth_sigma_mm / sp[0])
+    d = st.closing_diameter_mm
+    ky = max(3, int(2 * round(d / sp[0] / 2) + 1))
+    kx = max(3, int(2 * round(d / sp[1] / 2) + 1))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
+    closed = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, kernel)
+    top = float(np.percentile(closed, 99.5))
+    if top <= 0:
+        return None
+    img8 = np.clip(closed / top * 255.0, 0, 255).astype(np.uint8)
+    otsu, _ = cv2.threshold(img8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    fg = img8 > otsu
+    if fg.sum() < 16:
+        return None
+    level = float(np.median(closed[fg]))
+    tissue = closed > 0.5 * level
+    darkness = np.where(tissue, (closed - sm) / level, 0.0).astype(np.float32)
+    d_t = darkness[tissue]
+    sigma = 1.4826 * float(np.median(np.abs(d_t - np.median(d_t)))) + 1e-6
+    thr = max(st.noise_k * sigma, st.min_darkness)
+    n, labels = cv2.connectedComponents((darkness > thr).astype(np.uint8), connectivity=8)
+    return _Prep(sm, closed, level, darkness, sigma, labels, n)
+
+
+def _sample(field, centre_mm, u, v, sp, t, s):
+    pts = centre_mm + t[:, None, None] * u + s[None, :, None] * v
+    coords = np.stack([pts[..., 0] / sp[0], pts[..., 1] / sp[1]])
+    return ndimage.map_coordinates(field, coords, order=1, mode="constant", cval=0.0)
+
+
+def _runs(mask):
+    """(start, stop) index pairs of the True runs of a 1-D mask."""
+    m = np.r_[False, mask, False].astype(np.int8)
+    d = np.diff(m)
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
+
+
+# --------------------------------------------------------------------------- candidates
+
+
+def _components(prep: _Prep, sp, st: SegmenterSettings):
+    """Elongated components: (label, centroid mm, axis u, (t_lo, t_hi), pixel count)."""
+    labels, n = prep.labels, prep.n
+    if n <= 1:
+        return []
+    rr, cc = np.nonzero(labels > 0)
+    lab = labels[rr, cc]
+    order = np.argsort(lab, kind="stable")
+    rr, cc, lab = rr[order], cc[order], lab[order]
+    starts = np.searchsorted(lab, np.arange(1, n + 1))
+    min_px = max(4, int(st.min_length_mm / sp.max()))
+    out = []
+    for k in range(1, n):
+        a, b = starts[k - 1], starts[k]
+        if b - a < min_px:
+            continue
+        pts = np.stack([rr[a:b] * sp[0], cc[a:b] * sp[1]], axis=1).astype(float)
+        w = prep.darkness[rr[a:b], cc[a:b]].astype(float)
+        c = (w[:, None] * pts).sum(0) / w.sum()
+        evals, evecs = np.linalg.eigh(np.cov((pts - c).T, aweights=w))
+        u = evecs[:, 1]
+        proj = (pts - c) @ u
+        length = float(proj.max() - proj.min()) + sp.min()
+        width = 4.0 * np.sqrt(max(evals[0], 0.0)) + sp.min()
+        if length < st.min_length_mm or length < st.min_elongation * width:
+            continue
+        bbox = (rr[a:b].min(), rr[a:b].max() + 1, cc[a:b].min(), cc[a:b].max() + 1)
+        out.append(({k}, c, u, (float(proj.min()), float(proj.max())), float(w.sum()), bbox))
+    return out
+
+
+def _isolated(prep: _Prep, keep, c, u, t_lim, sp, margin):
+    """The darkness with every component not in ``keep`` masked out, on a crop about the
+    candidate (returns the field, the crop's origin in mm and its pixel bounds)."""
+    ends = np.stack([c + (t_lim[0] - margin) * u, c + (t_lim[1] + margin) * u]) / sp
+    pad = margin / sp + 2
+    lo = np.maximum(np.floor(ends.min(0) - pad).astype(int), 0)
+    hi = np.minimum(np.ceil(ends.max(0) + pad).astype(int) + 1, prep.darkness.shape)
+    lab = prep.labels[lo[0] : hi[0], lo[1] : hi[1]]
+    field = prep.darkness[lo[0] : hi[0], lo[1] : hi[1]].copy()
+    field[(lab != 0) & ~np.isin(lab, list(keep))] = 0.0
+    return field, lo * sp, lo, hi
+
+
+def _seg_dist(p, a, b) -> float:
+    """Distance of point p from the segment a-b (2-D)."""
+    ab = b - a
+    t = float(np.clip((p - a) @ ab / max(float(ab @ ab), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(p - a - t * ab))
+
+
+def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
+    """Candidate lines along the hinted direction: continuity along the shaft.
+
+    The candidate mask is resampled in the hint's frame (x along the hinted needle, y across
+    it, ``grid`` mm); every line within ``hint_angle_deg`` of the hint and ``hint_across_mm``
+    (+ a margin) of its tip is scored by its longest dark run (gaps of one sample bridged);
+    the best lines, apart by 2.5 mm or 6°, are the candidates (a crossing track merged with
+    the needle into one component no longer turns its axis)."""
+    seg = st.segmenter
+    ht, hb = hint[0] * sp, hint[1] * sp
+    hd = ht - hb
+    hl = float(np.linalg.norm(hd))
+    if hl < 1e-9:
+        return []
+    hd = hd / hl
+    hv = np.array([-hd[1], hd[0]])
+    g = 0.75
+    x = np.arange(-hl - 25.0, st.hint_along_mm + 10.0, g)  # from the hinted tip
+    y = np.arange(-(st.hint_across_mm + 6.0), st.hint_across_mm + 6.0 + 1e-9, g)
+    pts = ht + x[None, :, None] * hd + y[:, None, None] * hv
+    thr = max(seg.noise_k * prep.sigma, seg.min_darkness)
+    mask = (prep.labels > 0).astype(np.float32)
+    rot = cv2.remap(
+        mask, (pts[..., 1] / sp[1]).astype(np.float32), (pts[..., 0] / sp[0]).astype(np.float32),
+        cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+    ) > 0.5  # (ny, nx)
+    _ = thr
+    angles = np.radians(np.arange(-st.hint_angle_deg, st.hint_angle_deg + 1e-9, 2.0))
+    offs = y[(y >= -st.hint_across_mm - 3.0) & (y <= st.hint_across_mm + 3.0)]
+    yy = offs[None, :, None] + np.tan(angles)[:, None, None] * x[None, None, :]
+    iy = np.rint((yy - y[0]) / g).astype(int)
+    inside = (iy >= 0) & (iy < len(y))
+    lines = np.where(inside, rot[np.clip(iy, 0, len(y) - 1), np.arange(len(x))[None, None, :]], False)
+    # bridge one-sample gaps
+    lines[..., 1:-1] |= lines[..., :-2] & lines[..., 2:]
+    ar = np.arange(len(x))
+    last0 = np.maximum.accumulate(np.where(~lines, ar, -1), axis=-1)
+    run = ar - last0
+    run[~lines] = 0
+    longest = run.max(axis=-1) * g
+    end = run.argmax(axis=-1)
+    out = []
+    min_len = seg.min_length_mm
+    order = np.argsort(longest, axis=None)[::-1]
+    segs = []
+    for flat in order[:400]:
+        j, i = np.unravel_index(flat, longest.shape)
+        if longest[j, i] < min_len or len(out) >= 4:
+            break
+        x1 = x[end[j, i]]
+        x0 = x1 - longest[j, i] + g
+        a, b = (np.array([xx, offs[i] + np.tan(angles[j]) * xx]) for xx in (x0, x1))
+        if any(_seg_dist(a, *sg) < 2.5 and _seg_dist(b, *sg) < 2.5 for sg in segs) or any(
+            _seg_dist(p, a, b) < 2.5 for sg in segs for p in sg
+        ):
+            continue  # the same structure seen at another angle
+        segs.append((a, b))
+        out.append((offs[i], angles[j], longest[j, i], x1))
+    cands = []
+    for off, ang, length, x_end in out:
+        u = np.cos(ang) * hd + np.sin(ang) * hv
+        u /= np.linalg.norm(u)
+        # the point on the line at the run's end (x measured along hd from the hinted tip)
+        p_end = ht + x_end * hd + (off + np.tan(ang) * x_end) * hv
+        c = p_end - 0.5 * length / np.cos(ang) * u
+        half = 0.5 * length / np.cos(ang)
+        tt = np.linspace(-half, half, max(int(2 * half / g), 2))
+        rc = np.rint((c + tt[:, None] * u) / sp).astype(int)
+        ok = (rc[:, 0] >= 0) & (rc[:, 0] < prep.labels.shape[0]) & (rc[:, 1] >= 0) & (
+            rc[:, 1] < prep.labels.shape[1]
+        )
+        labs = prep.labels[rc[ok, 0], rc[ok, 1]]
+        keep = set(int(v) for v in np.unique(labs) if v > 0)
+        total = float(prep.darkness[rc[ok, 0], rc[ok, 1]].sum())
+        cands.append((keep, c, u, (-half, half), total, None))
+    return cands
+
+
+def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
+    """One component's shaft, void, bloom, tip and base (mm), and its checks."""
+    keep, c, u, (t_lo, t_hi), total, _ = comp
+    k = min(keep) if keep else 0
+    seg = st.segmenter
+    # orientation: towards the hinted tip, else away from the air
+    if hint is not None:
+        h_dir = hint[0] * sp - hint[1] * sp
+        if np.linalg.norm(h_dir) > 1e-9 and u @ h_dir < 0:
+            u, t_lo, t_hi = -u, -t_hi, -t_lo
+    else:
+        tissue = (prep.closed > 0.5 * prep.level).astype(np.uint8)
+        depth = cv2.distanceTransform(tissue, cv2.DIST_L2, 3)
+        ends = np.stack([c + t_lo * u, c + t_hi * u]) / sp
+        d_ends = ndimage.map_coordinates(depth, ends.T, order=1)
+        if d_ends[0] > d_ends[1]:
+            u, t_lo, t_hi = -u, -t_hi, -t_lo
+    v = np.array([-u[1], u[0]])
+    half = seg.band_half_width_mm
+    margin = half + 4.0
+    field, origin, lo, hi = _isolated(prep, keep, c, u, (t_lo, t_hi), sp, margin + half)
+    cl = c - origin
+    step = 0.25 * float(sp.min())
+    t = np.arange(t_lo - margin, t_hi + margin, step)
+    s = np.arange(-half, half + 1e-9, step)
+    strip = np.clip(_sample(field, cl, u, v, sp, t, s), 0.0, None)
+    prof = strip.sum(axis=1) * step
+    inner = (t > t_lo) & (t < t_hi)
+    shaft = float(np.median(prof[inner])) if inner.any() else float(prof.max())
+    out = {"label": k, "total": total, "plateau": shaft, "reason": ""}
+    if shaft <= 0:
+        out["reason"] = "no shaft"
+        return out
+    # the contiguous void: runs above half the plateau, gaps ≤ gap_mm bridged
+    above = prof > 0.5 * shaft
+    gap = int(round(st.gap_mm / step))
+    if gap > 0:
+        above = ndimage.binary_closing(np.r_[False, above, False], np.ones(gap + 1, bool))[1:-1]
+        above |= prof > 0.5 * shaft
+    runs = _runs(above)
+    i_mid = int(np.argmin(np.abs(t - 0.5 * (t_lo + t_hi))))
+    best = max(runs, key=lambda r: (r[0] <= i_mid < r[1], r[1] - r[0]))
+    i0, i1 = best[0], best[1] - 1
+    t_start, t_end = float(t[i0]), float(t[i1])
+    if i1 + 1 < len(t):
+        p0, p1 = prof[i1], prof[i1 + 1]
+        t_end += step * (p0 - 0.5 * shaft) / max(p0 - p1, 1e-12)
+    # the bloom: a bump of the profile at the void's end (beyond it at most a bubble's worth
+    # of void, ``bloom_tail_mm``); a bump followed by more shaft is not a bloom
+    excess = np.clip(prof - shaft, 0.0, None)
+    window = (t > t_end - 2.0 * st.bloom_max_radius_mm - st.bloom_tail_mm) & (t <= t_end + step)
+    bloom, t_b, r_b = False, t_end, 0.0
+    best_mass = st.bloom_min_excess_mm * shaft
+    for a, b in _runs((excess > 0.3 * shaft) & window):
+        if t_end - t[b - 1] > st.bloom_tail_mm:
+            continue
+        bump = excess[a:b]
+        mass = float(bump.sum() * step)
+        if mass <= best_mass:
+            continue
+        top = np.where(bump > 0.5 * bump.max(), bump - 0.5 * bump.max(), 0.0)
+        tb = float((top * t[a:b]).sum() / top.sum())
+        far = min(float(t[b - 1]) + 0.5 * step, t_end)
+        if far - tb <= st.bloom_max_radius_mm:
+            bloom, t_b, r_b, best_mass = True, tb, max(far - tb, 0.0), mass
+    # the shaft's axis: across-centroids of the void outside the bloom
+    t_shaft_end = (t_b - r_b - 0.5) if bloom else (t_end - 1.0)
+    wsum = strip.sum(axis=1)
+    cen = (strip * s[None, :]).sum(axis=1) / np.maximum(wsum, 1e-12)
+    sel = (t >= t_start) & (t <= t_shaft_end) & (prof > 0.5 * shaft)
+    sel &= t >= t_shaft_end - 40.0  # the part near the tip (a bending needle)
+    if sel.sum() * step < 4.0:
+        sel = (t >= t_start) & (t <= t_end) & (prof > 0.5 * shaft)
+    if sel.sum() >= 3:
+        ww = prof[sel]
+        a_fit, b_fit = np.polynomial.polynomial.polyfit(t[sel], cen[sel], 1, w=np.sqrt(ww))
+    else:
+        a_fit, b_fit = 0.0, 0.0
+    u2 = u + b_fit * v
+    u2 /= np.linalg.norm(u2)
+    v2 = np.array([-u2[1], u2[0]])
+    p_axis = c + a_fit * v  # on the fitted axis (at t = 0)
+    t_tip = t_b if bloom else t_end
+    tip = p_axis + t_tip * u + (b_fit * t_tip) * v
+    t_mid = 0.5 * (t_start + t_end)
+    out["axis"] = (p_axis + t_mid * u + b_fit * t_mid * v, u2, (t_start - t_mid, t_end - t_mid))
+    out.update(
+        u=u2,
+        v=v2,
+        tip_mm=tip,
+        bloom=bloom,
+        bloom_radius_mm=r_b,
+        bloom_across_mm=float(np.median(cen[(t > t_b - 1.0) & (t < t_b + 1.0)]) - (a_fit + b_fit * t_b))
+        if bloom
+        else 0.0,
+        tip_source="bloom" if bloom else "shaft end",
+        length_mm=t_end - t_start,
+        cnr=shaft / (2 * half) / prep.sigma,
+    )
+    # base: from the tip back along the axis, where the tissue signal halves
+    tb_ = np.arange(0.0, (t_tip - t_lo) + 60.0, step)
+    line = _sample(prep.closed, tip, -u2, v2, sp, tb_, np.zeros(1))[:, 0] / prep.level
+    below = np.flatnonzero(line < 0.5)
+    if len(below) and below[0] > 0:
+        j = int(below[0])
+        f0, f1 = line[j - 1], line[j]
+        back = float(tb_[j - 1] + step * (f0 - 0.5) / max(f0 - f1, 1e-12))
+    else:
+        back = float(tb_[-1])
+    out["base_mm"] = tip - back * u2
+    # continuity along the shaft from the entry: the void starts near the entry
+    entry_gap = t_start - (t_tip - back)  # from the entry (along u) to the void's start
+    out["entry_gap_mm"] = float(entry_gap)
+    if entry_gap > st.max_entry_gap_mm:
+        out["reason"] = f"void starts {entry_gap:.0f} mm inside the tissue"
+        return out
+    # tissue on both sides of the shaft
+    ts = t[sel] if sel.any() else t[(t >= t_start) & (t <= t_end)]
+    if len(ts):
+        sf = np.linspace(st.flank_mm[0], st.flank_mm[1], 4)
+        sides = []
+        for sign in (-1.0, 1.0):
+            vals = _sample(prep.sm, p_axis, u, v, sp, ts, sign * sf + 0.0)
+            sides.append(vals.max(axis=1) > 0.5 * prep.level)
+        share = float(np.mean(sides[0] & sides[1]))
+        if share < st.flank_share:
+            out["reason"] = f"tissue on both sides along {share:.0%} of it (an edge?)"
+            return out
+    # what changed since the previous frame through this plane
+    if previous is not None and previous.get("moved"):
+        prev = previous["darkness"][lo[0] : hi[0], lo[1] : hi[1]]
+        new = np.clip(field - prev, 0.0, None)
+        prof_new = np.clip(_sample(new, cl, u, v, sp, t, s), 0.0, None).sum(axis=1) * step
+        run = (prof_new > 0.5 * shaft) & (t >= t_start - 1.0) & (t <= t_end + 1.0)
+        new_mm = float(run.sum() * step)
+        out["new_mm"] = new_mm
+        if new_mm < st.min_new_mm:
+            out["reason"] = "static since the last frame through this plane (the hint moved)"
+            return out
+    out["ok"] = True
+    return out
+
+
+def _to_px(mm, sp):
+    return np.asarray(mm, float) / sp
+
+
+def _decide(cands, sp, hint, artefact: ArtefactCalibration | None, st: FinderSettings, previous):
+    """Apply the calibration and the hint; pick, or say none / ambiguous."""
+    kept = []
+    for cd in cands:
+        if not cd.get("ok"):
+            continue
+        tip = cd["tip_mm"].copy()
+        applied = False
+        if artefact is not None and artefact.tip_source == cd["tip_source"]:
+            tip = tip - artefact.along_mm * cd["u"] - artefact.across_mm * cd["v"]
+            applied = True
+        cd["tip_corrected_mm"], cd["calibrated"] = tip, applied
+        if artefact is not None and artefact.calibrated:
+            if artefact.blooms:
+                if not cd["bloom"]:
+                    cd["reason"] = "no bloom at its end (this needle blooms): a track?"
+                    continue
+                if abs(cd["bloom_radius_mm"] - artefact.bloom_radius_mm) > st.bloom_radius_tol_mm:
+                    cd["reason"] = (
+                        f"bloom of {cd['bloom_radius_mm']:.1f} mm, this needle's is "
+                        f"{artefact.bloom_radius_mm:.1f} mm"
+                    )
+                    continue
+            ref = artefact.shaft_darkness_mm
+            if ref and not (ref / st.darkness_ratio <= cd["plateau"] <= ref * st.darkness_ratio):
+                cd["reason"] = f"shaft darkness {cd['plateau']:.2f} vs this needle's {ref:.2f}"
+                continue
+        cost = 0.0
+        if hint is not None:
+            ht, hb = hint[0] * sp, hint[1] * sp
+            hd = ht - hb
+            hl = np.linalg.norm(hd)
+            if hl > 1e-9:
+                hd = hd / hl
+                rel = tip - ht
+                along = float(rel @ hd)
+                across = float(abs(rel[0] * hd[1] - rel[1] * hd[0]))
+                angle = float(np.degrees(np.arccos(min(1.0, abs(float(cd["u"] @ hd))))))
+                cd.update(hint_along_mm=along, hint_across_mm=across, hint_angle_deg=angle)
+                if angle > st.hint_angle_deg:
+                    cd["reason"] = f"turned {angle:.0f}° from the hint"
+                    continue
+                if across > st.hint_across_mm:
+                    cd["reason"] = f"tip {across:.1f} mm across the hinted line"
+                    continue
+                if abs(along) > st.hint_along_mm:
+                    cd["reason"] = f"tip {along:+.1f} mm along the hinted needle from its tip"
+                    continue
+                cost = (
+                    (across / st.sd_across_mm) ** 2
+                    + (along / st.sd_along_mm) ** 2
+                    + (angle / st.sd_angle_deg) ** 2
+                )
+        else:
+            cost = -4.0 / np.log(2.0) * np.log(max(cd["total"], 1e-9))  # ×2 darker: 4 lower
+        if cd["bloom"]:
+            cost -= st.bloom_bonus
+        if previous is not None and previous.get("tip_mm") is not None and not previous.get("moved"):
+            # the needle stood still: the one found there last time is the needle again
+            if np.linalg.norm(tip - previous["tip_mm"]) < 2.5:
+                cost -= 2.0 * st.ambiguity_margin
+        cd["cost"] = cost
+        kept.append(cd)
+    if not kept:
+        summary = tuple(
+            {"tip_px": _to_px(cd["tip_mm"], sp) if "tip_mm" in cd else None, "kept": False,
+             "reason": cd.get("reason", ""), "bloom": cd.get("bloom", False)}
+            for cd in cands
+        )
+        if not cands:
+            return NeedleFinding("none", "no elongated dark structure", candidates=summary)
+        reasons = "; ".join(sorted({cd.get("reason", "") for cd in cands if cd.get("reason")}))
+        return NeedleFinding("none", f"no candidate is the needle ({reasons})", candidates=summary)
+    # one structure seen along several lines: the longest void (with a bloom) stands for it
+    unique = []
+    for cd in sorted(kept, key=lambda cd: (not cd["bloom"], -cd["length_mm"])):
+        if any(
+            np.linalg.norm(cd["tip_mm"] - o["tip_mm"]) < 3.0
+            and abs(float(cd["u"] @ o["u"])) > np.cos(np.radians(15.0))
+            for o in unique
+        ):
+            cd["reason"] = "the same structure as a longer candidate"
+            continue
+        unique.append(cd)
+    kept = sorted(unique, key=lambda cd: cd["cost"])
+    summary = tuple(
+        {
+            "tip_px": _to_px(cd["tip_mm"], sp) if "tip_mm" in cd else None,
+            "base_px": _to_px(cd["base_mm"], sp) if "base_mm" in cd else None,
+            "kept": any(cd is k for k in kept),
+            "reason": cd.get("reason", ""),
+            "cost": cd.get("cost"),
+            "bloom": cd.get("bloom", False),
+        }
+        for cd in cands
+    )
+    if len(kept) > 1 and kept[1]["cost"] - kept[0]["cost"] < st.ambiguity_margin:
+        return NeedleFinding(
+            "ambiguous",
+            f"{len(kept)} candidates fit (costs {kept[0]['cost']:.1f}, {kept[1]['cost']:.1f}): "
+            "the needle cannot be told from a distractor",
+            candidates=summary,
+        )
+    best = kept[0]
+    segment = NeedleSegment(
+        tip_px=_to_px(best["tip_corrected_mm"], sp),
+        base_px=_to_px(best["base_mm"], sp),
+        confidence=float(1.0 - np.exp(-best["cnr"] / 10.0)),
+    )
+    return NeedleFinding(
+        "found",
+        f"tip from the {best['tip_source']}"
+        + (" (artefact offset applied)" if best["calibrated"] else ""),
+        segment,
+        best["tip_source"],
+        bool(best["bloom"]),
+        bool(best["calibrated"]),
+        summary,
+    )
+
+
+def _candidates(prep, sp, hint, st, previous):
+    """Every candidate analysed twice: the second time along the axis the first one fitted
+    (so the lines of one structure agree on its axis, tip and bloom)."""
+    comps = _components(prep, sp, st.segmenter) if hint is None else _hint_lines(prep, sp, hint, st)
+    out = []
+    for comp in comps:
+        cd = _analyse(prep, comp, sp, hint, st, previous)
+        if "axis" in cd:
+            c, u, (a, b) = cd["axis"]
+            cd2 = _analyse(prep, (comp[0], c, u, (a, b), comp[4], None), sp, hint, st, previous)
+            cd = cd2 if "axis" in cd2 else cd
+        out.append(cd)
+    return out
+
+
+def _find(prep, sp, hint, artefact, st, previous):
+    if prep is None:
+        return NeedleFinding("none", "no tissue in the frame")
+    cands = _candidates(prep, sp, hint, st, previous)
+    return _decide(cands, sp, hint, artefact, st, previous)
+
+
+def find_needle(
+    pixels,
+    spacing_mm,
+    hint=None,
+    *,
+    artefact: ArtefactCalibration | None = None,
+    settings: FinderSettings = FinderSettings(),
+) -> NeedleFinding:
+    """The needle in one real-time slice (module docstring), without history.
+
+    Parameters
+    ----------
+    pixels : (rows, cols) magnitude image.
+    spacing_mm : (Δrow, Δcol) mm, or one number.
+    hint : optional ``(tip_px, base_px)`` (row, col): the expected needle.
+    artefact : this needle's ``ArtefactCalibration`` (None: not calibrated).
+    settings : ``FinderSettings``.
+
+    Returns
+    -------
+    NeedleFinding (``.segment`` is a ``NeedleSegment`` when ``.status == "found"``).
+    """
+    img, sp = _check(pixels, spacing_mm)
+    h = _check_hint(hint)
+    return _find(_prepare(img, sp, settings.segmenter), sp, h, artefact, settings, None)
+
+
+# --------------------------------------------------------------------------- calibration
+
+
+def calibrate_artefact(
+    pixels,
+    spacing_mm,
+    true_tip_px,
+    hint=None,
+    *,
+    settings: FinderSettings = FinderSettings(),
+) -> ArtefactCalibration:
+    """This needle's artefact offset from one frame of it at a known depth in air-free tissue.
+
+    Parameters
+    ----------
+    pixels, spacing_mm : the frame (e.g. ``frame.pixels``, ``frame.plane.pixel_spacing_mm``).
+    true_tip_px : (2,) the physical tip in this frame (row, col) (e.g. the known depth along
+        the known needle line, through ``ScanPlane.pixel_from_pcs``).
+    hint : optional ``(tip_px, base_px)``; default: the true tip and nothing else known (the
+        needle found without a hint).
+
+    Returns
+    -------
+    ArtefactCalibration: the found tip minus the true one along / across the needle, the tip's
+    source, the bloom's radius (0 without a bloom) and the shaft's darkness.
+
+    Raises
+    ------
+    FeedbackError
+        when the needle is not found (or ambiguous) in the calibration frame.
+    """
+    img, sp = _check(pixels, spacing_mm)
+    true_tip = np.asarray(true_tip_px, dtype=float).reshape(2)
+    h = _check_hint(hint)
+    prep = _prepare(img, sp, settings.segmenter)
+    if prep is None:
+        raise FeedbackError("calibration frame: no tissue in it")
+    cands = _candidates(prep, sp, h, settings, None)
+    finding = _decide(cands, sp, h, None, settings, None)
+    if not finding.found:
+        raise FeedbackError(
+            f"calibration frame: the needle was not found ({finding.status}: {finding.reason}); "
+            "image the needle in air-free tissue, in the slice"
+        )
+    best = min((cd for cd in cands if "cost" in cd), key=lambda cd: cd["cost"])
+    d = best["tip_mm"] - true_tip * sp
+    return ArtefactCalibration(
+        along_mm=float(d @ best["u"]),
+        across_mm=float(d @ best["v"]),
+        tip_source=best["tip_source"],
+        bloom_radius_mm=float(best["bloom_radius_mm"]) if best["bloom"] else 0.0,
+        shaft_darkness_mm=float(best["plateau"]),
+    )
+
+
+# --------------------------------------------------------------------------- the loop's finder
+
+
+class NeedleFinder:
+    """The loop's segmenter with memory: ``finder(frame, hint=...) -> NeedleSegment | None``.
+
+    A drop-in for ``classical_segmenter`` (``frame.pixels``, ``frame.plane`` a ``ScanPlane``).
+    It keeps, per plane (two frames are through the same plane when their normals are within
+    ``same_plane_deg`` and their offsets along it within ``same_plane_mm``), the last frame's
+    darkness map, hint and result, so that a candidate that did not change while the hint moved
+    is taken for what it is (a bubble, a track), and a still needle is the one found there
+    before. Ambiguous frames give None like frames with no needle; ``counts`` tells them apart
+    (``"found"``, ``"none"``, ``"ambiguous"``) and ``last`` is the last ``NeedleFinding``.
+
+    Parameters
+    ----------
+    artefact : this needle's ``ArtefactCalibration`` (``calibrate_artefact``; None: none).
+    settings : ``FinderSettings``.
+    """
+
+    def __init__(self, artefact: ArtefactCalibration | None = None, settings: FinderSettings = FinderSettings()):
+        self.artefact = artefact
+        self.settings = settings
+        self.counts: collections.Counter = collections.Counter()
+        self.last: NeedleFinding | None = None
+        self._planes: collections.OrderedDict = collections.OrderedDict()
+        self._key = 0
+
+    def reset(self) -> None:
+        """Forget the planes seen (a new procedure)."""
+        self._planes.clear()
+        self.counts.clear()
+        self.last = None
+
+    def calibrate(self, frame, true_tip_pcs_mm, hint=None) -> ArtefactCalibration:
+        """``calibrate_artefact`` on a frame with the true tip in PCS; kept as ``artefact``."""
+        plane: ScanPlane = frame.plane
+        rc, _ = plane.pixel_from_pcs(np.asarray(true_tip_pcs_mm, float))
+        self.artefact = calibrate_artefact(
+            frame.pixels, plane.pixel_spacing_mm, rc, hint, settings=self.settings
+        )
+        return self.artefact
+
+    def _same_plane(self, plane: ScanPlane):
+        cos = np.cos(np.radians(self.settings.same_plane_deg))
+        for key, rec in reversed(self._planes.items()):
+            p = rec["plane"]
+            if abs(float(p.normal @ plane.normal)) < cos:
+                continue
+            if abs(float((plane.centre_pcs_mm - p.centre_pcs_mm) @ p.normal)) > self.settings.same_plane_mm:
+                continue
+            return key, rec
+        return None, None
+
+    @staticmethod
+    def _warp(rec, plane: ScanPlane):
+        """The previous frame's darkness on this frame's pixel grid (through PCS)."""
+        src = np.array([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0]])  # (row, col): origin, +col, +row
+        q, _ = rec["plane"].pixel_from_pcs(plane.pcs_from_pixel(src))
+        m = np.array(
+            [
+                [q[1, 1] - q[0, 1], q[2, 1] - q[0, 1], q[0, 1]],
+                [q[1, 0] - q[0, 0], q[2, 0] - q[0, 0], q[0, 0]],
+            ]
+        )
+        rows, cols = plane.shape
+        return cv2.warpAffine(
+            rec["darkness"], m, (cols, rows), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+        )
+
+    def find(self, frame, hint=None) -> NeedleFinding:
+        """The full ``NeedleFinding`` of one frame (and it is remembered for the next)."""
+        plane: ScanPlane = frame.plane
+        img, sp = _check(frame.pixels, plane.pixel_spacing_mm)
+        h = _check_hint(hint)
+        st = self.settings
+        prep = _prepare(img, sp, st.segmenter)
+        key, rec = self._same_plane(plane)
+        previous = None
+        hint_pcs = None if h is None else plane.pcs_from_pixel(h[0])
+        if rec is not None and prep is not None:
+            moved = (
+                hint_pcs is not None
+                and rec["hint_pcs"] is not None
+                and float(np.linalg.norm(hint_pcs - rec["hint_pcs"])) >= st.min_motion_mm
+            )
+            tip_prev = None
+            if rec["tip_pcs"] is not None:
+                rc, _ = plane.pixel_from_pcs(rec["tip_pcs"])
+                tip_prev = rc * sp
+            previous = {"darkness": self._warp(rec, plane), "moved": moved, "tip_mm": tip_prev}
+        finding = _find(prep, sp, h, self.artefact, st, previous)
+        if prep is not None:
+            if key is None:
+                key, self._key = self._key, self._key + 1
+            tip_pcs = (
+                plane.pcs_from_pixel(finding.segment.tip_px) if finding.found else None
+            )
+            self._planes[key] = {
+                "plane": plane,
+                "darkness": prep.darkness,
+                "hint_pcs": hint_pcs,
+                "tip_pcs": tip_pcs,
+            }
+            self._planes.move_to_end(key)
+            while len(self._planes) > st.history_planes:
+                self._planes.popitem(last=False)
+        self.counts[finding.status] += 1
+        self.last = finding
+        return finding
+
+    def __call__(self, frame, hint=None) -> NeedleSegment | None:
+        """The loop's segmenter call: the needle, or None (no needle, or ambiguous: ``last``)."""
+        return self.find(frame, hint).segment
