@@ -82,7 +82,9 @@ class FinderSettings:
     segmenter : ``SegmenterSettings`` for the darkness map and the candidates (smoothing,
         closing, noise threshold, shortest line, elongation, strip half width).
     gap_mm : gaps in the void along the shaft bridged, mm.
+    shaft_half_width_mm : half width of the band whose profile decides where the void ends.
     max_entry_gap_mm : the void must start this close to the entry into tissue, mm.
+    entry_gap_join_mm : towards the entry, pieces of the void this far apart are one void.
     flank_mm : (inner, outer) distance across the axis where tissue must be on both sides, mm.
     flank_share : share of the shaft where both sides must be tissue.
     hint_across_mm, hint_along_mm, hint_angle_deg : the hint's gates (tip across the hinted
@@ -104,6 +106,8 @@ class FinderSettings:
 
     segmenter: SegmenterSettings = SegmenterSettings()
     gap_mm: float = 1.5
+    shaft_half_width_mm: float = 2.5
+    entry_gap_join_mm: float = 6.0
     max_entry_gap_mm: float = 15.0
     flank_mm: tuple = (2.5, 5.5)
     flank_share: float = 0.6
@@ -235,6 +239,7 @@ class _Prep:
     level: float
     darkness: np.ndarray
     sigma: float
+    bias: float
     labels: np.ndarray | None
     n: int
 
@@ -259,10 +264,11 @@ def _prepare(img, sp, st: SegmenterSettings) -> _Prep | None:
     tissue = closed > 0.5 * level
     darkness = np.where(tissue, (closed - sm) / level, 0.0).astype(np.float32)
     d_t = darkness[tissue]
-    sigma = 1.4826 * float(np.median(np.abs(d_t - np.median(d_t)))) + 1e-6
+    bias = float(np.median(d_t))
+    sigma = 1.4826 * float(np.median(np.abs(d_t - bias))) + 1e-6
     thr = max(st.noise_k * sigma, st.min_darkness)
     n, labels = cv2.connectedComponents((darkness > thr).astype(np.uint8), connectivity=8)
-    return _Prep(sm, closed, level, darkness, sigma, labels, n)
+    return _Prep(sm, closed, level, darkness, sigma, bias, labels, n)
 
 
 def _sample(field, centre_mm, u, v, sp, t, s):
@@ -435,28 +441,40 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
     step = 0.25 * float(sp.min())
     t = np.arange(t_lo - margin, t_hi + margin, step)
     s = np.arange(-half, half + 1e-9, step)
-    strip = np.clip(_sample(field, cl, u, v, sp, t, s), 0.0, None)
+    # the closing's noise bias off (a closing of noise is above the noise's median)
+    strip = np.clip(_sample(field, cl, u, v, sp, t, s) - prep.bias, 0.0, None)
     prof = strip.sum(axis=1) * step
+    narrow = np.abs(s) <= st.shaft_half_width_mm
+    prof_n = ndimage.uniform_filter1d(strip[:, narrow].sum(axis=1) * step, max(1, int(1.0 / step)))
     inner = (t > t_lo) & (t < t_hi)
     shaft = float(np.median(prof[inner])) if inner.any() else float(prof.max())
+    shaft_n = float(np.median(prof_n[inner])) if inner.any() else float(prof_n.max())
     out = {"label": k, "total": total, "plateau": shaft, "reason": ""}
-    if shaft <= 0:
+    if shaft <= 0 or shaft_n <= 0:
         out["reason"] = "no shaft"
         return out
-    # the contiguous void: runs above half the plateau, gaps ≤ gap_mm bridged
-    above = prof > 0.5 * shaft
+    # the contiguous void on the shaft's own band: runs above half its plateau, gaps bridged
+    above = prof_n > 0.5 * shaft_n
     gap = int(round(st.gap_mm / step))
     if gap > 0:
         above = ndimage.binary_closing(np.r_[False, above, False], np.ones(gap + 1, bool))[1:-1]
-        above |= prof > 0.5 * shaft
+        above |= prof_n > 0.5 * shaft_n
     runs = _runs(above)
+    if not runs:
+        out["reason"] = "no void"
+        return out
     i_mid = int(np.argmin(np.abs(t - 0.5 * (t_lo + t_hi))))
-    best = max(runs, key=lambda r: (r[0] <= i_mid < r[1], r[1] - r[0]))
-    i0, i1 = best[0], best[1] - 1
+    j = max(range(len(runs)), key=lambda q: (runs[q][0] <= i_mid < runs[q][1], runs[q][1] - runs[q][0]))
+    # towards the entry: runs joined over gaps up to entry_gap_join_mm (a noisy shaft)
+    j0 = j
+    join = int(round(st.entry_gap_join_mm / step))
+    while j0 > 0 and runs[j0][0] - runs[j0 - 1][1] <= join:
+        j0 -= 1
+    i0, i1 = runs[j0][0], runs[j][1] - 1
     t_start, t_end = float(t[i0]), float(t[i1])
     if i1 + 1 < len(t):
-        p0, p1 = prof[i1], prof[i1 + 1]
-        t_end += step * (p0 - 0.5 * shaft) / max(p0 - p1, 1e-12)
+        p0, p1 = prof_n[i1], prof_n[i1 + 1]
+        t_end += step * (p0 - 0.5 * shaft_n) / max(p0 - p1, 1e-12)
     # the bloom: a bump of the profile at the void's end (beyond it at most a bubble's worth
     # of void, ``bloom_tail_mm``); a bump followed by more shaft is not a bloom
     excess = np.clip(prof - shaft, 0.0, None)
@@ -634,8 +652,14 @@ def _decide(cands, sp, hint, artefact: ArtefactCalibration | None, st: FinderSet
     unique = []
     for cd in sorted(kept, key=lambda cd: (not cd["bloom"], -cd["length_mm"])):
         if any(
-            np.linalg.norm(cd["tip_mm"] - o["tip_mm"]) < 3.0
-            and abs(float(cd["u"] @ o["u"])) > np.cos(np.radians(15.0))
+            (
+                np.linalg.norm(cd["tip_mm"] - o["tip_mm"]) < 3.0
+                and abs(float(cd["u"] @ o["u"])) > np.cos(np.radians(15.0))
+            )
+            or (  # contained in a longer one
+                _seg_dist(cd["tip_mm"], o["base_mm"], o["tip_mm"]) < 2.5
+                and _seg_dist(cd["base_mm"], o["base_mm"], o["tip_mm"]) < 2.5
+            )
             for o in unique
         ):
             cd["reason"] = "the same structure as a longer candidate"
