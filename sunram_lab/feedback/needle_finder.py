@@ -96,6 +96,7 @@ class FinderSettings:
     bloom_tail_mm : at most this much void beyond the bloom (a bubble touching it), mm.
     bloom_bonus : a candidate with a bloom: its cost lowered by this much.
     bloom_radius_tol_mm : with a calibrated bloom, the found one within this of its radius.
+    bloom_mass_ratio : with a calibrated bloom, the found one's darkness within (1/r, r) of it.
     darkness_ratio : with a calibration, the shaft's darkness within (1/r, r) of the
         calibrated one.
     same_plane_mm, same_plane_deg : two frames are through the same plane within these.
@@ -124,6 +125,7 @@ class FinderSettings:
     bloom_tail_mm: float = 4.0
     bloom_radius_tol_mm: float = 1.5
     darkness_ratio: float = 2.0
+    bloom_mass_ratio: float = 2.0
     same_plane_mm: float = 1.0
     same_plane_deg: float = 1.0
     min_motion_mm: float = 3.0
@@ -144,6 +146,8 @@ class ArtefactCalibration:
         offset applies to tips found that way only.
     bloom_radius_mm : the bloom's apparent radius (0: this needle shows no bloom).
     shaft_darkness_mm : the shaft's plateau (darkness integrated across it, mm).
+    bloom_mass_mm2 : the bloom's darkness over the shaft's, integrated (mm²; a bubble at the
+        end of a track is smaller).
     """
 
     along_mm: float = 0.0
@@ -151,6 +155,7 @@ class ArtefactCalibration:
     tip_source: str = "bloom"
     bloom_radius_mm: float | None = None
     shaft_darkness_mm: float | None = None
+    bloom_mass_mm2: float | None = None
 
     @property
     def calibrated(self) -> bool:
@@ -385,15 +390,14 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     segs = []
     for flat in order[:400]:
         j, i = np.unravel_index(flat, longest.shape)
-        if longest[j, i] < min_len or len(out) >= 4:
+        if longest[j, i] < min_len or len(out) >= 6:
             break
         x1 = x[end[j, i]]
         x0 = x1 - longest[j, i] + g
         a, b = (np.array([xx, offs[i] + np.tan(angles[j]) * xx]) for xx in (x0, x1))
-        if any(_seg_dist(a, *sg) < 2.5 and _seg_dist(b, *sg) < 2.5 for sg in segs) or any(
-            _seg_dist(p, a, b) < 2.5 for sg in segs for p in sg
-        ):
-            continue  # the same structure seen at another angle
+        mid = 0.5 * (a + b)
+        if any(_seg_dist(mid, *sg) < 2.5 for sg in segs):
+            continue  # the same structure seen at another angle (the line pivots on it)
         segs.append((a, b))
         out.append((offs[i], angles[j], longest[j, i], x1))
     cands = []
@@ -479,7 +483,7 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
     # of void, ``bloom_tail_mm``); a bump followed by more shaft is not a bloom
     excess = np.clip(prof - shaft, 0.0, None)
     window = (t > t_end - 2.0 * st.bloom_max_radius_mm - st.bloom_tail_mm) & (t <= t_end + step)
-    bloom, t_b, r_b = False, t_end, 0.0
+    bloom, t_b, r_b, mass_b = False, t_end, 0.0, 0.0
     best_mass = st.bloom_min_excess_mm * shaft
     for a, b in _runs((excess > 0.3 * shaft) & window):
         if t_end - t[b - 1] > st.bloom_tail_mm:
@@ -493,10 +497,13 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
         far = min(float(t[b - 1]) + 0.5 * step, t_end)
         if far - tb <= st.bloom_max_radius_mm:
             bloom, t_b, r_b, best_mass = True, tb, max(far - tb, 0.0), mass
+            mass_b = mass
     # the shaft's axis: across-centroids of the void outside the bloom
     t_shaft_end = (t_b - r_b - 0.5) if bloom else (t_end - 1.0)
-    wsum = strip.sum(axis=1)
-    cen = (strip * s[None, :]).sum(axis=1) / np.maximum(wsum, 1e-12)
+    # (within the shaft's band about this line: a line beside it, merged into one component,
+    # does not pull the axis over)
+    sn = strip[:, narrow]
+    cen = (sn * s[None, narrow]).sum(axis=1) / np.maximum(sn.sum(axis=1), 1e-12)
     sel = (t >= t_start) & (t <= t_shaft_end) & (prof > 0.5 * shaft)
     sel &= t >= t_shaft_end - 40.0  # the part near the tip (a bending needle)
     if sel.sum() * step < 4.0:
@@ -520,6 +527,7 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
         tip_mm=tip,
         bloom=bloom,
         bloom_radius_mm=r_b,
+        bloom_mass=mass_b,
         bloom_across_mm=float(np.median(cen[(t > t_b - 1.0) & (t < t_b + 1.0)]) - (a_fit + b_fit * t_b))
         if bloom
         else 0.0,
@@ -591,6 +599,12 @@ def _decide(cands, sp, hint, artefact: ArtefactCalibration | None, st: FinderSet
             if artefact.blooms:
                 if not cd["bloom"]:
                     cd["reason"] = "no bloom at its end (this needle blooms): a track?"
+                    continue
+                ref_m = artefact.bloom_mass_mm2
+                if ref_m and not (ref_m / st.bloom_mass_ratio <= cd["bloom_mass"] <= ref_m * st.bloom_mass_ratio):
+                    cd["reason"] = (
+                        f"bloom of {cd['bloom_mass']:.1f} mm² darkness, this needle's is {ref_m:.1f}"
+                    )
                     continue
                 if abs(cd["bloom_radius_mm"] - artefact.bloom_radius_mm) > st.bloom_radius_tol_mm:
                     cd["reason"] = (
@@ -803,6 +817,7 @@ def calibrate_artefact(
         tip_source=best["tip_source"],
         bloom_radius_mm=float(best["bloom_radius_mm"]) if best["bloom"] else 0.0,
         shaft_darkness_mm=float(best["plateau"]),
+        bloom_mass_mm2=float(best["bloom_mass"]) if best["bloom"] else None,
     )
 
 

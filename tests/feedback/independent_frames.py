@@ -156,9 +156,16 @@ def make_frame(
     bubble_beside_tip: bool = False,
     void_radius_mm: float | None = None,
     void_signal: float | None = None,
+    track_offset_mm=None,
+    track_look=None,
+    noise_rng: np.random.Generator | None = None,
 ) -> Frame:
     """One frame (module docstring). ``kind``: "needle", "not inserted", "in air",
-    "out of slice"; the other arguments fix what is otherwise drawn."""
+    "out of slice"; the other arguments fix what is otherwise drawn: ``track_offset_mm``
+    (across, depth) of the first track from this needle's entry, ``track_look`` its (radius
+    mm, residual signal); ``noise_rng`` draws the
+    noise (then the same ``rng`` seed with another ``depth_mm`` is the same phantom, the needle
+    advanced: a sequence through one plane)."""
     sp = np.asarray(spacing_mm, dtype=float)
     px = float(sp.min())
     tissue, centre, r0, inside = _breast(rng, shape, sp)
@@ -193,9 +200,12 @@ def make_frame(
     n_tracks = int(rng.integers(0, 3)) if tracks is None else tracks
     beside = (rng.random() < 0.6) if track_beside_hint is None else track_beside_hint
     for k in range(n_tracks):
+        off = rng.choice([-1, 1]) * rng.uniform(3.5, 10.0)
+        t_depth = rng.uniform(depth - 8, depth + 20)
+        if k == 0 and track_offset_mm is not None:
+            off, t_depth = track_offset_mm
         if k == 0 and beside:  # an earlier insertion beside this one, parallel
-            off = rng.choice([-1, 1]) * rng.uniform(3.5, 10.0)
-            t_end = hint_tip + off * v + rng.uniform(-8, 20) * u
+            t_end = entry + off * v + t_depth * u
             t_u = u + rng.normal(0, 0.03, 2)
         else:
             t_end = _point_in_tissue(rng, inside, centre, r0, 0.7)
@@ -205,17 +215,16 @@ def make_frame(
         if not inside(np.array([t_end[0]]), np.array([t_end[1]]))[0]:
             continue
         t_entry = _entry(inside, t_end, t_u)
-        _darken(
-            gain,
-            _soft(_segment_distance(r, c, t_entry - 5 * t_u, t_end), rng.uniform(0.5, 1.5), px),
-            rng.uniform(0.15, 0.6),
-        )
+        t_r, t_res = rng.uniform(0.5, 1.5), rng.uniform(0.15, 0.6)
+        if k == 0 and track_look is not None:
+            t_r, t_res = track_look
+        _darken(gain, _soft(_segment_distance(r, c, t_entry - 5 * t_u, t_end), t_r, px), t_res)
     n_bub = int(rng.integers(0, 7)) if bubbles is None else bubbles
     for k in range(n_bub):
         rad = rng.uniform(0.5, 2.0)
-        if k < 2:  # on or beside the path
-            along = rng.uniform(-depth, 10)
-            p = hint_tip + along * u + rng.choice([0.0, 1.0]) * rng.uniform(3, 8) * v * rng.choice(
+        if k < 2:  # on or beside the path (from the entry in)
+            along = rng.uniform(0, 60)
+            p = entry + along * u + rng.choice([0.0, 1.0]) * rng.uniform(3, 8) * v * rng.choice(
                 [-1, 1]
             )
         else:
@@ -227,7 +236,7 @@ def make_frame(
     signal = tissue * gain
     signal = cv2.GaussianBlur(signal, (0, 0), 0.6)
     sigma = np.float32(1.0 / snr)
-    noise = rng.standard_normal((2,) + tuple(shape)).astype(np.float32) * sigma
+    noise = (rng if noise_rng is None else noise_rng).standard_normal((2,) + tuple(shape)).astype(np.float32) * sigma
     pixels = np.hypot(signal + noise[0], noise[1]).astype(np.float32)
     tip_px = tip / sp if has_needle else None
     entry_px = entry / sp if has_needle else None
