@@ -277,16 +277,21 @@ def _prepare(img, sp, st: SegmenterSettings) -> _Prep | None:
 
 
 def _sample(field, centre_mm, u, v, sp, t, s):
-    pts = centre_mm + t[:, None, None] * u + s[None, :, None] * v
-    coords = np.stack([pts[..., 0] / sp[0], pts[..., 1] / sp[1]])
-    return ndimage.map_coordinates(field, coords, order=1, mode="constant", cval=0.0)
+    """Bilinear samples of ``field`` on the grid centre + t·u + s·v (mm), (len(t), len(s))."""
+    t = np.asarray(t, np.float32)[:, None]
+    s = np.asarray(s, np.float32)[None, :]
+    rows = (np.float32(centre_mm[0]) + t * np.float32(u[0]) + s * np.float32(v[0])) / np.float32(sp[0])
+    cols = (np.float32(centre_mm[1]) + t * np.float32(u[1]) + s * np.float32(v[1])) / np.float32(sp[1])
+    f = field if field.dtype == np.float32 else field.astype(np.float32)
+    return cv2.remap(
+        f, cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
+    )
 
 
 def _runs(mask):
     """(start, stop) index pairs of the True runs of a 1-D mask."""
-    m = np.r_[False, mask, False].astype(np.int8)
-    d = np.diff(m)
-    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
+    d = np.diff(np.concatenate(([0], np.asarray(mask, np.int8), [0])))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
 
 
 # --------------------------------------------------------------------------- candidates
@@ -359,7 +364,7 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
         return []
     hd = hd / hl
     hv = np.array([-hd[1], hd[0]])
-    g = 0.75
+    g = 1.0
     x = np.arange(-hl - 25.0, st.hint_along_mm + 10.0, g)  # from the hinted tip
     y = np.arange(-(st.hint_across_mm + 6.0), st.hint_across_mm + 6.0 + 1e-9, g)
     pts = ht + x[None, :, None] * hd + y[:, None, None] * hv
@@ -386,20 +391,23 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     end = run.argmax(axis=-1)
     out = []
     min_len = seg.min_length_mm
-    order = np.argsort(longest, axis=None)[::-1]
-    segs = []
-    for flat in order[:400]:
-        j, i = np.unravel_index(flat, longest.shape)
-        if longest[j, i] < min_len or len(out) >= 6:
-            break
-        x1 = x[end[j, i]]
-        x0 = x1 - longest[j, i] + g
-        a, b = (np.array([xx, offs[i] + np.tan(angles[j]) * xx]) for xx in (x0, x1))
-        mid = 0.5 * (a + b)
-        if any(_seg_dist(mid, *sg) < 2.5 for sg in segs):
-            continue  # the same structure seen at another angle (the line pivots on it)
-        segs.append((a, b))
-        out.append((offs[i], angles[j], longest[j, i], x1))
+    # the best lines, each suppressing the lines that pivot on it (midpoint within 2.5 mm)
+    x1 = x[end]
+    x0 = x1 - longest + g
+    tn = np.tan(angles)[:, None]
+    mid_x = 0.5 * (x0 + x1)
+    mid_y = offs[None, :] + tn * mid_x
+    alive = longest >= min_len
+    while alive.any() and len(out) < 6:
+        j, i = np.unravel_index(int(np.argmax(np.where(alive, longest, -1.0))), longest.shape)
+        a = np.array([x0[j, i], offs[i] + tn[j, 0] * x0[j, i]])
+        b = np.array([x1[j, i], offs[i] + tn[j, 0] * x1[j, i]])
+        ab = b - a
+        tt = np.clip(((mid_x - a[0]) * ab[0] + (mid_y - a[1]) * ab[1]) / max(float(ab @ ab), 1e-12), 0, 1)
+        dist = np.hypot(mid_x - a[0] - tt * ab[0], mid_y - a[1] - tt * ab[1])
+        alive &= dist >= 2.5
+        alive[j, i] = False
+        out.append((offs[i], angles[j], longest[j, i], x1[j, i]))
     cands = []
     for off, ang, length, x_end in out:
         u = np.cos(ang) * hd + np.sin(ang) * hv
@@ -458,12 +466,13 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
         out["reason"] = "no shaft"
         return out
     # the contiguous void on the shaft's own band: runs above half its plateau, gaps bridged
-    above = prof_n > 0.5 * shaft_n
     gap = int(round(st.gap_mm / step))
-    if gap > 0:
-        above = ndimage.binary_closing(np.r_[False, above, False], np.ones(gap + 1, bool))[1:-1]
-        above |= prof_n > 0.5 * shaft_n
-    runs = _runs(above)
+    runs = []
+    for a, b in _runs(prof_n > 0.5 * shaft_n):  # gaps of up to gap_mm bridged
+        if runs and a - runs[-1][1] <= gap:
+            runs[-1] = (runs[-1][0], b)
+        else:
+            runs.append((a, b))
     if not runs:
         out["reason"] = "no void"
         return out
@@ -508,9 +517,13 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
     sel &= t >= t_shaft_end - 40.0  # the part near the tip (a bending needle)
     if sel.sum() * step < 4.0:
         sel = (t >= t_start) & (t <= t_end) & (prof > 0.5 * shaft)
-    if sel.sum() >= 3:
-        ww = prof[sel]
-        a_fit, b_fit = np.polynomial.polynomial.polyfit(t[sel], cen[sel], 1, w=np.sqrt(ww))
+    if sel.sum() >= 3:  # weighted least squares: cen = a + b·t
+        ww, tw, cw = prof[sel], t[sel], cen[sel]
+        sw = ww.sum()
+        tm, cm = (ww * tw).sum() / sw, (ww * cw).sum() / sw
+        var = (ww * (tw - tm) ** 2).sum()
+        b_fit = float((ww * (tw - tm) * (cw - cm)).sum() / var) if var > 1e-12 else 0.0
+        a_fit = float(cm - b_fit * tm)
     else:
         a_fit, b_fit = 0.0, 0.0
     u2 = u + b_fit * v
@@ -519,6 +532,7 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
     p_axis = c + a_fit * v  # on the fitted axis (at t = 0)
     t_tip = t_b if bloom else t_end
     tip = p_axis + t_tip * u + (b_fit * t_tip) * v
+    out["moved_axis"] = abs(b_fit) > 0.02 or abs(a_fit + b_fit * 0.5 * (t_start + t_end)) > 0.3
     t_mid = 0.5 * (t_start + t_end)
     out["axis"] = (p_axis + t_mid * u + b_fit * t_mid * v, u2, (t_start - t_mid, t_end - t_mid))
     out.update(
@@ -568,9 +582,10 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
     if previous is not None and previous.get("moved"):
         prev = previous["darkness"][lo[0] : hi[0], lo[1] : hi[1]]
         new = np.clip(field - prev, 0.0, None)
-        prof_new = np.clip(_sample(new, cl, u, v, sp, t, s), 0.0, None).sum(axis=1) * step
-        run = (prof_new > 0.5 * shaft) & (t >= t_start - 1.0) & (t <= t_end + 1.0)
-        new_mm = float(run.sum() * step)
+        prof_new = np.clip(_sample(new, cl, u, v, sp, t, s[narrow]), 0.0, None).sum(axis=1) * step
+        prof_new = ndimage.uniform_filter1d(prof_new, max(1, int(1.0 / step)))
+        run = (prof_new > 0.5 * shaft_n) & (t >= t_start - 1.0) & (t <= t_end + 1.0)
+        new_mm = max([(b - a) * step for a, b in _runs(run)], default=0.0)  # contiguous
         out["new_mm"] = new_mm
         if new_mm < st.min_new_mm:
             out["reason"] = "static since the last frame through this plane (the hint moved)"
@@ -723,7 +738,7 @@ def _candidates(prep, sp, hint, st, previous):
     out = []
     for comp in comps:
         cd = _analyse(prep, comp, sp, hint, st, previous)
-        if "axis" in cd:
+        if "axis" in cd and cd.get("moved_axis", True):
             c, u, (a, b) = cd["axis"]
             cd2 = _analyse(prep, (comp[0], c, u, (a, b), comp[4], None), sp, hint, st, previous)
             cd = cd2 if "axis" in cd2 else cd

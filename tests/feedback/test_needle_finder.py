@@ -103,7 +103,8 @@ def test_a_track_is_static_a_needle_moves_through_the_same_plane():
         )  # fmt: skip
         frame = types.SimpleNamespace(pixels=f.pixels, plane=_plane(f), acquired_s=depth)
         seg = finder(frame, hint=f.hint)
-        results.append((finder.last.status, _tip_error(seg, f)))
+        static = any("static" in c["reason"] for c in finder.last.candidates)
+        results.append((finder.last.status, _tip_error(seg, f), static))
     # at 30 mm the needle's tip meets the track's end: one frame alone cannot tell them
     single = F.make_frame(
         np.random.default_rng(33), bloom_radius_mm=0.0, bubbles=0, tracks=1,
@@ -112,8 +113,8 @@ def test_a_track_is_static_a_needle_moves_through_the_same_plane():
     )  # fmt: skip
     assert find_needle(single.pixels, single.spacing_mm, single.hint).status == "ambiguous"
     # with the previous frame through the plane it can (and after it too)
-    for status, err in results[1:]:
-        assert status == "found" and err < 2.0, results
+    for status, err, static in results[1:]:  # the track told apart by not having changed
+        assert status == "found" and err < 2.0 and static, results
     assert finder.counts["found"] >= 2
 
 
