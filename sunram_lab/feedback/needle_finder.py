@@ -18,7 +18,9 @@ made of it:
    ``bloom_min_excess_mm`` of the plateau, its centre within ``bloom_max_radius_mm`` of the end;
    a bump in the middle of the shaft, e.g. a bubble touching it, is not a bloom). The tip is
    on the shaft's axis: at the bloom's centre along the axis when there is a bloom (its offset
-   across the needle is dropped: the tip lies on the shaft), else at the end of the void
+   across the needle, beyond ``bloom_across_tol_mm``, is dropped: the tip lies on the shaft;
+   within it, the bloom's across centroid is used: a bending shaft's extrapolation to the tip
+   is less direct), else at the end of the void
    (``tip_source`` "bloom" or "shaft end"). The base is where the tissue signal along the axis,
    from the tip towards the air, falls to half the tissue level (the entry, as before).
 3. **Artefact offset.** A bloom centred ahead of the physical tip puts every bloom-based tip
@@ -31,7 +33,9 @@ made of it:
 4. **Distractors.** A candidate counts only when (a) it is flanked by tissue on both sides (an
    edge sliver is not), (b) its void starts within ``max_entry_gap_mm`` of the entry into
    tissue along its axis (continuity along the shaft from the base: a piece of a track
-   crossing the slice, a row of bubbles, is not), (c) with a hint: within ``hint_angle_deg``,
+   crossing the slice, a row of bubbles, is not), or, when it does not, it ends in a bloom (a
+   needle tilted out of the slice shows only near its tip, where the bloom, wider than the
+   shaft, is seen farthest off the slice), (c) with a hint: within ``hint_angle_deg``,
    its tip within ``hint_across_mm`` of the hinted line and ``hint_along_mm`` of the hinted tip
    along it, (d) with a calibration that says the needle blooms: it has a bloom of that
    radius (± ``bloom_radius_tol_mm``) at its end (a track has none), and its shaft is about
@@ -82,9 +86,13 @@ class FinderSettings:
     segmenter : ``SegmenterSettings`` for the darkness map and the candidates (smoothing,
         closing, noise threshold, shortest line, elongation, strip half width).
     gap_mm : gaps in the void along the shaft bridged, mm.
+    tip_shaft_mm : the shaft's axis is fitted on this much of it behind the tip (a quadratic
+        when 15 mm or more: a bending needle), mm.
     shaft_half_width_mm : half width of the band whose profile decides where the void ends.
     max_entry_gap_mm : the void must start this close to the entry into tissue, mm.
     entry_gap_join_mm : towards the entry, pieces of the void this far apart are one void.
+    min_shaft_mm : a void not continuous from the entry counts when this much shaft ends in a
+        bloom (a needle tilted out of the slice), mm.
     flank_mm : (inner, outer) distance across the axis where tissue must be on both sides, mm.
     flank_share : share of the shaft where both sides must be tissue.
     hint_across_mm, hint_along_mm, hint_angle_deg : the hint's gates (tip across the hinted
@@ -94,6 +102,8 @@ class FinderSettings:
     bloom_min_excess_mm : a bloom is a bump worth at least this many mm of the plateau.
     bloom_max_radius_mm : its centre at most this far from its far end, mm.
     bloom_tail_mm : at most this much void beyond the bloom (a bubble touching it), mm.
+    bloom_across_tol_mm : a bloom within this of the shaft's line sets the tip's across
+        position; farther, it is off the needle and the shaft's line does.
     bloom_bonus : a candidate with a bloom: its cost lowered by this much.
     bloom_radius_tol_mm : with a calibrated bloom, the found one within this of its radius.
     bloom_mass_ratio : with a calibrated bloom, the found one's darkness within (1/r, r) of it.
@@ -107,12 +117,14 @@ class FinderSettings:
 
     segmenter: SegmenterSettings = SegmenterSettings()
     gap_mm: float = 1.5
+    tip_shaft_mm: float = 25.0
     shaft_half_width_mm: float = 2.5
     entry_gap_join_mm: float = 6.0
+    min_shaft_mm: float = 5.0
     max_entry_gap_mm: float = 15.0
     flank_mm: tuple = (2.5, 5.5)
     flank_share: float = 0.6
-    hint_across_mm: float = 10.0
+    hint_across_mm: float = 20.0
     hint_along_mm: float = 15.0
     hint_angle_deg: float = 20.0
     sd_across_mm: float = 3.0
@@ -123,6 +135,7 @@ class FinderSettings:
     bloom_max_radius_mm: float = 5.0
     bloom_bonus: float = 4.0
     bloom_tail_mm: float = 4.0
+    bloom_across_tol_mm: float = 0.75
     bloom_radius_tol_mm: float = 1.5
     darkness_ratio: float = 2.0
     bloom_mass_ratio: float = 2.0
@@ -514,9 +527,10 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
     sn = strip[:, narrow]
     cen = (sn * s[None, narrow]).sum(axis=1) / np.maximum(sn.sum(axis=1), 1e-12)
     sel = (t >= t_start) & (t <= t_shaft_end) & (prof > 0.5 * shaft)
-    sel &= t >= t_shaft_end - 40.0  # the part near the tip (a bending needle)
+    sel &= t >= t_shaft_end - st.tip_shaft_mm  # the part near the tip (a bending needle)
     if sel.sum() * step < 4.0:
         sel = (t >= t_start) & (t <= t_end) & (prof > 0.5 * shaft)
+    c_fit = 0.0  # the shaft's bend: cen = a + b·t + c·(t − t_ref)², fitted when long enough
     if sel.sum() >= 3:  # weighted least squares: cen = a + b·t
         ww, tw, cw = prof[sel], t[sel], cen[sel]
         sw = ww.sum()
@@ -524,6 +538,12 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
         var = (ww * (tw - tm) ** 2).sum()
         b_fit = float((ww * (tw - tm) * (cw - cm)).sum() / var) if var > 1e-12 else 0.0
         a_fit = float(cm - b_fit * tm)
+        if (tw.max() - tw.min()) >= 15.0:
+            sq = np.sqrt(ww)
+            A = np.stack([np.ones_like(tw), tw - tm, (tw - tm) ** 2], 1) * sq[:, None]
+            coef = np.linalg.lstsq(A, cw * sq, rcond=None)[0]
+            c_fit = float(coef[2])
+            t_ref = tm
     else:
         a_fit, b_fit = 0.0, 0.0
     u2 = u + b_fit * v
@@ -531,7 +551,23 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
     v2 = np.array([-u2[1], u2[0]])
     p_axis = c + a_fit * v  # on the fitted axis (at t = 0)
     t_tip = t_b if bloom else t_end
-    tip = p_axis + t_tip * u + (b_fit * t_tip) * v
+    s_tip = a_fit + b_fit * t_tip  # the shaft's across position at the tip
+    if c_fit != 0.0:  # a bent shaft's own
+        s_tip = float(coef @ np.array([1.0, t_tip - t_ref, (t_tip - t_ref) ** 2]))
+        slope = float(coef[1] + 2.0 * coef[2] * (t_tip - t_ref))
+        u2 = u + slope * v
+        u2 /= np.linalg.norm(u2)
+        v2 = np.array([-u2[1], u2[0]])
+    bloom_across = 0.0
+    if bloom:  # the ball's own across centroid (wide band) about the shaft's line
+        near = (t > t_b - 1.0) & (t < t_b + 1.0)
+        wb = strip[near]
+        s_b = float((wb * s[None, :]).sum() / max(wb.sum(), 1e-12))
+        bloom_across = s_b - s_tip
+        if abs(bloom_across) <= st.bloom_across_tol_mm:  # bloom and shaft agree: the ball
+            s_tip = s_b  # is the tip's most direct evidence (a bending shaft's extrapolation
+            # is not); off the shaft by more, the bloom is off the needle and the shaft decides
+    tip = c + t_tip * u + s_tip * v
     out["moved_axis"] = abs(b_fit) > 0.02 or abs(a_fit + b_fit * 0.5 * (t_start + t_end)) > 0.3
     t_mid = 0.5 * (t_start + t_end)
     out["axis"] = (p_axis + t_mid * u + b_fit * t_mid * v, u2, (t_start - t_mid, t_end - t_mid))
@@ -542,9 +578,7 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
         bloom=bloom,
         bloom_radius_mm=r_b,
         bloom_mass=mass_b,
-        bloom_across_mm=float(np.median(cen[(t > t_b - 1.0) & (t < t_b + 1.0)]) - (a_fit + b_fit * t_b))
-        if bloom
-        else 0.0,
+        bloom_across_mm=bloom_across,
         tip_source="bloom" if bloom else "shaft end",
         length_mm=t_end - t_start,
         cnr=shaft / (2 * half) / prep.sigma,
@@ -563,8 +597,15 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
     # continuity along the shaft from the entry: the void starts near the entry
     entry_gap = t_start - (t_tip - back)  # from the entry (along u) to the void's start
     out["entry_gap_mm"] = float(entry_gap)
-    if entry_gap > st.max_entry_gap_mm:
-        out["reason"] = f"void starts {entry_gap:.0f} mm inside the tissue"
+    shaft_seen = (t_b - r_b if bloom else t_end) - t_start
+    if entry_gap > st.max_entry_gap_mm and not (bloom and shaft_seen >= st.min_shaft_mm):
+        # a needle tilted out of the slice shows only near its tip, and there its bloom (a
+        # ball wider than the shaft is seen farther off the slice); a piece of a track or a
+        # row of bubbles has none
+        out["reason"] = (
+            f"void starts {entry_gap:.0f} mm inside the tissue, and it is not {st.min_shaft_mm:.0f}"
+            " mm of shaft ending in a bloom"
+        )
         return out
     # tissue on both sides of the shaft
     ts = t[sel] if sel.any() else t[(t >= t_start) & (t <= t_end)]
