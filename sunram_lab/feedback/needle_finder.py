@@ -135,7 +135,7 @@ class FinderSettings:
     bloom_max_radius_mm: float = 5.0
     bloom_bonus: float = 4.0
     bloom_tail_mm: float = 4.0
-    bloom_across_tol_mm: float = 0.75
+    bloom_across_tol_mm: float = 0.5
     bloom_radius_tol_mm: float = 1.5
     darkness_ratio: float = 2.0
     bloom_mass_ratio: float = 2.0
@@ -411,7 +411,9 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     mid_x = 0.5 * (x0 + x1)
     mid_y = offs[None, :] + tn * mid_x
     alive = longest >= min_len
-    while alive.any() and len(out) < 6:
+    for _ in range(12):  # at most 12 structures looked at, 6 kept
+        if not alive.any() or len(out) >= 6:
+            break
         j, i = np.unravel_index(int(np.argmax(np.where(alive, longest, -1.0))), longest.shape)
         a = np.array([x0[j, i], offs[i] + tn[j, 0] * x0[j, i]])
         b = np.array([x1[j, i], offs[i] + tn[j, 0] * x1[j, i]])
@@ -420,7 +422,8 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
         dist = np.hypot(mid_x - a[0] - tt * ab[0], mid_y - a[1] - tt * ab[1])
         alive &= dist >= 2.5
         alive[j, i] = False
-        out.append((offs[i], angles[j], longest[j, i], x1[j, i]))
+        if abs(x1[j, i]) <= st.hint_along_mm + 2.0 * st.bloom_max_radius_mm:  # can pass the gate
+            out.append((offs[i], angles[j], longest[j, i], x1[j, i]))
     cands = []
     for off, ang, length, x_end in out:
         u = np.cos(ang) * hd + np.sin(ang) * hv
@@ -755,6 +758,7 @@ def _decide(cands, sp, hint, artefact: ArtefactCalibration | None, st: FinderSet
             candidates=summary,
         )
     best = kept[0]
+    best["chosen"] = True
     segment = NeedleSegment(
         tip_px=_to_px(best["tip_corrected_mm"], sp),
         base_px=_to_px(best["base_mm"], sp),
@@ -865,7 +869,7 @@ def calibrate_artefact(
             f"calibration frame: the needle was not found ({finding.status}: {finding.reason}); "
             "image the needle in air-free tissue, in the slice"
         )
-    best = min((cd for cd in cands if "cost" in cd), key=lambda cd: cd["cost"])
+    best = next(cd for cd in cands if cd.get("chosen"))
     d = best["tip_mm"] - true_tip * sp
     return ArtefactCalibration(
         along_mm=float(d @ best["u"]),
