@@ -114,7 +114,9 @@ def independent(cal, cal0):
     ):
         ns = F.needle_set(**kw)
         eo = [_err_px(segment_needle(f.pixels, f.spacing_mm, hint=f.hint), f) for f in ns]
-        en = [_err_px(find_needle(f.pixels, f.spacing_mm, f.hint, artefact=c).segment, f) for f in ns]
+        en = [
+            _err_px(find_needle(f.pixels, f.spacing_mm, f.hint, artefact=c).segment, f) for f in ns
+        ]
         print(f"  {name}\n    segment_needle {_q(eo)}\n    find_needle    {_q(en)}")
 
 
@@ -154,12 +156,17 @@ def twin():
                 n += 1
                 if not f.truth.needle_in_tissue or np.linalg.norm(tip - f.truth.entry_rbf_mm) < 10:
                     continue
-                hint = (f.truth.tip_px + rng.normal(0, 2, 2), f.truth.entry_px + rng.normal(0, 2, 2))
+                hint = (
+                    f.truth.tip_px + rng.normal(0, 2, 2),
+                    f.truth.entry_px + rng.normal(0, 2, 2),
+                )
                 sp = f.plane.pixel_spacing_mm
                 true = frames.apply(PCS, tip)
 
                 def e(seg, f=f, true=true):
-                    return np.nan if seg is None else float(np.linalg.norm(seg.to_pcs(f.plane)[0] - true))
+                    if seg is None:
+                        return np.nan
+                    return float(np.linalg.norm(seg.to_pcs(f.plane)[0] - true))
 
                 eo.append(e(segment_needle(f.pixels, sp, hint=hint)))
                 en.append(e(find_needle(f.pixels, sp, hint).segment))

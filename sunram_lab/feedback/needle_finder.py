@@ -7,11 +7,18 @@ no needle but with a track near the hint reports one. This module keeps ``segmen
 darkness map (grey closing, normalised black top-hat, the same settings) and changes what is
 made of it:
 
-1. **Candidates.** The elongated dark components, each analysed *alone* (the other components
-   masked out of its strip, so a parallel track or a bubble beside it does not enter its
-   profile): the darkness profile along its axis, integrated across it; its plateau (the
-   shaft); the **contiguous void**: the run of the profile above half the plateau (gaps up to
-   ``gap_mm`` bridged) that holds the component.
+1. **Candidates.** With a hint: straight lines within ``hint_angle_deg`` of the hinted
+   direction and ``hint_across_mm`` of the hinted tip, scored by their longest dark run from
+   the entry side (continuity along the shaft), the best ones apart (a line pivoting on a
+   structure already taken is that structure) — so a track crossing the needle, merged with it
+   into one dark component, does not turn its axis. Without a hint: the elongated dark
+   components, as ``segment_needle``. Each is analysed with every *other* component masked out
+   of its strip (a bubble or track beside it does not enter its profile), twice (the second
+   time along the axis the first fitted): the darkness profile along the axis, integrated
+   across it (the closing's noise bias subtracted); its plateau (the shaft); the **contiguous
+   void**: the run of the profile on the shaft's own band (``shaft_half_width_mm``) above half
+   its plateau, gaps up to ``gap_mm`` bridged towards the tip and ``entry_gap_join_mm``
+   towards the entry (a noisy shaft).
 2. **Shaft and tip.** The shaft's axis is a line fitted to the across-centroids of the void
    *outside* the bloom (so a bloom beside the needle does not tilt or shift it). The void's far
    end is where the shaft's void ends. A **bloom** is a bump of the profile at that end (worth
@@ -244,7 +251,9 @@ def _check_hint(hint):
     try:
         tip, base = (np.asarray(h, dtype=float).reshape(2) for h in hint)
     except (TypeError, ValueError) as err:
-        raise FeedbackError(f"hint: expected (tip_px, base_px), each (row, col); got {hint!r}") from err
+        raise FeedbackError(
+            f"hint: expected (tip_px, base_px), each (row, col); got {hint!r}"
+        ) from err
     if not (np.all(np.isfinite(tip)) and np.all(np.isfinite(base))):
         raise FeedbackError(f"hint: expected finite pixels, got {hint!r}")
     return tip, base
@@ -264,7 +273,8 @@ class _Prep:
 
 def _prepare(img, sp, st: SegmenterSettings) -> _Prep | None:
     """``segment_needle``'s darkness map: smoothing, grey closing, tissue level, darkness."""
-    sm = cv2.GaussianBlur(img, (0, 0), st.smooth_sigma_mm / sp[1], sigmaY=st.smooth_sigma_mm / sp[0])
+    sig = st.smooth_sigma_mm
+    sm = cv2.GaussianBlur(img, (0, 0), sig / sp[1], sigmaY=sig / sp[0])
     d = st.closing_diameter_mm
     ky = max(3, int(2 * round(d / sp[0] / 2) + 1))
     kx = max(3, int(2 * round(d / sp[1] / 2) + 1))
@@ -293,8 +303,9 @@ def _sample(field, centre_mm, u, v, sp, t, s):
     """Bilinear samples of ``field`` on the grid centre + t·u + s·v (mm), (len(t), len(s))."""
     t = np.asarray(t, np.float32)[:, None]
     s = np.asarray(s, np.float32)[None, :]
-    rows = (np.float32(centre_mm[0]) + t * np.float32(u[0]) + s * np.float32(v[0])) / np.float32(sp[0])
-    cols = (np.float32(centre_mm[1]) + t * np.float32(u[1]) + s * np.float32(v[1])) / np.float32(sp[1])
+    c0, u, v, sp = (np.asarray(a, np.float32) for a in (centre_mm, u, v, sp))
+    rows = (c0[0] + t * u[0] + s * v[0]) / sp[0]
+    cols = (c0[1] + t * u[1] + s * v[1]) / sp[1]
     f = field if field.dtype == np.float32 else field.astype(np.float32)
     return cv2.remap(
         f, cols, rows, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
@@ -393,7 +404,8 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     yy = offs[None, :, None] + np.tan(angles)[:, None, None] * x[None, None, :]
     iy = np.rint((yy - y[0]) / g).astype(int)
     inside = (iy >= 0) & (iy < len(y))
-    lines = np.where(inside, rot[np.clip(iy, 0, len(y) - 1), np.arange(len(x))[None, None, :]], False)
+    cols = np.arange(len(x))[None, None, :]
+    lines = np.where(inside, rot[np.clip(iy, 0, len(y) - 1), cols], False)
     # bridge one-sample gaps
     lines[..., 1:-1] |= lines[..., :-2] & lines[..., 2:]
     ar = np.arange(len(x))
@@ -418,7 +430,8 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
         a = np.array([x0[j, i], offs[i] + tn[j, 0] * x0[j, i]])
         b = np.array([x1[j, i], offs[i] + tn[j, 0] * x1[j, i]])
         ab = b - a
-        tt = np.clip(((mid_x - a[0]) * ab[0] + (mid_y - a[1]) * ab[1]) / max(float(ab @ ab), 1e-12), 0, 1)
+        tt = (mid_x - a[0]) * ab[0] + (mid_y - a[1]) * ab[1]
+        tt = np.clip(tt / max(float(ab @ ab), 1e-12), 0, 1)
         dist = np.hypot(mid_x - a[0] - tt * ab[0], mid_y - a[1] - tt * ab[1])
         alive &= dist >= 2.5
         alive[j, i] = False
@@ -493,7 +506,10 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
         out["reason"] = "no void"
         return out
     i_mid = int(np.argmin(np.abs(t - 0.5 * (t_lo + t_hi))))
-    j = max(range(len(runs)), key=lambda q: (runs[q][0] <= i_mid < runs[q][1], runs[q][1] - runs[q][0]))
+    j = max(
+        range(len(runs)),
+        key=lambda q: (runs[q][0] <= i_mid < runs[q][1], runs[q][1] - runs[q][0]),
+    )
     # towards the entry: runs joined over gaps up to entry_gap_join_mm (a noisy shaft)
     j0 = j
     join = int(round(st.entry_gap_join_mm / step))
@@ -660,9 +676,11 @@ def _decide(cands, sp, hint, artefact: ArtefactCalibration | None, st: FinderSet
                     cd["reason"] = "no bloom at its end (this needle blooms): a track?"
                     continue
                 ref_m = artefact.bloom_mass_mm2
-                if ref_m and not (ref_m / st.bloom_mass_ratio <= cd["bloom_mass"] <= ref_m * st.bloom_mass_ratio):
+                r_m = st.bloom_mass_ratio
+                if ref_m and not (ref_m / r_m <= cd["bloom_mass"] <= ref_m * r_m):
                     cd["reason"] = (
-                        f"bloom of {cd['bloom_mass']:.1f} mm² darkness, this needle's is {ref_m:.1f}"
+                        f"bloom of {cd['bloom_mass']:.1f} mm² darkness, this needle's is "
+                        f"{ref_m:.1f}"
                     )
                     continue
                 if abs(cd["bloom_radius_mm"] - artefact.bloom_radius_mm) > st.bloom_radius_tol_mm:
@@ -705,7 +723,8 @@ def _decide(cands, sp, hint, artefact: ArtefactCalibration | None, st: FinderSet
             cost = -4.0 / np.log(2.0) * np.log(max(cd["total"], 1e-9))  # ×2 darker: 4 lower
         if cd["bloom"]:
             cost -= st.bloom_bonus
-        if previous is not None and previous.get("tip_mm") is not None and not previous.get("moved"):
+        still = previous is not None and not previous.get("moved")
+        if still and previous.get("tip_mm") is not None:
             # the needle stood still: the one found there last time is the needle again
             if np.linalg.norm(tip - previous["tip_mm"]) < 2.5:
                 cost -= 2.0 * st.ambiguity_margin
@@ -901,7 +920,11 @@ class NeedleFinder:
     settings : ``FinderSettings``.
     """
 
-    def __init__(self, artefact: ArtefactCalibration | None = None, settings: FinderSettings = FinderSettings()):
+    def __init__(
+        self,
+        artefact: ArtefactCalibration | None = None,
+        settings: FinderSettings = FinderSettings(),  # noqa: B008 (frozen)
+    ):
         self.artefact = artefact
         self.settings = settings
         self.counts: collections.Counter = collections.Counter()
@@ -930,7 +953,8 @@ class NeedleFinder:
             p = rec["plane"]
             if abs(float(p.normal @ plane.normal)) < cos:
                 continue
-            if abs(float((plane.centre_pcs_mm - p.centre_pcs_mm) @ p.normal)) > self.settings.same_plane_mm:
+            offset = abs(float((plane.centre_pcs_mm - p.centre_pcs_mm) @ p.normal))
+            if offset > self.settings.same_plane_mm:
                 continue
             return key, rec
         return None, None

@@ -8,7 +8,8 @@ a separate, deliberately different model of what a lab's real-time magnitude sli
   flat chest-wall cut on one side), signal 1 with smooth shading (a linear coil gradient and
   two broad Gaussian bumps, together ±20 %); air 0.
 - **The needle** (optional): a straight void from where its line enters the tissue to a known
-  tip, radius ``void_radius_mm`` (0.9–1.6 mm), leaving ``void_signal`` (0.05–0.35) of the tissue,
+  tip, radius ``void_radius_mm`` (0.9–1.6 mm), leaving ``void_signal`` (0.05–0.35) of the
+  tissue,
   with anti-aliased edges; a round bloom (radius 0–3.5 mm) centred at the tip plus
   ``bloom_offset_mm`` (along, across the needle). The void multiplies the tissue, so in air it
   is invisible, as on the scanner.
@@ -236,7 +237,8 @@ def make_frame(
     signal = tissue * gain
     signal = cv2.GaussianBlur(signal, (0, 0), 0.6)
     sigma = np.float32(1.0 / snr)
-    noise = (rng if noise_rng is None else noise_rng).standard_normal((2,) + tuple(shape)).astype(np.float32) * sigma
+    noise = (rng if noise_rng is None else noise_rng).standard_normal((2,) + tuple(shape))
+    noise = noise.astype(np.float32) * sigma
     pixels = np.hypot(signal + noise[0], noise[1]).astype(np.float32)
     tip_px = tip / sp if has_needle else None
     entry_px = entry / sp if has_needle else None

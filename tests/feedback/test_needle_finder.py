@@ -59,7 +59,8 @@ def test_a_bubble_beside_the_needles_path_is_not_taken_for_it():
             rng, bloom_radius_mm=3.0, bubbles=3, tracks=0, snr=(10.0, 14.0)[i % 2],
             bubble_beside_tip=True, spacing_mm=F.SPACINGS_MM[i % 4], **NEEDLE,
         )  # fmt: skip
-        errors.append(_tip_error(find_needle(f.pixels, f.spacing_mm, f.hint, artefact=cal).segment, f))
+        seg = find_needle(f.pixels, f.spacing_mm, f.hint, artefact=cal).segment
+        errors.append(_tip_error(seg, f))
     errors = np.array(errors)  # inf: nothing reported (allowed once), never a bubble's place
     found = errors[np.isfinite(errors)]
     assert len(found) >= 11 and np.median(found) < 1.0 and found.max() < 2.5, np.round(errors, 2)
@@ -83,7 +84,8 @@ def test_an_old_track_parallel_beside_the_needle_is_not_taken_for_it():
             track_offset_mm=(off, 40.0), depth_mm=25.0, snr=(10.0, 14.0)[i % 2],
             spacing_mm=F.SPACINGS_MM[i % 4], **NEEDLE,
         )  # fmt: skip
-        errors.append(_tip_error(find_needle(f.pixels, f.spacing_mm, f.hint, artefact=cal).segment, f))
+        seg = find_needle(f.pixels, f.spacing_mm, f.hint, artefact=cal).segment
+        errors.append(_tip_error(seg, f))
     errors = np.array(errors)  # the track's end is ≥ 15 mm from the tip: taking it errs ≥ 4 mm
     found = errors[np.isfinite(errors)]
     assert len(found) >= 11 and np.median(found) < 1.0 and found.max() < 2.5, np.round(errors, 2)
@@ -98,7 +100,8 @@ def test_a_track_is_static_a_needle_moves_through_the_same_plane():
     for depth in (20.0, 30.0, 40.0):
         f = F.make_frame(
             np.random.default_rng(33), bloom_radius_mm=0.0, bubbles=0, tracks=1,
-            track_beside_hint=True, track_offset_mm=(4.5, 30.0), track_look=(1.3, 0.15), depth_mm=depth, snr=14.0,
+            track_beside_hint=True, track_offset_mm=(4.5, 30.0), track_look=(1.3, 0.15),
+            depth_mm=depth, snr=14.0,
             hint_sd_mm=0.0, noise_rng=np.random.default_rng(int(depth)), **NEEDLE,
         )  # fmt: skip
         frame = types.SimpleNamespace(pixels=f.pixels, plane=_plane(f), acquired_s=depth)
@@ -108,7 +111,8 @@ def test_a_track_is_static_a_needle_moves_through_the_same_plane():
     # at 30 mm the needle's tip meets the track's end: one frame alone cannot tell them
     single = F.make_frame(
         np.random.default_rng(33), bloom_radius_mm=0.0, bubbles=0, tracks=1,
-        track_beside_hint=True, track_offset_mm=(4.5, 30.0), track_look=(1.3, 0.15), depth_mm=30.0, snr=14.0,
+        track_beside_hint=True, track_offset_mm=(4.5, 30.0), track_look=(1.3, 0.15),
+            depth_mm=30.0, snr=14.0,
         hint_sd_mm=0.0, noise_rng=np.random.default_rng(30), **NEEDLE,
     )  # fmt: skip
     assert find_needle(single.pixels, single.spacing_mm, single.hint).status == "ambiguous"
@@ -123,7 +127,8 @@ def test_an_ambiguous_frame_is_reported_as_such():
     hint between them: no needle is guessed; the loop's call gives None and counts it."""
     f = F.make_frame(
         np.random.default_rng(34), bloom_radius_mm=0.0, bubbles=0, tracks=1,
-        track_beside_hint=True, track_offset_mm=(4.5, 30.0), track_look=(1.3, 0.15), depth_mm=30.0, snr=14.0,
+        track_beside_hint=True, track_offset_mm=(4.5, 30.0), track_look=(1.3, 0.15),
+            depth_mm=30.0, snr=14.0,
         hint_sd_mm=0.0, **NEEDLE,
     )  # fmt: skip
     finding = find_needle(f.pixels, f.spacing_mm, f.hint)
@@ -145,7 +150,11 @@ def test_no_needle_frames_with_a_hint_give_none():
     assert cal.blooms
     frames_ = F.no_needle_set()
     assert len(frames_) == 24
-    found = [i for i, f in enumerate(frames_) if find_needle(f.pixels, f.spacing_mm, f.hint, artefact=cal).found]
+    found = [
+        i
+        for i, f in enumerate(frames_)
+        if find_needle(f.pixels, f.spacing_mm, f.hint, artefact=cal).found
+    ]
     assert found == []
 
 
@@ -220,7 +229,9 @@ def test_without_a_bloom_the_tip_is_still_found():
 
 def test_artefact_offset_applies_to_its_own_source_only():
     cal = ArtefactCalibration(along_mm=2.0, tip_source="bloom", bloom_radius_mm=0.0)
-    f = F.make_frame(np.random.default_rng(35), bloom_radius_mm=0.0, bubbles=0, tracks=0, snr=20.0, **NEEDLE)
+    f = F.make_frame(
+        np.random.default_rng(35), bloom_radius_mm=0.0, bubbles=0, tracks=0, snr=20.0, **NEEDLE
+    )
     plain = find_needle(f.pixels, f.spacing_mm, f.hint)
     with_cal = find_needle(f.pixels, f.spacing_mm, f.hint, artefact=cal)
     assert plain.tip_source == with_cal.tip_source == "shaft end" and not with_cal.calibrated
