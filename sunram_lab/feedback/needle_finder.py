@@ -47,8 +47,9 @@ made of it:
    along it, (d) with a calibration that says the needle blooms: it has a bloom of that
    radius (± ``bloom_radius_tol_mm``) at its end (a track has none), and its shaft is about
    as dark as the calibrated one, (e) with the previous frame through the same plane
-   (``NeedleFinder``): when the hint moved by ``min_motion_mm`` or more since then, something
-   along it changed (a bubble or a track does not move; the needle does). Among the candidates
+   (``NeedleFinder``): when the hint moved by ``min_motion_mm`` or more since then, the
+   darkness along it changed over ``min_new_mm`` or more (come: the advanced shaft and the
+   bloom; or gone: where the tip was before a retraction; a bubble or a track does neither). Among the candidates
    left, the one nearest the hint (a χ²-like cost across, along and in angle; a bloom lowers
    it) wins, unless the next is within ``ambiguity_margin`` of it: then the frame is
    **ambiguous** and no needle is reported. A frame with no candidate left gives none, with
@@ -640,11 +641,15 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
             return out
     # what changed since the previous frame through this plane
     if previous is not None and previous.get("moved"):
-        prev = previous["darkness"][lo[0] : hi[0], lo[1] : hi[1]]
-        new = np.clip(field - prev, 0.0, None)
-        prof_new = np.clip(_sample(new, cl, u, v, sp, t, s[narrow]), 0.0, None).sum(axis=1) * step
-        prof_new = ndimage.uniform_filter1d(prof_new, max(1, int(1.0 / step)))
-        run = (prof_new > 0.5 * shaft_n) & (t >= t_start - 1.0) & (t <= t_end + 1.0)
+        prev = previous["darkness"][lo[0] : hi[0], lo[1] : hi[1]].copy()
+        lab = prep.labels[lo[0] : hi[0], lo[1] : hi[1]]
+        prev[(lab != 0) & ~np.isin(lab, list(keep))] = 0.0  # masked as the field is
+        # darkness come or gone along it: the needle's advanced part, or where its tip (and
+        # bloom) was before a retraction; a bubble or a track has neither
+        now = _sample(field, cl, u, v, sp, t, s[narrow]).sum(axis=1)
+        was = _sample(prev, cl, u, v, sp, t, s[narrow]).sum(axis=1)
+        prof_new = ndimage.uniform_filter1d(np.abs(now - was) * step, max(1, int(1.0 / step)))
+        run = (prof_new > 0.5 * shaft_n) & (t >= t_start - 1.0) & (t <= t_end + 10.0)
         new_mm = max([(b - a) * step for a, b in _runs(run)], default=0.0)  # contiguous
         out["new_mm"] = new_mm
         if new_mm < st.min_new_mm:

@@ -122,6 +122,20 @@ def test_a_track_is_static_a_needle_moves_through_the_same_plane():
     assert finder.counts["found"] >= 2
 
 
+def test_a_needle_retracted_through_the_same_plane_is_not_static():
+    """Deep, then retracted to 15 mm (the hint moved back): its shaft lies where it was, but
+    its tip's darkness is gone from where it was: it changed, it is the needle."""
+    finder = NeedleFinder()
+    for depth in (40.0, 15.0):
+        f = F.make_frame(
+            np.random.default_rng(36), bloom_radius_mm=3.0, bubbles=0, tracks=0, depth_mm=depth,
+            snr=14.0, hint_sd_mm=0.0, noise_rng=np.random.default_rng(int(depth)), **NEEDLE,
+        )  # fmt: skip
+        frame = types.SimpleNamespace(pixels=f.pixels, plane=_plane(f), acquired_s=depth)
+        seg = finder(frame, hint=f.hint)
+        assert finder.last.found and _tip_error(seg, f) < 1.5, finder.last.reason
+
+
 def test_an_ambiguous_frame_is_reported_as_such():
     """A bloomless needle and a track as dark, 4.5 mm beside it, ending at the same depth, the
     hint between them: no needle is guessed; the loop's call gives None and counts it."""
