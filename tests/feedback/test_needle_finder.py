@@ -225,6 +225,11 @@ def test_a_bloom_shifted_2_mm_along_does_not_shift_the_calibrated_tip():
     uncalibrated = _twin_errors(art, 10.0, lambda p, s, h: segment_needle(p, s, hint=h))
     assert np.median(uncalibrated) > 1.5  # the shift is there to be undone
     assert np.median(calibrated) < 0.5 and np.mean(np.isfinite(calibrated)) >= 0.9
+    # the session's way: the finder calibrated on the frame and the true tip in PCS
+    finder = NeedleFinder()
+    tip_pcs = frames.apply(PCS_FROM_RBF, np.array([0.0, 100.0, 40.0]))
+    got = finder.calibrate(cf, tip_pcs, hint=(cf.truth.tip_px, cf.truth.entry_px))
+    assert got == cal and finder.artefact is got
 
 
 def test_a_bloom_beside_the_needle_does_not_move_the_tip_across():
