@@ -143,7 +143,7 @@ class FinderSettings:
     bloom_max_radius_mm: float = 5.0
     bloom_bonus: float = 4.0
     bloom_tail_mm: float = 4.0
-    bloom_across_tol_mm: float = 0.5
+    bloom_across_tol_mm: float = 0.75
     bloom_radius_tol_mm: float = 1.5
     darkness_ratio: float = 2.0
     bloom_mass_ratio: float = 2.0
