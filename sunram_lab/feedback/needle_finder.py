@@ -49,9 +49,10 @@ made of it:
    as dark as the calibrated one, (e) with the previous frame through the same plane
    (``NeedleFinder``): when the hint moved by ``min_motion_mm`` or more since then, the
    darkness along it changed over ``min_new_mm`` or more (come: the advanced shaft and the
-   bloom; or gone: where the tip was before a retraction; a bubble or a track does neither). Among the candidates
-   left, the one nearest the hint (a χ²-like cost across, along and in angle; a bloom lowers
-   it) wins, unless the next is within ``ambiguity_margin`` of it: then the frame is
+   bloom; or gone: where the tip was before a retraction; a bubble or a track does neither).
+   Among the candidates left, the one nearest the hint (a χ²-like cost across, along and in
+   angle; a bloom lowers it; the needle found there last time, when it stood still, lowers
+   it more) wins, unless the next is within ``ambiguity_margin`` of it: then the frame is
    **ambiguous** and no needle is reported. A frame with no candidate left gives none, with
    the reason.
 
@@ -79,6 +80,7 @@ __all__ = [
     "NeedleFinding",
     "find_needle",
     "calibrate_artefact",
+    "combine_calibrations",
     "NeedleFinder",
 ]
 
@@ -671,7 +673,11 @@ def _decide(cands, sp, hint, artefact: ArtefactCalibration | None, st: FinderSet
             continue
         tip = cd["tip_mm"].copy()
         applied = False
-        if artefact is not None and artefact.tip_source == cd["tip_source"]:
+        if (
+            artefact is not None
+            and artefact.tip_source == cd["tip_source"]
+            and (cd["tip_source"] == "shaft end" or artefact.blooms)  # not a noise bump's
+        ):
             tip = tip - artefact.along_mm * cd["u"] - artefact.across_mm * cd["v"]
             applied = True
         cd["tip_corrected_mm"], cd["calibrated"] = tip, applied
@@ -905,6 +911,29 @@ def calibrate_artefact(
     )
 
 
+def combine_calibrations(calibrations) -> ArtefactCalibration:
+    """One ``ArtefactCalibration`` from several frames' (medians; the commonest tip source):
+    a single noisy frame's offset carries its own scatter (≈ 0.1–0.3 mm at SNR 6–10)."""
+    cals = list(calibrations)
+    if not cals:
+        raise FeedbackError("calibrations: expected at least one ArtefactCalibration")
+    source = collections.Counter(c.tip_source for c in cals).most_common(1)[0][0]
+    same = [c for c in cals if c.tip_source == source]
+
+    def med(name):
+        vals = [getattr(c, name) for c in same if getattr(c, name) is not None]
+        return float(np.median(vals)) if vals else None
+
+    return ArtefactCalibration(
+        along_mm=med("along_mm"),
+        across_mm=med("across_mm"),
+        tip_source=source,
+        bloom_radius_mm=med("bloom_radius_mm"),
+        shaft_darkness_mm=med("shaft_darkness_mm"),
+        bloom_mass_mm2=med("bloom_mass_mm2"),
+    )
+
+
 # --------------------------------------------------------------------------- the loop's finder
 
 
@@ -944,12 +973,20 @@ class NeedleFinder:
         self.last = None
 
     def calibrate(self, frame, true_tip_pcs_mm, hint=None) -> ArtefactCalibration:
-        """``calibrate_artefact`` on a frame with the true tip in PCS; kept as ``artefact``."""
-        plane: ScanPlane = frame.plane
-        rc, _ = plane.pixel_from_pcs(np.asarray(true_tip_pcs_mm, float))
-        self.artefact = calibrate_artefact(
-            frame.pixels, plane.pixel_spacing_mm, rc, hint, settings=self.settings
-        )
+        """``calibrate_artefact`` on a frame with the true tip in PCS; kept as ``artefact``.
+        ``frame`` may be a list of frames of the still needle (then ``hint`` one hint or a
+        list): their calibrations are combined (``combine_calibrations``)."""
+        many = isinstance(frame, (list, tuple))
+        frames_ = list(frame) if many else [frame]
+        hints = hint if (many and isinstance(hint, list)) else [hint] * len(frames_)
+        cals = []
+        for f, h in zip(frames_, hints, strict=True):
+            plane: ScanPlane = f.plane
+            rc, _ = plane.pixel_from_pcs(np.asarray(true_tip_pcs_mm, float))
+            cals.append(
+                calibrate_artefact(f.pixels, plane.pixel_spacing_mm, rc, h, settings=self.settings)
+            )
+        self.artefact = cals[0] if len(cals) == 1 else combine_calibrations(cals)
         return self.artefact
 
     def _same_plane(self, plane: ScanPlane):

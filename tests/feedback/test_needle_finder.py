@@ -230,6 +230,12 @@ def test_a_bloom_shifted_2_mm_along_does_not_shift_the_calibrated_tip():
     tip_pcs = frames.apply(PCS_FROM_RBF, np.array([0.0, 100.0, 40.0]))
     got = finder.calibrate(cf, tip_pcs, hint=(cf.truth.tip_px, cf.truth.entry_px))
     assert got == cal and finder.artefact is got
+    # several frames of the still needle: their medians
+    more = [
+        _twin_frame(np.array([0.0, 100.0, 40.0]), [0.0, 1.0, 0.0], rng, art) for _ in range(3)
+    ]
+    got = finder.calibrate(more, tip_pcs, hint=(cf.truth.tip_px, cf.truth.entry_px))
+    assert got.tip_source == "bloom" and got.along_mm == pytest.approx(2.0, abs=0.3)
 
 
 def test_a_bloom_beside_the_needle_does_not_move_the_tip_across():
