@@ -163,18 +163,18 @@ class LesionSettings:
         ):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise FeedbackError(f"LesionSettings.{name}: expected a finite number > 0, got {v!r}")
+                raise FeedbackError(f"LesionSettings.{name}: expected a number > 0, got {v!r}")
         for name in ("void_margin_mm", "needle_clearance_mm", "radius_tolerance_mm", "min_sd_mm"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise FeedbackError(f"LesionSettings.{name}: expected a finite number ≥ 0, got {v!r}")
+                raise FeedbackError(f"LesionSettings.{name}: expected a number ≥ 0, got {v!r}")
         for name in ("min_radius_fraction", "min_visible"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v < 1.0):
-                raise FeedbackError(f"LesionSettings.{name}: expected a fraction in [0, 1), got {v!r}")
+                raise FeedbackError(f"LesionSettings.{name}: expected a fraction in [0, 1), {v!r}")
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
             raise FeedbackError(
-                f"LesionSettings.max_iterations: expected an integer ≥ 1, got {self.max_iterations!r}"
+                f"LesionSettings.max_iterations: expected an integer ≥ 1, {self.max_iterations!r}"
             )
 
 
@@ -218,13 +218,13 @@ class LesionSighting:
     def axes_rbf(self, rbf_from_pcs) -> np.ndarray:
         """(2, 3): the plane's read and phase in RBF (unit rows) through the calibration."""
         t = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
-        return np.stack(
-            [frames.apply_direction(t, self.plane.read), frames.apply_direction(t, self.plane.phase)]
-        )
+        p = self.plane
+        return np.stack([frames.apply_direction(t, p.read), frames.apply_direction(t, p.phase)])
 
     def to_rbf(self, rbf_from_pcs) -> np.ndarray:
         """(3,) the in-plane centre in RBF mm (its across-slice coordinate is the plane's own)."""
-        return frames.apply(frames.check_transform(rbf_from_pcs, "rbf_from_pcs"), self.centre_pcs_mm)
+        t = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
+        return frames.apply(t, self.centre_pcs_mm)
 
     def measurement(self, rbf_from_pcs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(z, H, R)``: the in-plane measurement of the centre ``x`` (RBF mm): ``z = H c``
@@ -353,8 +353,8 @@ def _check_search(pixels, plane, expected_pcs_mm, radius_mm, polarity, settings)
         raise FeedbackError(f"plane: expected a ScanPlane, got {type(plane).__name__}")
     if tuple(img.shape) != tuple(plane.shape):
         raise FeedbackError(f"pixels: shape {img.shape} differs from the plane's {plane.shape}")
-    e = frames.check_points(expected_pcs_mm, "expected_pcs_mm")
-    if e.shape != (3,):
+    e = np.asarray(expected_pcs_mm, dtype=float)
+    if e.shape != (3,) or not np.all(np.isfinite(e)):
         raise FeedbackError(f"expected_pcs_mm: expected one PCS point (3,), got {e.shape}")
     if not (isinstance(radius_mm, int | float) and math.isfinite(radius_mm) and radius_mm > 0):
         raise FeedbackError(f"radius_mm: expected the lesion's radius > 0 mm, got {radius_mm!r}")
@@ -428,7 +428,8 @@ def search_lesion(
     dark = (smooth < cfg.void_level * level).astype(np.uint8)
     if cfg.void_margin_mm > 0:
         m = np.maximum(np.round(cfg.void_margin_mm / sp).astype(int), 1)
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * int(m[1]) + 1, 2 * int(m[0]) + 1))
+        size = (2 * int(m[1]) + 1, 2 * int(m[0]) + 1)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, size)
         dark = cv2.dilate(dark, kernel)
     valid = dark == 0
     grid_r = (np.arange(lo_c[0], hi_c[0], dtype=float) * sp[0])[:, None]
@@ -441,6 +442,14 @@ def search_lesion(
         t = np.clip(t, 0.0, 1.0)
         dist = np.hypot(grid_r - (base[0] + t * seg[0]), grid_c - (base[1] + t * seg[1]))
         valid &= dist > cfg.needle_clearance_mm
+    # the noise of the raw pixels, robustly: the MAD of neighbours' differences
+    raw_valid = win[valid]
+    lap = np.diff(win, axis=1)[valid[:, 1:] & valid[:, :-1]]
+    if lap.size < 10:
+        return fail("no_tissue", "all of the window is masked")
+    noise = 1.4826 * float(np.median(np.abs(lap - np.median(lap)))) / math.sqrt(2.0) + 1e-9
+    if level < 3.0 * noise:
+        return fail("no_tissue", f"median {level:.3g}, {level / noise:.1f} × the noise")
     if valid.mean() < 0.2:
         return fail("no_tissue", f"{valid.mean():.0%} of the window is tissue")
 
@@ -457,10 +466,6 @@ def search_lesion(
     s_out = cv2.filter2D(sv, -1, ring, borderType=cv2.BORDER_CONSTANT)
     ok = (n_in > cfg.min_visible * inner.sum()) & (n_out > 0.3 * ring.sum())
     diff = s_in / np.maximum(n_in, 1.0) - s_out / np.maximum(n_out, 1.0)
-    # the noise of the raw pixels from the valid background, robustly (MAD of a difference)
-    raw_valid = win[valid]
-    lap = np.diff(win, axis=1)[valid[:, 1:] & valid[:, :-1]]
-    noise = 1.4826 * float(np.median(np.abs(lap - np.median(lap)))) / math.sqrt(2.0) + 1e-9
     score = diff / (noise * np.sqrt(1.0 / np.maximum(n_in, 1.0) + 1.0 / np.maximum(n_out, 1.0)))
     near = np.hypot(grid_r - rc0[0] * sp[0], grid_c - rc0[1] * sp[1]) <= cfg.search_radius_mm
     ok &= near
