@@ -15,6 +15,9 @@ from .kalman import (
     normalised_direction,
 )
 
+# the lesion in the live frames, filtered (issue 19.3)
+from .lesion import LesionSighting, LesionTracker, aim_target, find_lesion, search_lesion
+
 # scan plane and needle segmentation (issue 9)
 from .needle import NeedleSegment, SegmenterSettings, classical_segmenter, segment_needle
 
@@ -52,4 +55,9 @@ __all__ = [
     "LoopResult",
     "Decision",
     "LOOP_KALMAN",
+    "find_lesion",
+    "search_lesion",
+    "LesionSighting",
+    "LesionTracker",
+    "aim_target",
 ]

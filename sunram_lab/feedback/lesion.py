@@ -76,7 +76,7 @@ import numpy as np
 from filterpy.common import Saver
 from filterpy.kalman import predict as kf_predict
 from filterpy.kalman import update as kf_update
-from scipy.special import erf
+from scipy.special import ndtr
 from scipy.stats import chi2
 
 from .. import frames
@@ -108,7 +108,6 @@ REASONS = {
     "no_fit": "the disc fit did not converge",
 }
 
-_SQRT2 = math.sqrt(2.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,8 +271,7 @@ def _disc_kernels(r_in_px: tuple, r_out_px: tuple, ring_px: tuple):
     return inner, ring
 
 
-def _normal_cdf(x):
-    return 0.5 * (1.0 + erf(x / _SQRT2))
+_normal_cdf = ndtr
 
 
 def _fit_disc(y, pos, theta, s, noise, huber_k, iterations):
@@ -323,7 +321,7 @@ def _fit_disc(y, pos, theta, s, noise, huber_k, iterations):
                 improved = True
                 break
             lam *= 4.0
-        if not improved or float(np.max(np.abs(step[:3]))) < 1e-3:
+        if not improved or float(np.max(np.abs(step[:3]))) < 3e-3:
             break
     J = jac(theta, dr, dc, d, u)
     A = J.T @ (J * w[:, None])
@@ -459,11 +457,9 @@ def search_lesion(
         tuple(r_in / sp), tuple((r + 1.0) / sp), tuple(cfg.ring_mm / sp)
     )
     vf = valid.astype(np.float32)
-    sv = smooth * vf
-    n_in = cv2.filter2D(vf, -1, inner, borderType=cv2.BORDER_CONSTANT)
-    n_out = cv2.filter2D(vf, -1, ring, borderType=cv2.BORDER_CONSTANT)
-    s_in = cv2.filter2D(sv, -1, inner, borderType=cv2.BORDER_CONSTANT)
-    s_out = cv2.filter2D(sv, -1, ring, borderType=cv2.BORDER_CONSTANT)
+    both = cv2.merge([vf, smooth * vf])  # (count, sum) as two channels: one pass per kernel
+    n_in, s_in = cv2.split(cv2.filter2D(both, -1, inner, borderType=cv2.BORDER_CONSTANT))
+    n_out, s_out = cv2.split(cv2.filter2D(both, -1, ring, borderType=cv2.BORDER_CONSTANT))
     ok = (n_in > cfg.min_visible * inner.sum()) & (n_out > 0.3 * ring.sum())
     diff = s_in / np.maximum(n_in, 1.0) - s_out / np.maximum(n_out, 1.0)
     score = diff / (noise * np.sqrt(1.0 / np.maximum(n_in, 1.0) + 1.0 / np.maximum(n_out, 1.0)))
