@@ -15,10 +15,20 @@ lesion                   SNR 6         SNR 10        SNR 20
 =======================  ============  ============  ============
 
 (at SNR 6 the Ø14 mm lesion's 12 % contrast is 0.7 σ per pixel: it is mostly reported
-``not_found``, never placed wrong). With the needle's tip at the lesion's centre (its Ø6 mm
-bloom over the disc's middle) and ``needle_px`` given, the Ø10 mm lesion is found in 8-21 of
-21 frames (SNR 6-20) with a median error 0.1-0.4 mm, max 0.9 mm; the Ø8 mm one is hidden by
-the bloom (``occluded`` / ``not_found``): an honest None, not a guess.
+``not_found``, never placed wrong). With the needle's tip 0-2 mm from the Ø10 mm lesion's
+centre (its Ø6 mm bloom over the disc's middle, the shaft's void across it), 10 frames per
+SNR, found / median / max error:
+
+===============================  ===================  ===================  ===================
+                                 SNR 6                SNR 10               SNR 20
+===============================  ===================  ===================  ===================
+``needle_px`` given              7/10, 0.43 / 0.76    9/10, 0.24 / 0.59    10/10, 0.14 / 0.45
+no ``needle_px``                 6/10, 1.25 / 7.1     10/10, 0.51 / 2.0    10/10, 0.22 / 1.4
+===============================  ===================  ===================  ===================
+
+so the loop passes the needle it segmented in the same frame (or its hint); the Ø8 mm
+lesion with the tip at its centre is hidden by the bloom (``occluded`` / ``not_found``): an
+honest None, not a guess.
 """
 
 import dataclasses
