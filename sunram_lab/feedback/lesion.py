@@ -343,7 +343,7 @@ def _huber(r, k):
     return np.where(a <= k, 0.5 * r * r, k * a - 0.5 * k * k)
 
 
-def _check_search(pixels, plane, expected_pcs_mm, radius_mm, polarity, settings):
+def _check_search(pixels, plane, expected_pcs_mm, radius_mm, polarity, needle_px, settings):
     img = np.asarray(pixels)
     if img.ndim != 2:
         raise FeedbackError(f"pixels: expected a 2D slice (rows, columns), got shape {img.shape}")
@@ -356,6 +356,16 @@ def _check_search(pixels, plane, expected_pcs_mm, radius_mm, polarity, settings)
         raise FeedbackError(f"expected_pcs_mm: expected one PCS point (3,), got {e.shape}")
     if not (isinstance(radius_mm, int | float) and math.isfinite(radius_mm) and radius_mm > 0):
         raise FeedbackError(f"radius_mm: expected the lesion's radius > 0 mm, got {radius_mm!r}")
+    if needle_px is not None:
+        try:
+            pts = np.asarray([np.asarray(p, dtype=float) for p in needle_px], dtype=float)
+        except (TypeError, ValueError):
+            pts = np.zeros(0)
+        if pts.shape != (2, 2) or not np.all(np.isfinite(pts)):
+            raise FeedbackError(
+                "needle_px: expected (tip_px, base_px), two fractional pixels (row, col), or "
+                f"None; got {needle_px!r}"
+            )
     if polarity not in ("bright", "dark", "either"):
         raise FeedbackError(f"polarity: expected 'bright', 'dark' or 'either', got {polarity!r}")
     if not isinstance(settings, LesionSettings):
@@ -394,7 +404,9 @@ def search_lesion(
     LesionSearch
     """
     if check:
-        img, exp = _check_search(pixels, plane, expected_pcs_mm, radius_mm, polarity, settings)
+        img, exp = _check_search(
+            pixels, plane, expected_pcs_mm, radius_mm, polarity, needle_px, settings
+        )
     else:
         img, exp = np.asarray(pixels), np.asarray(expected_pcs_mm, dtype=float)
     cfg = settings

@@ -286,6 +286,8 @@ def test_rejected_inputs():
         find_lesion(img, plane, e, 5.0, polarity="up")
     with pytest.raises(FeedbackError, match="expected_pcs_mm"):
         find_lesion(img, plane, [1.0, 2.0], 5.0)
+    with pytest.raises(FeedbackError, match="needle_px"):
+        find_lesion(img, plane, e, 5.0, needle_px=([1.0, 2.0], None))
     with pytest.raises(FeedbackError, match="search_radius_mm"):
         LesionSettings(search_radius_mm=0)
     with pytest.raises(FeedbackError, match="min_visible.*fraction"):
@@ -425,3 +427,48 @@ def test_aim_target():
 
 def test_sighting_is_a_frozen_record():
     assert dataclasses.is_dataclass(LesionSighting)
+
+
+def test_a_pushed_lesion_is_followed_through_an_insertion():
+    """The twin's own tissue (``world.tissue.Tissue``: 1 mm push per 10 mm of advance within
+    15 mm, a 2 mm lateral shift) and air (``world.artefacts``: bubbles on the path): the needle
+    advances on the planned line from 10 mm past the skin in 5 mm stages towards the lesion's
+    rest centre; each stage's
+    slice through the needle and its cross slice are searched, the tracker follows."""
+    from sunram_lab.world.artefacts import Air, draw_bubbles
+    from sunram_lab.world.realtime import tissue_entry_rbf
+    from sunram_lab.world.tissue import Tissue
+
+    rng = np.random.default_rng(15)
+    plan = SCENE.lesions.centres_rbf_mm[TARGET]
+    r = float(SCENE.lesions.radii_mm[TARGET])
+    d = np.array([0.05, 1.0, 0.15]) / np.linalg.norm([0.05, 1.0, 0.15])
+    entry = tissue_entry_rbf(SCENE, Needle.straight(plan, d))  # the skin, on the planned line
+    length = float(np.linalg.norm(plan - entry))
+    bubbles = draw_bubbles(rng, SCENE, 4, path_rbf=(entry, plan))
+    tissue = Tissue(push_mm_per_10mm=1.0, lateral_shift_mm=2.0, bubbles=bubbles, seed=3)
+    air = Air(bubbles=bubbles)
+    tracker = LesionTracker(plan)
+    last_depth, errors = 0.0, []
+    for depth in np.arange(10.0, length + 0.1, 5.0):
+        tip = entry + depth * d
+        needle = Needle.straight(tip, d)
+        true_centre = tissue.lesion_centres(SCENE, needle)[TARGET]
+        scene = tissue.scene_with_lesions(SCENE, tissue.lesion_centres(SCENE, needle))
+        plane = _plane(tip, d)
+        cross = dataclasses.replace(plane, phase=-plane.normal, normal=plane.phase)
+        for i, p in enumerate((plane, cross)):
+            f = render_frame(scene, p, RBF_FROM_PCS, needle, rng, RealtimeSettings(snr=10.0),
+                             air=air)  # fmt: skip
+            expected = frames.apply(PCS_FROM_RBF, tracker.estimate)
+            assert f.truth.needle_in_tissue, depth
+            s = find_lesion(f.pixels, p, expected, r, polarity="bright",
+                            needle_px=(f.truth.tip_px, f.truth.entry_px))  # fmt: skip
+            tracker.track(s, RBF_FROM_PCS, advance_mm=depth - last_depth if i == 0 else 0.0)
+        last_depth = depth
+        errors.append(np.linalg.norm(tracker.estimate - true_centre))
+    moved = np.linalg.norm(true_centre - plan)
+    assert moved > 1.5  # the lesion did move (1.8 mm)
+    assert tracker.sightings >= 6, [u.action for u in tracker.updates]
+    assert errors[-1] < 0.7, errors  # where it is now, not where it was planned
+    assert abs(tracker.displacement_mm - moved) < 0.7
