@@ -38,7 +38,7 @@ EXIT_CODES = {0: "done", 2: "an argument is rejected or a procedure failed"}
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``simulate`` options on ``parser``."""
-    from ..studies.closed_loop import LOOPS
+    from ..studies.closed_loop import LOOPS, SEGMENTERS
     from ..world.spec import PRESET_NAMES
 
     parser.add_argument("--procedures", type=int, default=10, help="how many (default 10)")
@@ -56,6 +56,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=PRESET_NAMES,
         default=None,
         help="alias of --world for the presets",
+    )
+    parser.add_argument(
+        "--segmenter",
+        choices=SEGMENTERS,
+        default="classical",
+        help="the needle segmenter: classical (one frame, the tip at the bloom) or finder "
+        "(bubbles and tracks told apart, ambiguous frames not guessed); default classical",
     )
     parser.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
     parser.add_argument(
@@ -78,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         preset, world = preset_and_world(args.world or args.preset or "thesis")
-        settings = ProcedureSettings(preset=preset, world=world)
+        settings = ProcedureSettings(preset=preset, world=world, segmenter=args.segmenter)
         executor = executor_for(args.workers, args.scheduler)
         seeds = range(args.seed, args.seed + args.procedures)
         table = run_procedures(seeds, args.loop, settings, executor=executor)

@@ -93,6 +93,8 @@ __all__ = [
     "find_lesion",
     "search_lesion",
     "aim_target",
+    "LesionSpec",
+    "LesionWatch",
     "REASONS",
 ]
 
@@ -843,3 +845,86 @@ def aim_target(setup_target, tracker: LesionTracker | None, *, max_shift_mm: flo
     if n > max_shift_mm:
         shift = shift * (max_shift_mm / n)
     return t + shift, tracker.P.copy()
+
+
+@dataclasses.dataclass(frozen=True)
+class LesionSpec:
+    """What the loop needs to follow the lesion in its frames (issue 19.3).
+
+    Attributes
+    ----------
+    radius_mm : the lesion's radius (from the planning scan; the twin: the scene's), mm.
+    polarity : "bright" (the contrast-enhanced lesion), "dark" or "either".
+    settings : ``find_lesion``'s settings.
+    tracker : the ``LesionTracker``'s settings.
+    max_shift_mm : the aim moves at most this far from the planned target (``aim_target``).
+    """
+
+    radius_mm: float
+    polarity: str = "either"
+    settings: LesionSettings = LesionSettings()
+    tracker: LesionTrackerSettings = LesionTrackerSettings()
+    max_shift_mm: float = 10.0
+
+
+class LesionWatch:
+    """The lesion followed through the loop's own frames: every usable frame the loop takes
+    (the needle's slice, the cross slice, the still frames) is searched near the lesion's last
+    estimate (``find_lesion``, with the needle's void masked), the sightings go into a
+    ``LesionTracker``, and the loop's decisions aim at where the lesion is now (``aimed``).
+
+    Both the needle and the lesion are measured in the same live frames through the same
+    calibration, so what moves both alike (a table shift between the calibration scan and the
+    live frames) cancels in their difference, and a target picked off the lesion's centre is
+    corrected by the lesion's own image.
+
+    Parameters
+    ----------
+    spec : ``LesionSpec``.
+    planned_rbf_mm : (3,) the planned target (the lesion picked in the planning scan), RBF mm.
+    rbf_from_pcs : (4, 4) the calibration.
+    """
+
+    def __init__(self, spec: LesionSpec, planned_rbf_mm, rbf_from_pcs):
+        self.spec = spec
+        self.rbf_from_pcs = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
+        self.pcs_from_rbf = frames.invert(self.rbf_from_pcs)
+        self.tracker = LesionTracker(planned_rbf_mm, spec.tracker)
+        self._j5_mm = None
+
+    def see(self, frame, segment, hint, j5_mm: float):
+        """Search one frame (``frame.pixels``, ``frame.plane`` as the scanner reported it);
+        ``segment`` the needle found in it (its void masked) or None (then the hint's).
+        Returns the ``LesionSighting`` or None."""
+        needle_px = (segment.tip_px, segment.base_px) if segment is not None else hint
+        expected = frames.apply(self.pcs_from_rbf, self.tracker.estimate)
+        sighting = find_lesion(
+            frame.pixels,
+            frame.plane,
+            expected,
+            self.spec.radius_mm,
+            polarity=self.spec.polarity,
+            needle_px=needle_px,
+            settings=self.spec.settings,
+        )
+        advance = 0.0 if self._j5_mm is None else abs(float(j5_mm) - self._j5_mm)
+        self._j5_mm = float(j5_mm)
+        self.tracker.track(sighting, self.rbf_from_pcs, advance_mm=advance)
+        return sighting
+
+    def aimed(self, setup):
+        """``(setup with target_tip at the lesion now, its covariance (3, 3) mm²)``
+        (``aim_target``; before any sighting the plan's target and zeros)."""
+        aim, cov = aim_target(
+            setup.target_tip, self.tracker, max_shift_mm=self.spec.max_shift_mm
+        )
+        return dataclasses.replace(setup, target_tip=aim), cov
+
+    def fields(self) -> dict:
+        """``{"lesion_sightings", "lesion_displacement_mm"}``: what the loop measured of the
+        lesion (NaN displacement without a sighting)."""
+        n = int(self.tracker.sightings)
+        return {
+            "lesion_sightings": n,
+            "lesion_displacement_mm": float(self.tracker.displacement_mm) if n else math.nan,
+        }

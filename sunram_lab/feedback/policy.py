@@ -395,6 +395,8 @@ class LoopResult:
     seconds : clock time from the first to the last command, s.
     outcome : ``"at_target_verified"`` or ``"unverified"`` (``OUTCOMES``; a loop that raised
         has no result: the session records ``"aborted"``).
+    lesion : what the loop measured of the lesion (``feedback.lesion.LesionWatch.fields``:
+        sightings, displacement), empty when it did not follow it.
     """
 
     commands: list
@@ -405,6 +407,7 @@ class LoopResult:
     trackers: list
     seconds: float
     outcome: str = "unverified"
+    lesion: dict = dataclasses.field(default_factory=dict)
 
     @property
     def verified(self) -> bool:

@@ -105,6 +105,7 @@ import numpy as np
 from ..feedback import policy as rules
 from ..feedback.aim import joint_offset_from_estimate
 from ..feedback.kalman import KalmanSettings, NeedleTracker, normalised_direction
+from ..feedback.lesion import LesionSpec, LesionWatch
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy, LoopResult, LoopStage
 from ..robot.model import SUNRAM7, RobotModel
 
@@ -115,7 +116,7 @@ __all__ = ["run_loop"]
 def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, rbf_from_pcs, *,
              clock: Callable[[], float], policy: LoopPolicy = LoopPolicy(),  # noqa: B008 (frozen)
              kalman: KalmanSettings = LOOP_KALMAN, model: RobotModel = SUNRAM7,
-             plane_settings: dict | None = None) -> LoopResult:
+             plane_settings: dict | None = None, lesion: LesionSpec | None = None) -> LoopResult:
     """Run one biopsy insertion with image feedback (module docstring, steps 1-8).
 
     Parameters
@@ -133,6 +134,8 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
     plane_settings : keyword arguments of ``feedback.plane_through_needle`` (``prefer``,
         ``fov_mm``, ``matrix``, ``thickness_mm``, ``centre_offset_mm``; ``prefer`` counts with
         ``plane_orientation="scanner"``); any other key is refused.
+    lesion : ``feedback.lesion.LesionSpec``: follow the lesion in every frame and aim (and
+        verify) at where it is now (issue 19.3); None: the planned target throughout.
 
     Returns
     -------
@@ -147,6 +150,7 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
     s = rules.loop_setup(path_steps, entry_pose, q_target, rbf_from_pcs, policy=policy,
                          kalman=kalman, model=model, plane_settings=plane_settings)
     cmd, t0 = rules.CommandLog(policy, model), float(clock())
+    watch = None if lesion is None else LesionWatch(lesion, s.target_tip, s.rbf_from_pcs)
 
     def send(steps, kind, depth_before, depth_after):
         ready = cmd.prepare(steps, kind, depth_before, depth_after)
@@ -162,6 +166,7 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
             frame = scanner.acquire(plane)
             if (why := rules.frame_check(frame, plane, cmd.settled_s, clock(), policy)) is None:
                 seg = segmenter(frame, hint=hint)  # through the plane as the scanner reports it
+                _ = watch and watch.see(frame, seg, hint, model.q_from_steps(cmd.current)[4])
                 return None if seg is None else seg.to_rbf(frame.plane, s.rbf_from_pcs), plane
             lost += rules.LOST_COUNTS[why]
         return None, plane
@@ -204,11 +209,13 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
             x_est = normalised_direction(x_est)
             offset = x_est[:3] - tip_nom
             seen |= {} if z is None else {stage: offset.copy()}
-            ev = rules.Evidence.of(found, x_est, P, s, looked) if at_target else None
+            s_now, aim_cov = (s, np.zeros((3, 3))) if watch is None else watch.aimed(s)
+            P_aim = P + np.pad(aim_cov, (0, len(P) - 3))  # the bound: tip's and lesion's
+            ev = rules.Evidence.of(found, x_est, P_aim, s_now, looked) if at_target else None
             d = rules.decide(steps=cmd.current, at_target=at_target, depth_mm=depth,
                              estimate=x_est, offset=offset, measured=z is not None, stage=stage,
                              previous=previous, final_offset=final, adjustments=adjustments,
-                             reinsertions=reinsertions, setup=s, policy=policy, evidence=ev)
+                             reinsertions=reinsertions, setup=s_now, policy=policy, evidence=ev)
             final = d.final_offset
             stages.append(LoopStage(reinsertions, depth, *map(int, lost), z is not None, action,
                                     x_est.copy(), *d.record))
@@ -227,7 +234,7 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
             break
         # 5. learn: the next insertion aims where the offset seen at the target depth is undone
         previous = {**seen, -1: final.copy()}
-        goal = rules.reaim(goal, entry, final, s, policy)
+        goal = rules.reaim(goal, entry, final, s_now, policy)
         reinsertions += 1
         back = rules.retract_setpoint(cmd.current, pass_entry, policy, model)
         send(back, "retract", depth, -policy.retract_clearance_mm)
@@ -238,5 +245,6 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
     q_now = model.q_from_steps(cmd.current)
     delta = joint_offset_from_estimate(q_now, x_est, P, s.prior_sd, q_start=q_now, model=model)
     return LoopResult(cmd.commands, stages, reinsertions, x_est, delta, trackers,  # the outcome:
-                      float(clock()) - t0, rules.outcome_of(d.action))  # only on a measurement
+                      float(clock()) - t0, rules.outcome_of(d.action),  # only on a measurement
+                      {} if watch is None else watch.fields())
 # fmt: on

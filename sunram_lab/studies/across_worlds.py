@@ -71,14 +71,16 @@ class AcrossWorldsSettings:
     procedures : procedures per world and loop (seeds ``first_seed`` on).
     first_seed : the first reported seed (``REPORT_SEED``: not tuned on).
     ablation_procedures : procedures per ablated loop (thesis world, the same seeds).
-    procedure : the rest of each procedure's settings (its ``world`` is replaced per world).
+    procedure : the rest of each procedure's settings (its ``world`` is replaced per world):
+        by default the loop as built for worlds it was not tuned in, the needle finder
+        (``segmenter="finder"``) and the lesion followed in the frames (``track_lesion``).
     """
 
     worlds: tuple = WORLDS
     procedures: int = 200
     first_seed: int = REPORT_SEED
     ablation_procedures: int = 20
-    procedure: ProcedureSettings = ProcedureSettings()
+    procedure: ProcedureSettings = ProcedureSettings(segmenter="finder", track_lesion=True)
 
     @property
     def seeds(self) -> range:

@@ -49,6 +49,8 @@ import pandas as pd
 
 from .. import frames
 from ..feedback.needle import classical_segmenter
+from ..feedback.lesion import LesionSpec
+from ..feedback.needle_finder import NeedleFinder
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy
 from ..feedback.scanplane import SliceSettings
 from ..procedure.evaluate import evaluation_line, path_error_mm, tip_error_mm
@@ -87,6 +89,7 @@ PRESETS = {
     "ideal": RobotErrorModel,
 }
 LOOPS = ("open", "closed")
+SEGMENTERS = ("classical", "finder")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,6 +105,16 @@ class ProcedureSettings:
     policy : the closed loop's ``LoopPolicy``.
     drop_rate : probability that a real-time frame is lost.
     slice : the real-time slice (``feedback.SliceSettings``).
+    segmenter : "classical" (``feedback.classical_segmenter``: one frame at a time, the tip at
+        the bloom) or "finder" (``feedback.needle_finder.NeedleFinder``, one per procedure: the
+        tip from where the shaft's void ends with the bloom as evidence, bubbles and tracks
+        told apart by the hint, by what changed since the last frame through the same plane
+        and by continuity along the shaft; a frame it cannot tell is "ambiguous", never
+        guessed; its counts are the row's ``segmentation``).
+    track_lesion : the loop follows the lesion in its frames and aims (and verifies) at where
+        it is now (``feedback.lesion.LesionWatch``; the lesion's radius and polarity from the
+        phantom, as a planning scan gives them); the row's ``lesion_sightings`` and
+        ``lesion_displacement_mm`` say what it measured.
     realtime : the twin's ``RealtimeSettings`` (SNR, artefact, 30 Hz, 150-350 ms latency).
     stepper_hz : the controller's set-point rate (II-D.3: 10 Hz).
     world : the twin's ``world.spec.World`` (or a preset name / world file): None is the
@@ -118,11 +131,17 @@ class ProcedureSettings:
     policy: LoopPolicy = LoopPolicy()
     drop_rate: float = 0.1
     slice: SliceSettings = SliceSettings()
+    segmenter: str = "classical"
+    track_lesion: bool = False
     realtime: RealtimeSettings = RealtimeSettings()
     stepper_hz: float = 10.0
     world: World | str | None = None
 
     def __post_init__(self):
+        if self.segmenter not in SEGMENTERS:
+            raise ValueError(
+                f"segmenter: expected one of {SEGMENTERS}, got {self.segmenter!r}"
+            )
         if self.preset not in PRESETS:
             raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
         if self.world is not None:
@@ -273,10 +292,11 @@ def _execute(prep: dict, loop: str, *, frame_drop=None, keep: bool = False) -> d
             drop,
             reported_plane_decimals=drawn.reported_plane_decimals,
         )
+        segmenter = NeedleFinder() if settings.segmenter == "finder" else classical_segmenter
         result = run_loop(
             robot,
             scanner,
-            classical_segmenter,
+            segmenter,
             discrete.steps,
             path.entry_pose,
             path.q_target,
@@ -286,6 +306,12 @@ def _execute(prep: dict, loop: str, *, frame_drop=None, keep: bool = False) -> d
             kalman=LOOP_KALMAN,
             model=model,
             plane_settings=settings.slice.keywords(),
+            lesion=LesionSpec(
+                float(scene.lesions.radii_mm[lesion]),
+                "bright" if scene.lesions.signals[lesion] > 1.0 else "dark",
+            )
+            if settings.track_lesion
+            else None,
         )
         needle = robot.needle_at(clock())
         seconds = clock()
@@ -308,6 +334,13 @@ def _execute(prep: dict, loop: str, *, frame_drop=None, keep: bool = False) -> d
         "seconds": float(seconds),
         "compute_s": prep["prep_s"] + time.perf_counter() - wall,
         **(OPEN_LOOP_OUTCOME if result is None else result.outcome_fields()),
+        "lesion_sightings": int((result.lesion if result else {}).get("lesion_sightings", 0)),
+        "lesion_displacement_mm": float(
+            (result.lesion if result else {}).get("lesion_displacement_mm", float("nan"))
+        ),
+        "segmentation": (
+            dict(segmenter.counts) if result is not None and settings.segmenter == "finder" else {}
+        ),
         "drawn": drawn.to_dict(),
     }
     if keep:
