@@ -28,6 +28,9 @@ def test_simulate_json_same_for_one_and_two_workers(capsys):
         "measured_stages",
         "estimated_error_mm",
         "estimate_bound_mm",
+        "lesion_moved_mm",
+        "lesion_sightings",
+        "lesion_displacement_mm",
         "drawn",
     }
     # the open loop measures nothing: it claims nothing
@@ -93,3 +96,9 @@ def test_simulate_runs_a_bent_world_and_refuses_a_bad_one_naming_the_field(capsy
     assert "tissue.tip_response_in_tissue" in capsys.readouterr().err
     assert main(["simulate", "--procedures", "1", "--world", "nowhere.json"]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_simulate_follows_the_lesion_when_asked(capsys):
+    out = _json(capsys, "--procedures", "1", "--track-lesion", "--segmenter", "finder")
+    p = out["procedures"][0]
+    assert p["lesion_sightings"] > 0 and p["lesion_displacement_mm"] is not None

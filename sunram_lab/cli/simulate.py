@@ -6,7 +6,8 @@ calibration -> a lesion as target -> plan -> discretise -> execute. With ``--jso
     {"world": {...},
      "procedures": [{"seed", "final_tip_error_mm", "path_error_mm", "reinsertions",
                      "seconds", "outcome", "verified", "measured_stages",
-                     "estimated_error_mm", "estimate_bound_mm", "drawn": {...}}, ...],
+                     "estimated_error_mm", "estimate_bound_mm", "lesion_moved_mm",
+                     "lesion_sightings", "lesion_displacement_mm", "drawn": {...}}, ...],
      "summary": {"median_mm", "p95_mm", "max_mm", "verified_share", "success_share",
                  "false_verified"}}
 
@@ -16,6 +17,9 @@ calibration -> a lesion as target -> plan -> discretise -> execute. With ``--jso
 slices at the target, its 95 % bound ``estimate_bound_mm`` under the loop's tolerance;
 ``"unverified"`` otherwise, always for the open loop, which measures nothing; its estimate's
 error and bound are then null). ``success_share`` counts only verified procedures under 1.5 mm.
+``lesion_moved_mm`` is how far the needle truly moved the lesion (the world's tissue keys);
+with ``--track-lesion`` the loop follows it in its frames: ``lesion_sightings`` frames showed
+it, ``lesion_displacement_mm`` is what it measured (null without a sighting).
 
 ``seconds`` is the simulated procedure time (the robot's 10 Hz moves and the frames' latency),
 so the same seeds give the same numbers whatever ``--workers`` or ``--scheduler``.
@@ -64,6 +68,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the needle segmenter: classical (one frame, the tip at the bloom) or finder "
         "(bubbles and tracks told apart, ambiguous frames not guessed); default classical",
     )
+    parser.add_argument(
+        "--track-lesion",
+        action="store_true",
+        help="the loop follows the lesion in its frames and aims at where it is now",
+    )
     parser.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
     parser.add_argument(
         "--scheduler",
@@ -85,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         preset, world = preset_and_world(args.world or args.preset or "thesis")
-        settings = ProcedureSettings(preset=preset, world=world, segmenter=args.segmenter)
+        settings = ProcedureSettings(
+            preset=preset, world=world, segmenter=args.segmenter, track_lesion=args.track_lesion
+        )
         executor = executor_for(args.workers, args.scheduler)
         seeds = range(args.seed, args.seed + args.procedures)
         table = run_procedures(seeds, args.loop, settings, executor=executor)
@@ -97,11 +108,13 @@ def run(args: argparse.Namespace) -> int:
             executor.close()
     keys = ["seed", "final_tip_error_mm", "path_error_mm", "reinsertions", "seconds"]
     keys += ["outcome", "verified", "measured_stages", "estimated_error_mm", "estimate_bound_mm"]
+    keys += ["lesion_moved_mm", "lesion_sightings", "lesion_displacement_mm"]
     procedures = [{k: row[k] for k in keys} for row in table[keys].to_dict("records")]
     for p, drawn in zip(procedures, table["drawn"], strict=True):
         p["seed"], p["reinsertions"] = int(p["seed"]), int(p["reinsertions"])
         p["verified"], p["measured_stages"] = bool(p["verified"]), int(p["measured_stages"])
-        for k in ("estimated_error_mm", "estimate_bound_mm"):  # no estimate (open loop): null
+        p["lesion_sightings"] = int(p["lesion_sightings"])
+        for k in ("estimated_error_mm", "estimate_bound_mm", "lesion_displacement_mm"):
             p[k] = None if not math.isfinite(p[k]) else float(p[k])
         p["drawn"] = drawn
     out = {

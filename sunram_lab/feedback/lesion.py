@@ -858,6 +858,11 @@ class LesionSpec:
     settings : ``find_lesion``'s settings.
     tracker : the ``LesionTracker``'s settings.
     max_shift_mm : the aim moves at most this far from the planned target (``aim_target``).
+    significance : the aim moves only once the measured displacement is significant: its
+        squared Mahalanobis distance from zero under the tracker's P above the chi-square
+        quantile of this probability (3 degrees of freedom); until then the plan's target
+        (a still lesion's sightings scatter by a few tenths of a millimetre, and a target that
+        follows the scatter only widens the bound). None: follow every sighting.
     """
 
     radius_mm: float
@@ -865,6 +870,7 @@ class LesionSpec:
     settings: LesionSettings = LesionSettings()
     tracker: LesionTrackerSettings = LesionTrackerSettings()
     max_shift_mm: float = 10.0
+    significance: float | None = 0.99
 
 
 class LesionWatch:
@@ -918,6 +924,11 @@ class LesionWatch:
         aim, cov = aim_target(
             setup.target_tip, self.tracker, max_shift_mm=self.spec.max_shift_mm
         )
+        if self.spec.significance is not None and self.tracker.sightings:
+            shift = self.tracker.displacement_rbf_mm
+            m2 = float(shift @ np.linalg.solve(self.tracker.P, shift))
+            if m2 <= chi2.ppf(self.spec.significance, 3):  # not (yet) a move: the plan
+                return setup, np.zeros((3, 3))
         return dataclasses.replace(setup, target_tip=aim), cov
 
     def fields(self) -> dict:

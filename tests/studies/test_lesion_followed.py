@@ -1,0 +1,37 @@
+"""A pushed lesion is followed (issue 19.3): the loop finds the lesion in its own frames and aims
+and verifies at where it is now, not where it was picked."""
+
+import pytest
+
+from sunram_lab.studies.closed_loop import ProcedureSettings, run_procedure
+from sunram_lab.world.spec import World
+
+#: the thesis world, with the lesion pushed along the needle and shifted across it (issue 18)
+PUSHED = World.preset("thesis").replace(
+    **{"tissue.target_push_mm_per_10mm": 1.5, "tissue.target_lateral_shift_mm": 1.5}
+)
+SEED = 1000  # a tuning seed
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {
+        follow: run_procedure(SEED, "closed", ProcedureSettings(world=PUSHED, track_lesion=follow))
+        for follow in (False, True)
+    }
+
+
+def test_without_the_lesion_the_loop_verifies_at_where_it_was(runs):
+    blind = runs[False]
+    assert blind["lesion_moved_mm"] > 2.0  # the needle pushed it this far
+    assert blind["lesion_sightings"] == 0
+    # the tip is where the lesion was picked: a verified claim, truly off by the push
+    assert blind["final_tip_error_mm"] > 2.0
+
+
+def test_following_the_lesion_ends_at_where_it_is_now(runs):
+    seen = runs[True]
+    assert seen["lesion_sightings"] > 0
+    assert seen["lesion_displacement_mm"] == pytest.approx(seen["lesion_moved_mm"], abs=0.6)
+    assert seen["final_tip_error_mm"] < 1.0
+    assert seen["final_tip_error_mm"] < runs[False]["final_tip_error_mm"] - 1.5
