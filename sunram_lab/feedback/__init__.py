@@ -31,6 +31,9 @@ from .scanplane import (
     scan_plane,
 )
 
+# a needle filter honest about a 2-D slice (issue 19.2; not the loop's yet)
+from .slice_kalman import SliceKalmanSettings, SliceMeasurement, SliceTracker
+
 __all__ = [
     "ScanPlane",
     "SliceSettings",
@@ -48,6 +51,9 @@ __all__ = [
     "measurement_from_segment",
     "normalised_direction",
     "NeedleTracker",
+    "SliceTracker",
+    "SliceKalmanSettings",
+    "SliceMeasurement",
     "classical_segmenter",
     "LoopPolicy",
     "LoopCommand",
