@@ -73,14 +73,18 @@ class AcrossWorldsSettings:
     ablation_procedures : procedures per ablated loop (thesis world, the same seeds).
     procedure : the rest of each procedure's settings (its ``world`` is replaced per world):
         by default the loop as built for worlds it was not tuned in, the needle finder
-        (``segmenter="finder"``) and the lesion followed in the frames (``track_lesion``).
+        (``segmenter="finder"``) and the lesion followed in the frames (``track_lesion``), and
+        a lesion drawn anew for every procedure (``lesions="drawn"``: 200 procedures meet 200
+        lesions, not the phantom's three).
     """
 
     worlds: tuple = WORLDS
     procedures: int = 200
     first_seed: int = REPORT_SEED
     ablation_procedures: int = 20
-    procedure: ProcedureSettings = ProcedureSettings(segmenter="finder", track_lesion=True)
+    procedure: ProcedureSettings = ProcedureSettings(
+        segmenter="finder", track_lesion=True, lesions="drawn"
+    )
 
     @property
     def seeds(self) -> range:
@@ -106,6 +110,17 @@ def run_worlds(
     return pd.concat(tables, ignore_index=True)
 
 
+def _distinct_lesions(t: pd.DataFrame) -> int:
+    """How many different lesions the procedures met (by centre, to 0.1 mm, and radius)."""
+    if "lesion_centre_rbf_mm" not in t:
+        return int(t["lesion"].nunique())
+    keys = {
+        (*np.round(c, 1), round(float(r), 1))
+        for c, r in zip(t["lesion_centre_rbf_mm"], t["lesion_radius_mm"], strict=True)
+    }
+    return len(keys)
+
+
 def world_table(table: pd.DataFrame) -> pd.DataFrame:
     """Per world and loop: procedures, distinct lesions, median / p95 / largest true tip error,
     verified share, success share (verified and under 1.5 mm), false verifications, re-insertions
@@ -117,7 +132,7 @@ def world_table(table: pd.DataFrame) -> pd.DataFrame:
             "world": world,
             "loop": loop,
             "procedures": len(t),
-            "lesions": int(t["lesion"].nunique()),
+            "lesions": _distinct_lesions(t),
             "median_mm": s["median_mm"],
             "p95_mm": s["p95_mm"],
             "max_mm": s["max_mm"],

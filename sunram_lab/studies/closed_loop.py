@@ -63,7 +63,7 @@ from ..world.execution import open_loop
 from ..world.realtime import RealtimeSettings, tissue_entry_rbf
 from ..world.robot_error import RobotErrorModel, draw_errors, estimated_calibration
 from ..world.scans import ScanRecipe, render_calibration_scan
-from ..world.scene import default_scene
+from ..world.scene import default_scene, drawn_lesions
 from ..world.spec import World
 
 __all__ = [
@@ -115,6 +115,10 @@ class ProcedureSettings:
         it is now (``feedback.lesion.LesionWatch``; the lesion's radius and polarity from the
         phantom, as a planning scan gives them); the row's ``lesion_sightings`` and
         ``lesion_displacement_mm`` say what it measured.
+    lesions : "phantom" (the default phantom's three lesions, the seed picks one) or "drawn"
+        (each procedure's lesions moved up to 10 mm and their radii drawn from 3.5-6 mm,
+        ``world.scene.drawn_lesions``, from the procedure's own seed: an evaluation then meets
+        a new lesion in every procedure).
     realtime : the twin's ``RealtimeSettings`` (SNR, artefact, 30 Hz, 150-350 ms latency).
     stepper_hz : the controller's set-point rate (II-D.3: 10 Hz).
     world : the twin's ``world.spec.World`` (or a preset name / world file): None is the
@@ -133,6 +137,7 @@ class ProcedureSettings:
     slice: SliceSettings = SliceSettings()
     segmenter: str = "classical"
     track_lesion: bool = False
+    lesions: str = "phantom"
     realtime: RealtimeSettings = RealtimeSettings()
     stepper_hz: float = 10.0
     world: World | str | None = None
@@ -142,6 +147,8 @@ class ProcedureSettings:
             raise ValueError(
                 f"segmenter: expected one of {SEGMENTERS}, got {self.segmenter!r}"
             )
+        if self.lesions not in ("phantom", "drawn"):
+            raise ValueError(f"lesions: expected 'phantom' or 'drawn', got {self.lesions!r}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
         if self.world is not None:
@@ -213,6 +220,8 @@ def _prepare(seed: int, settings: ProcedureSettings) -> dict:
     s_scan, s_lesion, s_err, s_image, s_world = ss.spawn(5)  # the first four as before
     drawn = settings.the_world.draw(np.random.default_rng(s_world))
     scene = default_scene()
+    if settings.lesions == "drawn":  # a sixth stream: the first five draw as before
+        scene = drawn_lesions(scene, np.random.default_rng(ss.spawn(1)[0]))
     recipe = ScanRecipe(
         name=f"procedure-{seed}",
         seed=int(s_scan.generate_state(1)[0]),
@@ -326,6 +335,8 @@ def _execute(prep: dict, loop: str, *, frame_drop=None, keep: bool = False) -> d
         "seed": int(seed),
         "loop": loop,
         "lesion": lesion,
+        "lesion_radius_mm": float(scene.lesions.radii_mm[lesion]),
+        "lesion_centre_rbf_mm": [float(v) for v in truth.lesions_rbf_mm[lesion]],
         "final_tip_error_mm": tip_error_mm(tip_true, lesion_rbf),
         "lesion_moved_mm": float(np.linalg.norm(lesion_rbf - truth.lesions_rbf_mm[lesion])),
         "target_error_mm": tip_error_mm(frames.apply(to_system, tip_true), target_sys),

@@ -35,6 +35,7 @@ __all__ = [
     "Blob",
     "Scene",
     "default_scene",
+    "drawn_lesions",
     "intensity_rbf",
     "edge_distance_bound_rbf",
     "roi_box_rbf_mm",
@@ -278,6 +279,41 @@ def default_scene() -> Scene:
         signals=[1.25, 0.7, 1.12],
     )
     return Scene(markers=markers, breast=breast, lesions=lesions, debris=())
+
+
+def drawn_lesions(
+    scene: Scene,
+    rng: np.random.Generator,
+    jitter_mm: float = 10.0,
+    radius_mm: tuple = (3.5, 6.0),
+    margin_mm: float = 6.0,
+) -> Scene:
+    """``scene`` with its lesions drawn anew: each moved by a uniform offset in a ball of
+    ``jitter_mm`` about its place and given a radius uniform in ``radius_mm`` (its signal
+    kept), inside the breast with at least ``margin_mm`` of tissue beyond its surface (drawn
+    again until it is). An evaluation over many procedures then meets many lesions, not the
+    phantom's three (issue 19: at least 20 different lesions among 200 procedures)."""
+    b = scene.breast
+    centre, axes = np.asarray(b.centre_rbf_mm, float), np.asarray(b.semi_axes_mm, float)
+    cut = getattr(b, "y_cut_mm", 140.0)
+    les = scene.lesions
+    centres, radii = [], []
+    for c in np.asarray(les.centres_rbf_mm, float):
+        for _ in range(100):
+            r = float(rng.uniform(*radius_mm))
+            u = rng.normal(size=3)
+            off = u / np.linalg.norm(u) * jitter_mm * rng.uniform() ** (1 / 3)
+            p = c + off
+            room = axes - (r + margin_mm)
+            if np.all(room > 0) and np.sum(((p - centre) / room) ** 2) <= 1.0 and (
+                p[1] <= cut - (r + margin_mm)
+            ):
+                break
+        else:  # keep the phantom's own (always inside)
+            p, r = c, float(np.asarray(les.radii_mm, float)[len(centres)])
+        centres.append(p)
+        radii.append(r)
+    return scene.replace(lesions=Lesions(np.array(centres), radii, les.signals))
 
 
 # --------------------------------------------------------------------------- the signal
