@@ -44,7 +44,14 @@ from .. import frames
 from ..errors import FeedbackError
 from .scanplane import ScanPlane
 
-__all__ = ["NeedleSegment", "SegmenterSettings", "segment_needle", "classical_segmenter"]
+__all__ = [
+    "NeedleSegment",
+    "SegmenterSettings",
+    "segment_needle",
+    "classical_segmenter",
+    "check_frame",
+    "tissue_background",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,7 +121,9 @@ class NeedleSegment:
         return float(np.linalg.norm(self.tip_px - self.base_px))
 
 
-def _check_inputs(pixels, spacing_mm):
+def check_frame(pixels, spacing_mm):
+    """``(pixels as float32, (Δrow, Δcol) mm)`` of one slice, or ``FeedbackError`` naming what
+    is wrong (not 2D, fewer than 8 × 8 pixels, not finite, a spacing that is not positive)."""
     img = np.asarray(pixels)
     if img.ndim != 2:
         raise FeedbackError(
@@ -139,6 +148,27 @@ def _ellipse_kernel(diameter_mm, sp):
     ky = max(3, int(2 * round(diameter_mm / sp[0] / 2) + 1))
     kx = max(3, int(2 * round(diameter_mm / sp[1] / 2) + 1))
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
+
+
+def tissue_background(img, sp, settings: SegmenterSettings):
+    """Steps 1 of the module docstring: ``(smoothed, closed, tissue level)`` of a checked
+    slice (``check_frame``), or None when it holds no tissue: the Gaussian-smoothed image, its
+    grey closing with a disc wider than the needle's band (the tissue signal ``B``) and the
+    tissue level, the median of ``B`` above Otsu's threshold (8-bit histogram)."""
+    st = settings
+    sm = cv2.GaussianBlur(
+        img, (0, 0), st.smooth_sigma_mm / sp[1], sigmaY=st.smooth_sigma_mm / sp[0]
+    )
+    closed = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, _ellipse_kernel(st.closing_diameter_mm, sp))
+    top = float(np.percentile(closed, 99.5))
+    if top <= 0:
+        return None
+    img8 = np.clip(closed / top * 255.0, 0, 255).astype(np.uint8)
+    otsu, _ = cv2.threshold(img8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    fg = img8 > otsu
+    if fg.sum() < 16:
+        return None
+    return sm, closed, float(np.median(closed[fg]))
 
 
 def _profile(field, centre_mm, u, v, sp, t, s):
@@ -174,7 +204,7 @@ def segment_needle(
     FeedbackError
         ``pixels`` not 2D or not finite, ``spacing_mm`` not positive, a malformed hint.
     """
-    img, sp = _check_inputs(pixels, spacing_mm)
+    img, sp = check_frame(pixels, spacing_mm)
     hint_tip = hint_base = None
     if hint is not None:
         try:
@@ -184,20 +214,10 @@ def segment_needle(
                 f"hint: expected (tip_px, base_px), each (row, col); got {hint!r}"
             ) from err
     st = settings
-    sm = cv2.GaussianBlur(
-        img, (0, 0), st.smooth_sigma_mm / sp[1], sigmaY=st.smooth_sigma_mm / sp[0]
-    )
-    closed = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, _ellipse_kernel(st.closing_diameter_mm, sp))
-    # tissue level: median of the closed image above Otsu's threshold (8-bit histogram)
-    top = float(np.percentile(closed, 99.5))
-    if top <= 0:
+    background = tissue_background(img, sp, st)
+    if background is None:
         return None
-    img8 = np.clip(closed / top * 255.0, 0, 255).astype(np.uint8)
-    otsu, _ = cv2.threshold(img8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    fg = img8 > otsu
-    if fg.sum() < 16:
-        return None
-    level = float(np.median(closed[fg]))
+    sm, closed, level = background
     tissue = closed > 0.5 * level
     darkness = np.where(tissue, (closed - sm) / level, 0.0).astype(np.float32)
     d_t = darkness[tissue]

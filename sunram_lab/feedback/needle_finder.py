@@ -71,7 +71,13 @@ import numpy as np
 from scipy import ndimage
 
 from ..errors import FeedbackError
-from .needle import NeedleSegment, SegmenterSettings, segment_needle
+from .needle import (
+    NeedleSegment,
+    SegmenterSettings,
+    check_frame,
+    segment_needle,
+    tissue_background,
+)
 from .scanplane import ScanPlane
 
 __all__ = [
@@ -227,27 +233,6 @@ class NeedleFinding:
 # ------------------------------------------------------------------------------ the image
 
 
-def _check(pixels, spacing_mm):
-    img = np.asarray(pixels)
-    if img.ndim != 2:
-        raise FeedbackError(
-            f"pixels: expected a 2D slice (rows, columns), got an array of shape {img.shape}; "
-            "pass one frame"
-        )
-    if min(img.shape) < 8:
-        raise FeedbackError(f"pixels: expected at least 8 × 8 pixels, got {img.shape}")
-    if not np.issubdtype(img.dtype, np.number) or not np.all(np.isfinite(img)):
-        raise FeedbackError("pixels: expected finite numbers (no NaN or inf)")
-    sp = np.asarray(spacing_mm, dtype=float).reshape(-1)
-    if sp.size == 1:
-        sp = np.repeat(sp, 2)
-    if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
-        raise FeedbackError(
-            f"spacing_mm: expected a positive (Δrow, Δcol) in mm, got {np.asarray(spacing_mm)!r}"
-        )
-    return img.astype(np.float32, copy=False), sp
-
-
 def _check_hint(hint):
     if hint is None:
         return None
@@ -276,22 +261,10 @@ class _Prep:
 
 def _prepare(img, sp, st: SegmenterSettings) -> _Prep | None:
     """``segment_needle``'s darkness map: smoothing, grey closing, tissue level, darkness."""
-    sig = st.smooth_sigma_mm
-    sm = cv2.GaussianBlur(img, (0, 0), sig / sp[1], sigmaY=sig / sp[0])
-    d = st.closing_diameter_mm
-    ky = max(3, int(2 * round(d / sp[0] / 2) + 1))
-    kx = max(3, int(2 * round(d / sp[1] / 2) + 1))
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
-    closed = cv2.morphologyEx(sm, cv2.MORPH_CLOSE, kernel)
-    top = float(np.percentile(closed, 99.5))
-    if top <= 0:
+    background = tissue_background(img, sp, st)
+    if background is None:
         return None
-    img8 = np.clip(closed / top * 255.0, 0, 255).astype(np.uint8)
-    otsu, _ = cv2.threshold(img8, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    fg = img8 > otsu
-    if fg.sum() < 16:
-        return None
-    level = float(np.median(closed[fg]))
+    sm, closed, level = background
     tissue = closed > 0.5 * level
     darkness = np.where(tissue, (closed - sm) / level, 0.0).astype(np.float32)
     d_t = darkness[tissue]
@@ -850,7 +823,7 @@ def find_needle(
     -------
     NeedleFinding (``.segment`` is a ``NeedleSegment`` when ``.status == "found"``).
     """
-    img, sp = _check(pixels, spacing_mm)
+    img, sp = check_frame(pixels, spacing_mm)
     h = _check_hint(hint)
     return _find(_prepare(img, sp, settings.segmenter), sp, h, artefact, settings, None)
 
@@ -886,7 +859,7 @@ def calibrate_artefact(
     FeedbackError
         when the needle is not found (or ambiguous) in the calibration frame.
     """
-    img, sp = _check(pixels, spacing_mm)
+    img, sp = check_frame(pixels, spacing_mm)
     true_tip = np.asarray(true_tip_px, dtype=float).reshape(2)
     h = _check_hint(hint)
     prep = _prepare(img, sp, settings.segmenter)
@@ -1021,7 +994,7 @@ class NeedleFinder:
     def find(self, frame, hint=None) -> NeedleFinding:
         """The full ``NeedleFinding`` of one frame (and it is remembered for the next)."""
         plane: ScanPlane = frame.plane
-        img, sp = _check(frame.pixels, plane.pixel_spacing_mm)
+        img, sp = check_frame(frame.pixels, plane.pixel_spacing_mm)
         h = _check_hint(hint)
         st = self.settings
         prep = _prepare(img, sp, st.segmenter)
