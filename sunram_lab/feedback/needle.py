@@ -35,6 +35,7 @@ not against its artefact.
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -51,6 +52,8 @@ __all__ = [
     "classical_segmenter",
     "check_frame",
     "tissue_background",
+    "darkness_map",
+    "DarknessMap",
 ]
 
 
@@ -171,6 +174,34 @@ def tissue_background(img, sp, settings: SegmenterSettings):
     return sm, closed, float(np.median(closed[fg]))
 
 
+class DarknessMap(NamedTuple):
+    """Steps 1-2 of the module docstring on one slice (``darkness_map``)."""
+
+    smoothed: np.ndarray
+    closed: np.ndarray
+    level: float
+    tissue: np.ndarray
+    darkness: np.ndarray
+    bias: float
+    sigma: float
+
+
+def darkness_map(img, sp, settings: SegmenterSettings) -> DarknessMap | None:
+    """Steps 1-2 of the module docstring (``tissue_background``, then ``D = (B − I) / level``
+    inside the tissue, its median and its noise σ from the median absolute deviation), or None
+    when the slice holds no tissue."""
+    background = tissue_background(img, sp, settings)
+    if background is None:
+        return None
+    sm, closed, level = background
+    tissue = closed > 0.5 * level
+    darkness = np.where(tissue, (closed - sm) / level, 0.0).astype(np.float32)
+    d_t = darkness[tissue]
+    bias = float(np.median(d_t))
+    sigma = 1.4826 * float(np.median(np.abs(d_t - bias))) + 1e-6
+    return DarknessMap(sm, closed, level, tissue, darkness, bias, sigma)
+
+
 def _profile(field, centre_mm, u, v, sp, t, s):
     """Samples of ``field`` on the grid centre + t·u + s·v (mm), shape (len(t), len(s))."""
     pts = centre_mm + t[:, None, None] * u + s[None, :, None] * v
@@ -214,14 +245,10 @@ def segment_needle(
                 f"hint: expected (tip_px, base_px), each (row, col); got {hint!r}"
             ) from err
     st = settings
-    background = tissue_background(img, sp, st)
-    if background is None:
+    dark = darkness_map(img, sp, st)
+    if dark is None:
         return None
-    sm, closed, level = background
-    tissue = closed > 0.5 * level
-    darkness = np.where(tissue, (closed - sm) / level, 0.0).astype(np.float32)
-    d_t = darkness[tissue]
-    sigma = 1.4826 * float(np.median(np.abs(d_t - np.median(d_t)))) + 1e-6
+    sm, closed, level, tissue, darkness, _, sigma = dark
     thr = max(st.noise_k * sigma, st.min_darkness)
     cand = (darkness > thr).astype(np.uint8)
     n, labels = cv2.connectedComponents(cand, connectivity=8)

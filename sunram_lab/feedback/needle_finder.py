@@ -75,8 +75,8 @@ from .needle import (
     NeedleSegment,
     SegmenterSettings,
     check_frame,
+    darkness_map,
     segment_needle,
-    tissue_background,
 )
 from .scanplane import ScanPlane
 
@@ -261,15 +261,10 @@ class _Prep:
 
 def _prepare(img, sp, st: SegmenterSettings) -> _Prep | None:
     """``segment_needle``'s darkness map: smoothing, grey closing, tissue level, darkness."""
-    background = tissue_background(img, sp, st)
-    if background is None:
+    dark = darkness_map(img, sp, st)
+    if dark is None:
         return None
-    sm, closed, level = background
-    tissue = closed > 0.5 * level
-    darkness = np.where(tissue, (closed - sm) / level, 0.0).astype(np.float32)
-    d_t = darkness[tissue]
-    bias = float(np.median(d_t))
-    sigma = 1.4826 * float(np.median(np.abs(d_t - bias))) + 1e-6
+    sm, closed, level, _, darkness, bias, sigma = dark
     thr = max(st.noise_k * sigma, st.min_darkness)
     n, labels = cv2.connectedComponents((darkness > thr).astype(np.uint8), connectivity=8)
     return _Prep(sm, closed, level, darkness, sigma, bias, labels, n)
