@@ -148,14 +148,25 @@ def _verify_fields(config: LabConfig) -> dict:
     return {"verify": False, "insecure": True}
 
 
+#: the DONE bound's margin at the twin's fast pace, s: the board twin is a thread of a process
+#: on a machine that may be busy (a CI runner, a notebook beside it), and at ten times the lab's
+#: rate the lab's 0.3 s margin is a fraction of a scheduling hiccup; the lab's own timing
+#: contract ("realtime": ACK <= 100 ms, DONE within 0.3 s + 2 x the move's duration) is unchanged
+FAST_DONE_MARGIN_S = 2.0
+
+
 def controller_settings(pace: str) -> ControllerSettings:
-    """The link's timing at ``pace`` (``PACES``)."""
+    """The link's timing at ``pace`` (``PACES``): the lab's at "realtime"; at "fast" the cycles
+    and steps ``FAST_FACTOR`` times faster, the DONE margin ``FAST_DONE_MARGIN_S``."""
     if pace not in PACES:
         raise SessionError(f"pace: expected one of {PACES}, got {pace!r}")
     if pace == "realtime":
         return ControllerSettings()
     return ControllerSettings(
-        cycle_s=0.1 / FAST_FACTOR, stepper_hz=10.0 * FAST_FACTOR, ack_timeout_s=0.1
+        cycle_s=0.1 / FAST_FACTOR,
+        stepper_hz=10.0 * FAST_FACTOR,
+        ack_timeout_s=0.1,
+        done_margin_s=FAST_DONE_MARGIN_S,
     )
 
 
