@@ -51,6 +51,7 @@ __all__ = [
     "segment_needle",
     "classical_segmenter",
     "check_frame",
+    "check_hint",
     "tissue_background",
     "darkness_map",
     "DarknessMap",
@@ -153,6 +154,22 @@ def _ellipse_kernel(diameter_mm, sp):
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (kx, ky))
 
 
+def check_hint(hint):
+    """``(tip_px, base_px)`` of a hint, each (2,) (row, col), or None without one; a
+    malformed or non-finite hint is a ``FeedbackError`` naming it."""
+    if hint is None:
+        return None
+    try:
+        tip, base = (np.asarray(h, dtype=float).reshape(2) for h in hint)
+    except (TypeError, ValueError) as err:
+        raise FeedbackError(
+            f"hint: expected (tip_px, base_px), each (row, col); got {hint!r}"
+        ) from err
+    if not (np.all(np.isfinite(tip)) and np.all(np.isfinite(base))):
+        raise FeedbackError(f"hint: expected finite pixels, got {hint!r}")
+    return tip, base
+
+
 def tissue_background(img, sp, settings: SegmenterSettings):
     """Steps 1 of the module docstring: ``(smoothed, closed, tissue level)`` of a checked
     slice (``check_frame``), or None when it holds no tissue: the Gaussian-smoothed image, its
@@ -236,14 +253,7 @@ def segment_needle(
         ``pixels`` not 2D or not finite, ``spacing_mm`` not positive, a malformed hint.
     """
     img, sp = check_frame(pixels, spacing_mm)
-    hint_tip = hint_base = None
-    if hint is not None:
-        try:
-            hint_tip, hint_base = (np.asarray(h, dtype=float).reshape(2) for h in hint)
-        except (TypeError, ValueError) as err:
-            raise FeedbackError(
-                f"hint: expected (tip_px, base_px), each (row, col); got {hint!r}"
-            ) from err
+    hint_tip, hint_base = check_hint(hint) or (None, None)
     st = settings
     dark = darkness_map(img, sp, st)
     if dark is None:

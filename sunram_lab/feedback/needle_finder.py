@@ -75,6 +75,7 @@ from .needle import (
     NeedleSegment,
     SegmenterSettings,
     check_frame,
+    check_hint,
     darkness_map,
     segment_needle,
 )
@@ -231,20 +232,6 @@ class NeedleFinding:
 
 
 # ------------------------------------------------------------------------------ the image
-
-
-def _check_hint(hint):
-    if hint is None:
-        return None
-    try:
-        tip, base = (np.asarray(h, dtype=float).reshape(2) for h in hint)
-    except (TypeError, ValueError) as err:
-        raise FeedbackError(
-            f"hint: expected (tip_px, base_px), each (row, col); got {hint!r}"
-        ) from err
-    if not (np.all(np.isfinite(tip)) and np.all(np.isfinite(base))):
-        raise FeedbackError(f"hint: expected finite pixels, got {hint!r}")
-    return tip, base
 
 
 @dataclasses.dataclass(eq=False)
@@ -819,7 +806,7 @@ def find_needle(
     NeedleFinding (``.segment`` is a ``NeedleSegment`` when ``.status == "found"``).
     """
     img, sp = check_frame(pixels, spacing_mm)
-    h = _check_hint(hint)
+    h = check_hint(hint)
     return _find(_prepare(img, sp, settings.segmenter), sp, h, artefact, settings, None)
 
 
@@ -856,7 +843,7 @@ def calibrate_artefact(
     """
     img, sp = check_frame(pixels, spacing_mm)
     true_tip = np.asarray(true_tip_px, dtype=float).reshape(2)
-    h = _check_hint(hint)
+    h = check_hint(hint)
     prep = _prepare(img, sp, settings.segmenter)
     if prep is None:
         raise FeedbackError("calibration frame: no tissue in it")
@@ -990,7 +977,7 @@ class NeedleFinder:
         """The full ``NeedleFinding`` of one frame (and it is remembered for the next)."""
         plane: ScanPlane = frame.plane
         img, sp = check_frame(frame.pixels, plane.pixel_spacing_mm)
-        h = _check_hint(hint)
+        h = check_hint(hint)
         st = self.settings
         prep = _prepare(img, sp, st.segmenter)
         key, rec = self._same_plane(plane)
