@@ -32,6 +32,7 @@ __all__ = [
     "run_worlds",
     "world_table",
     "against_targets",
+    "shortfalls",
     "run_ablation",
     "ablation_table",
     "world_comparisons",
@@ -166,6 +167,21 @@ def against_targets(worlds: pd.DataFrame) -> pd.DataFrame:
                 {"world": world, "quantity": key, "target": target, "measured": measured, "met": met}
             )
     return pd.DataFrame(rows)
+
+
+def shortfalls(targets: pd.DataFrame) -> list:
+    """One line per row of ``against_targets``: the measured value against its target, "met"
+    or "MISSED" (or "reported; no target")."""
+    lines = []
+    for r in targets.itertuples():
+        if r.met is None:
+            lines.append(f"{r.world}: {r.quantity} = {r.measured:.3g} (reported; no target)")
+        else:
+            verdict = "met" if r.met else "MISSED"
+            lines.append(
+                f"{r.world}: {r.quantity} = {r.measured:.3g} against {r.target:g}: {verdict}"
+            )
+    return lines
 
 
 def run_ablation(

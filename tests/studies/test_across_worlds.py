@@ -78,3 +78,15 @@ def test_one_seeds_loops_share_their_preparation_and_give_run_procedures_rows():
         alone = run_procedure(3, row["loop"])
         for key in ("final_tip_error_mm", "path_error_mm", "reinsertions", "seconds", "outcome"):
             assert row[key] == alone[key], key
+
+
+def test_shortfalls_say_met_missed_or_reported():
+    from sunram_lab.studies.across_worlds import shortfalls
+
+    good = rows("thesis", "closed", np.full(10, 0.3), np.ones(10, bool))
+    harsh = rows("harsh", "closed", np.full(10, 8.0), np.zeros(10, bool))
+    lab = rows("lab", "closed", np.full(10, 3.0), np.zeros(10, bool))
+    lines = shortfalls(against_targets(world_table(pd.concat([good, lab, harsh]))))
+    assert "thesis: median_mm = 0.3 against 0.6: met" in lines
+    assert "lab: median_mm = 3 against 1: MISSED" in lines
+    assert "harsh: median_mm = 8 (reported; no target)" in lines
