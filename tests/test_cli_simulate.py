@@ -102,3 +102,10 @@ def test_simulate_follows_the_lesion_when_asked(capsys):
     out = _json(capsys, "--procedures", "1", "--track-lesion", "--segmenter", "finder")
     p = out["procedures"][0]
     assert p["lesion_sightings"] > 0 and p["lesion_displacement_mm"] is not None
+
+
+def test_simulate_calibrates_the_artefact_only_for_the_finder(capsys):
+    assert main(["simulate", "--procedures", "1", "--calibrate-artefact"]) == 2
+    assert "needs --segmenter finder" in capsys.readouterr().err
+    out = _json(capsys, "--procedures", "1", "--segmenter", "finder", "--calibrate-artefact")
+    assert out["procedures"][0]["outcome"] in ("at_target_verified", "unverified")

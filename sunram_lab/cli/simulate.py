@@ -69,6 +69,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(bubbles and tracks told apart, ambiguous frames not guessed); default classical",
     )
     parser.add_argument(
+        "--calibrate-artefact",
+        action="store_true",
+        help="with the finder: measure this needle's artefact offset before the procedure "
+        "(frames of it at a known depth in air-free tissue) and undo it in every frame",
+    )
+    parser.add_argument(
         "--track-lesion",
         action="store_true",
         help="the loop follows the lesion in its frames and aims at where it is now",
@@ -94,9 +100,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         preset, world = preset_and_world(args.world or args.preset or "thesis")
+        if args.calibrate_artefact and args.segmenter != "finder":
+            raise ValueError("--calibrate-artefact: needs --segmenter finder")
         settings = ProcedureSettings(
-            preset=preset, world=world, segmenter=args.segmenter, track_lesion=args.track_lesion
-        )
+            preset=preset, world=world, segmenter=args.segmenter, track_lesion=args.track_lesion,
+            artefact_calibration=args.calibrate_artefact,
+        )  # fmt: skip
         executor = executor_for(args.workers, args.scheduler)
         seeds = range(args.seed, args.seed + args.procedures)
         table = run_procedures(seeds, args.loop, settings, executor=executor)

@@ -84,7 +84,7 @@ class AcrossWorldsSettings:
     first_seed: int = REPORT_SEED
     ablation_procedures: int = 20
     procedure: ProcedureSettings = ProcedureSettings(
-        segmenter="finder", track_lesion=True, lesions="drawn"
+        segmenter="finder", artefact_calibration=True, track_lesion=True, lesions="drawn"
     )
 
     @property

@@ -48,11 +48,12 @@ import numpy as np
 import pandas as pd
 
 from .. import frames
+from ..errors import FeedbackError
 from ..feedback.needle import classical_segmenter
 from ..feedback.lesion import LesionSpec
-from ..feedback.needle_finder import NeedleFinder
+from ..feedback.needle_finder import NeedleFinder, combine_calibrations
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy
-from ..feedback.scanplane import SliceSettings
+from ..feedback.scanplane import SliceSettings, plane_through_needle
 from ..procedure.evaluate import evaluation_line, path_error_mm, tip_error_mm
 from ..procedure.intraop import run_loop
 from ..procedure.preop import PreopSettings, calibrate_scan, plan, workspace_map
@@ -60,10 +61,10 @@ from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7
 from ..twin.devices import SimClock, SimulatedRobot, SimulatedScanner
 from ..world.execution import open_loop
-from ..world.realtime import RealtimeSettings, tissue_entry_rbf
+from ..world.realtime import Needle, RealtimeSettings, render_frame, tissue_entry_rbf
 from ..world.robot_error import RobotErrorModel, draw_errors, estimated_calibration
 from ..world.scans import ScanRecipe, render_calibration_scan
-from ..world.scene import default_scene, drawn_lesions
+from ..world.scene import Lesions, default_scene, drawn_lesions
 from ..world.spec import World
 
 __all__ = [
@@ -77,11 +78,17 @@ __all__ = [
     "paired_table",
     "share_below",
     "FALSE_VERIFIED_MM",
+    "calibrate_finder",
 ]
 
 #: a verified procedure whose true tip error is larger than this is a false verification, mm
 #: (issue 19's targets table)
 FALSE_VERIFIED_MM = 2.0
+
+#: the artefact calibration (``calibrate_finder``): frames of the still needle, and its tip's
+#: depth past the planned entry (at most half the way to the target), mm
+ARTEFACT_FRAMES = 6
+ARTEFACT_DEPTH_MM = 20.0
 
 #: the robot error presets by name (``sunram-lab simulate --preset``)
 PRESETS = {
@@ -111,6 +118,10 @@ class ProcedureSettings:
         told apart by the hint, by what changed since the last frame through the same plane
         and by continuity along the shaft; a frame it cannot tell is "ambiguous", never
         guessed; its counts are the row's ``segmentation``).
+    artefact_calibration : with the finder, this needle's artefact offset is measured before
+        the procedure (issue 19.4, ``calibrate_finder``: the needle held at a known depth in
+        air-free tissue, ``ARTEFACT_FRAMES`` frames through it) and undone in every frame;
+        False: the finder takes the tip where the artefact shows it.
     track_lesion : the loop follows the lesion in its frames and aims (and verifies) at where
         it is now (``feedback.lesion.LesionWatch``; the lesion's radius and polarity from the
         phantom, as a planning scan gives them); the row's ``lesion_sightings`` and
@@ -136,6 +147,7 @@ class ProcedureSettings:
     drop_rate: float = 0.1
     slice: SliceSettings = SliceSettings()
     segmenter: str = "classical"
+    artefact_calibration: bool = False
     track_lesion: bool = False
     lesions: str = "phantom"
     realtime: RealtimeSettings = RealtimeSettings()
@@ -301,7 +313,11 @@ def _execute(prep: dict, loop: str, *, frame_drop=None, keep: bool = False) -> d
             drop,
             reported_plane_decimals=drawn.reported_plane_decimals,
         )
-        segmenter = NeedleFinder() if settings.segmenter == "finder" else classical_segmenter
+        segmenter = classical_segmenter
+        if settings.segmenter == "finder":
+            segmenter = NeedleFinder()
+            if settings.artefact_calibration:  # issue 19.4: before the procedure
+                calibrate_finder(segmenter, prep)
         result = run_loop(
             robot,
             scanner,
@@ -350,7 +366,9 @@ def _execute(prep: dict, loop: str, *, frame_drop=None, keep: bool = False) -> d
             (result.lesion if result else {}).get("lesion_displacement_mm", float("nan"))
         ),
         "segmentation": (
-            dict(segmenter.counts) if result is not None and settings.segmenter == "finder" else {}
+            {**segmenter.counts, "artefact_calibrated": segmenter.artefact is not None}
+            if result is not None and settings.segmenter == "finder"
+            else {}
         ),
         "drawn": drawn.to_dict(),
     }
@@ -379,6 +397,45 @@ OPEN_LOOP_OUTCOME = {
     "estimated_error_mm": float("nan"),
     "estimate_bound_mm": float("nan"),
 }
+
+
+def calibrate_finder(finder: NeedleFinder, prep: dict):
+    """Issue 19.4's artefact calibration, before the procedure: the needle held still at a known
+    pose in air-free tissue (along the planned line, its tip ``ARTEFACT_DEPTH_MM`` past the
+    entry: the orientation of the procedure, so a B0-dependent artefact is the procedure's),
+    ``ARTEFACT_FRAMES`` frames through the slice along it (the world's imaging in the phantom's
+    tissue with no lesion, no bubble and no track: a calibration phantom), and ``NeedleFinder.calibrate`` on them with the true tip: the finder then undoes
+    this needle's offset. A frame it cannot read is left out; with none read the finder stays
+    uncalibrated (the row's ``artefact_calibrated`` says so). Returns the
+    ``ArtefactCalibration`` or None; the frames come from their own
+    stream of the seed (every other draw of the procedure is unchanged)."""
+    settings, drawn, p = prep["settings"], prep["drawn"], prep["p"]
+    entry, target = np.asarray(p.entry_rbf_mm, float), np.asarray(p.target_rbf_mm, float)
+    d = frames.unit(target - entry)
+    tip = entry + min(ARTEFACT_DEPTH_MM, 0.5 * float(np.linalg.norm(target - entry))) * d
+    t_live = drawn.live_rbf_from_pcs(prep["t_true"])
+    pcs_from_rbf = frames.invert(t_live)
+    tip_pcs = frames.apply(pcs_from_rbf, tip)
+    d_pcs = frames.apply_direction(pcs_from_rbf, d)
+    plane = plane_through_needle(tip_pcs, d_pcs, **settings.slice.keywords())
+    hint = (plane.pixel_from_pcs(tip_pcs)[0], plane.pixel_from_pcs(tip_pcs - 20.0 * d_pcs)[0])
+    rng = np.random.default_rng(np.random.SeedSequence([prep["seed"], 194]))
+    rt = drawn.realtime_settings(settings.realtime)
+    needle = Needle.straight(tip, d)
+    empty = Lesions(np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+    phantom = prep["scene"].replace(lesions=empty, debris=())
+    shots = [
+        render_frame(phantom, plane, t_live, needle, rng, rt, with_truth=False)
+        for _ in range(ARTEFACT_FRAMES)
+    ]
+    cals = []
+    for shot in shots:  # a frame the finder cannot read (ambiguous) is left out, not guessed
+        try:
+            cals.append(finder.calibrate(shot, tip_pcs, hint))
+        except FeedbackError:
+            continue
+    finder.artefact = combine_calibrations(cals) if cals else None
+    return finder.artefact
 
 
 def _task(args):
