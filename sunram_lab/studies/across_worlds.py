@@ -3,8 +3,9 @@ and ``harsh`` worlds, open and closed, against issue 19's targets; and what each
 contributes (one ``LoopPolicy`` field changed at a time).
 
 The seeds are stated and split: the loop was tuned on seeds below 2000 (the tests pin seeds
-0-19 of the thesis world; the loop's engineers tuned on 1000-1019); the numbers reported here
-come from ``REPORT_SEED`` on (5000, 5001, ...), which no one tuned on.
+0-19 of the thesis world; the loop's engineers tuned on 1000-1019) and on 4000-4099 (the
+artefact calibration, ``closed_loop.calibrate_finder``, in the thesis and lab worlds); the
+numbers reported here come from ``REPORT_SEED`` on (5000, 5001, ...), which no one tuned on.
 
 A *success* is a procedure that is verified at the target (``outcome ==
 "at_target_verified"``) *and* whose true tip is within 1.5 mm of the lesion where the lesion is
@@ -38,7 +39,7 @@ __all__ = [
     "world_comparisons",
 ]
 
-#: the first seed of the reported procedures (the loop was tuned below 2000)
+#: the first seed of the reported procedures (the loop was tuned below 2000 and on 4000-4099)
 REPORT_SEED = 5000
 WORLDS = ("thesis", "lab", "harsh")
 
