@@ -178,6 +178,10 @@ class ArtefactCalibration:
     shaft_darkness_mm : the shaft's plateau (darkness integrated across it, mm).
     bloom_mass_mm2 : the bloom's darkness over the shaft's, integrated (mm²; a bubble at the
         end of a track is smaller).
+    end_along_mm, end_across_mm : the same offset of the void's end (the tip "shaft end" would
+        give), measured in every calibration frame: a frame whose tip is found another way than
+        the calibration's (a bloom that shows only deeper in) takes the void's end less this
+        offset (None: not measured, such a tip is left as found).
     """
 
     along_mm: float = 0.0
@@ -186,6 +190,8 @@ class ArtefactCalibration:
     bloom_radius_mm: float | None = None
     shaft_darkness_mm: float | None = None
     bloom_mass_mm2: float | None = None
+    end_along_mm: float | None = None
+    end_across_mm: float | None = None
 
     @property
     def calibrated(self) -> bool:
@@ -545,6 +551,12 @@ def _analyse(prep: _Prep, comp, sp, hint, st: FinderSettings, previous):
             s_tip = s_b  # is the tip's most direct evidence (a bending shaft's extrapolation
             # is not); off the shaft by more, the bloom is off the needle and the shaft decides
     tip = c + t_tip * u + s_tip * v
+    # the void's end on the shaft's line, whatever the tip's source: the calibrated fallback of a
+    # frame whose tip source is not the calibration's (a bloom seen deep, not at the calibration)
+    s_end = a_fit + b_fit * t_end
+    if c_fit != 0.0:
+        s_end = float(coef @ np.array([1.0, t_end - t_ref, (t_end - t_ref) ** 2]))
+    out["tip_end_mm"] = c + t_end * u + s_end * v
     out["moved_axis"] = abs(b_fit) > 0.02 or abs(a_fit + b_fit * 0.5 * (t_start + t_end)) > 0.3
     t_mid = 0.5 * (t_start + t_end)
     out["axis"] = (p_axis + t_mid * u + b_fit * t_mid * v, u2, (t_start - t_mid, t_end - t_mid))
@@ -634,6 +646,10 @@ def _decide(cands, sp, hint, artefact: ArtefactCalibration | None, st: FinderSet
             and (cd["tip_source"] == "shaft end" or artefact.blooms)  # not a noise bump's
         ):
             tip = tip - artefact.along_mm * cd["u"] - artefact.across_mm * cd["v"]
+            applied = True
+        elif artefact is not None and artefact.end_along_mm is not None:
+            tip = cd["tip_end_mm"] - artefact.end_along_mm * cd["u"]
+            tip = tip - artefact.end_across_mm * cd["v"]
             applied = True
         cd["tip_corrected_mm"], cd["calibrated"] = tip, applied
         if artefact is not None and artefact.calibrated:
@@ -856,6 +872,7 @@ def calibrate_artefact(
         )
     best = next(cd for cd in cands if cd.get("chosen"))
     d = best["tip_mm"] - true_tip * sp
+    d_end = best["tip_end_mm"] - true_tip * sp
     return ArtefactCalibration(
         along_mm=float(d @ best["u"]),
         across_mm=float(d @ best["v"]),
@@ -863,6 +880,8 @@ def calibrate_artefact(
         bloom_radius_mm=float(best["bloom_radius_mm"]) if best["bloom"] else 0.0,
         shaft_darkness_mm=float(best["plateau"]),
         bloom_mass_mm2=float(best["bloom_mass"]) if best["bloom"] else None,
+        end_along_mm=float(d_end @ best["u"]),
+        end_across_mm=float(d_end @ best["v"]),
     )
 
 
@@ -875,8 +894,8 @@ def combine_calibrations(calibrations) -> ArtefactCalibration:
     source = collections.Counter(c.tip_source for c in cals).most_common(1)[0][0]
     same = [c for c in cals if c.tip_source == source]
 
-    def med(name):
-        vals = [getattr(c, name) for c in same if getattr(c, name) is not None]
+    def med(name, of=same):
+        vals = [getattr(c, name) for c in of if getattr(c, name) is not None]
         return float(np.median(vals)) if vals else None
 
     return ArtefactCalibration(
@@ -886,6 +905,8 @@ def combine_calibrations(calibrations) -> ArtefactCalibration:
         bloom_radius_mm=med("bloom_radius_mm"),
         shaft_darkness_mm=med("shaft_darkness_mm"),
         bloom_mass_mm2=med("bloom_mass_mm2"),
+        end_along_mm=med("end_along_mm", cals),  # the void's end: every frame has one
+        end_across_mm=med("end_across_mm", cals),
     )
 
 

@@ -302,3 +302,24 @@ def test_rejects_bad_inputs_like_segment_needle():
         find_needle(np.ones((32, 32)), 1.0, hint=([1, 2, 3], [1, 2]))
     with pytest.raises(FeedbackError, match="calibration frame"):
         calibrate_artefact(np.ones((64, 64)), 1.0, (32, 32))
+
+
+def test_a_tip_found_another_way_than_the_calibration_takes_the_void_ends_offset():
+    """Calibrated where the needle showed no bloom ("shaft end"), a frame that shows one (deeper
+    in) still gets this needle's offset: its void's end less the end offset measured then."""
+    f = F.make_frame(
+        np.random.default_rng(7), bloom_radius_mm=3.0, bubbles=0, tracks=0, snr=14.0,
+        depth_mm=30.0, **NEEDLE,
+    )  # fmt: skip
+    assert find_needle(f.pixels, f.spacing_mm, f.hint).tip_source == "bloom"
+    tips = []
+    for end_along in (0.0, 1.0):
+        cal = ArtefactCalibration(tip_source="shaft end", end_along_mm=end_along, end_across_mm=0.0)
+        got = find_needle(f.pixels, f.spacing_mm, f.hint, artefact=cal)
+        assert got.found and got.tip_source == "bloom" and got.calibrated
+        tips.append(got.segment.tip_px * f.spacing_mm)
+    needle = f.hint[0] * f.spacing_mm - f.hint[1] * f.spacing_mm
+    needle = needle / np.linalg.norm(needle)
+    shift = tips[0] - tips[1]  # 1 mm more offset: 1 mm further back along the needle
+    assert float(shift @ needle) == pytest.approx(1.0, abs=0.05)
+    assert abs(float(shift[0] * needle[1] - shift[1] * needle[0])) < 0.05
