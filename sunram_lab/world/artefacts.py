@@ -175,8 +175,9 @@ class Air:
             if box is None:
                 continue
             lo, hi = box
+            grid = (tuple(hi - lo), rc - lo, off, plane.pixel_spacing_mm)
             frac = _cylinders_fraction(_grid(plane, lo, hi), plane.normal, pts_pcs,
-                                       self.track_radius_mm, half)
+                                       self.track_radius_mm, half, grid=grid)
             tissue[lo[0] : hi[0], lo[1] : hi[1]] *= (1.0 - frac).reshape(hi - lo)
         return tissue
 
@@ -196,20 +197,51 @@ def _grid(plane, lo, hi) -> np.ndarray:
     return g.reshape(-1, 3)
 
 
-def _cylinders_fraction(points, normal, polyline, radius, half) -> np.ndarray:
+def _cylinders_fraction(points, normal, polyline, radius, half, *, grid=None) -> np.ndarray:
     """Fraction (n,) of the slab [−half, half] along ``normal`` through each point that the
     cylinders of ``radius`` about the polyline's segments fill (the largest over segments):
     along p + u·n the squared distance to a segment's axis is a quadratic in u; its roots bound
-    the chord."""
+    the chord.
+
+    ``grid`` (optional): ``(shape, rc, offset, spacing)`` when the points are a (h, w) block of
+    pixel centres of the plane (row-major): ``rc`` (m, 2) the polyline's fractional pixels in
+    that block, ``offset`` (m,) its distances from the plane, ``spacing`` (row, col) mm. Then,
+    as the needle's void (``world.realtime._void_fraction``), each segment is evaluated only on
+    the pixels within radius + half (+ one pixel) of its projection, and not at all when it lies
+    farther than radius + half (+ 0.5 mm) off the slab on one side: no other pixel's chord
+    meets it, so the fractions are the same, value for value, as over every point.
+    """
     frac = np.zeros(len(points))
     r2 = radius * radius
-    for a, b in zip(polyline[:-1], polyline[1:], strict=True):
+    n_seg = len(polyline) - 1
+    if grid is not None:
+        from .realtime import _grid_blocks
+
+        shape, rc, offset, spacing = grid
+        pts = np.asarray(points).reshape(*shape, 3)
+        frac2 = frac.reshape(shape)
+        reach_px = (radius + half) / np.asarray(spacing, float) + 1.0
+        blocks = _grid_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
+                              np.maximum(rc[:-1], rc[1:]) + reach_px)  # fmt: skip
+        clear = radius + half + 0.5
+        off = np.asarray(offset, float)
+        away = ((off[:-1] > clear) & (off[1:] > clear)) | ((off[:-1] < -clear) & (off[1:] < -clear))
+        todo = [i for i in range(n_seg) if blocks[i] is not None and not away[i]]
+    else:
+        todo = range(n_seg)
+    for i in todo:
+        a, b = polyline[i], polyline[i + 1]
         seg = b - a
         length = float(np.linalg.norm(seg))
         if length < 1e-9:
             continue
         d = seg / length
-        w = points - a
+        if grid is None:
+            sub, out = points, frac
+        else:
+            cut = blocks[i]
+            sub, out = pts[cut].reshape(-1, 3), frac2[cut].reshape(-1)
+        w = sub - a
         t = w @ d
         on = (t >= 0.0) & (t <= length)
         if not on.any():
@@ -219,15 +251,26 @@ def _cylinders_fraction(points, normal, polyline, radius, half) -> np.ndarray:
         mm = m @ m
         rr = np.einsum("ij,ij->i", rv, rv)
         if mm < 1e-12:  # along the normal: a disc
-            frac[on] = np.maximum(frac[on], np.where(rr <= r2, 1.0, 0.0))
-            continue
-        rm = rv @ m
-        disc = rm * rm - mm * (rr - r2)
-        ok = disc > 0
-        sq = np.sqrt(np.where(ok, disc, 0.0))
-        ov = np.where(ok, _overlap((-rm - sq) / mm, (-rm + sq) / mm, half), 0.0)
-        frac[on] = np.maximum(frac[on], ov / (2 * half))
+            out[on] = np.maximum(out[on], np.where(rr <= r2, 1.0, 0.0))
+        else:
+            rm = _rows_dot(rv, m)
+            disc = rm * rm - mm * (rr - r2)
+            ok = disc > 0
+            sq = np.sqrt(np.where(ok, disc, 0.0))
+            ov = np.where(ok, _overlap((-rm - sq) / mm, (-rm + sq) / mm, half), 0.0)
+            out[on] = np.maximum(out[on], ov / (2 * half))
+        if grid is not None:
+            frac2[cut] = out.reshape(frac2[cut].shape)
     return np.minimum(frac, 1.0)
+
+
+def _rows_dot(a, v) -> np.ndarray:
+    """``a @ v`` for (k, 3) rows: a single row as one of two (numpy's matrix-vector product of
+    one row rounds otherwise than of several; over a block of pixels the rows near a segment
+    may be one where over the whole box they were many)."""
+    if len(a) == 1:
+        return (np.concatenate([a, a]) @ v)[:1]
+    return a @ v
 
 
 def _box(plane, rc, reach_mm):
