@@ -73,6 +73,7 @@ class Needle:
         p = p.copy()
         p.setflags(write=False)
         object.__setattr__(self, "points_rbf_mm", p)
+        object.__setattr__(self, "_memo", {})  # sample() and tissue_entry_rbf, per needle
 
     @classmethod
     def straight(cls, tip_rbf_mm, direction_rbf, length_mm: float = 150.0) -> Needle:
@@ -93,26 +94,45 @@ class Needle:
         return d / np.linalg.norm(d)
 
     def sample(self, step_mm: float = 0.25) -> np.ndarray:
-        """(k, 3) points along the polyline every ``step_mm`` (hub to tip, tip included)."""
-        out = []
-        p = self.points_rbf_mm
-        for a, b in zip(p[:-1], p[1:], strict=True):
-            n = max(1, int(np.ceil(np.linalg.norm(b - a) / step_mm)))
-            out.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
-        out.append(p[-1:])
-        return np.concatenate(out)
+        """(k, 3) points along the polyline every ``step_mm`` (hub to tip, tip included),
+        read-only (kept per needle and step)."""
+        key = ("sample", float(step_mm))
+        if key not in self._memo:
+            self._memo[key] = _sample_polyline(self.points_rbf_mm, step_mm)
+        return self._memo[key]
+
+
+def _sample_polyline(p, step_mm) -> np.ndarray:
+    """Each segment a -> b of the polyline ``p`` (m, 3) cut into n = ⌈|b − a| / step⌉ (≥ 1)
+    points ``a + (k / n)·(b − a)``, k < n, then the last point: all segments at once, the values
+    those of ``np.linspace(0, 1, n, endpoint=False)`` (``k · (1 / n)``) segment by segment."""
+    seg = p[1:] - p[:-1]
+    n = np.array([max(1, int(np.ceil(np.linalg.norm(v) / step_mm))) for v in seg])
+    which = np.repeat(np.arange(len(seg)), n)
+    k = np.arange(len(which)) - np.repeat(np.cumsum(n) - n, n)
+    frac = k * (1.0 / n)[which] + 0.0
+    out = np.concatenate([p[:-1][which] + frac[:, None] * seg[which], p[-1:]])
+    out.setflags(write=False)
+    return out
 
 
 def tissue_entry_rbf(scene: Scene, needle: Needle, step_mm: float = 0.1) -> np.ndarray | None:
     """(3,) where the needle enters tissue (the last air -> tissue crossing before the tip),
     RBF mm; None when the tip is not in tissue."""
-    pts = needle.sample(step_mm)
+    key = ("entry", float(step_mm))
+    seen = needle._memo.get(key)  # (scene, entry) of the last call: the same scene, the same answer
+    if seen is None or seen[0] is not scene:
+        seen = needle._memo[key] = (scene, _tissue_entry(scene, needle.sample(step_mm)))
+    return None if seen[1] is None else seen[1].copy()
+
+
+def _tissue_entry(scene: Scene, pts) -> np.ndarray | None:
     inside = intensity_rbf(scene, pts) > 0
     if not inside[-1]:
         return None
     outside = np.flatnonzero(~inside)
     if len(outside) == 0:
-        return pts[0]
+        return pts[0].copy()
     i = outside[-1]
     return 0.5 * (pts[i] + pts[i + 1])
 

@@ -461,6 +461,8 @@ def intensity_xyz(scene: Scene, xyz) -> np.ndarray:
     r = mk.radius_mm
     for c, look in zip(mk.centres_rbf_mm, mk.looks, strict=True):
         cand = _in_box(xyz, c - r, c + r)
+        if not len(cand):  # no point near this marker (most of a frame's or a needle's)
+            continue
         rel = np.stack(_take(xyz, cand), axis=-1) - c
         d = np.sqrt(np.einsum("ij,ij->i", rel, rel))
         hit = d <= r
