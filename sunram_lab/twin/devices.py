@@ -161,6 +161,7 @@ class SimulatedRobot:
         self._ticks = [np.asarray(s0, dtype=np.int64).reshape(5)]
         self._times = [clock()]
         self._q_true = None
+        self._arrays = None  # (tick_steps, tick_times_s) as arrays, until the next move
         self.sent: list[np.ndarray] = []
 
     def move_to(self, steps) -> np.ndarray:
@@ -190,17 +191,28 @@ class SimulatedRobot:
             self._ticks.append(np.asarray(row, dtype=np.int64))
             self._times.append(t0 + k / self.stepper_hz)
         self._q_true = None
+        self._arrays = None
         self.clock.advance_to(t0 + len(rows) / self.stepper_hz)
         return s.astype(np.int64).copy()
 
+    def _history_arrays(self) -> tuple:
+        """(tick_steps, tick_times_s), read-only, made once per move (every frame reads them)."""
+        if self._arrays is None:
+            steps, times = np.array(self._ticks, dtype=np.int64), np.array(self._times)
+            steps.setflags(write=False)
+            times.setflags(write=False)
+            self._arrays = (steps, times)
+        return self._arrays
+
     @property
     def tick_steps(self) -> np.ndarray:
-        """(T, 5) int: every tick's set-point so far."""
-        return np.array(self._ticks, dtype=np.int64)
+        """(T, 5) int: every tick's set-point so far (read-only)."""
+        return self._history_arrays()[0]
 
     @property
     def tick_times_s(self) -> np.ndarray:
-        return np.array(self._times)
+        """(T,) s: every tick's time (read-only)."""
+        return self._history_arrays()[1]
 
     def reached_q(self) -> np.ndarray:
         """(T, 5) rad/mm: the configuration really reached at every tick (the error model over
@@ -215,7 +227,7 @@ class SimulatedRobot:
 
     def state_at(self, t_s: float) -> int:
         """How many set-points (ticks) the robot had reached at time ``t_s`` (0: the start)."""
-        return max(int(np.searchsorted(self._times, t_s, side="right")) - 1, 0)
+        return max(int(np.searchsorted(self.tick_times_s, t_s, side="right")) - 1, 0)
 
     def q_at(self, t_s: float) -> np.ndarray:
         """(5,) the reached configuration at time ``t_s`` (the last tick at or before it)."""
@@ -228,7 +240,7 @@ class SimulatedRobot:
         k = 0
         e = self.errors
         if e.deflection_per_insertion is not None or e.deflection_azimuth_sd_deg > 0:
-            i = int(np.searchsorted(self._times, t_s, side="right")) - 1
+            i = int(np.searchsorted(self.tick_times_s, t_s, side="right")) - 1
             k = int(self._insertion[max(i, 0)])
         if self.tissue is not None:  # world.tissue: the shaft bends under in-tissue moves
             return self.tissue.needle_at(self, t_s, _needle(self, q, k))
@@ -342,6 +354,7 @@ class SimulatedScanner:
         self.delivered = 0
         self.dropped = 0
         self.rendered = 0
+        self._reported = (None, None)  # (the last plane acquired at, as reported)
 
     def _dropped(self, k: int) -> bool:
         if callable(self.drop):
@@ -421,7 +434,9 @@ class SimulatedScanner:
             self.clock.advance_to(delivered)
             self.delivered += 1
             plane = self._plane_at(acquired)
-            reported = rounded_plane(plane, self.reported_plane_decimals)
+            if self._reported[0] is not plane:  # the plane as reported, once per plane asked for
+                self._reported = (plane, rounded_plane(plane, self.reported_plane_decimals))
+            reported = self._reported[1]
             return SimFrame(
                 plane=reported,
                 acquired_plane=None if reported is plane else plane,
