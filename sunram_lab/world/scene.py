@@ -339,11 +339,14 @@ def _split(points_rbf):
 
 
 def _in_box(xyz, lo, hi) -> np.ndarray:
-    """Indices of points inside the axis-aligned box [lo, hi]."""
+    """Indices of points inside the axis-aligned box [lo, hi] (ascending): x first over all
+    points, then y and z over those left (a marker's box holds few of a frame's pixels)."""
     x, y, z = xyz
-    return np.flatnonzero(
-        (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]) & (z >= lo[2]) & (z <= hi[2])
-    )
+    idx = np.flatnonzero((x >= lo[0]) & (x <= hi[0]))
+    if len(idx):
+        yi, zi = y[idx], z[idx]
+        idx = idx[(yi >= lo[1]) & (yi <= hi[1]) & (zi >= lo[2]) & (zi <= hi[2])]
+    return idx
 
 
 def _level_xyz(xyz, centre, semi_axes) -> np.ndarray:
