@@ -25,6 +25,9 @@ and the tracks of earlier insertions show as dark lines and blobs like the needl
     needle's tip segment, today's sizes being those of a needle at right angles to B0. The void
     is never narrower than the needle itself (Ø 2.1 mm titanium gives no signal, thesis II-B).
     World field ``imaging.artefact_width_b0_dependent``.
+``pixel_blocks``
+    the pixel blocks about each piece of a shape's projection that its slab chords can reach
+    (the tracks here and the needle's void in ``world.realtime`` are evaluated only there).
 """
 
 from __future__ import annotations
@@ -206,7 +209,7 @@ def _cylinders_fraction(points, normal, polyline, radius, half, *, grid=None) ->
     ``grid`` (optional): ``(shape, rc, offset, spacing)`` when the points are a (h, w) block of
     pixel centres of the plane (row-major): ``rc`` (m, 2) the polyline's fractional pixels in
     that block, ``offset`` (m,) its distances from the plane, ``spacing`` (row, col) mm. Then,
-    as the needle's void (``world.realtime._void_fraction``), each segment is evaluated only on
+    as the needle's void (``world.realtime``'s), each segment is evaluated only on
     the pixels within radius + half (+ one pixel) of its projection, and not at all when it lies
     farther than radius + half (+ 0.5 mm) off the slab on one side: no other pixel's chord
     meets it, so the fractions are the same, value for value, as over every point.
@@ -215,13 +218,11 @@ def _cylinders_fraction(points, normal, polyline, radius, half, *, grid=None) ->
     r2 = radius * radius
     n_seg = len(polyline) - 1
     if grid is not None:
-        from .realtime import _grid_blocks
-
         shape, rc, offset, spacing = grid
         pts = np.asarray(points).reshape(*shape, 3)
         frac2 = frac.reshape(shape)
         reach_px = (radius + half) / np.asarray(spacing, float) + 1.0
-        blocks = _grid_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
+        blocks = pixel_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
                               np.maximum(rc[:-1], rc[1:]) + reach_px)  # fmt: skip
         clear = radius + half + 0.5
         off = np.asarray(offset, float)
@@ -271,6 +272,31 @@ def _rows_dot(a, v) -> np.ndarray:
     if len(a) == 1:
         return (np.concatenate([a, a]) @ v)[:1]
     return a @ v
+
+
+def pixel_blocks(shape, lo, hi) -> list:
+    """The (row, col) slices of a (h, w) block covering fractional pixels [lo, hi] (k, 2) each
+    (None: outside), each at least two pixels (numpy's matrix-vector product of one row rounds
+    otherwise than of several: two keep every value as it is over the whole block)."""
+    h, w = int(shape[0]), int(shape[1])
+    first = np.maximum(np.floor(lo).astype(int), 0).tolist()
+    last = np.minimum(np.ceil(hi).astype(int) + 1, [h, w]).tolist()
+    out = []
+    for (r0, c0), (r1, c1) in zip(first, last, strict=True):
+        if r1 <= r0 or c1 <= c0:
+            out.append(None)
+            continue
+        if (r1 - r0) * (c1 - c0) < 2:
+            if c1 < w:
+                c1 += 1
+            elif c0 > 0:
+                c0 -= 1
+            elif r1 < h:
+                r1 += 1
+            elif r0 > 0:
+                r0 -= 1
+        out.append((slice(r0, r1), slice(c0, c1)))
+    return out
 
 
 def _box(plane, rc, reach_mm):

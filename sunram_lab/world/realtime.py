@@ -35,6 +35,7 @@ import numpy as np
 from .. import frames
 from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
+from .artefacts import pixel_blocks
 from .scene import Scene, intensity_rbf, intensity_xyz
 
 __all__ = [
@@ -337,7 +338,7 @@ def _void_fraction(
         pts = np.asarray(points_pcs).reshape(*shape, 3)
         frac2 = frac.reshape(shape)
         reach_px = (r + half) / np.asarray(spacing, float) + 1.0
-        blocks = _grid_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
+        blocks = pixel_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
                               np.maximum(rc[:-1], rc[1:]) + reach_px)  # fmt: skip
         clear = r + half + 0.5
         off = np.asarray(offset, float)
@@ -384,7 +385,7 @@ def _void_fraction(
         sub, out, cut = points_pcs, frac, None
         if grid is not None:
             reach_b = (rb + half) / np.asarray(spacing, float) + 1.0
-            cut = _grid_blocks(shape, (bloom_rc - reach_b)[None], (bloom_rc + reach_b)[None])[0]
+            cut = pixel_blocks(shape, (bloom_rc - reach_b)[None], (bloom_rc + reach_b)[None])[0]
             sub = None if cut is None else pts[cut].reshape(-1, 3)
         if sub is not None:
             w = sub - artefact.bloom_centre_pcs(needle_pcs)
@@ -398,31 +399,6 @@ def _void_fraction(
             else:
                 frac2[cut] = np.maximum(frac2[cut], ov.reshape(frac2[cut].shape) / (2 * half))
     return np.minimum(frac, 1.0)
-
-
-def _grid_blocks(shape, lo, hi) -> list:
-    """The (row, col) slices of a (h, w) block covering fractional pixels [lo, hi] (k, 2) each
-    (None: outside), each at least two pixels (numpy's matrix-vector product of one row rounds
-    otherwise than of several: two keep every value as it is over the whole block)."""
-    h, w = int(shape[0]), int(shape[1])
-    first = np.maximum(np.floor(lo).astype(int), 0).tolist()
-    last = np.minimum(np.ceil(hi).astype(int) + 1, [h, w]).tolist()
-    out = []
-    for (r0, c0), (r1, c1) in zip(first, last, strict=True):
-        if r1 <= r0 or c1 <= c0:
-            out.append(None)
-            continue
-        if (r1 - r0) * (c1 - c0) < 2:
-            if c1 < w:
-                c1 += 1
-            elif c0 > 0:
-                c0 -= 1
-            elif r1 < h:
-                r1 += 1
-            elif r0 > 0:
-                r0 -= 1
-        out.append((slice(r0, r1), slice(c0, c1)))
-    return out
 
 
 def _project_truth(plane, pcs_from_rbf, needle, scene) -> FrameTruth:
