@@ -35,6 +35,7 @@ import numpy as np
 from .. import frames
 from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
+from .artefacts import pixel_blocks
 from .scene import Scene, intensity_rbf, intensity_xyz
 
 __all__ = [
@@ -73,6 +74,7 @@ class Needle:
         p = p.copy()
         p.setflags(write=False)
         object.__setattr__(self, "points_rbf_mm", p)
+        object.__setattr__(self, "_memo", {})  # sample() and tissue_entry_rbf, per needle
 
     @classmethod
     def straight(cls, tip_rbf_mm, direction_rbf, length_mm: float = 150.0) -> Needle:
@@ -93,26 +95,45 @@ class Needle:
         return d / np.linalg.norm(d)
 
     def sample(self, step_mm: float = 0.25) -> np.ndarray:
-        """(k, 3) points along the polyline every ``step_mm`` (hub to tip, tip included)."""
-        out = []
-        p = self.points_rbf_mm
-        for a, b in zip(p[:-1], p[1:], strict=True):
-            n = max(1, int(np.ceil(np.linalg.norm(b - a) / step_mm)))
-            out.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
-        out.append(p[-1:])
-        return np.concatenate(out)
+        """(k, 3) points along the polyline every ``step_mm`` (hub to tip, tip included),
+        read-only (kept per needle and step)."""
+        key = ("sample", float(step_mm))
+        if key not in self._memo:
+            self._memo[key] = _sample_polyline(self.points_rbf_mm, step_mm)
+        return self._memo[key]
+
+
+def _sample_polyline(p, step_mm) -> np.ndarray:
+    """Each segment a -> b of the polyline ``p`` (m, 3) cut into n = ⌈|b − a| / step⌉ (≥ 1)
+    points ``a + (k / n)·(b − a)``, k < n, then the last point: all segments at once, the values
+    those of ``np.linspace(0, 1, n, endpoint=False)`` (``k · (1 / n)``) segment by segment."""
+    seg = p[1:] - p[:-1]
+    n = np.array([max(1, int(np.ceil(np.linalg.norm(v) / step_mm))) for v in seg])
+    which = np.repeat(np.arange(len(seg)), n)
+    k = np.arange(len(which)) - np.repeat(np.cumsum(n) - n, n)
+    frac = k * (1.0 / n)[which] + 0.0
+    out = np.concatenate([p[:-1][which] + frac[:, None] * seg[which], p[-1:]])
+    out.setflags(write=False)
+    return out
 
 
 def tissue_entry_rbf(scene: Scene, needle: Needle, step_mm: float = 0.1) -> np.ndarray | None:
     """(3,) where the needle enters tissue (the last air -> tissue crossing before the tip),
     RBF mm; None when the tip is not in tissue."""
-    pts = needle.sample(step_mm)
+    key = ("entry", float(step_mm))
+    seen = needle._memo.get(key)  # (scene, entry) of the last call: the same scene, the same answer
+    if seen is None or seen[0] is not scene:
+        seen = needle._memo[key] = (scene, _tissue_entry(scene, needle.sample(step_mm)))
+    return None if seen[1] is None else seen[1].copy()
+
+
+def _tissue_entry(scene: Scene, pts) -> np.ndarray | None:
     inside = intensity_rbf(scene, pts) > 0
     if not inside[-1]:
         return None
     outside = np.flatnonzero(~inside)
     if len(outside) == 0:
-        return pts[0]
+        return pts[0].copy()
     i = outside[-1]
     return 0.5 * (pts[i] + pts[i + 1])
 
@@ -317,7 +338,7 @@ def _void_fraction(
         pts = np.asarray(points_pcs).reshape(*shape, 3)
         frac2 = frac.reshape(shape)
         reach_px = (r + half) / np.asarray(spacing, float) + 1.0
-        blocks = _grid_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
+        blocks = pixel_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
                               np.maximum(rc[:-1], rc[1:]) + reach_px)  # fmt: skip
         clear = r + half + 0.5
         off = np.asarray(offset, float)
@@ -364,7 +385,7 @@ def _void_fraction(
         sub, out, cut = points_pcs, frac, None
         if grid is not None:
             reach_b = (rb + half) / np.asarray(spacing, float) + 1.0
-            cut = _grid_blocks(shape, (bloom_rc - reach_b)[None], (bloom_rc + reach_b)[None])[0]
+            cut = pixel_blocks(shape, (bloom_rc - reach_b)[None], (bloom_rc + reach_b)[None])[0]
             sub = None if cut is None else pts[cut].reshape(-1, 3)
         if sub is not None:
             w = sub - artefact.bloom_centre_pcs(needle_pcs)
@@ -378,31 +399,6 @@ def _void_fraction(
             else:
                 frac2[cut] = np.maximum(frac2[cut], ov.reshape(frac2[cut].shape) / (2 * half))
     return np.minimum(frac, 1.0)
-
-
-def _grid_blocks(shape, lo, hi) -> list:
-    """The (row, col) slices of a (h, w) block covering fractional pixels [lo, hi] (k, 2) each
-    (None: outside), each at least two pixels (numpy's matrix-vector product of one row rounds
-    otherwise than of several: two keep every value as it is over the whole block)."""
-    h, w = int(shape[0]), int(shape[1])
-    first = np.maximum(np.floor(lo).astype(int), 0).tolist()
-    last = np.minimum(np.ceil(hi).astype(int) + 1, [h, w]).tolist()
-    out = []
-    for (r0, c0), (r1, c1) in zip(first, last, strict=True):
-        if r1 <= r0 or c1 <= c0:
-            out.append(None)
-            continue
-        if (r1 - r0) * (c1 - c0) < 2:
-            if c1 < w:
-                c1 += 1
-            elif c0 > 0:
-                c0 -= 1
-            elif r1 < h:
-                r1 += 1
-            elif r0 > 0:
-                r0 -= 1
-        out.append((slice(r0, r1), slice(c0, c1)))
-    return out
 
 
 def _project_truth(plane, pcs_from_rbf, needle, scene) -> FrameTruth:
