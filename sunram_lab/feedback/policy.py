@@ -176,6 +176,10 @@ class LoopPolicy:
     max_reimages : at the target depth, rounds of ``final_frames`` more frames of the still
         needle (alternately across and in the first slice) before the search is widened, when
         the tip is not verified.
+    reinsert_unverified : a tip measured in both slices whose bound stays over the tolerance
+        after the re-imaging, with no in-tissue correction left that moves a joint, is
+        re-inserted (while re-insertions are left) rather than held: the measured error holds
+        the bound up, and the re-aim undoes it. False: it holds.
     widen_offsets_mm : the widened search: the first slice shifted along its normal and the
         cross slice along its own by each of these, mm (a needle off both slices by more than
         half their 5 mm thickness); empty: no widened search.
@@ -214,6 +218,7 @@ class LoopPolicy:
     max_aim_angle_deg: float = 8.0
     verify_tolerance_mm: float = 1.5
     max_reimages: int = 2
+    reinsert_unverified: bool = True
     widen_offsets_mm: tuple = (-5.0, 5.0, -10.0, 10.0)
     plane_tolerance_mm: float = 0.5
     plane_tolerance_deg: float = 0.5
@@ -1063,6 +1068,8 @@ def decide(
     within ``reinsert_tolerance_mm`` across
     a correction left that moves a joint           "adjust" with it
     nothing left to correct                        "stop" when verified, else look further
+    that look ends in "hold" on a tip found in     "reinsert" (``reinsert_unverified``, while
+    both slices                                    re-insertions are left)
     ============================================  ==============================================
     """
     err = setup.target_tip - estimate[:3]
@@ -1098,6 +1105,11 @@ def decide(
         action = "adjust"
     else:
         action = settled
+    if (  # measured in both slices, re-imaged, nothing left to correct, and still not verified:
+        action == "hold"  # the error holds the bound up, and a re-insertion can undo it
+        and policy.reinsert_unverified and both and can_reinsert and not movable
+    ):  # fmt: skip
+        action = "reinsert"
     change = change if action == "adjust" else None
     return Decision(action, offset, change, miss, tip_error, verified, ev.bound_mm)
 

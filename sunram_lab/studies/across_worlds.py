@@ -60,6 +60,7 @@ ABLATIONS = {
     "no cross slice": {"cross_plane": False},
     "one frame at the target": {"final_frames": 1},
     "early re-insertion at 3 mm": {"early_reinsert_tolerance_mm": 3.0},
+    "unverified tip held, not re-inserted": {"reinsert_unverified": False},
 }
 
 

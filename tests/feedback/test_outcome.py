@@ -101,9 +101,13 @@ def test_found_in_both_slices_but_the_bound_short_corrects_nearer_rather_than_wi
     short = Evidence(4, 4, 1.6, reimages=POLICY.max_reimages)
     d = _decide(short, estimate=near, depth_mm=20.0)
     assert d.action == "adjust" and np.any(d.change) and not d.verified
-    # no correction left: it holds (a widened search finds nothing new for a needle it sees)
-    spent = _decide(short, estimate=near, depth_mm=20.0, adjustments=POLICY.max_final_adjustments)
-    assert spent.action == "hold"
+    # no correction left: a re-insertion while one is left (the error holds the bound up), then
+    # it holds (a widened search finds nothing new for a needle it sees)
+    kw = dict(estimate=near, depth_mm=20.0, adjustments=POLICY.max_final_adjustments)
+    assert _decide(short, **kw).action == "reinsert"
+    assert _decide(short, reinsertions=POLICY.max_reinsertions, **kw).action == "hold"
+    held = LoopPolicy(reinsert_unverified=False)
+    assert _decide(short, policy=held, **kw).action == "hold"
     # a slice that has not found the needle: the widened search, not a correction
     lost = Evidence(4, 0, 1.6, reimages=POLICY.max_reimages)
     assert _decide(lost, estimate=near, depth_mm=20.0).action == "widen"
