@@ -18,8 +18,10 @@ in the cross slice (at right angles to it: a slice measures the needle only in i
 95 % bound on the tip's distance from the target (``tip_bound_mm``, from the tracker's P) is
 under ``verify_tolerance_mm``. ``"unverified"``: it could not be measured well enough; the loop
 re-imaged (``max_reimages`` rounds of ``final_frames`` frames), widened its search (slices
-shifted by ``widen_offsets_mm``, ``look_plane``) and then held (decision ``"hold"``): it never
-stops "at the target" on a prediction. ``"aborted"``: a device fault (the session records it;
+shifted by ``widen_offsets_mm``, ``look_plane``) and then held (decision ``"hold"``; a tip
+found in both slices whose bound the error itself holds up is re-inserted first while
+re-insertions are left, ``reinsert_unverified``): it never stops "at the target" on a
+prediction. ``"aborted"``: a device fault (the session records it;
 the loop itself raises). The evidence of one pose is ``Evidence``; ``decide`` stops only on it.
 
 The scanner's reported plane (``frame_check``): within ``plane_tolerance_mm`` and
