@@ -180,8 +180,9 @@ class LoopPolicy:
         the tip is not verified.
     reinsert_unverified : a tip measured in both slices whose bound stays over the tolerance
         after the re-imaging, with no in-tissue correction left that moves a joint, is
-        re-inserted (while re-insertions are left) rather than held: the measured error holds
-        the bound up, and the re-aim undoes it. False: it holds.
+        re-inserted (while re-insertions are left) rather than held, when it is the measured
+        error that holds the bound up (the bound's spread from P alone is under the tolerance:
+        a re-aim can undo the error, not the spread). False: it holds.
     widen_offsets_mm : the widened search: the first slice shifted along its normal and the
         cross slice along its own by each of these, mm (a needle off both slices by more than
         half their 5 mm thickness); empty: no widened search.
@@ -1107,9 +1108,11 @@ def decide(
         action = "adjust"
     else:
         action = settled
+    spread = ev.bound_mm - tip_error  # the bound's part from P: what no re-aim takes away
     if (  # measured in both slices, re-imaged, nothing left to correct, and still not verified:
         action == "hold"  # the error holds the bound up, and a re-insertion can undo it
         and policy.reinsert_unverified and both and can_reinsert and not movable
+        and spread < policy.verify_tolerance_mm
     ):  # fmt: skip
         action = "reinsert"
     change = change if action == "adjust" else None

@@ -108,6 +108,9 @@ def test_found_in_both_slices_but_the_bound_short_corrects_nearer_rather_than_wi
     assert _decide(short, reinsertions=POLICY.max_reinsertions, **kw).action == "hold"
     held = LoopPolicy(reinsert_unverified=False)
     assert _decide(short, policy=held, **kw).action == "hold"
+    # a bound held up by its spread, not the error: no re-aim takes that away, it holds
+    wide = Evidence(4, 4, 0.55 + POLICY.verify_tolerance_mm + 0.1, reimages=POLICY.max_reimages)
+    assert _decide(wide, **kw).action == "hold"
     # a slice that has not found the needle: the widened search, not a correction
     lost = Evidence(4, 0, 1.6, reimages=POLICY.max_reimages)
     assert _decide(lost, estimate=near, depth_mm=20.0).action == "widen"
