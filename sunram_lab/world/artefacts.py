@@ -25,9 +25,10 @@ and the tracks of earlier insertions show as dark lines and blobs like the needl
     needle's tip segment, today's sizes being those of a needle at right angles to B0. The void
     is never narrower than the needle itself (Ø 2.1 mm titanium gives no signal, thesis II-B).
     World field ``imaging.artefact_width_b0_dependent``.
-``pixel_blocks``
-    the pixel blocks about each piece of a shape's projection that its slab chords can reach
-    (the tracks here and the needle's void in ``world.realtime`` are evaluated only there).
+``pixel_blocks``, ``segments_near``
+    the pixel blocks about each piece of a shape's projection that its slab chords can reach,
+    and the pieces that reach the slab at all (the tracks here and the needle's void in
+    ``world.realtime`` are evaluated only there).
 """
 
 from __future__ import annotations
@@ -47,6 +48,8 @@ __all__ = [
     "Air",
     "b0_sine",
     "b0_scaled",
+    "pixel_blocks",
+    "segments_near",
 ]
 
 #: the 14 G titanium needle's radius (thesis II-B: Ø 2.1 mm), mm: the narrowest void, and a
@@ -221,13 +224,7 @@ def _cylinders_fraction(points, normal, polyline, radius, half, *, grid=None) ->
         shape, rc, offset, spacing = grid
         pts = np.asarray(points).reshape(*shape, 3)
         frac2 = frac.reshape(shape)
-        reach_px = (radius + half) / np.asarray(spacing, float) + 1.0
-        blocks = pixel_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
-                              np.maximum(rc[:-1], rc[1:]) + reach_px)  # fmt: skip
-        clear = radius + half + 0.5
-        off = np.asarray(offset, float)
-        away = ((off[:-1] > clear) & (off[1:] > clear)) | ((off[:-1] < -clear) & (off[1:] < -clear))
-        todo = [i for i in range(n_seg) if blocks[i] is not None and not away[i]]
+        blocks, todo = segments_near(shape, rc, offset, spacing, radius + half)
     else:
         todo = range(n_seg)
     for i in todo:
@@ -297,6 +294,22 @@ def pixel_blocks(shape, lo, hi) -> list:
                 r0 -= 1
         out.append((slice(r0, r1), slice(c0, c1)))
     return out
+
+
+def segments_near(shape, rc, offset, spacing, reach_mm) -> tuple[list, list]:
+    """Which segments of a polyline can darken a pixel of a (h, w) plane, and where:
+    ``(blocks, todo)`` with ``blocks[i]`` the ``pixel_blocks`` slices within ``reach_mm`` (+ one
+    pixel) of segment i's projection (``rc`` (m, 2) the polyline's fractional pixels,
+    ``spacing`` (row, col) mm) and ``todo`` the segments that have a block and do not lie
+    farther than ``reach_mm`` (+ 0.5 mm) off the slab on one side (``offset`` (m,) the points'
+    distances from the plane, mm): no pixel's chord meets the others."""
+    reach_px = reach_mm / np.asarray(spacing, float) + 1.0
+    blocks = pixel_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
+                          np.maximum(rc[:-1], rc[1:]) + reach_px)  # fmt: skip
+    clear = reach_mm + 0.5
+    off = np.asarray(offset, float)
+    away = ((off[:-1] > clear) & (off[1:] > clear)) | ((off[:-1] < -clear) & (off[1:] < -clear))
+    return blocks, [i for i in range(len(rc) - 1) if blocks[i] is not None and not away[i]]
 
 
 def _box(plane, rc, reach_mm):

@@ -35,7 +35,7 @@ import numpy as np
 from .. import frames
 from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
-from .artefacts import pixel_blocks
+from .artefacts import pixel_blocks, segments_near
 from .scene import Scene, intensity_rbf, intensity_xyz
 
 __all__ = [
@@ -337,13 +337,7 @@ def _void_fraction(
         shape, rc, offset, spacing, bloom_rc = grid
         pts = np.asarray(points_pcs).reshape(*shape, 3)
         frac2 = frac.reshape(shape)
-        reach_px = (r + half) / np.asarray(spacing, float) + 1.0
-        blocks = pixel_blocks(shape, np.minimum(rc[:-1], rc[1:]) - reach_px,
-                              np.maximum(rc[:-1], rc[1:]) + reach_px)  # fmt: skip
-        clear = r + half + 0.5
-        off = np.asarray(offset, float)
-        away = ((off[:-1] > clear) & (off[1:] > clear)) | ((off[:-1] < -clear) & (off[1:] < -clear))
-        todo = [i for i in range(n_seg) if blocks[i] is not None and not away[i]]
+        blocks, todo = segments_near(shape, rc, offset, spacing, r + half)
     else:
         todo = range(n_seg)
     for i in todo:
