@@ -951,17 +951,24 @@ class NeedleFinder:
     def calibrate(self, frame, true_tip_pcs_mm, hint=None) -> ArtefactCalibration:
         """``calibrate_artefact`` on a frame with the true tip in PCS; kept as ``artefact``.
         ``frame`` may be a list of frames of the still needle (then ``hint`` one hint or a
-        list): their calibrations are combined (``combine_calibrations``)."""
+        list): their calibrations are combined (``combine_calibrations``), a frame the finder
+        cannot read (no needle, ambiguous) left out, not guessed. Raises ``FeedbackError`` (and
+        keeps the artefact it had) when no frame can be read."""
         many = isinstance(frame, (list, tuple))
         frames_ = list(frame) if many else [frame]
         hints = hint if (many and isinstance(hint, list)) else [hint] * len(frames_)
-        cals = []
+        cals, why = [], None
         for f, h in zip(frames_, hints, strict=True):
             plane: ScanPlane = f.plane
             rc, _ = plane.pixel_from_pcs(np.asarray(true_tip_pcs_mm, float))
-            cals.append(
-                calibrate_artefact(f.pixels, plane.pixel_spacing_mm, rc, h, settings=self.settings)
-            )
+            try:
+                cals.append(calibrate_artefact(
+                    f.pixels, plane.pixel_spacing_mm, rc, h, settings=self.settings
+                ))  # fmt: skip
+            except FeedbackError as exc:
+                why = exc
+        if not cals:
+            raise why
         self.artefact = cals[0] if len(cals) == 1 else combine_calibrations(cals)
         return self.artefact
 

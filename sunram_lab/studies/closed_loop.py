@@ -51,7 +51,7 @@ from .. import frames
 from ..errors import FeedbackError
 from ..feedback.needle import classical_segmenter
 from ..feedback.lesion import LesionSpec
-from ..feedback.needle_finder import NeedleFinder, combine_calibrations
+from ..feedback.needle_finder import NeedleFinder
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy
 from ..feedback.scanplane import SliceSettings, plane_through_needle
 from ..procedure.evaluate import evaluation_line, path_error_mm, tip_error_mm
@@ -428,14 +428,11 @@ def calibrate_finder(finder: NeedleFinder, prep: dict):
         render_frame(phantom, plane, t_live, needle, rng, rt, with_truth=False)
         for _ in range(ARTEFACT_FRAMES)
     ]
-    cals = []
-    for shot in shots:  # a frame the finder cannot read (ambiguous) is left out, not guessed
-        try:
-            cals.append(finder.calibrate(shot, tip_pcs, hint))
-        except FeedbackError:
-            continue
-    finder.artefact = combine_calibrations(cals) if cals else None
-    return finder.artefact
+    try:  # a frame the finder cannot read is left out (``NeedleFinder.calibrate``)
+        return finder.calibrate(shots, tip_pcs, hint)
+    except FeedbackError:  # none could be read: the finder stays uncalibrated
+        finder.artefact = None
+        return None
 
 
 def _task(args):

@@ -236,6 +236,15 @@ def test_a_bloom_shifted_2_mm_along_does_not_shift_the_calibrated_tip():
     ]
     got = finder.calibrate(more, tip_pcs, hint=(cf.truth.tip_px, cf.truth.entry_px))
     assert got.tip_source == "bloom" and got.along_mm == pytest.approx(2.0, abs=0.3)
+    # a frame it cannot read (the needle invisible in it) is left out, not guessed; none: it
+    # raises and keeps the calibration it had
+    blank = _twin_frame(np.array([0.0, 100.0, 40.0]), [0.0, 1.0, 0.0], rng,
+                        NeedleArtefact(contrast=0.0))  # fmt: skip
+    h = (cf.truth.tip_px, cf.truth.entry_px)
+    assert finder.calibrate([blank, *more], tip_pcs, hint=h) == got
+    with pytest.raises(FeedbackError, match="calibration frame"):
+        finder.calibrate([blank, blank], tip_pcs, hint=h)
+    assert finder.artefact == got
 
 
 def test_a_bloom_beside_the_needle_does_not_move_the_tip_across():
