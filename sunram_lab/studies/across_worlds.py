@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from ..report import Comparison
-from .closed_loop import ProcedureSettings, run_procedures, summary
+from .closed_loop import ProcedureSettings, run_procedures, run_variants, summary
 
 __all__ = [
     "REPORT_SEED",
@@ -195,12 +195,12 @@ def run_ablation(
     """The closed loop with each variant's ``LoopPolicy`` fields, on the first
     ``ablation_procedures`` reported seeds of ``world``: rows with a ``variant`` column."""
     seeds = range(settings.first_seed, settings.first_seed + settings.ablation_procedures)
-    tables = []
-    for name, change in variants.items():
-        policy = dataclasses.replace(settings.procedure.policy, **change)
-        ps = dataclasses.replace(settings.procedure, world=world, policy=policy)
-        tables.append(run_procedures(seeds, "closed", ps, executor=executor).assign(variant=name))
-    return pd.concat(tables, ignore_index=True)
+    base = dataclasses.replace(settings.procedure, world=world)
+    ablated = {
+        name: dataclasses.replace(base, policy=dataclasses.replace(base.policy, **change))
+        for name, change in variants.items()
+    }  # one preparation a seed, shared by the variants (run_variants)
+    return run_variants(seeds, ablated, "closed", executor=executor)
 
 
 def ablation_table(table: pd.DataFrame) -> pd.DataFrame:

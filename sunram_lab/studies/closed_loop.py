@@ -74,6 +74,7 @@ __all__ = [
     "run_procedure",
     "run_seed",
     "run_procedures",
+    "run_variants",
     "summary",
     "paired_table",
     "share_below",
@@ -438,6 +439,57 @@ def calibrate_finder(finder: NeedleFinder, prep: dict):
 def _task(args):
     seed, loops, settings = args
     return run_seed(seed, loops, settings)
+
+
+def _same_preparation(a: ProcedureSettings, b: ProcedureSettings) -> bool:
+    """Whether ``a`` and ``b`` prepare a seed alike: they differ at most in the loop's policy,
+    which ``_prepare`` does not read."""
+    return dataclasses.replace(a, policy=b.policy) == b
+
+
+def _variants_task(args):
+    seed, variants = args
+    prep = _prepare(seed, variants[0][1])
+    rows = []
+    for loop, settings in variants:
+        rows.append(_execute({**prep, "settings": settings}, loop))
+    return rows
+
+
+def run_variants(
+    seeds,
+    variants: dict,
+    loop: str = "closed",
+    *,
+    executor=None,
+) -> pd.DataFrame:
+    """``run_procedures`` of every seed for each of ``variants`` (name -> ``ProcedureSettings``
+    that differ only in their ``policy``), each seed's scan, calibration, plan and feed-forward
+    run made once and shared by the variants (they do not depend on the policy). The rows are
+    those ``run_procedures(seeds, loop, settings)`` gives variant by variant, in that order,
+    with a ``variant`` column."""
+    from .sweep import LocalExecutor
+
+    names = list(variants)
+    if not names:
+        raise ValueError("variants: expected at least one name -> ProcedureSettings")
+    if loop not in LOOPS:
+        raise ValueError(f"loop: expected one of {LOOPS}, got {loop!r}")
+    first = variants[names[0]]
+    apart = [n for n in names[1:] if not _same_preparation(variants[n], first)]
+    if apart:
+        raise ValueError(
+            f"variants {apart} differ from {names[0]!r} in more than the policy, so they do not "
+            "share a preparation: run them with run_procedures"
+        )
+    executor = LocalExecutor(workers=1) if executor is None else executor
+    jobs = tuple((loop, variants[n]) for n in names)
+    per_seed = executor.map(_variants_task, [(int(s), jobs) for s in seeds])
+    tables = [
+        pd.DataFrame([rows[i] for rows in per_seed]).assign(variant=name)
+        for i, name in enumerate(names)
+    ]
+    return pd.concat(tables, ignore_index=True)
 
 
 def run_procedures(

@@ -115,3 +115,28 @@ def test_a_world_field_changes_the_procedure():
     assert a["lesion"] == b["lesion"]
     assert abs(a["final_tip_error_mm"] - b["final_tip_error_mm"]) > 1.0
     assert b["drawn"]["robot"]["j4_sag_steps"] == 8.0
+
+
+def test_variants_share_the_preparation_and_give_run_procedures_rows():
+    import dataclasses
+
+    from sunram_lab.studies.closed_loop import run_variants
+
+    base = ProcedureSettings(preset="ideal", drop_rate=0.0)
+    held = dataclasses.replace(base, policy=dataclasses.replace(base.policy, final_frames=1))
+    t = run_variants([2], {"as built": base, "one frame": held})
+    assert t["variant"].tolist() == ["as built", "one frame"]
+    for name, settings in (("as built", base), ("one frame", held)):
+        alone = run_procedure(2, "closed", settings)
+        row = t[t["variant"] == name].iloc[0]
+        for key in ("final_tip_error_mm", "seconds", "outcome", "estimate_bound_mm", "lesion"):
+            assert row[key] == alone[key], (name, key)
+
+
+def test_variants_that_prepare_differently_are_refused():
+    from sunram_lab.studies.closed_loop import run_variants
+
+    with pytest.raises(ValueError, match="more than the policy"):
+        run_variants([2], {"a": ProcedureSettings(), "b": ProcedureSettings(preset="ideal")})
+    with pytest.raises(ValueError, match="at least one"):
+        run_variants([2], {})
