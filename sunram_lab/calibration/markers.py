@@ -36,7 +36,6 @@ import dataclasses
 import numpy as np
 import scipy.fft
 import scipy.ndimage as ndi
-import scipy.optimize
 import scipy.special
 
 from ..directions import fibonacci_directions
@@ -511,7 +510,7 @@ def _step_edges(image, spacing, centre_mm, radius_mm, settings, directions, neig
 def fit_sphere(points, centre0, radius0, f_scale_mm, radius_slack_mm: float = 1.5, weights=None):
     """Robust sphere (centre (3,), radius) through edge ``points`` (n, 3), mm (step 5).
 
-    ``scipy.optimize.least_squares`` with the Cauchy loss (scale ``f_scale_mm``), so edge
+    A least-squares fit with the Cauchy loss (scale ``f_scale_mm``; ``_fit_robust``), so edge
     points off the sphere (a bubble's rim, a fill line) weigh little; the radius is bounded to
     ``radius0 ± radius_slack_mm`` (the marker's size is known). ``weights`` (n,) scale each
     point's squared residual (default: all 1).
@@ -531,16 +530,7 @@ def fit_sphere(points, centre0, radius0, f_scale_mm, radius_slack_mm: float = 1.
     lo = np.r_[np.full(3, -np.inf), radius0 - radius_slack_mm]
     hi = np.r_[np.full(3, np.inf), radius0 + radius_slack_mm]
     x0 = np.r_[c0, np.clip(radius0, lo[3], hi[3])]
-    fit = scipy.optimize.least_squares(
-        residual,
-        x0,
-        jac=jacobian,
-        loss="cauchy",
-        f_scale=f_scale_mm,
-        bounds=(lo, hi),
-        xtol=1e-8,
-        ftol=1e-10,
-    )
+    fit = _fit_robust(residual, jacobian, x0, lo, hi, f_scale_mm, "cauchy", None, 1e-10, 1e-8)
     return fit.x[:3], float(fit.x[3])
 
 
@@ -638,6 +628,82 @@ class _MarkerModel:
         return jac
 
 
+@dataclasses.dataclass
+class _Fit:
+    x: np.ndarray
+    cost: float
+    nfev: int
+    status: int  # 1: converged, 0: out of evaluations
+
+
+def _robust_cost(r, f_scale, loss):
+    """scipy's robust cost ``½ Σ f² ρ((r/f)²)`` and the reweighting ``ρ'`` per residual."""
+    z = (r / f_scale) ** 2
+    if loss == "soft_l1":  # ρ(z) = 2(√(1 + z) − 1)
+        root = np.sqrt(1.0 + z)
+        return float(f_scale**2 * np.sum(root - 1.0)), 1.0 / root
+    # cauchy: ρ(z) = ln(1 + z)
+    return float(0.5 * f_scale**2 * np.sum(np.log1p(z))), 1.0 / (1.0 + z)
+
+
+def _fit_robust(
+    residual, jacobian, q0, lo=None, hi=None, f_scale=1.0, loss="soft_l1", max_nfev=None,
+    ftol=_MODEL_TOL, xtol=_MODEL_TOL,
+):  # fmt: skip
+    """Minimise scipy's robust cost ``½ Σ f² ρ((r/f)²)`` (``loss`` "soft_l1" or "cauchy",
+    ``least_squares``' ``cost``) of the residuals ``r(q)`` within the box ``lo ≤ q ≤ hi``:
+    Levenberg-Marquardt on the reweighted normal equations (IRLS, weights ``ρ'``), damped in
+    proportion to their diagonal (Marquardt's: the step does not depend on each parameter's
+    units, as scipy's ``x_scale="jac"``), each step clipped to the box. The fits here have a
+    few hundred residuals and 4-14 parameters, so a step is a small solve and scipy's ``trf``
+    spends most of its time in its own per-step work; this reaches the same optimum
+    (``tests/calibration/test_model_fit_speed.py``) in a fraction of the time
+    (``benchmarks/bench_calibration.py``). ``max_nfev`` bounds the residual evaluations
+    (``None``: 100 per parameter); it stops when a step moves no parameter by more than
+    ``xtol`` (relative) or lowers the cost by less than ``ftol`` (relative), or when no
+    damping finds a lower cost (a minimum)."""
+    q = np.asarray(q0, dtype=float).copy()
+    lo = np.full(len(q), -np.inf) if lo is None else np.asarray(lo, dtype=float)
+    hi = np.full(len(q), np.inf) if hi is None else np.asarray(hi, dtype=float)
+    q = np.clip(q, lo, hi)
+    max_nfev = 100 * len(q) if max_nfev is None else int(max_nfev)
+    r = residual(q)
+    cost, w = _robust_cost(r, f_scale, loss)
+    nfev, lam, status = 1, 1e-3, 0
+    while nfev < max_nfev:
+        jac = jacobian(q)
+        wj = jac * w[:, None]
+        a = wj.T @ jac
+        g = wj.T @ r
+        d = np.maximum(np.diag(a), 1e-12)
+        accepted = False
+        while nfev < max_nfev and lam <= 1e10:
+            try:
+                step = np.linalg.solve(a + lam * np.diag(d), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            qn = np.clip(q + step, lo, hi)
+            rn = residual(qn)
+            nfev += 1
+            cost_n, w_n = _robust_cost(rn, f_scale, loss)
+            if cost_n < cost:
+                accepted = True
+                break
+            lam *= 4.0
+        if not accepted:
+            status = 1 if lam > 1e10 else 0  # no damping lowers the cost: a minimum
+            break
+        small_step = np.all(np.abs(qn - q) <= xtol * (xtol + np.abs(q)))
+        small_drop = cost - cost_n <= ftol * cost
+        q, r, cost, w = qn, rn, cost_n, w_n
+        lam = max(lam / 3.0, 1e-12)
+        if small_step or small_drop:
+            status = 1
+            break
+    return _Fit(q, cost, nfev, status)
+
+
 def fit_marker_model(
     voxels,
     spacing_mm,
@@ -659,9 +725,10 @@ def fit_marker_model(
     a flat fluid surface, ``F = 1 − (1 − k) Φ((n·(x − c) − h)/σ)`` (a meniscus, air above:
     ``k ≈ 0``; a dark cap: ``k ≈ 0.25``); a bubble, ``F = 1 − (1 − k) Φ((ρ − |x − p|)/σ)``.
     The cut models start on the dim side of the first fit's gradient (a meniscus or a cap
-    first shows as a gradient). Each is fitted by ``scipy.optimize.least_squares`` with the
-    soft-L1 loss (scale 10 % of the contrast), an analytic Jacobian and at most ``max_nfev``
-    evaluations (``None``: scipy's default, 100 per parameter); the one with the least cost
+    first shows as a gradient). Each is fitted with scipy's soft-L1 loss (scale 10 % of the
+    contrast; ``_fit_robust``, which reaches ``least_squares``' optimum faster), an analytic
+    Jacobian and at most ``max_nfev`` evaluations (``None``: 100 per parameter); the one with
+    the least cost
     gives ``c``. Since the radius is fixed, a missing part of the fill cannot shrink the
     sphere; since the surface is modelled, its blurred corner with the wall does not pull
     the centre.
@@ -694,18 +761,8 @@ def fit_marker_model(
 
     def solve(kind, q0, lo_b=None, hi_b=None):
         model = _MarkerModel(xs, ys, big_r, kind)
-        return scipy.optimize.least_squares(
-            model.residual,
-            q0,
-            jac=model.jacobian,
-            loss="soft_l1",
-            f_scale=scale,
-            x_scale="jac",
-            bounds=(-np.inf, np.inf) if lo_b is None else (lo_b, hi_b),
-            ftol=_MODEL_TOL,
-            xtol=_MODEL_TOL,
-            max_nfev=max_nfev,
-        )
+        return _fit_robust(model.residual, model.jacobian, q0, lo_b, hi_b, scale, "soft_l1",
+                           max_nfev)  # fmt: skip
 
     first = solve("plain", np.r_[c0, b0, a0, 0.0, 0.0, 0.0, sigma0])
     p = first.x

@@ -79,3 +79,29 @@ def test_a_candidate_found_again_is_not_refined_again():
     # without a cache (or another peak) it is refined
     plain = mk.refine_detection(vol, detection, [0])
     np.testing.assert_allclose(plain.candidates[0].centre_dcs_mm, first.candidates[0].centre_dcs_mm)
+
+
+@pytest.mark.parametrize("kind", ["solid", "cap", "bubble"])
+def test_our_robust_solver_reaches_scipys_soft_l1_optimum(kind):
+    """``_fit_robust`` (LM on the reweighted normal equations) against
+    ``scipy.optimize.least_squares(loss="soft_l1")`` on the same model, both to convergence:
+    the same cost to 1e-6 and the same centre to 0.01 mm."""
+    import scipy.optimize
+
+    vol, centre, start = _marker(kind, 4)
+    x = (np.indices(vol.voxels.shape).reshape(3, -1).T) * vol.spacing_mm
+    d0 = np.linalg.norm(x - start, axis=1) - 5.0
+    sel = np.abs(d0) <= 2.5
+    model = mk._MarkerModel(x[sel], vol.voxels.ravel()[sel].astype(float), 5.0, "plain")
+    q0 = np.r_[start, 0.0, 1.0, 0.0, 0.0, 0.0, 0.4]
+    ours = mk._fit_robust(model.residual, model.jacobian, q0, f_scale=0.1)
+    ref = scipy.optimize.least_squares(
+        model.residual, q0, jac=model.jacobian, loss="soft_l1", f_scale=0.1, x_scale="jac",
+        ftol=1e-12, xtol=1e-12,
+    )  # fmt: skip
+    assert ours.status == 1
+    assert ours.cost == pytest.approx(ref.cost, rel=1e-6)
+    assert np.linalg.norm(ours.x[:3] - ref.x[:3]) < 0.01
+    lo = np.r_[np.full(8, -np.inf), 2.0]  # a bound that binds: the blur at least 2 mm
+    held = mk._fit_robust(model.residual, model.jacobian, q0, lo, np.full(9, np.inf), 0.1)
+    assert held.x[8] == 2.0 and held.cost > ours.cost
