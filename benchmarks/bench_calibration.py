@@ -15,6 +15,12 @@ Measured on the loaded 2-core machine, CPU s per ``calibrate`` (mean / worst per
 -> after the analytic Jacobian, the evaluation bound and the refit cache): Table IV trials
 2.02 / 2.61 -> 0.63 / 0.86, stress 2.93 / 7.78 -> 0.64 / 1.14, uneven 2.25 / 6.99 -> 0.65 /
 0.94; localisation error unchanged (uneven 0.095 / 0.225 mm, Table IV 0.026 / 0.077 mm).
+
+Then the model and edge fits by ``markers._fit_robust`` instead of ``least_squares``' trf
+(2026-12-17, quiet machine, best of 2, CPU s): trial_01 0.61 -> 0.51, uneven_04 0.70 -> 0.52,
+oblique 1.09 -> 0.46, marker_hidden 0.91 -> 0.66, dim_markers 0.88 -> 0.65, snr8_bubble 1.06
+-> 0.41, everything 0.80 -> 0.62; localisation error the same to the third decimal (Table IV
+0.026 / 0.072 mm, uneven 0.094 / 0.225 mm, stress 22/22, every case within 0.02 mm of before).
 """
 
 from __future__ import annotations
