@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from ..report import Comparison
+from ..world.spec import World
 from .closed_loop import ProcedureSettings, run_procedures, run_variants, summary
 
 __all__ = [
@@ -36,6 +37,10 @@ __all__ = [
     "shortfalls",
     "run_ablation",
     "ablation_table",
+    "FIELD_GROUPS",
+    "world_without",
+    "run_attribution",
+    "attribution_table",
     "world_comparisons",
 ]
 
@@ -221,6 +226,79 @@ def ablation_table(table: pd.DataFrame) -> pd.DataFrame:
             }
         )
     return pd.DataFrame(rows).set_index("variant")
+
+
+#: the world's fields in groups, for ``run_attribution``: each group set back to the reference
+#: world's values at a time (which field breaks a target, and by how much)
+FIELD_GROUPS = {
+    "robot errors": (
+        "robot.j3_shortfall_steps", "robot.j3_shortfall_per_move", "robot.j4_sag_steps",
+        "robot.j4_sag_per_move", "robot.zero_offset_steps_sd", "robot.missed_step_rate",
+        "robot.deflection_mm_at_50mm", "robot.deflection_azimuth_sd_deg",
+    ),
+    "tip response in tissue": ("tissue.tip_response_in_tissue",),
+    "lesion pushed": ("tissue.target_push_mm_per_10mm", "tissue.target_lateral_shift_mm"),
+    "tracks": ("tissue.track_after_retraction",),
+    "needle artefact": (
+        "imaging.needle_contrast", "imaging.bloom_radius_mm", "imaging.bloom_offset_along_mm",
+        "imaging.bloom_offset_across_mm", "imaging.artefact_width_b0_dependent",
+    ),
+    "bubbles": ("imaging.bubbles_per_frame",),
+    "noise, drops, rounding": (
+        "imaging.snr", "imaging.drop_rate", "imaging.latency_s", "imaging.reported_plane_decimals",
+    ),
+    "table shift, pick": ("calibration.table_shift_mm", "calibration.target_pick_sd_mm"),
+}  # fmt: skip
+
+
+def world_without(world, keys, reference="thesis") -> World:
+    """``world`` with the fields ``keys`` (``"section.key"``) at ``reference``'s values."""
+    w, ref = World.named(world), World.named(reference).to_dict()
+    changes = {}
+    for key in keys:
+        section, _, name = key.partition(".")
+        changes[key] = ref[section][name]
+    return w.replace(**changes)
+
+
+def run_attribution(
+    settings: AcrossWorldsSettings = AcrossWorldsSettings(),  # noqa: B008 (frozen)
+    world="lab",
+    reference="thesis",
+    groups: dict = FIELD_GROUPS,  # noqa: B006 (read only)
+    procedures: int = 20,
+    executor=None,
+) -> pd.DataFrame:
+    """Which of ``world``'s fields keep the closed loop from its targets: the closed loop in
+    ``world`` with one of ``groups`` at a time set back to ``reference``'s values
+    (``world_without``), on the first ``procedures`` reported seeds. Rows of
+    ``run_procedures`` with a ``group`` column (the group set back)."""
+    seeds = range(settings.first_seed, settings.first_seed + procedures)
+    tables = []
+    for name, keys in groups.items():
+        ps = dataclasses.replace(settings.procedure, world=world_without(world, keys, reference))
+        tables.append(run_procedures(seeds, "closed", ps, executor=executor).assign(group=name))
+    return pd.concat(tables, ignore_index=True)
+
+
+def attribution_table(table: pd.DataFrame, full: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Per group set back (``run_attribution``): the closed loop's median, p95, verified share
+    and false verifications; with ``full`` (the closed rows of the world as it is, the same
+    seeds) a first row ``"none (the world as is)"`` and each median's change against it."""
+    parts = [("none (the world as is)", full)] if full is not None else []
+    parts += list(table.groupby("group", sort=False))
+    rows = []
+    for name, t in parts:
+        s = summary(t)
+        rows.append({
+            "set back to the reference": name, "procedures": len(t), "median_mm": s["median_mm"],
+            "p95_mm": s["p95_mm"], "verified_share": s["verified_share"],
+            "false_verified": s["false_verified"],
+        })  # fmt: skip
+    out = pd.DataFrame(rows).set_index("set back to the reference")
+    if full is not None:
+        out["median_change_mm"] = out["median_mm"] - out["median_mm"].iloc[0]
+    return out
 
 
 def world_comparisons(worlds: pd.DataFrame) -> list:

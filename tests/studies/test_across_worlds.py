@@ -90,3 +90,34 @@ def test_shortfalls_say_met_missed_or_reported():
     assert "thesis: median_mm = 0.3 against 0.6: met" in lines
     assert "lab: median_mm = 3 against 1: MISSED" in lines
     assert "harsh: median_mm = 8 (reported; no target)" in lines
+
+
+def test_the_field_groups_cover_every_world_field_once():
+    import dataclasses
+
+    from sunram_lab.studies.across_worlds import FIELD_GROUPS, world_without
+    from sunram_lab.world import spec
+
+    every = sorted(
+        f"{s}.{f.name}" for s, cls in spec._SECTIONS.items() for f in dataclasses.fields(cls)
+    )
+    grouped = sorted(k for keys in FIELD_GROUPS.values() for k in keys)
+    assert grouped == every  # a new field must join a group
+    w = world_without("lab", FIELD_GROUPS["tracks"]).to_dict()
+    assert w["tissue"]["track_after_retraction"] is False
+    assert w["tissue"]["tip_response_in_tissue"] == [0.5, 0.9]  # the rest stays the lab's
+
+
+def test_attribution_rows_and_table():
+    from sunram_lab.studies.across_worlds import attribution_table, run_attribution
+
+    groups = {"tracks": ("tissue.track_after_retraction",)}
+    t = run_attribution(AcrossWorldsSettings(), "lab", groups=groups, procedures=1)
+    assert t["group"].tolist() == ["tracks"] and t["drawn"][0]["tissue"]["track_after_retraction"] is False
+    full = rows("lab", "closed", [5.0], [False]).assign(seed=t["seed"])
+    table = attribution_table(t, full)
+    assert list(table.index) == ["none (the world as is)", "tracks"]
+    assert table["median_change_mm"].iloc[0] == 0.0
+    assert table.loc["tracks", "median_change_mm"] == pytest.approx(
+        t["final_tip_error_mm"].iloc[0] - 5.0
+    )
