@@ -281,6 +281,9 @@ def run_attribution(
     return pd.concat(tables, ignore_index=True)
 
 
+GROUP_COLUMN = "group at the reference's values"
+
+
 def attribution_table(table: pd.DataFrame, full: pd.DataFrame | None = None) -> pd.DataFrame:
     """Per group set back (``run_attribution``): the closed loop's median, p95, verified share
     and false verifications; with ``full`` (the closed rows of the world as it is, the same
@@ -291,11 +294,11 @@ def attribution_table(table: pd.DataFrame, full: pd.DataFrame | None = None) -> 
     for name, t in parts:
         s = summary(t)
         rows.append({
-            "set back to the reference": name, "procedures": len(t), "median_mm": s["median_mm"],
+            GROUP_COLUMN: name, "procedures": len(t), "median_mm": s["median_mm"],
             "p95_mm": s["p95_mm"], "verified_share": s["verified_share"],
             "false_verified": s["false_verified"],
         })  # fmt: skip
-    out = pd.DataFrame(rows).set_index("set back to the reference")
+    out = pd.DataFrame(rows).set_index(GROUP_COLUMN)
     if full is not None:
         out["median_change_mm"] = out["median_mm"] - out["median_mm"].iloc[0]
     return out

@@ -113,7 +113,8 @@ def test_attribution_rows_and_table():
 
     groups = {"tracks": ("tissue.track_after_retraction",)}
     t = run_attribution(AcrossWorldsSettings(), "lab", groups=groups, procedures=1)
-    assert t["group"].tolist() == ["tracks"] and t["drawn"][0]["tissue"]["track_after_retraction"] is False
+    assert t["group"].tolist() == ["tracks"]
+    assert t["drawn"][0]["tissue"]["track_after_retraction"] is False
     full = rows("lab", "closed", [5.0], [False]).assign(seed=t["seed"])
     table = attribution_table(t, full)
     assert list(table.index) == ["none (the world as is)", "tracks"]
