@@ -130,6 +130,13 @@ class FinderSettings:
     min_motion_mm : the hint moved at least this much: the needle is expected to move.
     min_new_mm : a moving candidate has at least this much of new void along it, mm.
     history_planes : planes remembered.
+    line_window_mm : with a hint, a line is also dark where the darkness's median over this
+        length along it passes the threshold lowered by the noise the median removes (a thin,
+        faint void that no pixel shows above the noise: a needle near B0's direction at low
+        SNR); None: only pixels above the threshold count. 5 mm: on lab tuning seeds
+        4000-4019 the closed loop's median 5.3 -> 3.0 mm, on 4040-4079 6.8 -> 4.9 mm (p95 25 ->
+        12 mm), thesis seeds 4000-4015 16 of 16 verified as before (a mean over 3 or 10 mm did
+        worse; the mean also joined a row of bubbles into a line, the median does not).
     """
 
     segmenter: SegmenterSettings = SegmenterSettings()
@@ -161,6 +168,7 @@ class FinderSettings:
     min_motion_mm: float = 3.0
     min_new_mm: float = 2.0
     history_planes: int = 8
+    line_window_mm: float | None = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -362,7 +370,6 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
         mask, (pts[..., 1] / sp[1]).astype(np.float32), (pts[..., 0] / sp[0]).astype(np.float32),
         cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
     ) > 0.5  # (ny, nx)
-    _ = thr
     angles = np.radians(np.arange(-st.hint_angle_deg, st.hint_angle_deg + 1e-9, 2.0))
     offs = y[(y >= -st.hint_across_mm - 3.0) & (y <= st.hint_across_mm + 3.0)]
     yy = offs[None, :, None] + np.tan(angles)[:, None, None] * x[None, None, :]
@@ -370,6 +377,20 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     inside = (iy >= 0) & (iy < len(y))
     cols = np.arange(len(x))[None, None, :]
     lines = np.where(inside, rot[np.clip(iy, 0, len(y) - 1), cols], False)
+    if st.line_window_mm:
+        # the darkness's median along each line: noise falls with the independent samples in
+        # the window (one per pixel or smoothing length, σ·1.2533/√n), a line's darkness not
+        rotd = cv2.remap(
+            prep.darkness.astype(np.float32), (pts[..., 1] / sp[1]).astype(np.float32),
+            (pts[..., 0] / sp[0]).astype(np.float32), cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+        )  # fmt: skip
+        vals = np.where(inside, rotd[np.clip(iy, 0, len(y) - 1), cols], 0.0)
+        w = max(1, int(round(st.line_window_mm / g)))
+        # the median, not the mean: a row of bubbles with tissue between them is no line
+        med = ndimage.median_filter(vals, size=(1, 1, w), mode="constant")
+        n_eff = max(1.0, st.line_window_mm / (float(sp.max()) + seg.smooth_sigma_mm))
+        lines |= inside & (med > max(1.2533 * thr / np.sqrt(n_eff), seg.min_darkness))
     # bridge one-sample gaps
     lines[..., 1:-1] |= lines[..., :-2] & lines[..., 2:]
     ar = np.arange(len(x))
