@@ -1,5 +1,15 @@
 """Closed-loop timing: one loop iteration's compute (target < 10 ms) and one whole simulated
-procedure (target < 2 s on one core). Prints the ratios to the targets."""
+procedure (target < 2 s on one core); then the loop as issue 19 evaluates it (the needle
+finder with its artefact calibration, the lesion followed, a lesion drawn per procedure) per
+world: the preparation's and the closed loop's CPU seconds per procedure against issue 19's
+0.5 s, and the finder's time per 256² frame. Prints the ratios to the targets.
+
+Measured 2026-12-17 (2-core machine, CPU s per procedure, preparation + closed loop, medians
+of seeds 4000-4002): before the robust calibration fit and the finder's line median, thesis
+1.63 + 1.69, lab 1.27 + 3.47, harsh 1.20 + 0.77 (seeds 4000-4003); after, thesis 1.32 + 1.58,
+lab 1.04 + 2.86, harsh 1.10 + 2.16; the finder 16-28 ms per 256² frame. Issue 19's 0.5 s is
+not met (ratio 6-8): the loop renders and segments ~80 frames of 256² at ~15 + ~20 ms each;
+the iteration's compute (segmentation, filter, aim) is 6-9 ms against its 10 ms."""
 
 from __future__ import annotations
 
@@ -57,7 +67,51 @@ def procedure_s(n: int = 3) -> tuple[float, float]:
     return float(np.median(wall)), float(np.median(cpu))
 
 
+def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> tuple[float, float, float]:
+    """CPU s per procedure of the loop as evaluated (``AcrossWorldsSettings().procedure``) in
+    ``world``: (preparation, closed loop, the finder's ms per frame), medians over ``seeds``."""
+    import dataclasses
+
+    from sunram_lab.feedback import needle_finder
+    from sunram_lab.studies import closed_loop
+    from sunram_lab.studies.across_worlds import AcrossWorldsSettings
+
+    ps = dataclasses.replace(AcrossWorldsSettings().procedure, world=world)
+    spent = []
+
+    class Timed(needle_finder.NeedleFinder):
+        def find(self, frame, hint=None):
+            frame.pixels  # rendered outside the finder's time  # noqa: B018
+            c0 = time.process_time()
+            out = super().find(frame, hint)
+            spent.append(time.process_time() - c0)
+            return out
+
+    closed_loop.NeedleFinder, before = Timed, closed_loop.NeedleFinder
+    prep_s, loop_s = [], []
+    try:
+        for seed in seeds:
+            c0 = time.process_time()
+            prep = closed_loop._prepare(seed, ps)
+            c1 = time.process_time()
+            closed_loop._execute(prep, "closed")
+            prep_s.append(c1 - c0)
+            loop_s.append(time.process_time() - c1)
+    finally:
+        closed_loop.NeedleFinder = before
+    return float(np.median(prep_s)), float(np.median(loop_s)), 1000 * float(np.median(spent))
+
+
 if __name__ == "__main__":
+    workspace_map()
+    for world in ("thesis", "lab", "harsh"):
+        prep, loop, finder_ms = evaluated_procedure_cpu(world)
+        total = prep + loop
+        print(
+            f"{world}: {prep:.2f} s preparation + {loop:.2f} s closed loop = {total:.2f} s CPU per "
+            f"procedure (issue 19's target 0.5 s, ratio {total / 0.5:.1f}); finder {finder_ms:.1f} "
+            "ms per 256² frame"
+        )
     it = iteration_ms()
     print(f"loop iteration compute: {it:.2f} ms (target 10 ms, ratio {it / 10:.2f})")
     wall, cpu = procedure_s()

@@ -344,6 +344,24 @@ def _seg_dist(p, a, b) -> float:
     return float(np.linalg.norm(p - a - t * ab))
 
 
+def _running_median(vals, w: int):
+    """The median of each ``w`` consecutive samples along the last axis, centred, zeros beyond
+    the ends (``ndimage.median_filter(vals, size=(1, ..., w), mode="constant")`` for an odd
+    ``w``, exactly): an odd-even transposition sort of the ``w`` shifted copies, a handful of
+    elementwise minima and maxima instead of a sort per sample (about 8× faster here)."""
+    n = vals.shape[-1]
+    half = w // 2
+    pad = [(0, 0)] * (vals.ndim - 1) + [(half, w - 1 - half)]
+    p = np.pad(vals, pad)
+    rows = [p[..., i : i + n] for i in range(w)]
+    for r in range(w):
+        for i in range(r % 2, w - 1, 2):
+            lo = np.minimum(rows[i], rows[i + 1])
+            rows[i + 1] = np.maximum(rows[i], rows[i + 1])
+            rows[i] = lo
+    return rows[half]
+
+
 def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     """Candidate lines along the hinted direction: continuity along the shaft.
 
@@ -388,7 +406,7 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
         vals = np.where(inside, rotd[np.clip(iy, 0, len(y) - 1), cols], 0.0)
         w = max(1, int(round(st.line_window_mm / g)))
         # the median, not the mean: a row of bubbles with tissue between them is no line
-        med = ndimage.median_filter(vals, size=(1, 1, w), mode="constant")
+        med = _running_median(vals, w)
         n_eff = max(1.0, st.line_window_mm / (float(sp.max()) + seg.smooth_sigma_mm))
         lines |= inside & (med > max(1.2533 * thr / np.sqrt(n_eff), seg.min_darkness))
     # bridge one-sample gaps

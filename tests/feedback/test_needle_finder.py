@@ -332,3 +332,15 @@ def test_a_tip_found_another_way_than_the_calibration_takes_the_void_ends_offset
     shift = tips[0] - tips[1]  # 1 mm more offset: 1 mm further back along the needle
     assert float(shift @ needle) == pytest.approx(1.0, abs=0.05)
     assert abs(float(shift[0] * needle[1] - shift[1] * needle[0])) < 0.05
+
+
+def test_the_running_median_is_scipys_median_filter_exactly():
+    from scipy import ndimage
+
+    from sunram_lab.feedback.needle_finder import _running_median
+
+    rng = np.random.default_rng(5)
+    for w in (1, 3, 5, 7):
+        v = rng.random((3, 4, 40)).astype(np.float32)
+        want = ndimage.median_filter(v, size=(1, 1, w), mode="constant")
+        assert np.array_equal(_running_median(v, w), want), w
