@@ -89,20 +89,25 @@ def test_rejects_unknown_preset_and_loop():
 
 
 def test_the_thesis_world_gives_todays_numbers():
-    # measured on main before the World existed (the default code path, seed 3)
+    # the thesis world is the default code path bit for bit (seed 3), and its numbers are pinned
     from sunram_lab.world.spec import World
 
-    # pinned to 1 µm, not to the last bit: another CPU rounds the fits differently
     r = run_procedure(3, "closed", ProcedureSettings(world=World.preset("thesis")))
-    assert r["final_tip_error_mm"] == pytest.approx(0.10907613668840857, abs=1e-3)
+    default = run_procedure(3, "closed")
+    keys = ("final_tip_error_mm", "path_error_mm", "target_error_mm", "seconds", "outcome")
+    assert [r[k] for k in keys] == [default[k] for k in keys]
+    # pinned to 1 µm, not to the last bit: another CPU rounds the fits differently. Re-pinned
+    # on 2026-12-17 when the calibration's marker fits moved to markers._fit_robust (centres
+    # within 0.02 mm of before): the plan's entry moved by 4 µm with them, the discretised
+    # steps changed, so this seed's II-G.5 path error went 12.170 -> 9.262 mm and its final tip
+    # error 0.109 -> 0.270 mm
+    assert r["final_tip_error_mm"] == pytest.approx(0.2702969050988421, abs=1e-3)
     # the one II-G.5 evaluation line of procedure.evaluate (arc length along the needle from the
-    # tip); the projection rule the study used before gave 12.179272814966101
-    assert r["path_error_mm"] == pytest.approx(12.169786982228084, abs=1e-3)
-    assert r["target_error_mm"] == pytest.approx(0.10907494215028851, abs=1e-3)
+    # tip)
+    assert r["path_error_mm"] == pytest.approx(9.262145169983025, abs=1e-3)
+    assert r["target_error_mm"] == pytest.approx(0.27029776600518, abs=1e-3)
     assert (r["reinsertions"], r["lesion"]) == (1, 2)
-    # issue 19: the same needle, verified after one more round of four still frames (its first
-    # round's 95 % bound was over 1.5 mm): 0.94 s later than the 69.0803587606951 s before
-    assert r["seconds"] == pytest.approx(70.01830302869882, abs=0.01)
+    assert r["seconds"] == pytest.approx(71.61086507416934, abs=0.01)
     assert r["outcome"] == "at_target_verified"
 
 
