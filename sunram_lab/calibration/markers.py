@@ -728,10 +728,9 @@ def fit_marker_model(
     first shows as a gradient). Each is fitted with scipy's soft-L1 loss (scale 10 % of the
     contrast; ``_fit_robust``, which reaches ``least_squares``' optimum faster), an analytic
     Jacobian and at most ``max_nfev`` evaluations (``None``: 100 per parameter); the one with
-    the least cost
-    gives ``c``. Since the radius is fixed, a missing part of the fill cannot shrink the
-    sphere; since the surface is modelled, its blurred corner with the wall does not pull
-    the centre.
+    the least cost gives ``c``. Since the radius is fixed, a missing part of the fill cannot
+    shrink the sphere; since the surface is modelled, its blurred corner with the wall does
+    not pull the centre.
 
     Returns the centre (3,) DCS mm, or ``None`` when the box is cut by the field of view
     or holds no contrast.
