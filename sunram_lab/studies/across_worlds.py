@@ -21,6 +21,7 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
+from .. import thesis
 from ..report import Comparison
 from ..world.spec import World
 from .closed_loop import ProcedureSettings, run_procedures, run_variants, summary
@@ -40,8 +41,10 @@ __all__ = [
     "FIELD_GROUPS",
     "world_without",
     "run_attribution",
+    "first_seeds",
     "attribution_table",
     "world_comparisons",
+    "path_error_comparisons",
 ]
 
 #: the first seed of the reported procedures (the loop was tuned below 2000 and on 4000-4099)
@@ -171,7 +174,13 @@ def against_targets(worlds: pd.DataFrame) -> pd.DataFrame:
             else:
                 met = bool(measured <= target if key in upper else measured >= target)
             rows.append(
-                {"world": world, "quantity": key, "target": target, "measured": measured, "met": met}
+                {
+                    "world": world,
+                    "quantity": key,
+                    "target": target,
+                    "measured": measured,
+                    "met": met,
+                }
             )
     return pd.DataFrame(rows)
 
@@ -284,6 +293,20 @@ def run_attribution(
 GROUP_COLUMN = "group at the reference's values"
 
 
+def first_seeds(
+    procedures: pd.DataFrame,
+    world: str,
+    settings: AcrossWorldsSettings,
+    n: int,
+    loop: str = "closed",
+) -> pd.DataFrame:
+    """``world``'s ``loop`` rows of ``procedures`` (``run_worlds``) on the first ``n`` reported
+    seeds (``settings.first_seed`` on): the world as it is, beside ``run_attribution``'s rows
+    on the same seeds (``attribution_table``'s ``full``)."""
+    t = procedures[(procedures["world"] == world) & (procedures["loop"] == loop)]
+    return t[(t["seed"] >= settings.first_seed) & (t["seed"] < settings.first_seed + n)]
+
+
 def attribution_table(table: pd.DataFrame, full: pd.DataFrame | None = None) -> pd.DataFrame:
     """Per group set back (``run_attribution``): the closed loop's median, p95, verified share
     and false verifications; with ``full`` (the closed rows of the world as it is, the same
@@ -313,7 +336,10 @@ def world_comparisons(worlds: pd.DataFrame) -> list:
 
         def reason(key, unit="", scale=1.0, _t=targets):
             t = _t.get(key)
-            return "" if t is None else f"issue 19's target: {'≤' if key != 'verified_share' else '≥'} {scale * t:g}{unit}"
+            if t is None:
+                return ""
+            sign = "≥" if key == "verified_share" else "≤"
+            return f"issue 19's target: {sign} {scale * t:g}{unit}"
 
         out += [
             Comparison(f"{world}, {loop} loop: median true tip error", None, row["median_mm"],
@@ -327,3 +353,30 @@ def world_comparisons(worlds: pd.DataFrame) -> list:
                        reason=reason("false_verified")),
         ]  # fmt: skip
     return out
+
+
+def path_error_comparisons(procedures: pd.DataFrame) -> list:
+    """The open loop's feed-forward path error over the thesis world's procedures beside III-5.
+
+    Parameters
+    ----------
+    procedures : ``run_worlds``' rows (``path_error_mm``, mm).
+
+    Returns
+    -------
+    list of ``report.Comparison``: one documented deviation (other lesions and entry points
+    than III-5's single path).
+    """
+    open_loop = procedures.query("world == 'thesis' and loop == 'open'")
+    return [
+        Comparison(
+            "open loop: feed-forward path error over the procedures (thesis world)",
+            thesis.value("path_planned_distance_mean"),
+            open_loop["path_error_mm"].mean(),
+            "mm",
+            "III-5",
+            verdict="documented deviation",
+            reason="other lesions and entry points than III-5's single path; the preset is "
+            "fitted on that path",
+        )
+    ]

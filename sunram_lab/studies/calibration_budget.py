@@ -16,6 +16,9 @@ This module
    error, FRE and true TRE at the lesions, per marker, and which terms the calibration
    cannot remove (``error_terms``), with the effect of measuring the holder once
    (``holder_measured_tre``).
+
+What the lab preset's numbers say beside the thesis (``report.Comparison`` lists):
+``lab_table_iii_comparisons``, ``lab_table_iv_comparisons`` and ``lab_prediction_comparisons``.
 """
 
 from __future__ import annotations
@@ -25,17 +28,17 @@ import dataclasses
 import numpy as np
 import pandas as pd
 
-from .. import frames
+from .. import frames, thesis
 from ..calibration.markers import detect_markers
 from ..calibration.pipeline import calibrate
 from ..calibration.registration import procrustes, residuals_mm
 from ..errors import CalibrationError
+from ..report import Comparison
 from ..robot.model import SUNRAM7
 from ..world.calibration_lab import LAB_PRESET, LabPreset, clean_recipe, lab_recipe, manual_picks
 from ..world.scans import render_calibration_scan
-from ..report import Comparison
 from .marker_detection import THESIS_DETECTION
-from .procrustes import residual_anova
+from .procrustes import residual_anova, tukey_p
 
 __all__ = [
     "LabScan",
@@ -47,6 +50,8 @@ __all__ = [
     "fit_lab_preset",
     "error_terms",
     "lab_table_iii_comparisons",
+    "lab_table_iv_comparisons",
+    "lab_prediction_comparisons",
     "HOLDER_SCAN_SD_MM",
 ]
 
@@ -438,5 +443,122 @@ def lab_table_iii_comparisons(markers: pd.DataFrame, published: pd.DataFrame) ->
             "lab preset",
             verdict="beyond the thesis",
             reason="what our pipeline does in the lab: distortion and chemical shift included",
+        ),
+    ]
+
+
+def lab_table_iv_comparisons(markers: pd.DataFrame, published: pd.DataFrame) -> list:
+    """The lab preset's Table IV (thesis pipeline) beside the printed one, and its ANOVA.
+
+    The as-built offset SD is fitted to Table IV's overall mean (by construction); the SD, the
+    per-marker AAT, the ANOVA and the Tukey blue-red p are predictions (documented deviations).
+
+    Parameters
+    ----------
+    markers : ``thesis_pipeline_markers`` of ``evaluate_lab_scans``' markers (``residual_mm``
+        against the nominal marker positions).
+    published : ``thesis.load("table_iv")``.
+
+    Returns
+    -------
+    comparisons : list of ``report.Comparison``.
+    """
+    printed = published[published.marker != "AAM"].groupby("marker", sort=False)
+    aat_printed = printed.aat_mean_mm.first()
+    aat_lab = markers.groupby("marker").residual_mm.mean().reindex(aat_printed.index)
+    anova, pairs = residual_anova(markers)
+    return [
+        Comparison(
+            "lab: Procrustes residual over all markers and trials (thesis pipeline)",
+            thesis.value("calib_tre_mean"),
+            markers.residual_mm.mean(),
+            "mm",
+            "Table IV, III-3",
+            verdict="consistent by construction",
+            tolerance=0.05,
+            reason="the as-built offset SD is fitted to this mean",
+        ),
+        Comparison(
+            "lab: SD of the Procrustes residual (thesis pipeline)",
+            thesis.value("calib_tre_sd"),
+            markers.residual_mm.std(),
+            "mm",
+            "Table IV",
+            verdict="documented deviation",
+            reason="a prediction: fixed as-built offsets repeat from trial to trial; the "
+            "thesis's trials vary more",
+        ),
+        Comparison(
+            "lab: largest |per-marker AAT - Table IV|",
+            0.0,
+            (aat_lab - aat_printed).abs().max(),
+            "mm",
+            "Table IV",
+            verdict="documented deviation",
+            reason="a prediction: which marker is worst depends on the holder's draw, not on "
+            "anything printed",
+        ),
+        Comparison(
+            "lab: one-way ANOVA p across markers (thesis pipeline)",
+            thesis.value("calib_anova_p"),
+            anova.pvalue,
+            "p",
+            "III-3 (Table IV's printed values recomputed: p = 0.164)",
+            verdict="documented deviation",
+            reason="a prediction: offsets fixed per marker make the markers differ far more "
+            "consistently than Table IV's per-marker SDs allow",
+        ),
+        Comparison(
+            "lab: Tukey blue-red p (thesis pipeline)",
+            thesis.value("calib_tukey_blue_red_p"),
+            tukey_p(pairs, "blue", "red"),
+            "p",
+            "III-3 (Table IV recomputed: p = 1.00)",
+            verdict="documented deviation",
+            reason="a prediction: blue and red differ by the holder's draw",
+        ),
+    ]
+
+
+def lab_prediction_comparisons(scans: pd.DataFrame) -> list:
+    """What the lab preset predicts for our pipeline: FRE, true TRE, and it with the holder
+    measured once (none has a thesis number).
+
+    Parameters
+    ----------
+    scans : ``evaluate_lab_scans``' scan table (``fre_mm``, ``true_tre_mm``,
+        ``holder_measured_tre_mm``).
+
+    Returns
+    -------
+    comparisons : list of ``report.Comparison``.
+    """
+    return [
+        Comparison(
+            "lab: our FRE, mean of trials",
+            None,
+            scans.fre_mm.mean(),
+            "mm",
+            "lab preset",
+            verdict="beyond the thesis",
+        ),
+        Comparison(
+            "lab: our true TRE at the lesions, mean of trials",
+            None,
+            scans.true_tre_mm.mean(),
+            "mm",
+            "lab preset",
+            verdict="beyond the thesis",
+            reason="what a researcher should expect before booking the scanner",
+        ),
+        Comparison(
+            "lab: our true TRE with the holder measured once",
+            None,
+            scans.holder_measured_tre_mm.mean(),
+            "mm",
+            "lab preset",
+            verdict="beyond the thesis",
+            reason=f"the fit to the as-built positions from a high-resolution scan "
+            f"({HOLDER_SCAN_SD_MM:g} mm)",
         ),
     ]

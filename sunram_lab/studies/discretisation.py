@@ -4,7 +4,8 @@ The algorithms are in ``sunram_lab.robot.discretise``; this module reconstructs 
 (``direction_from_angles``, ``table_v_trials``, ``random_targets``), runs every method on them
 (``compare_methods``) and tabulates the results against the thesis (``rerun_table_v``,
 ``ours_at_thesis_angles``, ``iteration_statistics``, ``ratios``, ``mean_error_against_tolerance``,
-``tolerance_for_mean_error``).
+``tolerance_for_mean_error``). The ``*_comparisons`` functions hand notebook 04 its
+``report.Comparison`` lists (verdicts and reasons live here, the notebook only records them).
 """
 
 from __future__ import annotations
@@ -13,8 +14,10 @@ import itertools
 
 import numpy as np
 
+from .. import thesis
 from ..errors import UnreachableError
 from ..frames import unit
+from ..report import Comparison
 from ..robot.discretise import (
     angle_deg,
     error_at_angle,
@@ -41,6 +44,10 @@ __all__ = [
     "ratios",
     "mean_error_against_tolerance",
     "tolerance_for_mean_error",
+    "summary_comparisons",
+    "time_comparisons",
+    "iteration_comparisons",
+    "pareto_comparisons",
     "THESIS_METHOD_NAMES",
 ]
 
@@ -337,8 +344,6 @@ def iteration_statistics(histories, table):
     """
     import pandas as pd
 
-    from .. import thesis
-
     reach = pd.DataFrame(
         {
             "below_0.2_mm": [iterations_to_reach(h, 0.2) for h in histories],
@@ -407,3 +412,179 @@ def ratios(table, methods=("grid", "joint_effect"), max_angle_deg: float = 2.0):
         for m in methods
     }
     return pd.DataFrame.from_dict(rows, orient="index")
+
+
+# --------------------------------------------------------------------------------------------
+# comparisons with the thesis (notebook 04: ``report.record``)
+
+_TRIALS_REASON = (
+    "trials 6-10 are not printed: ours are five seeded random targets; rounding of trials 1 "
+    "and 4 cannot come from their printed inputs"
+)
+_TIMES_REASON = (
+    "the thesis's implementation and machine are not printed; ours is vectorised numpy on 2 cores"
+)
+_ALGORITHM_2_REASON = (
+    "Algorithm 2 as printed reproduces none of Table V's joint-effect rows (notebook 04, the "
+    "strict xfail)"
+)
+#: our method names -> the key part of their ``thesis.value`` names (``discretise_<key>_...``)
+_THESIS_VALUE_KEYS = {"rounding": "rounding", "grid": "grid", "joint_effect": "joint"}
+
+
+def summary_comparisons(table) -> list[Comparison]:
+    """Table V's summary row: each method's tip error, mean and SD over the trials.
+
+    Parameters
+    ----------
+    table : the table of ``compare_methods`` (the ten trials: five published, five seeded).
+
+    Returns
+    -------
+    list of ``report.Comparison``: mean and SD for rounding, grid and joint effect beside
+    Table V's (documented deviations: trials 6-10 are not printed), then ours within 2° and
+    ours within each joint-effect result's needle angle (beyond the thesis).
+    """
+    err = table.groupby("method")["tip_error_mm"]
+    mean, sd = err.mean(), err.std()
+    out = []
+    for method, key in _THESIS_VALUE_KEYS.items():
+        for stat, ours in (("mean", mean), ("SD", sd)):
+            out.append(
+                Comparison(
+                    f"{method} tip error, {stat} of 10",
+                    thesis.value(f"discretise_{key}_error_{stat.lower()}_mm"),
+                    float(ours[method]),
+                    "mm",
+                    "Table V",
+                    verdict="documented deviation",
+                    reason=_TRIALS_REASON,
+                )
+            )
+    out.append(
+        Comparison(
+            "ours (2°) tip error, mean of 10",
+            None,
+            float(mean["optimal"]),
+            "mm",
+            verdict="beyond the thesis",
+        )
+    )
+    out.append(
+        Comparison(
+            "ours at joint effect's angles, mean of 10",
+            thesis.value("discretise_joint_error_mean_mm"),
+            float(mean["optimal@joint_effect"]),
+            "mm",
+            "Table V",
+            verdict="beyond the thesis",
+            reason="ours within each joint-effect result's own needle angle; never worse",
+        )
+    )
+    return out
+
+
+def time_comparisons(table) -> list[Comparison]:
+    """Table V's mean run times of the grid and joint-effect searches beside ours.
+
+    Parameters
+    ----------
+    table : the table of ``compare_methods``.
+
+    Returns
+    -------
+    list of ``report.Comparison``: grid and joint effect (not reproducible: the thesis's
+    implementation and machine are not printed), then ours within 2° (beyond the thesis), s.
+    """
+    seconds = table.groupby("method")["seconds"].mean()
+    return [
+        Comparison(
+            "grid time, mean of 10",
+            thesis.value("discretise_grid_time_mean_s"),
+            float(seconds["grid"]),
+            "s",
+            "Table V",
+            verdict="not reproducible",
+            reason=_TIMES_REASON,
+        ),
+        Comparison(
+            "joint effect time, mean of 10",
+            thesis.value("discretise_joint_time_mean_s"),
+            float(seconds["joint_effect"]),
+            "s",
+            "Table V",
+            verdict="not reproducible",
+            reason=_TIMES_REASON,
+        ),
+        Comparison(
+            "ours (2°) time, mean of 10",
+            None,
+            float(seconds["optimal"]),
+            "s",
+            verdict="beyond the thesis",
+        ),
+    ]
+
+
+def iteration_comparisons(stats) -> list[Comparison]:
+    """III-4's joint-effect iteration statistics beside ours, one per row of ``stats``.
+
+    Parameters
+    ----------
+    stats : the ``stats`` table of ``iteration_statistics`` (columns ``thesis``, ``ours``).
+
+    Returns
+    -------
+    list of ``report.Comparison`` (not reproducible: Algorithm 2 as printed reproduces none of
+    Table V's joint-effect rows).
+    """
+    return [
+        Comparison(
+            f"joint effect iterations, {q}",
+            float(r.thesis),
+            float(r.ours),
+            source="III-4",
+            verdict="not reproducible",
+            reason=_ALGORITHM_2_REASON,
+        )
+        for q, r in stats.iterrows()
+    ]
+
+
+def pareto_comparisons(match_deg: float, table) -> list[Comparison]:
+    """The needle angle ours needs to match the joint effect's mean error, and the largest
+    needle angle the joint effect reached, beside Table V's.
+
+    Parameters
+    ----------
+    match_deg : ``tolerance_for_mean_error`` of the trials' Pareto fronts at Table V's
+        joint-effect mean error, deg.
+    table : the table of ``compare_methods``.
+
+    Returns
+    -------
+    list of ``report.Comparison``: the matching angle (beyond the thesis) and our run's largest
+    joint-effect needle angle (documented deviation), deg.
+    """
+    mean_mm = thesis.value("discretise_joint_error_mean_mm")
+    max_angle = thesis.value("discretise_joint_max_angle_deg_printed")
+    return [
+        Comparison(
+            "needle angle for ours to match the joint effect's mean error",
+            None,
+            float(match_deg),
+            "deg",
+            note=f"the joint effect reached its {mean_mm} mm mean with the needle "
+            f"up to {max_angle}° off",
+            verdict="beyond the thesis",
+        ),
+        Comparison(
+            "joint effect's largest needle angle, Table V",
+            max_angle,
+            float(table[table.method == "joint_effect"]["angle_deg"].max()),
+            "deg",
+            "Table V",
+            verdict="documented deviation",
+            reason=f"{_ALGORITHM_2_REASON}; our run of it on the same targets",
+        ),
+    ]

@@ -50,7 +50,6 @@ from scipy.optimize import brentq
 
 from .. import frames, thesis
 from ..errors import FeedbackError
-from ..frames import angle_deg
 from ..feedback.kalman import (
     GatingSettings,
     KalmanSettings,
@@ -58,6 +57,8 @@ from ..feedback.kalman import (
     measurement_from_segment,
     normalised_direction,
 )
+from ..frames import angle_deg
+from ..report import Comparison
 
 __all__ = [
     "STRATEGIES",
@@ -71,6 +72,9 @@ __all__ = [
     "replay_set",
     "table_vi_means",
     "compare_table_vi",
+    "measurement_set_comparisons",
+    "table_vi_comparisons",
+    "table_vi_text_comparisons",
     "GATING_BY_READING",
     "gating_comparison",
     "noise_sweep",
@@ -535,6 +539,115 @@ def compare_table_vi(result: ReplayResult) -> pd.DataFrame:
             row["mean"] = float(np.mean(values))
             rows.append(row)
     return pd.DataFrame(rows)
+
+
+def measurement_set_comparisons(stats: dict) -> list:
+    """The twin measurement set's statistics beside III-5/III-6: consistent by construction.
+
+    Parameters
+    ----------
+    stats : ``MeasurementSet.statistics()``.
+
+    Returns
+    -------
+    list of ``report.Comparison``: the feed-forward and segmentation distances and the stage of
+    the base jump, each built to the thesis's value (``twin_measurements``).
+    """
+    by_construction = "consistent by construction"
+    return [
+        Comparison(
+            "feed-forward distance of the measurement set",
+            thesis.value("path_planned_distance_mean"),
+            stats["feed_forward_distance_mm"],
+            "mm",
+            "III-5",
+            verdict=by_construction,
+            tolerance=0.01,
+        ),
+        Comparison(
+            "segmentation distance of the measurement set",
+            thesis.value("path_segmented_distance_mean"),
+            stats["segmentation_distance_mm"],
+            "mm",
+            "III-5",
+            verdict=by_construction,
+            tolerance=0.01,
+        ),
+        Comparison(
+            "stage of the base jump",
+            3,
+            stats["base_jump_stage"],
+            "",
+            "III-6",
+            verdict=by_construction,
+            tolerance=0,
+        ),
+    ]
+
+
+def table_vi_comparisons(result: ReplayResult) -> list:
+    """The replay's mean error and angle per strategy beside III-6's: documented deviations.
+
+    Parameters
+    ----------
+    result : ``replay_set``'s result (its ``means()``).
+
+    Returns
+    -------
+    list of ``report.Comparison``: mean error and mean angle of the re-orientation and the
+    insertion strategy (one measurement set with the thesis's statistics, not the thesis's own).
+    """
+    means = result.means()
+    one_set = (
+        "one measurement set with the thesis's statistics; the thesis's own set is not printed"
+    )
+    literal = "eq. 24 read literally (direction in mm); one measurement set"
+    rows = [
+        ("error", "re-orientation", "reorientation", "error_mm", "mm", one_set),
+        ("error", "insertion", "insertion", "error_mm", "mm", one_set),
+        ("angle", "re-orientation", "reorientation", "angle_deg", "deg", literal),
+        ("angle", "insertion", "insertion", "angle_deg", "deg", literal),
+    ]
+    return [
+        Comparison(
+            f"mean {quantity}, {name}",
+            thesis.value(f"kalman_{strategy}_{quantity}_mean"),
+            means.loc[strategy, column],
+            unit,
+            "III-6, Table VI",
+            verdict="documented deviation",
+            reason=reason,
+        )
+        for quantity, name, strategy, column, unit, reason in rows
+    ]
+
+
+def table_vi_text_comparisons(vi: pd.DataFrame | None = None) -> list:
+    """Table VI's insertion error, the mean of its printed iterations, beside the text's mean.
+
+    Parameters
+    ----------
+    vi : ``table_vi_means()`` (computed when None).
+
+    Returns
+    -------
+    list of ``report.Comparison``: one documented deviation (1.16 mm printed, 1.15 mm in the
+    text: the truncated, not the rounded, mean).
+    """
+    vi = table_vi_means() if vi is None else vi
+    ins = vi[(vi["method"] == "insertion") & (vi["quantity"] == "error")].iloc[0]
+    return [
+        Comparison(
+            "Table VI insertion error, mean of the printed iterations",
+            ins["text"],
+            ins["table_mean"],
+            "mm",
+            "III-6, Table VI",
+            verdict="documented deviation",
+            reason="the text's 1.15 mm is the truncated, not the rounded, mean of Table VI's "
+            "values",
+        )
+    ]
 
 
 GATING_BY_READING = {

@@ -8,7 +8,8 @@ and 03). Table IV and the ANOVA are in ``procrustes``; the lab preset's Table II
 
 What each set's numbers say beside the thesis (``report.Comparison`` lists, with their
 verdicts and reasons) is here too: ``clean_comparisons``, ``stress_comparisons``,
-``uneven_comparisons``, ``otsu_comparisons``; ``MarkerTargets`` holds the accuracy targets
+``uneven_comparisons``, ``otsu_comparisons``, ``fre_tre_comparisons`` (notebook 03's clean FRE
+and true TRE); ``MarkerTargets`` holds the accuracy targets
 they are held to (``meets_targets`` says what a table misses).
 """
 
@@ -19,7 +20,7 @@ import time
 
 import numpy as np
 
-from .. import frames
+from .. import frames, thesis
 from ..calibration.markers import DetectionSettings, detect_markers
 from ..calibration.pipeline import calibrate, manual_pick_dcs_mm
 from ..errors import CalibrationError, SunramError
@@ -40,7 +41,9 @@ __all__ = [
     "calibrate_series",
     "THESIS_DETECTION",
     "MarkerTargets",
+    "CLEAN_TWIN_REASON",
     "clean_comparisons",
+    "fre_tre_comparisons",
     "stress_comparisons",
     "uneven_comparisons",
     "otsu_summary",
@@ -338,6 +341,12 @@ def calibrate_series(paths, robot=None):
 
 # -- what the numbers say beside the thesis --------------------------------------------------
 
+#: why the clean twin's Table III/IV numbers cannot be the thesis's
+CLEAN_TWIN_REASON = (
+    "the clean twin: ideal spheres at nominal positions, manual pick = truth snapped to "
+    "voxels; the lab's marker build and picks are not printed"
+)
+
 
 def clean_comparisons(markers, thesis_mean_mm: float, targets: MarkerTargets = MarkerTargets()):
     """The clean trials (``evaluate_scans`` of the Table IV recipes) beside Table III's mean."""
@@ -349,8 +358,7 @@ def clean_comparisons(markers, thesis_mean_mm: float, targets: MarkerTargets = M
             "mm",
             "Table III",
             verdict="not reproducible",
-            reason="the clean twin: ideal spheres at nominal positions, manual pick = truth "
-            "snapped to voxels; the lab's marker build and picks are not printed",
+            reason=CLEAN_TWIN_REASON,
         ),
         Comparison(
             "clean: localisation error, all markers (vs truth)",
@@ -360,6 +368,38 @@ def clean_comparisons(markers, thesis_mean_mm: float, targets: MarkerTargets = M
             "Table III, simulated truth",
             verdict="beyond the thesis",
             reason=f"target < {targets.clean_mm:g} mm mean on clean scans",
+        ),
+    ]
+
+
+def fre_tre_comparisons(scans):
+    """The clean trials' FRE beside the thesis's "TRE", and their true TRE at the lesions.
+
+    Parameters
+    ----------
+    scans : ``evaluate_scans``' scan table (columns ``fre_mm``, ``true_tre_mm``).
+
+    Returns
+    -------
+    comparisons : list of ``report.Comparison``.
+    """
+    return [
+        Comparison(
+            "clean: FRE (RMS over markers), mean of trials",
+            thesis.value("calib_tre_mean"),
+            scans.fre_mm.mean(),
+            "mm",
+            "Table IV",
+            verdict="not reproducible",
+            reason=CLEAN_TWIN_REASON,
+        ),
+        Comparison(
+            "clean: true TRE at the lesions, mean of trials",
+            None,
+            scans.true_tre_mm.mean(),
+            "mm",
+            "simulation",
+            verdict="beyond the thesis",
         ),
     ]
 
@@ -401,7 +441,8 @@ def uneven_comparisons(markers, targets: MarkerTargets = MarkerTargets()):
             "mm",
             "uneven set",
             verdict="beyond the thesis",
-            reason=f"target < {targets.clean_mm:g} mm ({'met' if mean < targets.clean_mm else 'missed'})",
+            reason=f"target < {targets.clean_mm:g} mm "
+            f"({'met' if mean < targets.clean_mm else 'missed'})",
         ),
         Comparison(
             "uneven markers at SNR 8: worst localisation error",
@@ -410,7 +451,8 @@ def uneven_comparisons(markers, targets: MarkerTargets = MarkerTargets()):
             "mm",
             "uneven set",
             verdict="beyond the thesis",
-            reason=f"target < {targets.noisy_mm:g} mm ({'met' if worst < targets.noisy_mm else 'missed'})",
+            reason=f"target < {targets.noisy_mm:g} mm "
+            f"({'met' if worst < targets.noisy_mm else 'missed'})",
         ),
     ]
 

@@ -50,6 +50,7 @@ from ..feedback.scanplane import ScanPlane, SliceSettings, scan_plane
 from ..planning.path import DiscretePath, PlannedPath
 from ..procedure.evaluate import angle_deg, evaluation_line, fit_line, orthogonal_distances_mm
 from ..procedure.preop import Plan, PreopSettings, plan
+from ..report import Comparison
 from ..robot.kinematics import forward, inverse
 from ..robot.model import SUNRAM7, RobotModel
 from ..world.realtime import (
@@ -85,11 +86,13 @@ __all__ = [
     "run_path_execution",
     "path_metrics",
     "comparison_table",
+    "execution_comparisons",
     "error_budget_table",
     "seed_spread",
     "fit_thesis_preset",
     "segmentation_accuracy",
     "accuracy_summary",
+    "segmentation_comparisons",
     "fig12_data",
     "fig13_data",
 ]
@@ -457,6 +460,38 @@ def comparison_table(run: ExecutionRun) -> pd.DataFrame:
     )
 
 
+#: the tolerance of the two fitted numbers (mm and deg): the fit's own precision
+FITTED_TOLERANCE = 0.02
+
+
+def execution_comparisons(table: pd.DataFrame) -> list[Comparison]:
+    """III-5's numbers beside this run's, one per row of ``comparison_table``.
+
+    Parameters
+    ----------
+    table : ``comparison_table`` of a run (columns ``quantity``, ``thesis``, ``ours``,
+        ``unit``, ``verdict``, ``reason``).
+
+    Returns
+    -------
+    list of ``report.Comparison`` with the table's verdicts and reasons, source III-5; the
+    consistent-by-construction rows within ``FITTED_TOLERANCE``.
+    """
+    return [
+        Comparison(
+            row.quantity,
+            row.thesis,
+            row.ours,
+            row.unit,
+            "III-5",
+            verdict=row.verdict,
+            tolerance=FITTED_TOLERANCE if row.verdict == "consistent by construction" else None,
+            reason=row.reason,
+        )
+        for row in table.itertuples()
+    ]
+
+
 # ------------------------------------------------------------------------------ budget, spread
 
 
@@ -687,6 +722,37 @@ def accuracy_summary(table: pd.DataFrame) -> pd.Series:
     if "empty_found" in table:
         out["needle reported without one (%)"] = 100.0 * table["empty_found"].mean()
     return pd.Series(out).round(3)
+
+
+def segmentation_comparisons(summary: pd.Series) -> list[Comparison]:
+    """The segmenter's tip error on the twin (median and 95th percentile): beyond the thesis.
+
+    Parameters
+    ----------
+    summary : ``accuracy_summary`` of ``segmentation_accuracy``.
+
+    Returns
+    -------
+    list of ``report.Comparison``, mm.
+    """
+    return [
+        Comparison(
+            "segmentation tip error, median (twin, SNR 10, vs the physical needle)",
+            None,
+            float(summary["tip error median (mm)"]),
+            "mm",
+            "II-F",
+            verdict="beyond the thesis",
+        ),
+        Comparison(
+            "segmentation tip error, 95th percentile",
+            None,
+            float(summary["tip error 95 % (mm)"]),
+            "mm",
+            "II-F",
+            verdict="beyond the thesis",
+        ),
+    ]
 
 
 # ------------------------------------------------------------------------------ figures' data

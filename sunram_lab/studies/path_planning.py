@@ -4,6 +4,8 @@
 compares it with the printed one; ``table_ii_q`` reads a Table II-layout frame as joint
 configurations; ``compare_table_ii`` puts any planned path beside the table. The planning
 methods (Algorithm 1, eq. 20, the Table II sequence) are in ``sunram_lab.planning``.
+``table_ii_comparisons`` and ``planning_run_comparisons`` hand notebook 05 its
+``report.Comparison`` lists (verdicts and reasons live here, the notebook only records them).
 """
 
 from __future__ import annotations
@@ -11,11 +13,23 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ..planning.path import PlannedPath, plan_path
+from .. import thesis as thesis_values
+from ..planning.entry import Entry
+from ..planning.path import DiscretePath, PlannedPath, Schedule, plan_path
+from ..report import Comparison
 from ..robot.kinematics import forward, inverse
 from ..robot.model import SUNRAM7, RobotModel
 
-__all__ = ["table_ii_q", "compare_table_ii", "reproduce_table_ii"]
+__all__ = [
+    "table_ii_q",
+    "compare_table_ii",
+    "reproduce_table_ii",
+    "table_ii_comparisons",
+    "planning_run_comparisons",
+]
+
+#: why our entry depth differs from Table II's
+_SURFACE_REASON = "Table II's line through our phantom's surface, not the thesis's"
 
 
 def table_ii_q(frame: pd.DataFrame) -> np.ndarray:
@@ -84,3 +98,131 @@ def reproduce_table_ii(
     q_entry = q_target.copy()
     q_entry[4] -= q[-1, 4] - q[entry_pose, 4]
     return compare_table_ii(plan_path(q_entry, q_target, model=model), table_ii)
+
+
+def table_ii_comparisons(table_ii_ours: pd.DataFrame, mesh_entry: Entry) -> list[Comparison]:
+    """Table II replanned from its own target, and J5 at the entry from our phantom's surface.
+
+    Parameters
+    ----------
+    table_ii_ours : ``reproduce_table_ii`` of Table II (poses 0-8, the entry pose 4).
+    mesh_entry : the entry on Table II's needle line through our phantom's mesh
+        (``planning.line_entry``).
+
+    Returns
+    -------
+    list of ``report.Comparison``: the largest J1-J4 difference over the poses and J5 at the
+    entry and at the target (consistent by construction: from Table II's own last pose and
+    printed depth), then J5 at the mesh entry (documented deviation: our phantom's surface).
+    """
+    return [
+        Comparison(
+            "Table II, max joint difference over poses 0-8 (printed depth)",
+            None,
+            float(table_ii_ours["max_diff_deg"].max()),
+            "deg",
+            "Table II",
+            verdict="consistent by construction",
+            tolerance=(0.0, 0.005),
+            reason="Table II replanned from its own last pose and printed depth",
+        ),
+        Comparison(
+            "Table II pose 4, J5 at the entry (printed depth)",
+            thesis_values.value("planning_table_ii_entry_j5"),
+            float(table_ii_ours.loc[4, "j5_mm"]),
+            "mm",
+            "Table II",
+            verdict="consistent by construction",
+            tolerance=0.005,
+            reason="from Table II's own printed depth",
+        ),
+        Comparison(
+            "Table II pose 8, J5 at the target",
+            thesis_values.value("planning_table_ii_target_j5"),
+            float(table_ii_ours.loc[8, "j5_mm"]),
+            "mm",
+            "Table II",
+            verdict="consistent by construction",
+            tolerance=0.005,
+            reason="IK of the FK of Table II's own pose 8",
+        ),
+        Comparison(
+            "Table II pose 4, J5 at the entry from the simulated scan's mesh",
+            thesis_values.value("planning_table_ii_entry_j5"),
+            float(mesh_entry.q_entry[4]),
+            "mm",
+            "Table II",
+            "our phantom's surface, not the thesis's",
+            verdict="documented deviation",
+            reason=_SURFACE_REASON,
+        ),
+    ]
+
+
+def planning_run_comparisons(
+    pick_error_mm: float,
+    manual: Entry,
+    automatic: Entry,
+    steps: DiscretePath,
+    plan_schedule: Schedule,
+) -> list[Comparison]:
+    """The planning run's key numbers: the pick, the two entries, the discretised target pose
+    and the schedule.
+
+    Parameters
+    ----------
+    pick_error_mm : distance of the picked target from the aimed one (voxel quantisation and
+        calibration), mm.
+    manual : the eq. 20 entry with Table II's direction (``planning.manual_entry``).
+    automatic : Algorithm 1's entry (``planning.automatic_entry``).
+    steps : the manual path's integer steps (``planning.discretise_path``).
+    plan_schedule : their 10 Hz schedule (``planning.schedule``).
+
+    Returns
+    -------
+    list of ``report.Comparison``: the manual entry's depth beside Table II's (documented
+    deviation: our phantom's surface); the rest beyond the thesis.
+    """
+    return [
+        Comparison(
+            "pick error vs the aimed target (voxel quantisation + calibration)",
+            None,
+            float(pick_error_mm),
+            "mm",
+            "II-D.1",
+            verdict="beyond the thesis",
+        ),
+        Comparison(
+            "entry depth, eq. 20 with Table II's direction",
+            thesis_values.value("planning_table_ii_depth"),
+            float(manual.depth_mm),
+            "mm",
+            "Table II",
+            verdict="documented deviation",
+            reason=_SURFACE_REASON,
+        ),
+        Comparison(
+            "entry depth, Algorithm 1",
+            None,
+            float(automatic.depth_mm),
+            "mm",
+            "Algorithm 1",
+            verdict="beyond the thesis",
+        ),
+        Comparison(
+            "discretised target tip error",
+            None,
+            float(steps.tip_error_mm),
+            "mm",
+            "II-E",
+            verdict="beyond the thesis",
+        ),
+        Comparison(
+            "path duration at 10 Hz",
+            None,
+            float(plan_schedule.seconds),
+            "s",
+            "II-D.3",
+            verdict="beyond the thesis",
+        ),
+    ]

@@ -3,6 +3,11 @@
 The markers table comes from ``marker_detection.evaluate_scans`` (one row per marker and scan,
 with the fitted RBF position and the residual); ``table_iv`` lays it out as Table IV and
 ``residual_anova`` reruns III-3's one-way ANOVA and Tukey test.
+
+What the numbers say beside the thesis (``report.Comparison`` lists, with their verdicts and
+reasons): ``table_iv_comparisons`` (the clean residual), ``anova_comparisons`` (the clean
+ANOVA) and ``printed_values_comparisons`` (III-3's tests and Table IV's SD row recomputed from
+the thesis's own printed values).
 """
 
 from __future__ import annotations
@@ -11,8 +16,10 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from .. import thesis
+from ..report import Comparison
 from ..robot.model import SUNRAM7
-from .marker_detection import marker_names_or_default
+from .marker_detection import CLEAN_TWIN_REASON, marker_names_or_default
 
 __all__ = [
     "table_iv",
@@ -20,6 +27,9 @@ __all__ = [
     "anova_from_summary",
     "printed_table_iv_checks",
     "tukey_p",
+    "table_iv_comparisons",
+    "anova_comparisons",
+    "printed_values_comparisons",
 ]
 
 
@@ -147,3 +157,132 @@ def tukey_p(pairs: pd.DataFrame, a: str, b: str) -> float:
             f"no pair ({a}, {b}) in the table; markers: {sorted(set(pairs['marker a']))}"
         )
     return float(hit["p (Tukey HSD)"].iloc[0])
+
+
+# -- what the numbers say beside the thesis --------------------------------------------------
+
+
+def table_iv_comparisons(markers) -> list:
+    """The clean trials' Procrustes residual beside Table IV's overall mean.
+
+    Parameters
+    ----------
+    markers : ``marker_detection.evaluate_scans``' marker table (column ``residual_mm``).
+
+    Returns
+    -------
+    comparisons : list of ``report.Comparison`` (the thesis calls this residual "TRE"; it is
+        an FRE over the fitted markers).
+    """
+    return [
+        Comparison(
+            "clean: Procrustes residual over all markers and trials ('TRE' in the thesis, an FRE)",
+            thesis.value("calib_tre_mean"),
+            markers.residual_mm.mean(),
+            "mm",
+            "Table IV, III-3",
+            verdict="not reproducible",
+            reason=CLEAN_TWIN_REASON,
+        ),
+    ]
+
+
+def anova_comparisons(anova) -> list:
+    """The clean trials' one-way ANOVA across markers beside III-3's p.
+
+    Parameters
+    ----------
+    anova : the first result of ``residual_anova`` (``pvalue``).
+
+    Returns
+    -------
+    comparisons : list of ``report.Comparison``.
+    """
+    return [
+        Comparison(
+            "clean: one-way ANOVA p across markers",
+            thesis.value("calib_anova_p"),
+            anova.pvalue,
+            "p",
+            "III-3",
+            verdict="not reproducible",
+            reason="the clean twin has no marker-specific bias; the printed per-marker values "
+            "do not give the printed p either (below)",
+        ),
+    ]
+
+
+def _per_marker(table: pd.DataFrame) -> pd.DataFrame:
+    """Table III as printed (``thesis.load("table_iii")``, or indexed by marker), its markers
+    only."""
+    if "marker" in table.columns:
+        table = table.set_index("marker")
+    return table.drop("all", errors="ignore")
+
+
+def printed_values_comparisons(table_iv_printed: pd.DataFrame, table_iii_printed) -> list:
+    """III-3's ANOVA and Tukey test, and Table IV's SD row, recomputed from printed values.
+
+    The ANOVA and Tukey p come from the per-marker means and SDs (``anova_from_summary``, n =
+    the thesis's number of trials) of Table IV's AAT and of Table III; the SD row check is
+    ``printed_table_iv_checks``' largest |printed − population SD of the signed axis errors|.
+
+    Parameters
+    ----------
+    table_iv_printed : ``thesis.load("table_iv")``.
+    table_iii_printed : ``thesis.load("table_iii")`` (or it indexed by marker, "all" dropped).
+
+    Returns
+    -------
+    comparisons : list of ``report.Comparison``.
+    """
+    t4 = table_iv_printed
+    aat = t4[t4.marker != "AAM"].groupby("marker", sort=False)[["aat_mean_mm", "aat_sd_mm"]].first()
+    n_trials = int(thesis.value("calib_n_trials"))
+    _, p_iv, pairs_iv = anova_from_summary(
+        aat.aat_mean_mm, aat.aat_sd_mm, n_trials, list(aat.index)
+    )
+    t3 = _per_marker(table_iii_printed)
+    _, p_iii, _ = anova_from_summary(t3.mean_mm, t3.sd_mm, n_trials, list(t3.index))
+    checks = printed_table_iv_checks(t4)
+    sd_miss = (checks["AAM SD, printed"] - checks["population SD of signed axis errors"]).abs()
+    return [
+        Comparison(
+            "ANOVA p recomputed from Table IV's printed per-marker residuals",
+            thesis.value("calib_anova_p"),
+            p_iv,
+            "p",
+            "III-3, Table IV",
+            verdict="not reproducible",
+            reason="the printed per-marker means and SDs (n = 15) give this p, not the printed one",
+        ),
+        Comparison(
+            "Tukey blue-red p recomputed from Table IV's printed per-marker residuals",
+            thesis.value("calib_tukey_blue_red_p"),
+            tukey_p(pairs_iv, "blue", "red"),
+            "p",
+            "III-3, Table IV",
+            verdict="not reproducible",
+            reason="blue (0.69 mm) and red (0.70 mm) hardly differ in the printed AAT",
+        ),
+        Comparison(
+            "ANOVA p recomputed from Table III's printed per-marker errors",
+            thesis.value("calib_anova_p"),
+            p_iii,
+            "p",
+            "III-3, Table III",
+            verdict="not reproducible",
+            reason="nor do Table III's per-marker means and SDs give the printed p",
+        ),
+        Comparison(
+            "Table IV SD row, max |printed - population SD of the signed axis errors|",
+            None,
+            sd_miss.max(),
+            "mm",
+            "Table IV",
+            verdict="consistent by construction",
+            tolerance=(0.0, 0.01),
+            reason="the reading that gives the SD row; the SD of the six marker errors gives "
+            "0.19-0.39 mm",
+        ),
+    ]

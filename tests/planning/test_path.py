@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -17,8 +19,15 @@ from sunram_lab.planning import (
     plan_path,
     schedule,
 )
+from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
 from sunram_lab.robot import SUNRAM7, forward
-from sunram_lab.studies.path_planning import compare_table_ii, reproduce_table_ii, table_ii_q
+from sunram_lab.studies.path_planning import (
+    compare_table_ii,
+    planning_run_comparisons,
+    reproduce_table_ii,
+    table_ii_comparisons,
+    table_ii_q,
+)
 
 PRINT_TOL = 0.005  # Table II prints two decimals (° and mm)
 
@@ -148,3 +157,67 @@ def test_schedule_rejects_real_valued_steps():
 def test_settings_validate():
     with pytest.raises(ValueError):
         PathSettings(stage_mm=0.0)
+
+
+# ------------------------------------------------------------------------------ comparisons
+# (the report.Comparison lists notebook 05 records)
+
+
+@pytest.fixture
+def report(tmp_path, monkeypatch):
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    return Report("00_test")
+
+
+@pytest.fixture
+def mesh_entry(breast_mesh, table_ii):
+    """Table II's needle line through the analytic phantom's surface."""
+    target, direction = forward(table_ii_q(table_ii)[8])
+    return line_entry(breast_mesh, target, direction)
+
+
+def _well_formed(comparisons, report):
+    """Comparisons only; checked verdicts with a tolerance, deviations with a reason; and
+    ``Report.record`` (which validates every verdict) takes them all."""
+    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
+    for c in comparisons:
+        if c.verdict in CHECKED_VERDICTS:
+            assert c.tolerance is not None, c.quantity
+        if c.verdict in ("documented deviation", "not reproducible"):
+            assert c.reason, c.quantity
+    report.record(comparisons)
+
+
+def test_table_ii_comparisons_hold_and_follow_the_table(table_ii, mesh_entry, report):
+    ours = reproduce_table_ii(table_ii)
+    comparisons = table_ii_comparisons(ours, mesh_entry)
+    _well_formed(comparisons, report)
+    report.check()  # Table II from its own target: within the printing's 0.005
+    verdicts = ["consistent by construction"] * 3 + ["documented deviation"]
+    assert [c.verdict for c in comparisons] == verdicts
+    assert comparisons[1].thesis == thesis.value("planning_table_ii_entry_j5")
+    assert comparisons[2].ours == ours.loc[8, "j5_mm"]
+    assert comparisons[3].ours == pytest.approx(mesh_entry.q_entry[4])
+    # ours follows the table: J5 at the entry 0.01 mm off leaves the tolerance
+    ours.loc[4, "j5_mm"] += 0.01
+    moved = table_ii_comparisons(ours, mesh_entry)
+    assert moved[1].ours == pytest.approx(comparisons[1].ours + 0.01)
+    off = Report("00_test_off")
+    off.record(moved)
+    with pytest.raises(AssertionError, match="pose 4, J5 at the entry"):
+        off.check()
+
+
+def test_planning_run_comparisons_follow_their_inputs(mesh_entry, report):
+    steps = discretise_path(plan_from_entry(mesh_entry), "optimal", 2.0)
+    plan_schedule = schedule(steps.steps)
+    automatic = dataclasses.replace(mesh_entry, depth_mm=mesh_entry.depth_mm + 5.0)
+    comparisons = planning_run_comparisons(0.3, mesh_entry, automatic, steps, plan_schedule)
+    _well_formed(comparisons, report)
+    depth = mesh_entry.depth_mm
+    expected = [0.3, depth, depth + 5.0, steps.tip_error_mm, plan_schedule.seconds]
+    assert [c.ours for c in comparisons] == pytest.approx(expected)
+    assert comparisons[1].thesis == thesis.value("planning_table_ii_depth")
+    assert comparisons[1].verdict == "documented deviation"
+    again = planning_run_comparisons(0.7, automatic, mesh_entry, steps, plan_schedule)
+    assert [c.ours for c in again[:3]] == pytest.approx([0.7, depth + 5.0, depth])

@@ -122,3 +122,64 @@ def test_attribution_rows_and_table():
     assert table.loc["tracks", "median_change_mm"] == pytest.approx(
         t["final_tip_error_mm"].iloc[0] - 5.0
     )
+
+
+def test_first_seeds_are_the_worlds_closed_rows_of_the_first_reported_seeds():
+    from sunram_lab.studies.across_worlds import attribution_table, first_seeds
+
+    seeds = [REPORT_SEED - 1, REPORT_SEED, REPORT_SEED + 1, REPORT_SEED + 2]
+    t = pd.concat(
+        [
+            rows(w, loop, [float(i) for i in range(4)], [True] * 4).assign(seed=seeds)
+            for w in ("thesis", "lab")
+            for loop in ("open", "closed")
+        ],
+        ignore_index=True,
+    )
+    t["final_tip_error_mm"] += np.arange(len(t)) / 100  # every row its own error
+    settings = AcrossWorldsSettings()
+    got = first_seeds(t, "lab", settings, 2)
+    assert list(got.index) == [13, 14]  # lab, closed, seeds 5000 and 5001; not 4999
+    assert (got["world"] == "lab").all() and (got["loop"] == "closed").all()
+    assert list(got["seed"]) == [REPORT_SEED, REPORT_SEED + 1]
+    assert list(first_seeds(t, "thesis", settings, 1, loop="open")["seed"]) == [REPORT_SEED]
+    later = AcrossWorldsSettings(first_seed=REPORT_SEED + 1)
+    assert list(first_seeds(t, "lab", later, 5)["seed"]) == [REPORT_SEED + 1, REPORT_SEED + 2]
+    # the world as it is heads the attribution table, on those rows
+    groups = t.loc[[13, 14]].assign(group="tracks", final_tip_error_mm=[0.1, 0.1])
+    table = attribution_table(groups, got)
+    assert table["procedures"].tolist() == [2, 2]
+    assert table["median_mm"].iloc[0] == pytest.approx(got["final_tip_error_mm"].median())
+
+
+def test_path_error_comparison_is_the_thesis_worlds_open_loop_mean():
+    from sunram_lab import thesis
+    from sunram_lab.report import Comparison
+    from sunram_lab.studies.across_worlds import path_error_comparisons
+
+    t = pd.concat(
+        [
+            rows("thesis", "open", [9.0, 9.0], [False] * 2).assign(path_error_mm=[8.0, 10.0]),
+            rows("thesis", "closed", [0.3, 0.3], [True] * 2).assign(path_error_mm=[50.0] * 2),
+            rows("lab", "open", [9.0, 9.0], [False] * 2).assign(path_error_mm=[70.0] * 2),
+        ],
+        ignore_index=True,
+    )
+    (c,) = path_error_comparisons(t)
+    assert isinstance(c, Comparison)
+    assert c.ours == pytest.approx(9.0) and c.thesis == thesis.value("path_planned_distance_mean")
+    assert c.verdict == "documented deviation" and c.reason and c.unit == "mm"
+    t.loc[0, "path_error_mm"] = 12.0
+    assert path_error_comparisons(t)[0].ours == pytest.approx(11.0)
+
+
+def test_world_comparisons_state_the_targets_in_their_reasons():
+    closed = rows("lab", "closed", [0.8, 1.6], [True, True])
+    opened = rows("lab", "open", [8.0, 9.0], [False, False])
+    cs = world_comparisons(world_table(pd.concat([closed, opened])))
+    reasons = {c.quantity: c.reason for c in cs}
+    assert reasons["lab, closed loop: median true tip error"] == "issue 19's target: ≤ 1 mm"
+    assert reasons["lab, closed loop: verified"] == "issue 19's target: ≥ 95 %"
+    assert reasons["lab, closed loop: false verifications"] == "issue 19's target: ≤ 0"
+    assert reasons["lab, open loop: median true tip error"] == ""
+    assert {c.verdict for c in cs} == {"beyond the thesis"}

@@ -5,9 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sunram_lab import thesis
+from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
 from sunram_lab.studies.calibration_budget import (
+    HOLDER_SCAN_SD_MM,
     evaluate_lab_scans,
     fit_lab_preset,
+    lab_prediction_comparisons,
+    lab_table_iv_comparisons,
     thesis_pipeline_markers,
 )
 from sunram_lab.world.calibration_lab import LAB_PRESET
@@ -77,3 +82,67 @@ def test_the_preset_is_its_fit():
     assert fit.preset.pick.click_sd_vox == pytest.approx(LAB_PRESET.pick.click_sd_vox, abs=0.03)
     assert fit.table_iv_mean_mm == pytest.approx(0.67, abs=0.02)
     assert fit.table_iii_mean_mm == pytest.approx(3.03, abs=0.05)
+
+
+@pytest.fixture
+def report(tmp_path, monkeypatch):
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    return Report("00_test")
+
+
+def _well_formed(comparisons):
+    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
+    for c in comparisons:
+        if c.verdict in CHECKED_VERDICTS:
+            assert c.tolerance is not None, c.quantity
+        if c.verdict in ("documented deviation", "not reproducible"):
+            assert c.reason, c.quantity
+
+
+def test_lab_table_iv_comparisons_hold_and_follow_the_residuals(lab, report):
+    markers = thesis_pipeline_markers(lab[0])
+    published = thesis.load("table_iv")
+    comparisons = lab_table_iv_comparisons(markers, published)
+    _well_formed(comparisons)
+    assert [c.verdict for c in comparisons] == [
+        "consistent by construction",
+        *["documented deviation"] * 4,
+    ]
+    mean, sd, worst, anova, _ = comparisons
+    assert mean.ours == pytest.approx(markers.residual_mm.mean())
+    assert sd.ours == pytest.approx(markers.residual_mm.std())
+    assert anova.ours < 0.05  # offsets fixed per marker: the markers differ (a prediction)
+    report.record(comparisons)  # every verdict well-formed (Report.compare validates)
+    # the fitted mean: within its tolerance at Table IV's 0.67 mm (trials 1-3 alone give
+    # 0.62 mm, the notebook's 15 trials 0.67), outside it 0.2 mm above
+    for extra, within in ((0.0, True), (0.2, False)):
+        moved = markers.residual_mm + (thesis.value("calib_tre_mean") - mean.ours) + extra
+        shifted = lab_table_iv_comparisons(markers.assign(residual_mm=moved), published)
+        assert shifted[0].ours == pytest.approx(thesis.value("calib_tre_mean") + extra)
+        assert shifted[1].ours == pytest.approx(sd.ours)  # a shift leaves the SD
+        fresh = Report("00_test")
+        fresh.record(shifted)
+        if within:
+            fresh.check()
+        else:
+            with pytest.raises(AssertionError, match="lab: Procrustes residual"):
+                fresh.check()
+    # one marker's residual set to its printed AAT + 3 mm: the largest AAT miss is 3 mm
+    aat = published[published.marker != "AAM"].groupby("marker", sort=False).aat_mean_mm.first()
+    off = markers.copy()
+    off.loc[off.marker == "green", "residual_mm"] = aat["green"] + 3.0
+    assert lab_table_iv_comparisons(off, published)[2].ours == pytest.approx(3.0)
+
+
+def test_lab_prediction_comparisons_are_the_scans_means(lab):
+    _, scans = lab
+    comparisons = lab_prediction_comparisons(scans)
+    _well_formed(comparisons)
+    assert all(c.verdict == "beyond the thesis" and c.thesis is None for c in comparisons)
+    fre, tre, holder = (c.ours for c in comparisons)
+    assert fre == pytest.approx(scans.fre_mm.mean())
+    assert tre == pytest.approx(scans.true_tre_mm.mean())
+    assert holder == pytest.approx(scans.holder_measured_tre_mm.mean()) and holder < tre
+    assert f"({HOLDER_SCAN_SD_MM:g} mm)" in comparisons[2].reason
+    doubled = lab_prediction_comparisons(scans.assign(fre_mm=2 * scans.fre_mm))
+    assert doubled[0].ours == pytest.approx(2 * fre) and doubled[1:] == comparisons[1:]

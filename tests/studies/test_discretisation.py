@@ -5,6 +5,7 @@ import pandas as pd
 import pytest
 
 from sunram_lab import thesis
+from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
 from sunram_lab.studies import discretisation as study
 
 
@@ -91,3 +92,107 @@ def test_ours_at_thesis_angles_is_never_worse(trials):
     assert len(at) == 6
     assert (at["ours_error_mm"] <= at["thesis_error_mm"] + 1e-9).all()
     assert at.loc[(1, "joint_effect"), "ours_steps"] == (77, 13, 43, 69, -9)
+
+
+# --------------------------------------------------------------------------------------------
+# the comparisons notebook 04 records (report.Comparison lists)
+
+
+@pytest.fixture
+def report(tmp_path, monkeypatch):
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    return Report("00_test")
+
+
+def _well_formed(comparisons, report):
+    """Comparisons only; checked verdicts with a tolerance, deviations with a reason; and
+    ``Report.record`` (which validates every verdict) takes them all."""
+    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
+    for c in comparisons:
+        if c.verdict in CHECKED_VERDICTS:
+            assert c.tolerance is not None, c.quantity
+        if c.verdict in ("documented deviation", "not reproducible"):
+            assert c.reason or c.note, c.quantity
+    report.record(comparisons)
+    report.check()
+    assert len(report.comparisons()) == len(comparisons)
+
+
+def _methods_table(scale=1.0):
+    """A compare_methods-like table, two trials of every method."""
+    methods = {  # method: (tip errors, seconds, needle angles)
+        "rounding": ([0.5, 0.3], [0.001, 0.003], [1.0, 2.0]),
+        "grid": ([0.1, 0.05], [0.05, 0.07], [3.0, 4.0]),
+        "joint_effect": ([0.08, 0.06], [0.4, 0.2], [5.0, 7.0]),
+        "optimal": ([0.09, 0.07], [0.01, 0.02], [1.5, 1.9]),
+        "optimal@joint_effect": ([0.06, 0.05], [0.02, 0.03], [5.0, 7.0]),
+    }
+    return pd.DataFrame(
+        [
+            {"trial": n + 1, "method": m, "tip_error_mm": scale * e, "seconds": s, "angle_deg": a}
+            for m, values in methods.items()
+            for n, (e, s, a) in enumerate(zip(*values, strict=True))
+        ]
+    )
+
+
+def _by_quantity(comparisons):
+    return {c.quantity: c for c in comparisons}
+
+
+def test_summary_comparisons_follow_the_table(report):
+    comparisons = study.summary_comparisons(_methods_table())
+    _well_formed(comparisons, report)
+    c = _by_quantity(comparisons)
+    assert list(c)[:2] == ["rounding tip error, mean of 10", "rounding tip error, SD of 10"]
+    assert c["grid tip error, mean of 10"].ours == pytest.approx(0.075)
+    assert c["grid tip error, SD of 10"].ours == pytest.approx(np.std([0.1, 0.05], ddof=1))
+    assert c["joint_effect tip error, SD of 10"].thesis == thesis.value(
+        "discretise_joint_error_sd_mm"
+    )
+    assert c["ours (2°) tip error, mean of 10"].ours == pytest.approx(0.08)
+    assert c["ours at joint effect's angles, mean of 10"].ours == pytest.approx(0.055)
+    doubled = _by_quantity(study.summary_comparisons(_methods_table(scale=2.0)))
+    assert doubled["grid tip error, mean of 10"].ours == pytest.approx(0.15)
+
+
+def test_time_comparisons_follow_the_table(report):
+    table = _methods_table()
+    comparisons = study.time_comparisons(table)
+    _well_formed(comparisons, report)
+    c = _by_quantity(comparisons)
+    assert c["grid time, mean of 10"].ours == pytest.approx(0.06)
+    assert c["grid time, mean of 10"].thesis == thesis.value("discretise_grid_time_mean_s")
+    assert c["ours (2°) time, mean of 10"].thesis is None
+    table.loc[table.method == "joint_effect", "seconds"] = [1.0, 3.0]
+    slower = _by_quantity(study.time_comparisons(table))
+    assert slower["joint effect time, mean of 10"].ours == pytest.approx(2.0)
+
+
+def test_iteration_comparisons_one_per_statistic(report):
+    histories = [np.array([1.0, 0.25, 0.1]), np.array([1.0, 0.5, 0.4, 0.35, 0.1]), [1.0, 0.1]]
+    table = pd.DataFrame({"method": ["joint_effect"] * 3, "iteration": [2, 4, 1]})
+    _, stats = study.iteration_statistics(histories, table)
+    comparisons = study.iteration_comparisons(stats)
+    _well_formed(comparisons, report)
+    quantities = [f"joint effect iterations, {q}" for q in stats.index]
+    assert [c.quantity for c in comparisons] == quantities
+    assert [c.ours for c in comparisons] == stats["ours"].tolist()
+    assert [c.thesis for c in comparisons] == stats["thesis"].tolist()
+    stats.loc["outlier iteration", "ours"] = 999.0
+    moved = _by_quantity(study.iteration_comparisons(stats))
+    assert moved["joint effect iterations, outlier iteration"].ours == 999.0
+
+
+def test_pareto_comparisons_follow_their_inputs(report):
+    table = _methods_table()
+    comparisons = study.pareto_comparisons(2.5, table)
+    _well_formed(comparisons, report)
+    match, largest = comparisons
+    assert match.ours == 2.5 and match.thesis is None
+    assert str(thesis.value("discretise_joint_error_mean_mm")) in match.note
+    assert largest.ours == 7.0
+    assert largest.thesis == thesis.value("discretise_joint_max_angle_deg_printed")
+    table.loc[table.method == "joint_effect", "angle_deg"] = [9.0, 1.0]
+    assert study.pareto_comparisons(3.0, table)[0].ours == 3.0
+    assert study.pareto_comparisons(3.0, table)[1].ours == 9.0

@@ -6,6 +6,7 @@ import pytest
 
 from sunram_lab import thesis
 from sunram_lab.errors import FeedbackError
+from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
 from sunram_lab.studies import kalman_replay as kr
 
 MM = 1e-9  # mm, for numbers fixed by construction
@@ -187,3 +188,93 @@ def test_rejects_unknown_reading():
 def test_rejects_base_jump_stage_outside_the_insertion():
     with pytest.raises(FeedbackError, match="base_jump_stage: expected 1..4"):
         kr.TwinMeasurementSettings(base_jump_stage=5)
+
+
+# the comparisons the notebook records (verdicts and reasons live here, not in notebook 06)
+
+STATS = {"feed_forward_distance_mm": 8.81, "segmentation_distance_mm": 1.28, "base_jump_stage": 3}
+
+
+def well_formed(comparisons):
+    """Comparison objects; checked verdicts carry a tolerance, deviations a reason."""
+    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
+    for c in comparisons:
+        if c.verdict in CHECKED_VERDICTS:
+            assert c.tolerance is not None, c.quantity
+        if c.verdict in ("documented deviation", "not reproducible"):
+            assert c.reason, c.quantity
+
+
+def hand_result(errors=(1.0, 2.0, 0.5, 1.5), angles=(4.0, 6.0, 3.0, 5.0)):
+    table = pd.DataFrame(
+        {
+            "strategy": ["reorientation"] * 2 + ["insertion"] * 2,
+            "error_mm": errors,
+            "angle_deg": angles,
+        }
+    )
+    return kr.ReplayResult(table, {}, {}, np.zeros((4, 6)), {})
+
+
+def test_measurement_set_comparisons_are_by_construction_and_follow_the_statistics(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    cs = kr.measurement_set_comparisons(STATS)
+    well_formed(cs)
+    assert [c.verdict for c in cs] == ["consistent by construction"] * 3
+    assert [c.ours for c in cs] == [8.81, 1.28, 3]
+    assert [c.thesis for c in cs] == [
+        thesis.value("path_planned_distance_mean"),
+        thesis.value("path_segmented_distance_mean"),
+        3,
+    ]
+    assert [c.tolerance for c in cs] == [0.01, 0.01, 0]
+    report = Report("00_test")
+    report.record(cs)
+    report.check()  # the set is built to the thesis's numbers
+    # a set whose jump is elsewhere is no longer consistent, and the report says so
+    moved = kr.measurement_set_comparisons(dict(STATS, base_jump_stage=2))
+    assert moved[2].ours == 2 and moved[:2] == cs[:2]
+    report = Report("00_test")
+    report.record(moved)
+    with pytest.raises(AssertionError, match="stage of the base jump"):
+        report.check()
+
+
+def test_table_vi_comparisons_are_the_means_per_strategy():
+    cs = kr.table_vi_comparisons(hand_result())
+    well_formed(cs)
+    assert [c.quantity for c in cs] == [
+        "mean error, re-orientation",
+        "mean error, insertion",
+        "mean angle, re-orientation",
+        "mean angle, insertion",
+    ]
+    assert [c.ours for c in cs] == pytest.approx([1.5, 1.0, 5.0, 4.0])
+    assert [c.thesis for c in cs] == [
+        thesis.value("kalman_reorientation_error_mean"),
+        thesis.value("kalman_insertion_error_mean"),
+        thesis.value("kalman_reorientation_angle_mean"),
+        thesis.value("kalman_insertion_angle_mean"),
+    ]
+    assert {c.verdict for c in cs} == {"documented deviation"}
+    assert [c.unit for c in cs] == ["mm", "mm", "deg", "deg"]
+    assert "eq. 24 read literally" in cs[2].reason and "eq. 24" not in cs[0].reason
+    # the insertion error follows the table, the rest stays
+    moved = kr.table_vi_comparisons(hand_result(errors=(1.0, 2.0, 2.5, 3.5)))
+    assert moved[1].ours == pytest.approx(3.0)
+    assert [c.ours for c in moved[::2]] + [moved[3].ours] == pytest.approx([1.5, 5.0, 4.0])
+
+
+def test_table_vi_text_comparison_is_the_printed_mean_beside_the_text():
+    (c,) = kr.table_vi_text_comparisons()
+    well_formed([c])
+    assert c.thesis == 1.15 and c.ours == pytest.approx(1.16, abs=1e-12)
+    assert c.verdict == "documented deviation" and "truncated" in c.reason
+    vi = kr.table_vi_means()
+    insertion_error = (vi["method"] == "insertion") & (vi["quantity"] == "error")
+    vi.loc[insertion_error, "table_mean"] = 2.5
+    vi.loc[~insertion_error, "table_mean"] = 99.0  # the other rows are not this comparison
+    (moved,) = kr.table_vi_text_comparisons(vi)
+    assert moved.ours == 2.5 and moved.thesis == 1.15

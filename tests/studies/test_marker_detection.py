@@ -128,3 +128,20 @@ def test_snr8_uneven_markers_of_the_stress_set_meet_the_targets():
     per_case = study.found_per_case(markers, scans)
     assert (per_case.missing == "").all()
     assert per_case.mean_error_mm.max() < 0.3 and markers.error_mm.max() < 0.6
+
+
+def test_fre_tre_comparisons_follow_the_scans():
+    from sunram_lab import thesis
+    from sunram_lab.report import Comparison
+
+    scans = pd.DataFrame({"scan": ["a", "b"], "fre_mm": [0.1, 0.3], "true_tre_mm": [0.05, 0.07]})
+    fre, tre = study.fre_tre_comparisons(scans)
+    assert isinstance(fre, Comparison) and isinstance(tre, Comparison)
+    assert fre.ours == pytest.approx(0.2) and fre.thesis == thesis.value("calib_tre_mean")
+    assert fre.verdict == "not reproducible" and fre.reason == study.CLEAN_TWIN_REASON
+    assert tre.ours == pytest.approx(0.06) and tre.thesis is None
+    assert tre.verdict == "beyond the thesis"
+    worse, _ = study.fre_tre_comparisons(scans.assign(fre_mm=scans.fre_mm + 1))
+    assert worse.ours == pytest.approx(1.2)
+    # notebook 02's clean Table III row gives the same reason
+    assert study.clean_comparisons(fake_markers(), 3.03)[0].reason == study.CLEAN_TWIN_REASON

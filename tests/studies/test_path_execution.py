@@ -1,9 +1,11 @@
 """III-5's execution half on the twin: the thesis preset, the comparison, the budget."""
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from sunram_lab import thesis
+from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
 from sunram_lab.studies import path_execution as pe
 from sunram_lab.world.robot_error import (
     TERMS,
@@ -103,3 +105,61 @@ def test_geometry_helpers():
     np.testing.assert_allclose(d, [1, 0, 0])
     np.testing.assert_allclose(pe.orthogonal_distances_mm([[0, 2, 0]], c, d), [2.0])
     assert pe.angle_deg([1, 0, 0], [0, 1, 0]) == pytest.approx(90.0)
+
+
+# ------------------------------------------------------------------------------ comparisons
+
+
+@pytest.fixture
+def report(tmp_path, monkeypatch):
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    return Report("00_test")
+
+
+def _well_formed(comparisons, report):
+    """Comparisons only; checked verdicts with a tolerance, deviations with a reason; and
+    ``Report.record`` (which validates every verdict) takes them all."""
+    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
+    for c in comparisons:
+        if c.verdict in CHECKED_VERDICTS:
+            assert c.tolerance is not None, c.quantity
+        if c.verdict in ("documented deviation", "not reproducible"):
+            assert c.reason, c.quantity
+    report.record(comparisons)
+
+
+def test_execution_comparisons_carry_the_tables_verdicts(planned, report):
+    run = pe.run_path_execution(
+        np.random.default_rng(9),
+        RobotErrorModel.thesis(),
+        draw=ErrorDraw.nominal(),
+        planned=planned,
+    )
+    table = pe.comparison_table(run)
+    comparisons = pe.execution_comparisons(table)
+    _well_formed(comparisons, report)
+    report.check()  # the two fitted numbers within their tolerance on the nominal draw
+    assert [c.quantity for c in comparisons] == table["quantity"].tolist()
+    assert [c.verdict for c in comparisons] == table["verdict"].tolist()
+    assert {c.source for c in comparisons} == {"III-5"}
+    fitted = [c for c in comparisons if c.verdict == "consistent by construction"]
+    assert len(fitted) == 2 and {c.tolerance for c in fitted} == {pe.FITTED_TOLERANCE}
+    assert all(c.tolerance is None for c in comparisons if c not in fitted)
+    # ours follows the table, and a fitted number off by more than its tolerance fails
+    table.loc[0, "ours"] += 1.0
+    moved = pe.execution_comparisons(table)
+    assert moved[0].ours == pytest.approx(comparisons[0].ours + 1.0)
+    off = Report("00_test_off")
+    off.record(moved)
+    with pytest.raises(AssertionError, match="planned path: mean orthogonal distance"):
+        off.check()
+
+
+def test_segmentation_comparisons_follow_the_summary(report):
+    summary = pd.Series({"tip error median (mm)": 0.4, "tip error 95 % (mm)": 0.9})
+    comparisons = pe.segmentation_comparisons(summary)
+    _well_formed(comparisons, report)
+    assert [c.ours for c in comparisons] == [0.4, 0.9]
+    assert all(c.thesis is None and c.verdict == "beyond the thesis" for c in comparisons)
+    summary["tip error 95 % (mm)"] = 2.5
+    assert pe.segmentation_comparisons(summary)[1].ours == 2.5
