@@ -105,7 +105,31 @@ def test_simulate_follows_the_lesion_when_asked(capsys):
 
 
 def test_simulate_calibrates_the_artefact_only_for_the_finder(capsys):
-    assert main(["simulate", "--procedures", "1", "--calibrate-artefact"]) == 2
+    assert main(["simulate", "--procedures", "1", "--segmenter", "classical",
+                 "--calibrate-artefact"]) == 2  # fmt: skip
     assert "needs --segmenter finder" in capsys.readouterr().err
     out = _json(capsys, "--procedures", "1", "--segmenter", "finder", "--calibrate-artefact")
     assert out["procedures"][0]["outcome"] in ("at_target_verified", "unverified")
+
+
+def test_simulate_runs_the_loop_as_evaluated_by_default_and_warns_otherwise(capsys):
+    from sunram_lab.cli.simulate import UNCALIBRATED_WARNING
+
+    assert main(["simulate", "--procedures", "1", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["loop"] == {
+        "loop": "closed", "segmenter": "finder", "artefact_calibration": True,
+        "track_lesion": True,
+    }  # fmt: skip
+    assert UNCALIBRATED_WARNING not in captured.err
+    for args, loop in (
+        (["--segmenter", "classical"], {"segmenter": "classical", "artefact_calibration": False}),
+        (["--no-calibrate-artefact"], {"segmenter": "finder", "artefact_calibration": False}),
+    ):
+        assert main(["simulate", "--procedures", "1", "--json", "--no-track-lesion", *args]) == 0
+        captured = capsys.readouterr()
+        assert json.loads(captured.out)["loop"] == {"loop": "closed", "track_lesion": False, **loop}
+        assert UNCALIBRATED_WARNING in captured.err
+    # the open loop segments nothing: no warning
+    assert main(["simulate", "--procedures", "1", "--loop", "open", "--segmenter", "classical"]) == 0
+    assert UNCALIBRATED_WARNING not in capsys.readouterr().err

@@ -4,6 +4,7 @@ Each procedure (``studies.closed_loop.run_procedure``): calibration scan -> auto
 calibration -> a lesion as target -> plan -> discretise -> execute. With ``--json`` it prints::
 
     {"world": {...},
+     "loop": {"loop", "segmenter", "artefact_calibration", "track_lesion"},
      "procedures": [{"seed", "final_tip_error_mm", "path_error_mm", "reinsertions",
                      "seconds", "outcome", "verified", "measured_stages",
                      "estimated_error_mm", "estimate_bound_mm", "lesion_moved_mm",
@@ -21,6 +22,12 @@ error and bound are then null). ``success_share`` counts only verified procedure
 with ``--track-lesion`` the loop follows it in its frames: ``lesion_sightings`` frames showed
 it, ``lesion_displacement_mm`` is what it measured (null without a sighting).
 
+The loop is, by default, the one ``studies.across_worlds`` evaluates: the needle finder with
+its artefact calibration (frames of the needle at a known depth in air-free tissue measure its
+offset before the procedure), the lesion followed (``"loop"`` in the JSON says what ran).
+``--segmenter classical`` (the thesis's method) or ``--no-calibrate-artefact`` print a warning:
+on lab seeds 4000-4039 they falsely verified 5 and 6 of 40 procedures, the default none.
+
 ``seconds`` is the simulated procedure time (the robot's 10 Hz moves and the frames' latency),
 so the same seeds give the same numbers whatever ``--workers`` or ``--scheduler``.
 """
@@ -34,9 +41,18 @@ import sys
 
 from ..errors import SunramError
 
-__all__ = ["HELP", "EXIT_CODES", "add_arguments", "run"]
+__all__ = ["HELP", "EXIT_CODES", "UNCALIBRATED_WARNING", "add_arguments", "run"]
 
 HELP = "simulated biopsy procedures on the digital twin, open loop or with the loop closed"
+
+#: printed (stderr) when the segmenter is not the calibrated finder: measured on lab seeds
+#: 4000-4039 (40 procedures), the classical segmenter falsely verified 5 and the uncalibrated
+#: finder 6 (true tip over 2 mm off), the calibrated finder none
+UNCALIBRATED_WARNING = (
+    "sunram-lab simulate: warning: the needle segmenter is not the finder with its artefact "
+    "calibration; outside the thesis world it can take a track or a bubble for the needle and "
+    "verify a tip it never saw (README: the world)"
+)
 EXIT_CODES = {0: "done", 2: "an argument is rejected or a procedure failed"}
 
 
@@ -64,20 +80,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--segmenter",
         choices=SEGMENTERS,
-        default="classical",
-        help="the needle segmenter: classical (one frame, the tip at the bloom) or finder "
-        "(bubbles and tracks told apart, ambiguous frames not guessed); default classical",
+        default="finder",
+        help="the needle segmenter: finder (bubbles and tracks told apart, ambiguous frames not "
+        "guessed; the default) or classical (one frame, the tip at the bloom: the thesis's "
+        "method, which takes a track or a bubble for the needle and can verify a tip it never "
+        "saw outside the thesis world)",
     )
     parser.add_argument(
         "--calibrate-artefact",
-        action="store_true",
-        help="with the finder: measure this needle's artefact offset before the procedure "
-        "(frames of it at a known depth in air-free tissue) and undo it in every frame",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with the finder (on by default): measure this needle's artefact offset before "
+        "the procedure (frames of it at a known depth in air-free tissue) and undo it in every "
+        "frame; --no-calibrate-artefact leaves the finder uncalibrated",
     )
     parser.add_argument(
         "--track-lesion",
-        action="store_true",
-        help="the loop follows the lesion in its frames and aims at where it is now",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the loop follows the lesion in its frames and aims at where it is now (default; "
+        "--no-track-lesion aims at the planned target)",
     )
     parser.add_argument("--workers", type=int, default=1, help="local processes (default 1)")
     parser.add_argument(
@@ -102,10 +124,13 @@ def run(args: argparse.Namespace) -> int:
         preset, world = preset_and_world(args.world or args.preset or "thesis")
         if args.calibrate_artefact and args.segmenter != "finder":
             raise ValueError("--calibrate-artefact: needs --segmenter finder")
+        calibrate = args.segmenter == "finder" and args.calibrate_artefact is not False
         settings = ProcedureSettings(
             preset=preset, world=world, segmenter=args.segmenter, track_lesion=args.track_lesion,
-            artefact_calibration=args.calibrate_artefact,
+            artefact_calibration=calibrate,
         )  # fmt: skip
+        if not calibrate and args.loop == "closed":
+            print(UNCALIBRATED_WARNING, file=sys.stderr)
         executor = executor_for(args.workers, args.scheduler)
         seeds = range(args.seed, args.seed + args.procedures)
         table = run_procedures(seeds, args.loop, settings, executor=executor)
@@ -128,6 +153,12 @@ def run(args: argparse.Namespace) -> int:
         p["drawn"] = drawn
     out = {
         "world": settings.the_world.to_dict(),
+        "loop": {
+            "loop": args.loop,
+            "segmenter": settings.segmenter,
+            "artefact_calibration": settings.artefact_calibration,
+            "track_lesion": settings.track_lesion,
+        },
         "procedures": procedures,
         "summary": summary(table),
     }
