@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
+from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
+
 settings.register_profile(
     "sunram",
     derandomize=True,
@@ -111,3 +113,28 @@ def nothing_left_behind():
     assert open_handles() <= fds, f"left open: {open_handles() - fds}"
     assert set(threading.enumerate()) <= threads, "threads left running"
     assert child_processes() <= kids, f"child processes left: {child_processes() - kids}"
+
+
+@pytest.fixture
+def report(tmp_path, monkeypatch):
+    """A ``Report`` writing into ``tmp_path`` (``SUNRAM_LAB_REPORTS``)."""
+    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+    return Report("00_test")
+
+
+@pytest.fixture
+def well_formed(report):
+    """The check of a study's comparisons: ``Comparison`` objects only, checked verdicts with a
+    tolerance, deviations with a reason; then ``report.record`` (which validates each verdict)
+    takes them."""
+
+    def check(comparisons):
+        assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
+        for c in comparisons:
+            if c.verdict in CHECKED_VERDICTS:
+                assert c.tolerance is not None, c.quantity
+            if c.verdict in ("documented deviation", "not reproducible"):
+                assert c.reason or c.note, c.quantity
+        report.record(comparisons)
+
+    return check

@@ -87,8 +87,10 @@ def test_simulate_world_file_is_echoed_with_each_procedures_draws(capsys, tmp_pa
 def test_simulate_runs_a_bent_world_and_refuses_a_bad_one_naming_the_field(capsys, tmp_path):
     path = tmp_path / "bent.json"
     path.write_text(json.dumps({"tissue": {"tip_response_in_tissue": 0.7}}))
-    assert main(["simulate", "--procedures", "1", "--loop", "open", "--world", str(path),
-                 "--json"]) == 0
+    assert (
+        main(["simulate", "--procedures", "1", "--loop", "open", "--world", str(path), "--json"])
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["world"]["tissue"]["tip_response_in_tissue"] == 0.7
     path.write_text(json.dumps({"tissue": {"tip_response_in_tissue": 1.5}}))
@@ -131,5 +133,7 @@ def test_simulate_runs_the_loop_as_evaluated_by_default_and_warns_otherwise(caps
         assert json.loads(captured.out)["loop"] == {"loop": "closed", "track_lesion": False, **loop}
         assert UNCALIBRATED_WARNING in captured.err
     # the open loop segments nothing: no warning
-    assert main(["simulate", "--procedures", "1", "--loop", "open", "--segmenter", "classical"]) == 0
+    assert (
+        main(["simulate", "--procedures", "1", "--loop", "open", "--segmenter", "classical"]) == 0
+    )
     assert UNCALIBRATED_WARNING not in capsys.readouterr().err

@@ -17,9 +17,7 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[2] / "notebooks").glob("[0-
 def _code_cells(path: Path) -> list[tuple[int, str]]:
     nb = json.loads(path.read_text(encoding="utf-8"))
     return [
-        (i, "".join(c["source"]))
-        for i, c in enumerate(nb["cells"])
-        if c["cell_type"] == "code"
+        (i, "".join(c["source"])) for i, c in enumerate(nb["cells"]) if c["cell_type"] == "code"
     ]
 
 
@@ -50,9 +48,7 @@ def test_there_are_notebooks():
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_cells_hold_no_acceptance_logic(path):
     bad = [
-        f"cell {i}: {what}"
-        for i, source in _code_cells(path)
-        for what in acceptance_logic(source)
+        f"cell {i}: {what}" for i, source in _code_cells(path) for what in acceptance_logic(source)
     ]
     assert not bad, (
         f"{path.name}: {bad}; move it into the study (a function returning report.Comparison "

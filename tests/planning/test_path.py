@@ -19,7 +19,7 @@ from sunram_lab.planning import (
     plan_path,
     schedule,
 )
-from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
+from sunram_lab.report import Report
 from sunram_lab.robot import SUNRAM7, forward
 from sunram_lab.studies.path_planning import (
     compare_table_ii,
@@ -164,34 +164,16 @@ def test_settings_validate():
 
 
 @pytest.fixture
-def report(tmp_path, monkeypatch):
-    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
-    return Report("00_test")
-
-
-@pytest.fixture
 def mesh_entry(breast_mesh, table_ii):
     """Table II's needle line through the analytic phantom's surface."""
     target, direction = forward(table_ii_q(table_ii)[8])
     return line_entry(breast_mesh, target, direction)
 
 
-def _well_formed(comparisons, report):
-    """Comparisons only; checked verdicts with a tolerance, deviations with a reason; and
-    ``Report.record`` (which validates every verdict) takes them all."""
-    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
-    for c in comparisons:
-        if c.verdict in CHECKED_VERDICTS:
-            assert c.tolerance is not None, c.quantity
-        if c.verdict in ("documented deviation", "not reproducible"):
-            assert c.reason, c.quantity
-    report.record(comparisons)
-
-
-def test_table_ii_comparisons_hold_and_follow_the_table(table_ii, mesh_entry, report):
+def test_table_ii_comparisons_hold_and_follow_the_table(table_ii, mesh_entry, report, well_formed):
     ours = reproduce_table_ii(table_ii)
     comparisons = table_ii_comparisons(ours, mesh_entry)
-    _well_formed(comparisons, report)
+    well_formed(comparisons)
     report.check()  # Table II from its own target: within the printing's 0.005
     verdicts = ["consistent by construction"] * 3 + ["documented deviation"]
     assert [c.verdict for c in comparisons] == verdicts
@@ -208,12 +190,12 @@ def test_table_ii_comparisons_hold_and_follow_the_table(table_ii, mesh_entry, re
         off.check()
 
 
-def test_planning_run_comparisons_follow_their_inputs(mesh_entry, report):
+def test_planning_run_comparisons_follow_their_inputs(mesh_entry, well_formed):
     steps = discretise_path(plan_from_entry(mesh_entry), "optimal", 2.0)
     plan_schedule = schedule(steps.steps)
     automatic = dataclasses.replace(mesh_entry, depth_mm=mesh_entry.depth_mm + 5.0)
     comparisons = planning_run_comparisons(0.3, mesh_entry, automatic, steps, plan_schedule)
-    _well_formed(comparisons, report)
+    well_formed(comparisons)
     depth = mesh_entry.depth_mm
     expected = [0.3, depth, depth + 5.0, steps.tip_error_mm, plan_schedule.seconds]
     assert [c.ours for c in comparisons] == pytest.approx(expected)

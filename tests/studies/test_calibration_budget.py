@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sunram_lab import thesis
-from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
+from sunram_lab.report import Report
 from sunram_lab.studies.calibration_budget import (
     HOLDER_SCAN_SD_MM,
     evaluate_lab_scans,
@@ -84,26 +84,11 @@ def test_the_preset_is_its_fit():
     assert fit.table_iii_mean_mm == pytest.approx(3.03, abs=0.05)
 
 
-@pytest.fixture
-def report(tmp_path, monkeypatch):
-    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
-    return Report("00_test")
-
-
-def _well_formed(comparisons):
-    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
-    for c in comparisons:
-        if c.verdict in CHECKED_VERDICTS:
-            assert c.tolerance is not None, c.quantity
-        if c.verdict in ("documented deviation", "not reproducible"):
-            assert c.reason, c.quantity
-
-
-def test_lab_table_iv_comparisons_hold_and_follow_the_residuals(lab, report):
+def test_lab_table_iv_comparisons_hold_and_follow_the_residuals(lab, well_formed):
     markers = thesis_pipeline_markers(lab[0])
     published = thesis.load("table_iv")
     comparisons = lab_table_iv_comparisons(markers, published)
-    _well_formed(comparisons)
+    well_formed(comparisons)
     assert [c.verdict for c in comparisons] == [
         "consistent by construction",
         *["documented deviation"] * 4,
@@ -112,7 +97,6 @@ def test_lab_table_iv_comparisons_hold_and_follow_the_residuals(lab, report):
     assert mean.ours == pytest.approx(markers.residual_mm.mean())
     assert sd.ours == pytest.approx(markers.residual_mm.std())
     assert anova.ours < 0.05  # offsets fixed per marker: the markers differ (a prediction)
-    report.record(comparisons)  # every verdict well-formed (Report.compare validates)
     # the fitted mean: within its tolerance at Table IV's 0.67 mm (trials 1-3 alone give
     # 0.62 mm, the notebook's 15 trials 0.67), outside it 0.2 mm above
     for extra, within in ((0.0, True), (0.2, False)):
@@ -134,10 +118,10 @@ def test_lab_table_iv_comparisons_hold_and_follow_the_residuals(lab, report):
     assert lab_table_iv_comparisons(off, published)[2].ours == pytest.approx(3.0)
 
 
-def test_lab_prediction_comparisons_are_the_scans_means(lab):
+def test_lab_prediction_comparisons_are_the_scans_means(lab, well_formed):
     _, scans = lab
     comparisons = lab_prediction_comparisons(scans)
-    _well_formed(comparisons)
+    well_formed(comparisons)
     assert all(c.verdict == "beyond the thesis" and c.thesis is None for c in comparisons)
     fre, tre, holder = (c.ours for c in comparisons)
     assert fre == pytest.approx(scans.fre_mm.mean())

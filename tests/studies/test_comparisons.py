@@ -4,16 +4,10 @@ in the study, the notebook only records them (issue 17)."""
 import numpy as np
 import pytest
 
-from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
+from sunram_lab.report import CHECKED_VERDICTS, Comparison
 from sunram_lab.robot.workspace import WorkspaceSettings, monte_carlo_map
 from sunram_lab.studies.kinematics import iii5_inverse_kinematics, table_v_forward_kinematics
 from sunram_lab.studies.workspace import workspace_numbers
-
-
-@pytest.fixture
-def report(tmp_path, monkeypatch):
-    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
-    return Report("00_test")
 
 
 def test_table_v_flags_the_inconsistent_row_and_its_comparisons_hold(report):

@@ -5,7 +5,6 @@ import pandas as pd
 import pytest
 
 from sunram_lab import thesis
-from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
 from sunram_lab.studies import discretisation as study
 
 
@@ -98,26 +97,6 @@ def test_ours_at_thesis_angles_is_never_worse(trials):
 # the comparisons notebook 04 records (report.Comparison lists)
 
 
-@pytest.fixture
-def report(tmp_path, monkeypatch):
-    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
-    return Report("00_test")
-
-
-def _well_formed(comparisons, report):
-    """Comparisons only; checked verdicts with a tolerance, deviations with a reason; and
-    ``Report.record`` (which validates every verdict) takes them all."""
-    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
-    for c in comparisons:
-        if c.verdict in CHECKED_VERDICTS:
-            assert c.tolerance is not None, c.quantity
-        if c.verdict in ("documented deviation", "not reproducible"):
-            assert c.reason or c.note, c.quantity
-    report.record(comparisons)
-    report.check()
-    assert len(report.comparisons()) == len(comparisons)
-
-
 def _methods_table(scale=1.0):
     """A compare_methods-like table, two trials of every method."""
     methods = {  # method: (tip errors, seconds, needle angles)
@@ -140,9 +119,9 @@ def _by_quantity(comparisons):
     return {c.quantity: c for c in comparisons}
 
 
-def test_summary_comparisons_follow_the_table(report):
+def test_summary_comparisons_follow_the_table(well_formed):
     comparisons = study.summary_comparisons(_methods_table())
-    _well_formed(comparisons, report)
+    well_formed(comparisons)
     c = _by_quantity(comparisons)
     assert list(c)[:2] == ["rounding tip error, mean of 10", "rounding tip error, SD of 10"]
     assert c["grid tip error, mean of 10"].ours == pytest.approx(0.075)
@@ -156,10 +135,10 @@ def test_summary_comparisons_follow_the_table(report):
     assert doubled["grid tip error, mean of 10"].ours == pytest.approx(0.15)
 
 
-def test_time_comparisons_follow_the_table(report):
+def test_time_comparisons_follow_the_table(well_formed):
     table = _methods_table()
     comparisons = study.time_comparisons(table)
-    _well_formed(comparisons, report)
+    well_formed(comparisons)
     c = _by_quantity(comparisons)
     assert c["grid time, mean of 10"].ours == pytest.approx(0.06)
     assert c["grid time, mean of 10"].thesis == thesis.value("discretise_grid_time_mean_s")
@@ -169,12 +148,12 @@ def test_time_comparisons_follow_the_table(report):
     assert slower["joint effect time, mean of 10"].ours == pytest.approx(2.0)
 
 
-def test_iteration_comparisons_one_per_statistic(report):
+def test_iteration_comparisons_one_per_statistic(well_formed):
     histories = [np.array([1.0, 0.25, 0.1]), np.array([1.0, 0.5, 0.4, 0.35, 0.1]), [1.0, 0.1]]
     table = pd.DataFrame({"method": ["joint_effect"] * 3, "iteration": [2, 4, 1]})
     _, stats = study.iteration_statistics(histories, table)
     comparisons = study.iteration_comparisons(stats)
-    _well_formed(comparisons, report)
+    well_formed(comparisons)
     quantities = [f"joint effect iterations, {q}" for q in stats.index]
     assert [c.quantity for c in comparisons] == quantities
     assert [c.ours for c in comparisons] == stats["ours"].tolist()
@@ -184,10 +163,10 @@ def test_iteration_comparisons_one_per_statistic(report):
     assert moved["joint effect iterations, outlier iteration"].ours == 999.0
 
 
-def test_pareto_comparisons_follow_their_inputs(report):
+def test_pareto_comparisons_follow_their_inputs(well_formed):
     table = _methods_table()
     comparisons = study.pareto_comparisons(2.5, table)
-    _well_formed(comparisons, report)
+    well_formed(comparisons)
     match, largest = comparisons
     assert match.ours == 2.5 and match.thesis is None
     assert str(thesis.value("discretise_joint_error_mean_mm")) in match.note

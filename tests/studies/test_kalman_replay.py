@@ -6,7 +6,7 @@ import pytest
 
 from sunram_lab import thesis
 from sunram_lab.errors import FeedbackError
-from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
+from sunram_lab.report import Report
 from sunram_lab.studies import kalman_replay as kr
 
 MM = 1e-9  # mm, for numbers fixed by construction
@@ -195,16 +195,6 @@ def test_rejects_base_jump_stage_outside_the_insertion():
 STATS = {"feed_forward_distance_mm": 8.81, "segmentation_distance_mm": 1.28, "base_jump_stage": 3}
 
 
-def well_formed(comparisons):
-    """Comparison objects; checked verdicts carry a tolerance, deviations a reason."""
-    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
-    for c in comparisons:
-        if c.verdict in CHECKED_VERDICTS:
-            assert c.tolerance is not None, c.quantity
-        if c.verdict in ("documented deviation", "not reproducible"):
-            assert c.reason, c.quantity
-
-
 def hand_result(errors=(1.0, 2.0, 0.5, 1.5), angles=(4.0, 6.0, 3.0, 5.0)):
     table = pd.DataFrame(
         {
@@ -216,10 +206,7 @@ def hand_result(errors=(1.0, 2.0, 0.5, 1.5), angles=(4.0, 6.0, 3.0, 5.0)):
     return kr.ReplayResult(table, {}, {}, np.zeros((4, 6)), {})
 
 
-def test_measurement_set_comparisons_are_by_construction_and_follow_the_statistics(
-    tmp_path, monkeypatch
-):
-    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
+def test_measurement_set_comparisons_are_by_construction_and_follow_the_statistics(well_formed):
     cs = kr.measurement_set_comparisons(STATS)
     well_formed(cs)
     assert [c.verdict for c in cs] == ["consistent by construction"] * 3
@@ -242,7 +229,7 @@ def test_measurement_set_comparisons_are_by_construction_and_follow_the_statisti
         report.check()
 
 
-def test_table_vi_comparisons_are_the_means_per_strategy():
+def test_table_vi_comparisons_are_the_means_per_strategy(well_formed):
     cs = kr.table_vi_comparisons(hand_result())
     well_formed(cs)
     assert [c.quantity for c in cs] == [
@@ -267,7 +254,7 @@ def test_table_vi_comparisons_are_the_means_per_strategy():
     assert [c.ours for c in moved[::2]] + [moved[3].ours] == pytest.approx([1.5, 5.0, 4.0])
 
 
-def test_table_vi_text_comparison_is_the_printed_mean_beside_the_text():
+def test_table_vi_text_comparison_is_the_printed_mean_beside_the_text(well_formed):
     (c,) = kr.table_vi_text_comparisons()
     well_formed([c])
     assert c.thesis == 1.15 and c.ours == pytest.approx(1.16, abs=1e-12)

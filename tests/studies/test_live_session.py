@@ -61,7 +61,13 @@ def test_live_plot_redraws_on_stages_at_most_every_interval():
     seen = []
     handle = Handle()
     plot = LiveNeedlePlot(lambda events: seen.append(len(events)) or track, handle=handle)
-    for t, kind in [(0.0, "loop"), (0.2, "segment"), (0.3, "command"), (0.8, "loop"), (0.9, "loop")]:
+    for t, kind in [
+        (0.0, "loop"),
+        (0.2, "segment"),
+        (0.3, "command"),
+        (0.8, "loop"),
+        (0.9, "loop"),
+    ]:
         plot({"kind": kind, "t_mono_s": t})
     assert plot.redraws == 2 and handle.updates == 2  # at 0.0 and 0.8: 0.2 and 0.9 too soon
     assert seen == [1, 4]

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from sunram_lab import thesis
-from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
+from sunram_lab.report import Report
 from sunram_lab.studies import path_execution as pe
 from sunram_lab.world.robot_error import (
     TERMS,
@@ -110,25 +110,7 @@ def test_geometry_helpers():
 # ------------------------------------------------------------------------------ comparisons
 
 
-@pytest.fixture
-def report(tmp_path, monkeypatch):
-    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
-    return Report("00_test")
-
-
-def _well_formed(comparisons, report):
-    """Comparisons only; checked verdicts with a tolerance, deviations with a reason; and
-    ``Report.record`` (which validates every verdict) takes them all."""
-    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
-    for c in comparisons:
-        if c.verdict in CHECKED_VERDICTS:
-            assert c.tolerance is not None, c.quantity
-        if c.verdict in ("documented deviation", "not reproducible"):
-            assert c.reason, c.quantity
-    report.record(comparisons)
-
-
-def test_execution_comparisons_carry_the_tables_verdicts(planned, report):
+def test_execution_comparisons_carry_the_tables_verdicts(planned, report, well_formed):
     run = pe.run_path_execution(
         np.random.default_rng(9),
         RobotErrorModel.thesis(),
@@ -137,7 +119,7 @@ def test_execution_comparisons_carry_the_tables_verdicts(planned, report):
     )
     table = pe.comparison_table(run)
     comparisons = pe.execution_comparisons(table)
-    _well_formed(comparisons, report)
+    well_formed(comparisons)
     report.check()  # the two fitted numbers within their tolerance on the nominal draw
     assert [c.quantity for c in comparisons] == table["quantity"].tolist()
     assert [c.verdict for c in comparisons] == table["verdict"].tolist()
@@ -155,10 +137,10 @@ def test_execution_comparisons_carry_the_tables_verdicts(planned, report):
         off.check()
 
 
-def test_segmentation_comparisons_follow_the_summary(report):
+def test_segmentation_comparisons_follow_the_summary(well_formed):
     summary = pd.Series({"tip error median (mm)": 0.4, "tip error 95 % (mm)": 0.9})
     comparisons = pe.segmentation_comparisons(summary)
-    _well_formed(comparisons, report)
+    well_formed(comparisons)
     assert [c.ours for c in comparisons] == [0.4, 0.9]
     assert all(c.thesis is None and c.verdict == "beyond the thesis" for c in comparisons)
     summary["tip error 95 % (mm)"] = 2.5

@@ -7,7 +7,6 @@ import pandas as pd
 import pytest
 
 from sunram_lab import thesis
-from sunram_lab.report import CHECKED_VERDICTS, Comparison, Report
 from sunram_lab.robot.model import SUNRAM7
 from sunram_lab.studies import procrustes
 from sunram_lab.studies.marker_detection import CLEAN_TWIN_REASON
@@ -28,28 +27,10 @@ def fake_markers(n_trials=4, seed=0, big="blue"):
     return pd.DataFrame(rows)
 
 
-@pytest.fixture
-def report(tmp_path, monkeypatch):
-    monkeypatch.setenv("SUNRAM_LAB_REPORTS", str(tmp_path))
-    return Report("00_test")
-
-
-def assert_well_formed(comparisons, report):
-    """Comparisons only; checked verdicts carry a tolerance, deviations a reason; and
-    ``Report.record`` takes them (it validates each verdict)."""
-    assert comparisons and all(isinstance(c, Comparison) for c in comparisons)
-    for c in comparisons:
-        if c.verdict in CHECKED_VERDICTS:
-            assert c.tolerance is not None, c.quantity
-        if c.verdict in ("documented deviation", "not reproducible"):
-            assert c.reason, c.quantity
-    report.record(comparisons)
-
-
-def test_table_iv_comparison_follows_the_residuals(report):
+def test_table_iv_comparison_follows_the_residuals(well_formed):
     markers = fake_markers()
     (c,) = procrustes.table_iv_comparisons(markers)
-    assert_well_formed([c], report)
+    well_formed([c])
     assert c.thesis == thesis.value("calib_tre_mean")
     assert c.ours == pytest.approx(markers.residual_mm.mean())
     assert c.verdict == "not reproducible" and c.reason == CLEAN_TWIN_REASON
@@ -59,20 +40,20 @@ def test_table_iv_comparison_follows_the_residuals(report):
     assert shifted.ours == pytest.approx(c.ours + 1)
 
 
-def test_anova_comparison_is_the_anova_p(report):
+def test_anova_comparison_is_the_anova_p(well_formed):
     biased, _ = procrustes.residual_anova(fake_markers(n_trials=8, big="blue"))
     unbiased, _ = procrustes.residual_anova(fake_markers(n_trials=8, big=None))
     (c,) = procrustes.anova_comparisons(biased)
     (d,) = procrustes.anova_comparisons(unbiased)
-    assert_well_formed([c, d], report)
+    well_formed([c, d])
     assert c.ours == biased.pvalue < 1e-6 < unbiased.pvalue == d.ours
     assert c.thesis == thesis.value("calib_anova_p")
 
 
-def test_printed_values_comparisons_recompute_the_printed_tests(report):
+def test_printed_values_comparisons_recompute_the_printed_tests(report, well_formed):
     t4, t3 = thesis.load("table_iv"), thesis.load("table_iii")
     comparisons = procrustes.printed_values_comparisons(t4, t3)
-    assert_well_formed(comparisons, report)
+    well_formed(comparisons)
     report.check()  # the SD row reading holds within its tolerance
     p_iv, blue_red, p_iii, sd_row = comparisons
     # what the notebook's markdown and the lab's sources quote
