@@ -19,6 +19,10 @@ This module
 
 What the lab preset's numbers say beside the thesis (``report.Comparison`` lists):
 ``lab_table_iii_comparisons``, ``lab_table_iv_comparisons`` and ``lab_prediction_comparisons``.
+
+``CalibrationBudgetSettings`` is the experiment's settings (the fit's targets and bracket, the
+holder scan's accuracy, the scans of the fit and of the budget); the lab itself is the world's
+``LabPreset``, passed beside them.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from .marker_detection import THESIS_DETECTION
 from .procrustes import residual_anova, tukey_p
 
 __all__ = [
+    "CalibrationBudgetSettings",
     "LabScan",
     "render_lab_scan",
     "evaluate_lab_scan",
@@ -58,6 +63,35 @@ __all__ = [
 #: Per-axis SD of a one-off high-resolution scan of the holder (e.g. 0.3 mm voxels, the
 #: markers' centres fitted to 0.05 mm).
 HOLDER_SCAN_SD_MM = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationBudgetSettings:
+    """The error budget's experiment (notebooks 02 and 03; defaults: the thesis's two means and
+    the notebooks' scan counts). The lab is not here: it is the world's ``LabPreset``.
+
+    Attributes
+    ----------
+    table_iii_mean_mm : the fit's target for the pick's click jitter: Table III's mean, thesis
+        pipeline vs manual pick (3.03), mm.
+    table_iv_mean_mm : the fit's target for the as-built offset SD: Table IV's mean Procrustes
+        residual (0.67), mm.
+    click_range_vox : the bracket the click jitter is bisected in, voxels.
+    iterations : bisection steps of the click jitter.
+    holder_scan_sd_mm : per-axis SD of a one-off high-resolution scan of the holder
+        (``HOLDER_SCAN_SD_MM``), mm: ``holder_measured_tre``'s ``sd_mm``.
+    fit_scans : the Table IV trials the fit is rerun on in notebook 02 (the preset was fitted
+        on 6).
+    budget_scans : the Table IV trials of the error-budget table (``error_terms``, notebook 03).
+    """
+
+    table_iii_mean_mm: float = 3.03
+    table_iv_mean_mm: float = 0.67
+    click_range_vox: tuple = (0.0, 2.0)
+    iterations: int = 14
+    holder_scan_sd_mm: float = HOLDER_SCAN_SD_MM
+    fit_scans: int = 4
+    budget_scans: int = 5
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -110,8 +144,15 @@ def _thesis_fit(scan: LabScan, nominal_rbf):
     return fitted, res, rbf_from_pcs
 
 
-def evaluate_lab_scan(scan: LabScan, pick, robot=None, rng=None):
-    """Rows (per marker) and one scan row for a rendered ``LabScan`` (``evaluate_lab_scans``)."""
+def evaluate_lab_scan(
+    scan: LabScan,
+    pick,
+    robot=None,
+    rng=None,
+    settings: CalibrationBudgetSettings = CalibrationBudgetSettings(),  # noqa: B008 (frozen)
+):
+    """Rows (per marker) and one scan row for a rendered ``LabScan`` (``evaluate_lab_scans``);
+    the holder is measured to ``settings.holder_scan_sd_mm``."""
     robot = SUNRAM7 if robot is None else robot
     nominal = np.asarray(robot.markers_rbf_mm, float)
     truth, volume = scan.truth, scan.volume
@@ -170,7 +211,9 @@ def evaluate_lab_scan(scan: LabScan, pick, robot=None, rng=None):
             fre_mm=cal.fre_mm,
             expected_tre_mm=float(np.mean(reg.expected_tre_mm(truth.lesions_rbf_mm))),
             true_tre_mm=float(np.mean(tre)),
-            holder_measured_tre_mm=holder_measured_tre(cal, truth, rng=_pick_rng(scan.recipe)),
+            holder_measured_tre_mm=holder_measured_tre(
+                cal, truth, sd_mm=settings.holder_scan_sd_mm, rng=_pick_rng(scan.recipe)
+            ),
         )
     return rows, scan_row
 
@@ -186,7 +229,13 @@ def holder_measured_tre(cal, truth, sd_mm: float = HOLDER_SCAN_SD_MM, rng=None) 
     return float(np.mean(np.linalg.norm(lesions - truth.lesions_rbf_mm, axis=1)))
 
 
-def evaluate_lab_scans(recipes, preset: LabPreset | None = LAB_PRESET, robot=None, scans=None):
+def evaluate_lab_scans(
+    recipes,
+    preset: LabPreset | None = LAB_PRESET,
+    robot=None,
+    scans=None,
+    settings: CalibrationBudgetSettings = CalibrationBudgetSettings(),  # noqa: B008 (frozen)
+):
     """Calibrate scans under ``preset`` (``None``: the clean twin) both ways; two tables.
 
     Parameters
@@ -195,6 +244,7 @@ def evaluate_lab_scans(recipes, preset: LabPreset | None = LAB_PRESET, robot=Non
         terms are put on them (``lab_recipe``), or taken off (``clean_recipe``).
     preset : the ``LabPreset``, or None for the clean twin (picks = truth snapped to voxels).
     scans : already rendered ``LabScan`` objects (skips rendering).
+    settings : ``CalibrationBudgetSettings`` (the holder scan's ``holder_scan_sd_mm``).
 
     Returns (markers, scans) DataFrames. ``markers``, per scan and marker: ``error_mm`` (our
     centre vs the sphere's true centre), ``error_vs_image_mm`` (vs where it appears, after
@@ -211,7 +261,7 @@ def evaluate_lab_scans(recipes, preset: LabPreset | None = LAB_PRESET, robot=Non
     pick = None if preset is None else preset.pick
     rows, scan_rows = [], []
     for s in scans:
-        r, sr = evaluate_lab_scan(s, pick, robot=robot)
+        r, sr = evaluate_lab_scan(s, pick, robot=robot, settings=settings)
         rows.extend(r)
         scan_rows.append(sr)
     return pd.DataFrame(rows), pd.DataFrame(scan_rows)
@@ -271,10 +321,7 @@ def _iii_mean(scans, pick) -> float:
 def fit_lab_preset(
     recipes,
     preset: LabPreset = LAB_PRESET,
-    table_iii_mean_mm: float = 3.03,
-    table_iv_mean_mm: float = 0.67,
-    click_range_vox=(0.0, 2.0),
-    iterations: int = 14,
+    settings: CalibrationBudgetSettings = CalibrationBudgetSettings(),  # noqa: B008 (frozen)
 ) -> FitResult:
     """Fit the preset's two free parameters to the thesis's two overall means, nothing else.
 
@@ -290,9 +337,12 @@ def fit_lab_preset(
     ----------
     recipes : the scans of the fit (the notebooks use a subset of the 15 trials).
     preset : starting values and every fixed term.
+    settings : ``CalibrationBudgetSettings``: the two targets (``table_iii_mean_mm``,
+        ``table_iv_mean_mm``), the click jitter's bracket and bisection steps.
 
     Returns a ``FitResult``.
     """
+    table_iii_mean_mm, table_iv_mean_mm = settings.table_iii_mean_mm, settings.table_iv_mean_mm
     steps = []
 
     def render(sd):
@@ -319,9 +369,9 @@ def fit_lab_preset(
         sd = float(np.clip(sd + (table_iv_mean_mm - m) * (sd - lo_s) / (m - lo_m), 0.0, 3.0))
         scans = render(sd)
         _, m = record("asbuilt_sd_mm", sd, scans, preset.pick)
-    lo, hi = click_range_vox
+    lo, hi = settings.click_range_vox
     pick = preset.pick
-    for _ in range(iterations):
+    for _ in range(settings.iterations):
         mid = 0.5 * (lo + hi)
         iii, _ = record(
             "pick.click_sd_vox", mid, scans, dataclasses.replace(pick, click_sd_vox=mid)
@@ -337,14 +387,19 @@ def fit_lab_preset(
 # ------------------------------------------------------------------------------ the budget
 
 
-def error_terms(recipes, preset: LabPreset = LAB_PRESET, robot=None) -> pd.DataFrame:
+def error_terms(
+    recipes,
+    preset: LabPreset = LAB_PRESET,
+    robot=None,
+    settings: CalibrationBudgetSettings = CalibrationBudgetSettings(),  # noqa: B008 (frozen)
+) -> pd.DataFrame:
     """Our pipeline's true TRE at the lesions with the lab's terms switched on one at a time.
 
     Rows: the clean twin, each term alone (as-built offsets, partial fills, distortion,
     chemical shift, when the preset has it), the whole preset, and the whole preset with the
-    holder measured once (``holder_measured_tre``). Columns: mean localisation error vs the
-    sphere's centre, FRE, true TRE (mean over scans), and whether the calibration can remove
-    the term.
+    holder measured once (``holder_measured_tre``, to ``settings.holder_scan_sd_mm``).
+    Columns: mean localisation error vs the sphere's centre, FRE, true TRE (mean over scans),
+    and whether the calibration can remove the term.
     """
     none = preset.with_(
         asbuilt_sd_mm=0.0,
@@ -367,7 +422,9 @@ def error_terms(recipes, preset: LabPreset = LAB_PRESET, robot=None) -> pd.DataF
     cases.append(("lab preset (all terms)", preset, "—"))
     rows = []
     for label, p, removable in cases:
-        markers, scans = evaluate_lab_scans(recipes, p.with_(pick=preset.pick), robot=robot)
+        markers, scans = evaluate_lab_scans(
+            recipes, p.with_(pick=preset.pick), robot=robot, settings=settings
+        )
         rows.append(
             {
                 "terms": label,
@@ -520,7 +577,10 @@ def lab_table_iv_comparisons(markers: pd.DataFrame, published: pd.DataFrame) -> 
     ]
 
 
-def lab_prediction_comparisons(scans: pd.DataFrame) -> list:
+def lab_prediction_comparisons(
+    scans: pd.DataFrame,
+    settings: CalibrationBudgetSettings = CalibrationBudgetSettings(),  # noqa: B008 (frozen)
+) -> list:
     """What the lab preset predicts for our pipeline: FRE, true TRE, and it with the holder
     measured once (none has a thesis number).
 
@@ -528,6 +588,7 @@ def lab_prediction_comparisons(scans: pd.DataFrame) -> list:
     ----------
     scans : ``evaluate_lab_scans``' scan table (``fre_mm``, ``true_tre_mm``,
         ``holder_measured_tre_mm``).
+    settings : ``CalibrationBudgetSettings`` (the holder scan's SD, quoted in the reason).
 
     Returns
     -------
@@ -559,6 +620,6 @@ def lab_prediction_comparisons(scans: pd.DataFrame) -> list:
             "lab preset",
             verdict="beyond the thesis",
             reason=f"the fit to the as-built positions from a high-resolution scan "
-            f"({HOLDER_SCAN_SD_MM:g} mm)",
+            f"({settings.holder_scan_sd_mm:g} mm)",
         ),
     ]

@@ -1,8 +1,9 @@
 """Experiment III-4 (Table V): the discretisation methods rerun on the thesis's targets.
 
 The algorithms are in ``sunram_lab.robot.discretise``; this module reconstructs Table V's targets
-(``direction_from_angles``, ``table_v_trials``, ``random_targets``), runs every method on them
-(``compare_methods``) and tabulates the results against the thesis (``rerun_table_v``,
+(``direction_from_angles``, ``table_v_trials``, ``random_targets``, ``trial_targets``), runs every
+method on them (``compare_methods``, ``pareto_fronts``) with the experiment's settings
+(``DiscretisationSettings``) and tabulates the results against the thesis (``rerun_table_v``,
 ``ours_at_thesis_angles``, ``iteration_statistics``, ``ratios``, ``mean_error_against_tolerance``,
 ``tolerance_for_mean_error``). The ``*_comparisons`` functions hand notebook 04 its
 ``report.Comparison`` lists (verdicts and reasons live here, the notebook only records them).
@@ -10,6 +11,7 @@ The algorithms are in ``sunram_lab.robot.discretise``; this module reconstructs 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -25,6 +27,7 @@ from ..robot.discretise import (
     grid_search,
     joint_effect_search,
     optimal_steps,
+    pareto_front,
     round_steps,
     tips_from_steps,
     yaw_pitch,
@@ -33,10 +36,13 @@ from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7, RobotModel
 
 __all__ = [
+    "DiscretisationSettings",
     "direction_from_angles",
     "random_targets",
     "table_v_trials",
+    "trial_targets",
     "compare_methods",
+    "pareto_fronts",
     "rerun_table_v",
     "ours_at_thesis_angles",
     "iterations_to_reach",
@@ -55,6 +61,39 @@ __all__ = [
 THESIS_METHOD_NAMES = {"rounding": "rounded", "grid": "grid", "joint_effect": "joint_effect"}
 #: Relative slack on a result's needle angle when ours is allowed "exactly that angle"
 _AT_ANGLE_SLACK = 1e-9
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscretisationSettings:
+    """III-4's rerun of Table V (defaults: the thesis's, and notebook 04's seed).
+
+    Attributes
+    ----------
+    seed : seed of the ``n_extra`` random targets (``trial_targets``): Table V's trials 6-10
+        are not printed.
+    n_extra : random targets beside Table V's five printed trials (Table V: ten trials,
+        ``thesis.value("discretise_n_trials")``).
+    max_angle_deg : ours' orientation tolerance in the ``optimal`` rows, deg (the toolkit's
+        default, as for III-5's discretised pose).
+    iterations : the joint-effect search's iterations (Algorithm 2); None: Table V's,
+        ``thesis.value("discretise_joint_iterations")`` (1000).
+    front_max_angle_deg : the Pareto fronts of tip error against needle angle
+        (``pareto_fronts``) reach up to this needle angle, deg.
+    """
+
+    seed: int = 2024
+    n_extra: int = 5
+    max_angle_deg: float = 2.0
+    iterations: int | None = None
+    front_max_angle_deg: float = 10.0
+
+    def __post_init__(self):
+        if self.iterations is None:
+            object.__setattr__(self, "iterations", int(thesis.value("discretise_joint_iterations")))
+        if self.n_extra < 0 or self.iterations < 0:
+            raise ValueError("n_extra and iterations must not be negative")
+        if self.max_angle_deg <= 0 or self.front_max_angle_deg <= 0:
+            raise ValueError("max_angle_deg and front_max_angle_deg must be positive")
 
 
 def _optimal_within_angle_of(result, tip, direction, model: RobotModel):
@@ -163,6 +202,44 @@ def table_v_trials(table, model: RobotModel = SUNRAM7):
     return pd.DataFrame(rows).set_index("trial")
 
 
+def trial_targets(
+    trials,
+    settings: DiscretisationSettings = DiscretisationSettings(),  # noqa: B008 (frozen)
+    extra_tips=None,
+    extra_directions=None,
+    model: RobotModel = SUNRAM7,
+):
+    """Table V's ten targets: its printed trials, then ``settings.n_extra`` more.
+
+    Parameters
+    ----------
+    trials : ``table_v_trials`` (the printed trials, their directions reconstructed).
+    extra_tips, extra_directions : (m, 3) the targets beside them (RBF mm, unit), e.g. a live
+        session's; default ``random_targets(settings.n_extra, default_rng(settings.seed))``.
+
+    Returns
+    -------
+    tips, directions : (n, 3) arrays, the printed trials first.
+    starts : list of n: the printed rounded steps the thesis's searches start from for the
+        printed trials, None for the others (``compare_methods``' ``starts``).
+    """
+    if (extra_tips is None) != (extra_directions is None):
+        raise ValueError("extra_tips and extra_directions: give both or neither")
+    if extra_tips is None:
+        rng = np.random.default_rng(settings.seed)
+        extra_tips, extra_directions = random_targets(settings.n_extra, rng, model)
+    extra_tips = np.asarray(extra_tips, float).reshape(-1, 3)
+    extra_directions = np.asarray(extra_directions, float).reshape(-1, 3)
+    if len(extra_tips) != len(extra_directions):
+        raise ValueError(
+            f"{len(extra_tips)} extra tips but {len(extra_directions)} extra directions"
+        )
+    tips = np.vstack([np.stack(trials["tip"]), extra_tips])
+    directions = np.vstack([np.stack(trials["direction"]), extra_directions])
+    starts = list(trials["steps_rounded"]) + [None] * len(extra_tips)
+    return tips, directions, starts
+
+
 # --------------------------------------------------------------------------------------------
 # benchmark tables (notebook 04, benchmarks/bench_discretise.py)
 
@@ -177,9 +254,10 @@ def compare_methods(
     tips,
     directions,
     starts=None,
-    max_angle_deg: float = 2.0,
-    iterations: int = 1000,
+    max_angle_deg: float | None = None,
+    iterations: int | None = None,
     model: RobotModel = SUNRAM7,
+    settings: DiscretisationSettings = DiscretisationSettings(),  # noqa: B008 (frozen)
 ):
     """Rounding, grid, joint effect and ours for each target: Table V's columns, and ours again
     at the needle angle of each thesis result.
@@ -189,7 +267,8 @@ def compare_methods(
     tips, directions : (n, 3) targets, RBF mm.
     starts : optional (n, 5) int or None per trial: the rounded steps the thesis's searches
         start from (e.g. Table V's printed ones); default ours.
-    max_angle_deg : ours' tolerance in the "optimal" rows.
+    max_angle_deg, iterations : ours' tolerance in the "optimal" rows and the joint-effect
+        search's iterations; None: ``settings.max_angle_deg`` and ``settings.iterations``.
 
     Returns
     -------
@@ -200,6 +279,8 @@ def compare_methods(
     """
     import pandas as pd
 
+    max_angle_deg = settings.max_angle_deg if max_angle_deg is None else max_angle_deg
+    iterations = settings.iterations if iterations is None else iterations
     tips, directions = np.asarray(tips, float), np.asarray(directions, float)
     rows, histories = [], []
     for n, (tip, d) in enumerate(zip(tips, directions, strict=True)):
@@ -227,6 +308,20 @@ def compare_methods(
                 }
             )
     return pd.DataFrame(rows), histories
+
+
+def pareto_fronts(
+    tips,
+    directions,
+    settings: DiscretisationSettings = DiscretisationSettings(),  # noqa: B008 (frozen)
+    model: RobotModel = SUNRAM7,
+):
+    """Each target's Pareto front of tip error against needle angle (``robot.discretise.
+    pareto_front``) up to ``settings.front_max_angle_deg``: a list of DataFrames."""
+    return [
+        pareto_front(t, d, settings.front_max_angle_deg, model)
+        for t, d in zip(np.asarray(tips, float), np.asarray(directions, float), strict=True)
+    ]
 
 
 def mean_error_against_tolerance(fronts, angles_deg) -> np.ndarray:
@@ -373,14 +468,20 @@ def iteration_statistics(histories, table):
     return reach, stats
 
 
-def ratios(table, methods=("grid", "joint_effect"), max_angle_deg: float = 2.0):
+def ratios(
+    table,
+    methods=("grid", "joint_effect"),
+    max_angle_deg: float | None = None,
+    settings: DiscretisationSettings = DiscretisationSettings(),  # noqa: B008 (frozen)
+):
     """Time (theirs / ours) and tip error (ours / theirs) against other methods, mean over trials.
 
     Parameters
     ----------
     table : the table of ``compare_methods``.
     methods : the methods to compare ours with.
-    max_angle_deg : the tolerance of its ``optimal`` rows (for the column names only).
+    max_angle_deg : the tolerance of its ``optimal`` rows (for the column names only); None:
+        ``settings.max_angle_deg``.
 
     Returns
     -------
@@ -395,7 +496,7 @@ def ratios(table, methods=("grid", "joint_effect"), max_angle_deg: float = 2.0):
     def col(method, name):
         return by.xs(method, level="method")[name]
 
-    a = f"{max_angle_deg:g}°"
+    a = f"{settings.max_angle_deg if max_angle_deg is None else max_angle_deg:g}°"
     rows = {
         m: {
             f"time theirs/ours ({a})": (col(m, "seconds") / col("optimal", "seconds")).mean(),
@@ -432,18 +533,23 @@ _ALGORITHM_2_REASON = (
 _THESIS_VALUE_KEYS = {"rounding": "rounding", "grid": "grid", "joint_effect": "joint"}
 
 
-def summary_comparisons(table) -> list[Comparison]:
+def summary_comparisons(
+    table,
+    settings: DiscretisationSettings = DiscretisationSettings(),  # noqa: B008 (frozen)
+) -> list[Comparison]:
     """Table V's summary row: each method's tip error, mean and SD over the trials.
 
     Parameters
     ----------
     table : the table of ``compare_methods`` (the ten trials: five published, five seeded).
+    settings : the run's (``max_angle_deg`` names ours' rows).
 
     Returns
     -------
     list of ``report.Comparison``: mean and SD for rounding, grid and joint effect beside
-    Table V's (documented deviations: trials 6-10 are not printed), then ours within 2° and
-    ours within each joint-effect result's needle angle (beyond the thesis).
+    Table V's (documented deviations: trials 6-10 are not printed), then ours within
+    ``settings.max_angle_deg`` and ours within each joint-effect result's needle angle (beyond
+    the thesis).
     """
     err = table.groupby("method")["tip_error_mm"]
     mean, sd = err.mean(), err.std()
@@ -463,7 +569,7 @@ def summary_comparisons(table) -> list[Comparison]:
             )
     out.append(
         Comparison(
-            "ours (2°) tip error, mean of 10",
+            f"ours ({settings.max_angle_deg:g}°) tip error, mean of 10",
             None,
             float(mean["optimal"]),
             "mm",
@@ -484,17 +590,22 @@ def summary_comparisons(table) -> list[Comparison]:
     return out
 
 
-def time_comparisons(table) -> list[Comparison]:
+def time_comparisons(
+    table,
+    settings: DiscretisationSettings = DiscretisationSettings(),  # noqa: B008 (frozen)
+) -> list[Comparison]:
     """Table V's mean run times of the grid and joint-effect searches beside ours.
 
     Parameters
     ----------
     table : the table of ``compare_methods``.
+    settings : the run's (``max_angle_deg`` names ours' row).
 
     Returns
     -------
     list of ``report.Comparison``: grid and joint effect (not reproducible: the thesis's
-    implementation and machine are not printed), then ours within 2° (beyond the thesis), s.
+    implementation and machine are not printed), then ours within ``settings.max_angle_deg``
+    (beyond the thesis), s.
     """
     seconds = table.groupby("method")["seconds"].mean()
     return [
@@ -517,7 +628,7 @@ def time_comparisons(table) -> list[Comparison]:
             reason=_TIMES_REASON,
         ),
         Comparison(
-            "ours (2°) time, mean of 10",
+            f"ours ({settings.max_angle_deg:g}°) time, mean of 10",
             None,
             float(seconds["optimal"]),
             "s",

@@ -10,7 +10,8 @@ What each set's numbers say beside the thesis (``report.Comparison`` lists, with
 verdicts and reasons) is here too: ``clean_comparisons``, ``stress_comparisons``,
 ``uneven_comparisons``, ``otsu_comparisons``, ``fre_tre_comparisons`` (notebook 03's clean FRE
 and true TRE); ``MarkerTargets`` holds the accuracy targets
-they are held to (``meets_targets`` says what a table misses).
+they are held to (``meets_targets`` says what a table misses). ``MarkerDetectionSettings`` is
+the experiment's settings: the recipe sets it runs and the targets.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from ..robot.model import SUNRAM7
 from ..world.scans import render_calibration_scan
 
 __all__ = [
+    "MarkerDetectionSettings",
     "ScanEvaluation",
     "evaluate_scan",
     "tabulate_evaluations",
@@ -67,6 +69,27 @@ class MarkerTargets:
     clean_mm: float = 0.1
     noisy_mm: float = 0.3
     worst_mm: float = 0.6
+
+
+@dataclasses.dataclass(frozen=True)
+class MarkerDetectionSettings:
+    """III-2's experiment (notebook 02): the recipe sets it runs and the targets it holds them to.
+
+    Attributes
+    ----------
+    trials : the clean trials (``world.datasets.load_recipes`` name): Table IV's 15.
+    stress : the stress set, every case run with the defaults (no hand tuning).
+    uneven : every marker uneven, at SNR 8 and 1.5 mm voxels.
+    otsu_scans : the 32 scans of III-2's "Otsu worked for 27 of 32" (``otsu_alone_study``).
+    targets : the localisation accuracy targets (``MarkerTargets``: 0.1 mm mean on clean scans,
+        0.3 mm at SNR 8 with uneven markers, 0.6 mm for any marker).
+    """
+
+    trials: str = "table_iv_trials"
+    stress: str = "stress"
+    uneven: str = "uneven"
+    otsu_scans: str = "calibration_32"
+    targets: MarkerTargets = MarkerTargets()
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -348,8 +371,14 @@ CLEAN_TWIN_REASON = (
 )
 
 
-def clean_comparisons(markers, thesis_mean_mm: float, targets: MarkerTargets = MarkerTargets()):
-    """The clean trials (``evaluate_scans`` of the Table IV recipes) beside Table III's mean."""
+def clean_comparisons(
+    markers,
+    thesis_mean_mm: float,
+    settings: MarkerDetectionSettings = MarkerDetectionSettings(),  # noqa: B008 (frozen)
+):
+    """The clean trials (``evaluate_scans`` of the Table IV recipes) beside Table III's mean;
+    the reason quotes ``settings.targets.clean_mm``."""
+    targets = settings.targets
     return [
         Comparison(
             "clean: localisation error, all markers (vs manual pick)",
@@ -405,10 +434,16 @@ def fre_tre_comparisons(scans):
 
 
 def stress_comparisons(
-    markers, scans, otsu_ok_scans: float, n_scans: float, targets: MarkerTargets = MarkerTargets()
+    markers,
+    scans,
+    otsu_ok_scans: float,
+    n_scans: float,
+    settings: MarkerDetectionSettings = MarkerDetectionSettings(),  # noqa: B008 (frozen)
 ):
     """The stress set: how many scans calibrate without hand tuning, and the error of the
-    markers found (III-2 prints only how often Otsu alone worked)."""
+    markers found (III-2 prints only how often Otsu alone worked); the reason quotes
+    ``settings.targets.noisy_mm``."""
+    targets = settings.targets
     return [
         Comparison(
             "stress set calibrated without hand tuning",
@@ -430,8 +465,12 @@ def stress_comparisons(
     ]
 
 
-def uneven_comparisons(markers, targets: MarkerTargets = MarkerTargets()):
-    """Every marker uneven at SNR 8: the mean and worst error against the targets."""
+def uneven_comparisons(
+    markers,
+    settings: MarkerDetectionSettings = MarkerDetectionSettings(),  # noqa: B008 (frozen)
+):
+    """Every marker uneven at SNR 8: the mean and worst error against ``settings.targets``."""
+    targets = settings.targets
     mean, worst = markers.error_mm.mean(), markers.error_mm.max()
     return [
         Comparison(

@@ -3,24 +3,40 @@
 ``reproduce_table_ii`` plans the Table II pose sequence back from the table's last pose and
 compares it with the printed one; ``table_ii_q`` reads a Table II-layout frame as joint
 configurations; ``compare_table_ii`` puts any planned path beside the table. The planning
-methods (Algorithm 1, eq. 20, the Table II sequence) are in ``sunram_lab.planning``.
+methods (Algorithm 1, eq. 20, the Table II sequence) are in ``sunram_lab.planning``; the run's
+settings (``PathPlanningSettings``) give them the workspace maps Algorithm 1 masks with
+(``workspace_maps``), its threshold, and the tolerance and rate of the discretised path
+(``discretise_and_schedule``).
 ``table_ii_comparisons`` and ``planning_run_comparisons`` hand notebook 05 its
 ``report.Comparison`` lists (verdicts and reasons live here, the notebook only records them).
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pandas as pd
 
 from .. import thesis as thesis_values
 from ..planning.entry import Entry
-from ..planning.path import DiscretePath, PlannedPath, Schedule, plan_path
+from ..planning.path import (
+    DiscretePath,
+    PlannedPath,
+    Schedule,
+    discretise_path,
+    plan_path,
+    schedule,
+)
 from ..report import Comparison
 from ..robot.kinematics import forward, inverse
 from ..robot.model import SUNRAM7, RobotModel
+from ..robot.workspace import VoxelGrid, WorkspaceSettings, ik_quality_map, monte_carlo_map
 
 __all__ = [
+    "PathPlanningSettings",
+    "workspace_maps",
+    "discretise_and_schedule",
     "table_ii_q",
     "compare_table_ii",
     "reproduce_table_ii",
@@ -30,6 +46,66 @@ __all__ = [
 
 #: why our entry depth differs from Table II's
 _SURFACE_REASON = "Table II's line through our phantom's surface, not the thesis's"
+
+
+@dataclasses.dataclass(frozen=True)
+class PathPlanningSettings:
+    """III-5's planning run (defaults: the thesis's, and notebook 05's seed).
+
+    Attributes
+    ----------
+    seed : seed of the Monte Carlo workspace map behind Algorithm 1's mask (``workspace_maps``).
+    workspace : the maps' ``robot.workspace.WorkspaceSettings`` (II-B.3: 100,000 samples,
+        10 mm voxels, 100 IK directions).
+    mask_threshold : IK quality a surface vertex's voxel needs to be one of Algorithm 1's
+        candidates (``planning.automatic_entry``); None: IV-A's,
+        ``thesis.value("planning_entry_mask_threshold")`` (0.4).
+    max_angle_deg : orientation tolerance of the discretised target pose (II-E), deg.
+    stepper_hz : the controller's set-point rate (``planning.schedule``); None: II-D.3's,
+        ``thesis.value("planning_stepper_hz")`` (10 Hz).
+    table_ii_entry_pose : Table II's entry pose (4): ``reproduce_table_ii`` takes the depth from
+        the table's J5 there and at its last pose.
+    """
+
+    seed: int = 5
+    workspace: WorkspaceSettings = WorkspaceSettings()
+    mask_threshold: float | None = None
+    max_angle_deg: float = 2.0
+    stepper_hz: float | None = None
+    table_ii_entry_pose: int = 4
+
+    def __post_init__(self):
+        for name, key in (
+            ("mask_threshold", "planning_entry_mask_threshold"),
+            ("stepper_hz", "planning_stepper_hz"),
+        ):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, thesis_values.value(key))
+        if self.max_angle_deg <= 0 or self.stepper_hz <= 0:
+            raise ValueError("max_angle_deg and stepper_hz must be positive")
+
+
+def workspace_maps(
+    settings: PathPlanningSettings = PathPlanningSettings(),  # noqa: B008 (frozen)
+    model: RobotModel = SUNRAM7,
+) -> tuple[VoxelGrid, VoxelGrid]:
+    """The Monte Carlo workspace map (seeded ``settings.seed``) and the IK quality map of its
+    voxels (``robot.workspace``), the mask of Algorithm 1 (``planning.automatic_entry``
+    with ``settings.mask_threshold``)."""
+    mc_grid, _ = monte_carlo_map(np.random.default_rng(settings.seed), settings.workspace, model)
+    return mc_grid, ik_quality_map(mc_grid, settings.workspace, model)
+
+
+def discretise_and_schedule(
+    path: PlannedPath,
+    settings: PathPlanningSettings = PathPlanningSettings(),  # noqa: B008 (frozen)
+    model: RobotModel = SUNRAM7,
+) -> tuple[DiscretePath, Schedule]:
+    """A planned path's integer steps (``planning.discretise_path``, the exact optimiser within
+    ``settings.max_angle_deg``) and their set-points at ``settings.stepper_hz``
+    (``planning.schedule``)."""
+    steps = discretise_path(path, "optimal", settings.max_angle_deg, model)
+    return steps, schedule(steps.steps, settings.stepper_hz)
 
 
 def table_ii_q(frame: pd.DataFrame) -> np.ndarray:
@@ -63,7 +139,10 @@ def compare_table_ii(path: PlannedPath, thesis: pd.DataFrame) -> pd.DataFrame:
 
 
 def reproduce_table_ii(
-    table_ii: pd.DataFrame, entry_pose: int = 4, model: RobotModel = SUNRAM7
+    table_ii: pd.DataFrame,
+    entry_pose: int | None = None,
+    model: RobotModel = SUNRAM7,
+    settings: PathPlanningSettings = PathPlanningSettings(),  # noqa: B008 (frozen)
 ) -> pd.DataFrame:
     """Table II from its own target: ``compare_table_ii`` of the path planned back from pose 8.
 
@@ -74,7 +153,8 @@ def reproduce_table_ii(
     Parameters
     ----------
     table_ii : a Table II-layout frame (``thesis.load("table_ii")``), the target pose last.
-    entry_pose : the index of its entry pose (4 in Table II).
+    entry_pose : the index of its entry pose; None: ``settings.table_ii_entry_pose`` (4, as in
+        Table II).
 
     Returns
     -------
@@ -92,6 +172,7 @@ def reproduce_table_ii(
     >>> bool(diff["max_diff_deg"].max() < 0.005 and diff["diff_j5_mm"].max() < 0.005)
     True
     """
+    entry_pose = settings.table_ii_entry_pose if entry_pose is None else entry_pose
     q = table_ii_q(table_ii)
     target, direction = forward(q[-1], model)
     q_target = inverse(target, direction, model)

@@ -7,10 +7,13 @@ with the fitted RBF position and the residual); ``table_iv`` lays it out as Tabl
 What the numbers say beside the thesis (``report.Comparison`` lists, with their verdicts and
 reasons): ``table_iv_comparisons`` (the clean residual), ``anova_comparisons`` (the clean
 ANOVA) and ``printed_values_comparisons`` (III-3's tests and Table IV's SD row recomputed from
-the thesis's own printed values).
+the thesis's own printed values). ``ProcrustesSettings`` is the experiment's settings: the
+trials it runs, those Table IV prints and the significance level of the pair tests.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pandas as pd
@@ -22,25 +25,56 @@ from ..robot.model import SUNRAM7
 from .marker_detection import CLEAN_TWIN_REASON, marker_names_or_default
 
 __all__ = [
+    "ProcrustesSettings",
     "table_iv",
     "residual_anova",
     "anova_from_summary",
     "printed_table_iv_checks",
     "tukey_p",
+    "significant_pairs",
     "table_iv_comparisons",
     "anova_comparisons",
     "printed_values_comparisons",
 ]
 
 
-def table_iv(markers, printed_trials, markers_rbf_mm=None, marker_names=None):
+@dataclasses.dataclass(frozen=True)
+class ProcrustesSettings:
+    """III-3's experiment (notebook 03; defaults: the thesis's).
+
+    Attributes
+    ----------
+    trials : the trials whose residuals are analysed (``world.datasets.load_recipes`` name):
+        Table IV's 15.
+    printed_trials : the trials Table IV prints (1, 2, 3, 14 and 15), as ``table_iv``'s columns.
+    alpha : the significance level of III-3's ANOVA and Tukey pairs.
+    """
+
+    trials: str = "table_iv_trials"
+    printed_trials: tuple = ("trial_01", "trial_02", "trial_03", "trial_14", "trial_15")
+    alpha: float = 0.05
+
+    def __post_init__(self):
+        object.__setattr__(self, "printed_trials", tuple(self.printed_trials))
+
+
+def table_iv(
+    markers,
+    printed_trials=None,
+    markers_rbf_mm=None,
+    marker_names=None,
+    settings: ProcrustesSettings = ProcrustesSettings(),  # noqa: B008 (frozen)
+):
     """Table IV's layout: fitted RBF x, y, z per marker and trial, GT, AAT and AAM.
 
     Rows (marker, axis) in ``marker_names`` order, then ("AAM", "error (mm)") and ("AAM",
-    "SD (mm)"); columns "GT (mm)", the ``printed_trials``, "AAT (mm)" and "SD AAT (mm)" (the
-    residual per marker over all trials). AAM is the residual per trial over the markers;
-    the AAM row's AAT cells hold the mean and SD over every marker and trial.
+    "SD (mm)"); columns "GT (mm)", the ``printed_trials`` (default
+    ``settings.printed_trials``), "AAT (mm)" and "SD AAT (mm)" (the residual per marker over
+    all trials). AAM is the residual per trial over the markers; the AAM row's AAT cells hold
+    the mean and SD over every marker and trial.
     """
+    if printed_trials is None:
+        printed_trials = settings.printed_trials
     names = marker_names_or_default(marker_names)
     if markers_rbf_mm is None:
         markers_rbf_mm = SUNRAM7.markers_rbf_mm
@@ -157,6 +191,15 @@ def tukey_p(pairs: pd.DataFrame, a: str, b: str) -> float:
             f"no pair ({a}, {b}) in the table; markers: {sorted(set(pairs['marker a']))}"
         )
     return float(hit["p (Tukey HSD)"].iloc[0])
+
+
+def significant_pairs(
+    pairs: pd.DataFrame,
+    settings: ProcrustesSettings = ProcrustesSettings(),  # noqa: B008 (frozen)
+) -> pd.DataFrame:
+    """The rows of a ``residual_anova`` / ``anova_from_summary`` pair table whose Tukey HSD p
+    is below ``settings.alpha``."""
+    return pairs[pairs["p (Tukey HSD)"] < settings.alpha]
 
 
 # -- what the numbers say beside the thesis --------------------------------------------------

@@ -3,7 +3,8 @@
 The maps themselves (eq. 10 Monte Carlo quality, the IK quality map) are methods of
 ``sunram_lab.robot.workspace``; this module holds what III-1 measures on them: the share of
 samples in the centre region (17.78 %), the voxel count under each reading of the grid origin,
-and the IK map under each reading of the "cone of 90°".
+and the IK map under each reading of the "cone of 90°", with the experiment's settings
+(``WorkspaceStudySettings``: the maps' ``WorkspaceSettings``, the seeds, the region, the readings).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from ..robot.workspace import VoxelGrid, WorkspaceSettings, ik_quality_map, mont
 
 __all__ = [
     "CENTRE_REGION_MM",
+    "WorkspaceStudySettings",
+    "monte_carlo",
     "share_in_box",
     "workspace_numbers",
     "grid_origin_readings",
@@ -31,6 +34,66 @@ __all__ = [
 CENTRE_REGION_MM = np.array([[-40.0, 40.0], [0.0, 75.0], [20.0, 75.0]])
 
 
+@dataclasses.dataclass(frozen=True)
+class WorkspaceStudySettings:
+    """III-1's measurements on the maps (defaults: the thesis's, and notebook 01's seeds).
+
+    Attributes
+    ----------
+    maps : the maps' own settings (``robot.workspace.WorkspaceSettings``: II-B.3's 100,000
+        samples, 10 mm voxels and 100 IK directions, III-1's opaque threshold 0.4).
+    seed : seed of the Monte Carlo map the numbers are read from (``monte_carlo``).
+    n_seeds_spread : seeds of the spread of the voxel count and centre share over seeds
+        (``grid_origin_readings``).
+    first_spread_seed : the first of those seeds (``spread_seeds``).
+    centre_region_mm : III-1's centre region ([−40, 40], [0, 75], [20, 75]) mm in RBF, as (3, 2)
+        bounds (``CENTRE_REGION_MM``).
+    cone_half_angles_deg : the readings of the "cone of 90°" (``ik_cone_readings``): a 90° apex
+        (45° half-angle) and a 90° half-angle (a hemisphere).
+    ik_normalisations : the readings of the IK map's normalisation (``ik_cone_readings``,
+        ``WorkspaceSettings.ik_normalisation``).
+    """
+
+    maps: WorkspaceSettings = WorkspaceSettings()
+    seed: int = 7
+    n_seeds_spread: int = 10
+    first_spread_seed: int = 1000
+    centre_region_mm: tuple = tuple(tuple(b) for b in CENTRE_REGION_MM.tolist())
+    cone_half_angles_deg: tuple = (45.0, 90.0)
+    ik_normalisations: tuple = ("max", "n_directions")
+
+    def __post_init__(self):
+        if np.shape(self.centre_region_mm) != (3, 2):
+            raise ValueError(
+                f"centre_region_mm: expected (3, 2) bounds, got {self.centre_region_mm}"
+            )
+        if self.n_seeds_spread < 0:
+            raise ValueError("n_seeds_spread must not be negative")
+
+    @property
+    def spread_seeds(self) -> range:
+        """The seeds of ``grid_origin_readings``: ``n_seeds_spread`` from ``first_spread_seed``."""
+        return range(self.first_spread_seed, self.first_spread_seed + self.n_seeds_spread)
+
+
+def _study_settings(settings) -> WorkspaceStudySettings:
+    """``settings`` as the study's: a bare ``WorkspaceSettings`` (the maps' alone, as callers
+    passed before ``WorkspaceStudySettings``) gets the study's defaults beside it."""
+    if isinstance(settings, WorkspaceSettings):
+        return WorkspaceStudySettings(maps=settings)
+    return settings
+
+
+def monte_carlo(
+    settings: WorkspaceStudySettings = WorkspaceStudySettings(),  # noqa: B008 (frozen)
+    model: RobotModel = SUNRAM7,
+):
+    """The Monte Carlo map III-1 reads its numbers from (``robot.workspace.monte_carlo_map``
+    seeded ``settings.seed``): ``(VoxelGrid, tips (n, 3))``."""
+    settings = _study_settings(settings)
+    return monte_carlo_map(np.random.default_rng(settings.seed), settings.maps, model)
+
+
 def share_in_box(points_mm, box_mm=CENTRE_REGION_MM) -> float:
     """Fraction of points (n, 3) inside an axis-aligned box (3, 2) (III-1's centre region)."""
     p = np.asarray(points_mm, float)
@@ -40,13 +103,21 @@ def share_in_box(points_mm, box_mm=CENTRE_REGION_MM) -> float:
 
 
 #: III-1's 4.1 L is not a result of its own analysis: why the volume numbers cannot reproduce
-_VOLUME_REASON = (
-    "the thesis's own 5,100 voxels of 10 mm make 5.1 L; its 4.1 L is cited from [22]"
-)
+_VOLUME_REASON = "the thesis's own 5,100 voxels of 10 mm make 5.1 L; its 4.1 L is cited from [22]"
 
 
-def workspace_numbers(mc_grid: VoxelGrid, mc_tips, settings: WorkspaceSettings = WorkspaceSettings()):
+def workspace_numbers(
+    mc_grid: VoxelGrid,
+    mc_tips,
+    settings: WorkspaceStudySettings = WorkspaceStudySettings(),  # noqa: B008 (frozen)
+):
     """III-1's numbers of the Monte Carlo map beside ours (centre share, voxels, volumes).
+
+    Parameters
+    ----------
+    mc_grid, mc_tips : the map and its sampled tips (``monte_carlo``).
+    settings : ``WorkspaceStudySettings`` (or the maps' ``WorkspaceSettings`` alone): the
+        centre region, the number of samples.
 
     Returns
     -------
@@ -56,13 +127,15 @@ def workspace_numbers(mc_grid: VoxelGrid, mc_tips, settings: WorkspaceSettings =
         origins) reproduce; the box's volume is III-1's printed box (by construction); the
         workspace volume and the box's share of it are not reproducible (``_VOLUME_REASON``).
     """
-    centre_share = 100 * share_in_box(mc_tips, CENTRE_REGION_MM)
-    box_volume_l = float(np.prod(np.diff(CENTRE_REGION_MM, axis=1))) / 1e6
+    settings = _study_settings(settings)
+    box = np.asarray(settings.centre_region_mm, float)
+    centre_share = 100 * share_in_box(mc_tips, box)
+    box_volume_l = float(np.prod(np.diff(box, axis=1))) / 1e6
     rows = [  # quantity, thesis key, ours, unit, verdict and its tolerance or reason
         ("centre-region share (%)", "workspace_centre_share", centre_share, "%",
          dict(verdict="reproduced", tolerance=0.5)),
         ("samples in centre region", "workspace_centre_count",
-         int(round(centre_share * settings.n_samples / 100)), "samples",
+         int(round(centre_share * settings.maps.n_samples / 100)), "samples",
          dict(verdict="reproduced", tolerance=500)),
         ("voxels", "workspace_voxels", len(mc_grid), "voxels",
          dict(verdict="reproduced", tolerance=60)),
@@ -87,16 +160,23 @@ def workspace_numbers(mc_grid: VoxelGrid, mc_tips, settings: WorkspaceSettings =
 
 
 def grid_origin_readings(
-    seeds, settings: WorkspaceSettings = WorkspaceSettings(), model: RobotModel = SUNRAM7
+    seeds=None,
+    settings: WorkspaceStudySettings = WorkspaceStudySettings(),  # noqa: B008 (frozen)
+    model: RobotModel = SUNRAM7,
 ):
     """Voxel count and centre-region share of the Monte Carlo map for each seed and each
-    reading of the grid origin ("rbf", "samples"): one row per (reading, seed)."""
+    reading of the grid origin ("rbf", "samples"): one row per (reading, seed).
+
+    ``seeds`` default ``settings.spread_seeds``; ``settings`` may be the maps'
+    ``WorkspaceSettings`` alone."""
+    settings = _study_settings(settings)
+    seeds = settings.spread_seeds if seeds is None else seeds
     rows = []
     for seed in seeds:
         for origin in ("rbf", "samples"):
             grid, tips = monte_carlo_map(
                 np.random.default_rng(seed),
-                dataclasses.replace(settings, grid_origin=origin),
+                dataclasses.replace(settings.maps, grid_origin=origin),
                 model,
             )
             rows.append(
@@ -104,7 +184,7 @@ def grid_origin_readings(
                     "grid_origin": origin,
                     "seed": seed,
                     "voxels": len(grid),
-                    "centre share (%)": 100 * share_in_box(tips),
+                    "centre share (%)": 100 * share_in_box(tips, settings.centre_region_mm),
                 }
             )
     return pd.DataFrame(rows)
@@ -112,12 +192,12 @@ def grid_origin_readings(
 
 def ik_cone_readings(
     mc_grid: VoxelGrid,
-    settings: WorkspaceSettings = WorkspaceSettings(),
-    half_angles_deg=(45.0, 90.0),
-    normalisations=("max", "n_directions"),
+    settings: WorkspaceStudySettings = WorkspaceStudySettings(),  # noqa: B008 (frozen)
     model: RobotModel = SUNRAM7,
 ):
-    """The IK map under each reading of the "cone of 90°" and of its normalisation.
+    """The IK map under each reading of the "cone of 90°" and of its normalisation
+    (``settings.cone_half_angles_deg`` x ``settings.ik_normalisations``; ``settings`` may be the
+    maps' ``WorkspaceSettings`` alone).
 
     Returns
     -------
@@ -127,16 +207,18 @@ def ik_cone_readings(
         "significant overlap" is the only statement the thesis makes about this map.
     maps : dict (half_angle_deg, normalisation) -> VoxelGrid
     """
-    mc_opaque = mc_grid.quality >= settings.opaque_threshold
+    study = _study_settings(settings)
+    maps_settings = study.maps
+    mc_opaque = mc_grid.quality >= maps_settings.opaque_threshold
     rows, maps = [], {}
-    for half_angle_deg in half_angles_deg:
-        for norm in normalisations:
+    for half_angle_deg in study.cone_half_angles_deg:
+        for norm in study.ik_normalisations:
             s = dataclasses.replace(
-                settings, cone_half_angle_rad=np.radians(half_angle_deg), ik_normalisation=norm
+                maps_settings, cone_half_angle_rad=np.radians(half_angle_deg), ik_normalisation=norm
             )
             ik = ik_quality_map(mc_grid, s, model)
             maps[(half_angle_deg, norm)] = ik
-            opaque = ik.quality >= settings.opaque_threshold
+            opaque = ik.quality >= maps_settings.opaque_threshold
             reachable = ik.counts > 0
             rows.append(
                 {
@@ -144,10 +226,10 @@ def ik_cone_readings(
                     "normalisation": norm,
                     "voxels reachable from any direction": int(reachable.sum()),
                     "volume reachable from any direction (L)": reachable.sum()
-                    * settings.voxel_mm**3
+                    * maps_settings.voxel_mm**3
                     / 1e6,
-                    f"best voxel (of {settings.n_directions})": int(ik.counts.max()),
-                    f"voxels >= {settings.opaque_threshold:g}": int(opaque.sum()),
+                    f"best voxel (of {maps_settings.n_directions})": int(ik.counts.max()),
+                    f"voxels >= {maps_settings.opaque_threshold:g}": int(opaque.sum()),
                     "overlap with MC (Jaccard)": (mc_opaque & opaque).sum()
                     / max((mc_opaque | opaque).sum(), 1),
                     "IK opaque inside MC opaque": (mc_opaque & opaque).sum() / max(opaque.sum(), 1),

@@ -21,12 +21,16 @@ from sunram_lab.planning import (
 )
 from sunram_lab.report import Report
 from sunram_lab.robot import SUNRAM7, forward
+from sunram_lab.robot.workspace import WorkspaceSettings, monte_carlo_map
 from sunram_lab.studies.path_planning import (
+    PathPlanningSettings,
     compare_table_ii,
+    discretise_and_schedule,
     planning_run_comparisons,
     reproduce_table_ii,
     table_ii_comparisons,
     table_ii_q,
+    workspace_maps,
 )
 
 PRINT_TOL = 0.005  # Table II prints two decimals (° and mm)
@@ -203,3 +207,56 @@ def test_planning_run_comparisons_follow_their_inputs(mesh_entry, well_formed):
     assert comparisons[1].verdict == "documented deviation"
     again = planning_run_comparisons(0.7, automatic, mesh_entry, steps, plan_schedule)
     assert [c.ours for c in again[:3]] == pytest.approx([0.7, depth + 5.0, depth])
+
+
+# ------------------------------------------------------------------------------ settings
+# (PathPlanningSettings: notebook 05's run)
+
+
+def test_planning_settings_defaults_are_the_thesis(table_ii):
+    s = PathPlanningSettings()
+    assert s.mask_threshold == thesis.value("planning_entry_mask_threshold")
+    assert s.stepper_hz == thesis.value("planning_stepper_hz")
+    entry_j5 = table_ii.set_index("pose").loc[s.table_ii_entry_pose, "j5_mm"]
+    assert entry_j5 == thesis.value("planning_table_ii_entry_j5")
+    assert s.workspace.n_samples == thesis.value("workspace_samples")
+    assert s.workspace.n_directions == thesis.value("workspace_ik_directions")
+    assert PathPlanningSettings(mask_threshold=None, stepper_hz=None) == s  # None: the thesis's
+    assert PathPlanningSettings(mask_threshold=0.6).mask_threshold == 0.6
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.seed = 6
+    with pytest.raises(ValueError, match="positive"):
+        PathPlanningSettings(stepper_hz=0.0)
+
+
+def test_discretise_and_schedule_follow_the_settings(table_ii):
+    q = table_ii_q(table_ii)
+    path = plan_path(q[4], q[8])
+    steps, plan_schedule = discretise_and_schedule(path)
+    reference = discretise_path(path, "optimal", 2.0)
+    np.testing.assert_array_equal(steps.steps, reference.steps)
+    assert plan_schedule.seconds == pytest.approx(schedule(reference.steps, 10.0).seconds)
+    _, fast = discretise_and_schedule(path, PathPlanningSettings(stepper_hz=20.0))
+    assert fast.seconds == pytest.approx(plan_schedule.seconds / 2)
+    tight, _ = discretise_and_schedule(path, PathPlanningSettings(max_angle_deg=0.5))
+    assert tight.angle_deg <= 0.5 + 1e-9 < steps.angle_deg
+    assert tight.tip_error_mm > steps.tip_error_mm
+
+
+def test_reproduce_table_ii_takes_its_entry_pose_from_the_settings(table_ii):
+    """Pose 5 as the entry leaves 27.88 mm of depth: three stages, one pose short of the table."""
+    with pytest.raises(ValueError, match="8 poses planned, the thesis lists 9"):
+        reproduce_table_ii(table_ii, settings=PathPlanningSettings(table_ii_entry_pose=5))
+    given = reproduce_table_ii(table_ii, 4, settings=PathPlanningSettings(table_ii_entry_pose=5))
+    assert given["diff_j5_mm"].max() < PRINT_TOL  # the keyword overrides the settings
+
+
+def test_workspace_maps_follow_the_settings():
+    small = WorkspaceSettings(n_samples=3000, n_directions=10)
+    mc_grid, ik_grid = workspace_maps(PathPlanningSettings(workspace=small))
+    reference, _ = monte_carlo_map(np.random.default_rng(5), small)
+    np.testing.assert_array_equal(mc_grid.indices, reference.indices)
+    np.testing.assert_array_equal(ik_grid.indices, mc_grid.indices)  # the IK map of its voxels
+    assert ik_grid.counts.max() <= small.n_directions
+    other, _ = workspace_maps(PathPlanningSettings(seed=6, workspace=small))
+    assert len(other) != len(mc_grid) or not np.array_equal(other.indices, mc_grid.indices)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -9,13 +11,15 @@ from sunram_lab import thesis
 from sunram_lab.report import Report
 from sunram_lab.studies.calibration_budget import (
     HOLDER_SCAN_SD_MM,
+    CalibrationBudgetSettings,
     evaluate_lab_scans,
     fit_lab_preset,
     lab_prediction_comparisons,
     lab_table_iv_comparisons,
+    render_lab_scan,
     thesis_pipeline_markers,
 )
-from sunram_lab.world.calibration_lab import LAB_PRESET
+from sunram_lab.world.calibration_lab import LAB_PRESET, lab_recipe
 from sunram_lab.world.datasets import load_recipes
 
 TRIALS = load_recipes("table_iv_trials")
@@ -130,3 +134,40 @@ def test_lab_prediction_comparisons_are_the_scans_means(lab, well_formed):
     assert f"({HOLDER_SCAN_SD_MM:g} mm)" in comparisons[2].reason
     doubled = lab_prediction_comparisons(scans.assign(fre_mm=2 * scans.fre_mm))
     assert doubled[0].ours == pytest.approx(2 * fre) and doubled[1:] == comparisons[1:]
+
+
+def test_calibration_budget_settings_are_the_thesiss_and_frozen():
+    s = CalibrationBudgetSettings()
+    # the fit's two targets: Table III's and Table IV's printed overall means
+    assert s.table_iii_mean_mm == thesis.value("calib_localisation_error_mean") == 3.03
+    assert s.table_iv_mean_mm == thesis.value("calib_tre_mean") == 0.67
+    assert s.click_range_vox == (0.0, 2.0) and s.iterations == 14
+    assert s.holder_scan_sd_mm == HOLDER_SCAN_SD_MM == 0.05
+    assert (s.fit_scans, s.budget_scans) == (4, 5)  # notebooks 02 and 03
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.holder_scan_sd_mm = 1.0
+
+
+def test_the_holder_scans_sd_reaches_the_evaluation_and_the_reason():
+    scan = render_lab_scan(lab_recipe(TRIALS[0], LAB_PRESET))
+    _, default = evaluate_lab_scans([], LAB_PRESET, scans=[scan])
+    rough = CalibrationBudgetSettings(holder_scan_sd_mm=1.0)
+    _, worse = evaluate_lab_scans([], LAB_PRESET, scans=[scan], settings=rough)
+    # the same draws at 20x the SD: the holder-measured TRE grows, nothing else moves
+    assert worse.holder_measured_tre_mm[0] > 5 * default.holder_measured_tre_mm[0]
+    same = ["fre_mm", "true_tre_mm", "thesis_fre_mm", "thesis_true_tre_mm"]
+    assert worse[same].equals(default[same])
+    assert "(0.05 mm)" in lab_prediction_comparisons(default)[2].reason
+    assert "(1 mm)" in lab_prediction_comparisons(worse, rough)[2].reason
+
+
+def test_the_fit_follows_its_settings():
+    """Three bisection steps, and lower targets give a smaller offset SD and click jitter."""
+    few = CalibrationBudgetSettings(iterations=3)
+    fit = fit_lab_preset(TRIALS[:1], LAB_PRESET, settings=few)
+    assert (fit.steps.parameter == "pick.click_sd_vox").sum() == 3
+    lower = dataclasses.replace(few, table_iii_mean_mm=2.5, table_iv_mean_mm=0.4)
+    low = fit_lab_preset(TRIALS[:1], LAB_PRESET, settings=lower)
+    assert low.preset.asbuilt_sd_mm < fit.preset.asbuilt_sd_mm
+    assert low.preset.pick.click_sd_vox < fit.preset.pick.click_sd_vox
+    assert low.table_iv_mean_mm < fit.table_iv_mean_mm

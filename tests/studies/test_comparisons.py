@@ -1,13 +1,24 @@
 """Studies hand notebooks their comparisons (``report.Comparison``): verdicts and reasons live
 in the study, the notebook only records them (issue 17)."""
 
+import dataclasses
+
 import numpy as np
+import pandas as pd
 import pytest
 
+from sunram_lab import thesis
 from sunram_lab.report import CHECKED_VERDICTS, Comparison
 from sunram_lab.robot.workspace import WorkspaceSettings, monte_carlo_map
 from sunram_lab.studies.kinematics import iii5_inverse_kinematics, table_v_forward_kinematics
-from sunram_lab.studies.workspace import workspace_numbers
+from sunram_lab.studies.workspace import (
+    CENTRE_REGION_MM,
+    WorkspaceStudySettings,
+    grid_origin_readings,
+    ik_cone_readings,
+    monte_carlo,
+    workspace_numbers,
+)
 
 
 def test_table_v_flags_the_inconsistent_row_and_its_comparisons_hold(report):
@@ -40,6 +51,53 @@ def test_workspace_numbers_on_a_small_map_carry_one_comparison_per_row(report):
     assert all(c.tolerance is not None for c in checked)
     report.record(comparisons)  # every verdict well-formed (Report.compare validates)
     assert len(report.comparisons()) == len(table)
+
+
+def test_workspace_study_settings_defaults_are_iii1():
+    s = WorkspaceStudySettings()
+    assert s.maps == WorkspaceSettings()
+    keys = ("samples", "voxel_mm", "ik_directions", "opaque_threshold")
+    maps = (s.maps.n_samples, s.maps.voxel_mm, s.maps.n_directions, s.maps.opaque_threshold)
+    assert maps == tuple(thesis.value(f"workspace_{k}") for k in keys)
+    np.testing.assert_array_equal(s.centre_region_mm, CENTRE_REGION_MM)
+    box_l = np.prod(np.diff(s.centre_region_mm, axis=1)) / 1e6
+    assert box_l == pytest.approx(thesis.value("workspace_centre_volume"))  # III-1's 0.33 L
+    assert list(s.spread_seeds) == list(range(1000, 1010))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.seed = 8
+    with pytest.raises(ValueError, match="centre_region_mm"):
+        WorkspaceStudySettings(centre_region_mm=((0.0, 1.0),))
+
+
+def test_workspace_study_settings_drive_the_runs():
+    small = WorkspaceSettings(n_samples=5000)
+    s = WorkspaceStudySettings(maps=small, seed=3)
+    grid, tips = monte_carlo(s)
+    _, reference = monte_carlo_map(np.random.default_rng(3), small)
+    np.testing.assert_array_equal(tips, reference)
+    _, other = monte_carlo(dataclasses.replace(s, seed=4))
+    assert not np.array_equal(other, tips)
+    table, _ = workspace_numbers(grid, tips, s)
+    # the maps' settings alone: the study's defaults beside them
+    pd.testing.assert_frame_equal(workspace_numbers(grid, tips, small)[0], table)
+    left_half = ((-40.0, 0.0), (0.0, 75.0), (20.0, 75.0))
+    half, _ = workspace_numbers(grid, tips, dataclasses.replace(s, centre_region_mm=left_half))
+    assert half.loc["centre region volume (L)", "ours"] == pytest.approx(0.165)
+    assert (
+        0
+        < half.loc["centre-region share (%)", "ours"]
+        < table.loc["centre-region share (%)", "ours"]
+    )
+    spread = grid_origin_readings(
+        settings=dataclasses.replace(s, first_spread_seed=11, n_seeds_spread=2)
+    )
+    assert spread["seed"].tolist() == [11, 11, 12, 12]
+    sub = dataclasses.replace(
+        grid, indices=grid.indices[::20], quality=grid.quality[::20], counts=grid.counts[::20]
+    )
+    one = dataclasses.replace(s, cone_half_angles_deg=(90.0,), ik_normalisations=("max",))
+    readings, maps = ik_cone_readings(sub, one)
+    assert list(maps) == [(90.0, "max")] and readings["cone half-angle (°)"].tolist() == [90.0]
 
 
 def test_record_refuses_what_is_not_a_comparison(report):

@@ -1,5 +1,7 @@
 """Discretisation studies (Table V rerun, notebook 04's and the benchmark's tables)."""
 
+import dataclasses
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -175,3 +177,83 @@ def test_pareto_comparisons_follow_their_inputs(well_formed):
     table.loc[table.method == "joint_effect", "angle_deg"] = [9.0, 1.0]
     assert study.pareto_comparisons(3.0, table)[0].ours == 3.0
     assert study.pareto_comparisons(3.0, table)[1].ours == 9.0
+
+
+# --------------------------------------------------------------------------------------------
+# the experiment's settings (DiscretisationSettings)
+
+
+def test_settings_defaults_are_table_v(trials):
+    s = study.DiscretisationSettings()
+    assert s.iterations == thesis.value("discretise_joint_iterations")
+    assert isinstance(s.iterations, int)
+    assert len(trials) + s.n_extra == thesis.value("discretise_n_trials")  # ten, five printed
+    assert study.DiscretisationSettings(iterations=None) == s  # None: Table V's
+    assert study.DiscretisationSettings(iterations=50).iterations == 50
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.max_angle_deg = 3.0
+    with pytest.raises(ValueError, match="positive"):
+        study.DiscretisationSettings(max_angle_deg=0.0)
+
+
+def test_trial_targets_follow_the_settings(trials):
+    tips, directions, starts = study.trial_targets(trials)
+    assert tips.shape == directions.shape == (10, 3)
+    np.testing.assert_array_equal(tips[:5], np.stack(trials["tip"]))
+    np.testing.assert_array_equal(directions[:5], np.stack(trials["direction"]))
+    assert [s is None for s in starts] == [False] * 5 + [True] * 5
+    seeded = study.random_targets(5, np.random.default_rng(2024))
+    np.testing.assert_array_equal(tips[5:], seeded[0])
+    other, _, _ = study.trial_targets(trials, study.DiscretisationSettings(seed=1))
+    assert not np.allclose(other[5:], tips[5:])
+    fewer, _, fewer_starts = study.trial_targets(trials, study.DiscretisationSettings(n_extra=2))
+    assert len(fewer) == len(fewer_starts) == 7
+    given, given_directions, _ = study.trial_targets(
+        trials, extra_tips=[tips[6]], extra_directions=[directions[6]]
+    )
+    assert len(given) == 6 and np.array_equal(given_directions[5], directions[6])
+    with pytest.raises(ValueError, match="both or neither"):
+        study.trial_targets(trials, extra_tips=[tips[6]])
+
+
+def test_compare_methods_runs_the_settings(trials):
+    """Trial 2: the joint effect's iterations and ours' tolerance come from the settings, a
+    keyword given overrides them."""
+    t2 = trials.loc[[2]]
+    tips, directions = np.stack(t2["tip"]), np.stack(t2["direction"])
+    tight = study.DiscretisationSettings(iterations=7, max_angle_deg=0.5)
+    table, histories = study.compare_methods(tips, directions, settings=tight)
+    assert len(histories[0]) == 7 + 1
+    optimal = table[table.method == "optimal"].iloc[0]
+    assert optimal["angle_deg"] <= 0.5 + 1e-9
+    table2, histories2 = study.compare_methods(tips, directions, iterations=4, settings=tight)
+    assert len(histories2[0]) == 4 + 1
+    wide = study.DiscretisationSettings(iterations=4)
+    table3, _ = study.compare_methods(tips, directions, settings=wide)
+    optimal3 = table3[table3.method == "optimal"].iloc[0]
+    assert 0.5 < optimal3["angle_deg"] <= 2.0 + 1e-9
+    assert optimal3["tip_error_mm"] < optimal["tip_error_mm"]
+
+
+def test_pareto_fronts_reach_the_settings_angle(trials):
+    t2 = trials.loc[[2]]
+    tips, directions = np.stack(t2["tip"]), np.stack(t2["direction"])
+    narrow = study.pareto_fronts(
+        tips, directions, study.DiscretisationSettings(front_max_angle_deg=1.0)
+    )
+    wide = study.pareto_fronts(
+        tips, directions, study.DiscretisationSettings(front_max_angle_deg=3.0)
+    )
+    assert len(narrow) == len(wide) == 1
+    assert narrow[0]["angle_deg"].max() <= 1.0 < wide[0]["angle_deg"].max() <= 3.0
+
+
+def test_the_settings_name_ours_tolerance():
+    at_3 = study.DiscretisationSettings(max_angle_deg=3.0)
+    table = _methods_table()
+    assert "ours (2°) tip error, mean of 10" in _by_quantity(study.summary_comparisons(table))
+    assert "ours (3°) tip error, mean of 10" in _by_quantity(study.summary_comparisons(table, at_3))
+    assert "ours (3°) time, mean of 10" in _by_quantity(study.time_comparisons(table, at_3))
+    errors = {"grid": [0.2], "optimal": [0.1], "optimal@grid": [0.2]}
+    columns = study.ratios(_table(errors, errors), ("grid",), settings=at_3).columns
+    assert "time theirs/ours (3°)" in columns

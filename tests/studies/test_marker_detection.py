@@ -145,3 +145,46 @@ def test_fre_tre_comparisons_follow_the_scans():
     assert worse.ours == pytest.approx(1.2)
     # notebook 02's clean Table III row gives the same reason
     assert study.clean_comparisons(fake_markers(), 3.03)[0].reason == study.CLEAN_TWIN_REASON
+
+
+def test_marker_detection_settings_are_notebook_02s_and_frozen():
+    import dataclasses
+
+    from sunram_lab.world.datasets import load_recipes
+
+    s = study.MarkerDetectionSettings()
+    assert (s.trials, s.stress, s.uneven, s.otsu_scans) == (
+        "table_iv_trials",
+        "stress",
+        "uneven",
+        "calibration_32",
+    )
+    assert s.targets == study.MarkerTargets(clean_mm=0.1, noisy_mm=0.3, worst_mm=0.6)
+    assert len(load_recipes(s.trials)) == 15 and len(load_recipes(s.otsu_scans)) == 32
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.trials = "stress"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.targets.clean_mm = 1.0
+
+
+def test_the_settings_targets_reach_the_comparisons():
+    markers = fake_markers()  # mean error ~0.04 mm, worst (blue) 0.1-0.2 mm
+    default = study.MarkerDetectionSettings()
+    strict = study.MarkerDetectionSettings(targets=study.MarkerTargets(0.02, 0.15, 0.6))
+    assert [c.reason for c in study.uneven_comparisons(markers)] == [
+        "target < 0.1 mm (met)",
+        "target < 0.3 mm (met)",
+    ]
+    assert [c.reason for c in study.uneven_comparisons(markers, strict)] == [
+        "target < 0.02 mm (missed)",
+        "target < 0.15 mm (missed)",
+    ]
+    clean = study.clean_comparisons(markers, 3.03, default)[1]
+    assert clean.reason == "target < 0.1 mm mean on clean scans"
+    assert study.clean_comparisons(markers, 3.03, strict)[1].reason == (
+        "target < 0.02 mm mean on clean scans"
+    )
+    scans = pd.DataFrame({"calibrated": [True, True]})
+    stress = study.stress_comparisons(markers, scans, 27, 32, strict)[1]
+    assert stress.reason == "target < 0.15 mm at SNR 8 with uneven markers"
+    assert study.stress_comparisons(markers, scans, 27, 32)[1].reason.startswith("target < 0.3")

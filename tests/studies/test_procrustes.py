@@ -101,3 +101,39 @@ def test_printed_values_comparisons_take_table_iii_in_either_form():
     assert list(procrustes._per_marker(t3.set_index("marker")).index) == list(
         procrustes._per_marker(t3).index
     )
+
+
+def test_procrustes_settings_are_the_thesiss_and_frozen():
+    s = procrustes.ProcrustesSettings()
+    assert s.trials == "table_iv_trials" and s.alpha == 0.05
+    # the trials Table IV prints: its own columns
+    printed = [c for c in thesis.load("table_iv").columns if c.startswith("trial_")]
+    assert [f"trial_{int(t[6:])}" for t in s.printed_trials] == printed
+    assert s.printed_trials == ("trial_01", "trial_02", "trial_03", "trial_14", "trial_15")
+    assert procrustes.ProcrustesSettings(printed_trials=["trial_02"]).printed_trials == (
+        "trial_02",
+    )  # a papermill list is held as a tuple
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        s.alpha = 0.01
+
+
+def test_the_settings_choose_table_ivs_trials_and_the_significant_pairs():
+    markers = fake_markers(n_trials=15).assign(rbf_x_mm=0.0, rbf_y_mm=0.0, rbf_z_mm=0.0)
+    default = procrustes.table_iv(markers)
+    assert [c for c in default.columns if c.startswith("trial_")] == [
+        "trial_01",
+        "trial_02",
+        "trial_03",
+        "trial_14",
+        "trial_15",
+    ]
+    two = procrustes.ProcrustesSettings(printed_trials=("trial_04", "trial_09"))
+    t = procrustes.table_iv(markers, settings=two)
+    assert [c for c in t.columns if c.startswith("trial_")] == ["trial_04", "trial_09"]
+    # an explicit printed_trials (the old positional form) still wins
+    assert "trial_07" in procrustes.table_iv(markers, ["trial_07"], settings=two).columns
+    _, pairs = procrustes.residual_anova(fake_markers(n_trials=8, big="blue"))
+    assert len(procrustes.significant_pairs(pairs)) == 5  # blue against each of the others
+    every = procrustes.ProcrustesSettings(alpha=1.01)
+    assert len(procrustes.significant_pairs(pairs, every)) == len(pairs) == 15
+    assert procrustes.significant_pairs(pairs, procrustes.ProcrustesSettings(alpha=0.0)).empty
