@@ -101,23 +101,36 @@ def execute_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> None:
     The executed notebook is written even when a cell fails (nbclient's
     ``CellExecutionError`` then propagates, with the cell's traceback in its message).
     """
+    import tempfile
+
     import nbformat
     from nbclient import NotebookClient
     from nbconvert import HTMLExporter
+    from traitlets.config import Config
 
     nb = nbformat.read(path, as_version=4)
     os.environ.update({"SUNRAM_LAB_REPORTS": str(out_dir), "PYDEVD_DISABLE_FILE_VALIDATION": "1"})
+    # The kernel's channels are Unix sockets in a folder of this run's own, not TCP ports on
+    # loopback: jupyter_client picks free ports, releases them and lets the kernel bind them, so
+    # a kernel started beside another (two notebooks at once) or beside a notebook's own servers
+    # (07's twin) can lose a port to them (jupyter/jupyter_client#487, #276). Then nbclient
+    # waits on a finished kernel until the cell's timeout: seen once in the main job, notebook
+    # 05 idle for 10 min.
+    sockets = tempfile.TemporaryDirectory(prefix="sunram-kernel-")
+    config = Config({"KernelManager": {"transport": "ipc", "ip": f"{sockets.name}/kernel"}})
     client = NotebookClient(
         nb,
         timeout=timeout_s,
         kernel_name="python3",
         resources={"metadata": {"path": str(path.parent)}},
+        config=config,
     )
     try:
         # the kernel's own warnings go to a log beside the notebook, not over the progress bar
         with open(out_dir / f"{path.stem}.kernel.log", "w") as kernel_stderr:
             client.execute(stderr=kernel_stderr)
     finally:
+        sockets.cleanup()
         nbformat.write(nb, out_dir / path.name)
         body, _ = HTMLExporter().from_notebook_node(nb)
         (out_dir / f"{path.stem}.html").write_text(body, encoding="utf-8")
