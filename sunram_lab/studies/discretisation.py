@@ -254,8 +254,6 @@ def compare_methods(
     tips,
     directions,
     starts=None,
-    max_angle_deg: float | None = None,
-    iterations: int | None = None,
     model: RobotModel = SUNRAM7,
     settings: DiscretisationSettings = DiscretisationSettings(),  # noqa: B008 (frozen)
 ):
@@ -267,8 +265,8 @@ def compare_methods(
     tips, directions : (n, 3) targets, RBF mm.
     starts : optional (n, 5) int or None per trial: the rounded steps the thesis's searches
         start from (e.g. Table V's printed ones); default ours.
-    max_angle_deg, iterations : ours' tolerance in the "optimal" rows and the joint-effect
-        search's iterations; None: ``settings.max_angle_deg`` and ``settings.iterations``.
+    settings : ours' tolerance in the "optimal" rows (``max_angle_deg``) and the joint-effect
+        search's iterations (``iterations``).
 
     Returns
     -------
@@ -279,8 +277,7 @@ def compare_methods(
     """
     import pandas as pd
 
-    max_angle_deg = settings.max_angle_deg if max_angle_deg is None else max_angle_deg
-    iterations = settings.iterations if iterations is None else iterations
+    max_angle_deg, iterations = settings.max_angle_deg, settings.iterations
     tips, directions = np.asarray(tips, float), np.asarray(directions, float)
     rows, histories = [], []
     for n, (tip, d) in enumerate(zip(tips, directions, strict=True)):
@@ -471,7 +468,6 @@ def iteration_statistics(histories, table):
 def ratios(
     table,
     methods=("grid", "joint_effect"),
-    max_angle_deg: float | None = None,
     settings: DiscretisationSettings = DiscretisationSettings(),  # noqa: B008 (frozen)
 ):
     """Time (theirs / ours) and tip error (ours / theirs) against other methods, mean over trials.
@@ -480,8 +476,8 @@ def ratios(
     ----------
     table : the table of ``compare_methods``.
     methods : the methods to compare ours with.
-    max_angle_deg : the tolerance of its ``optimal`` rows (for the column names only); None:
-        ``settings.max_angle_deg``.
+    settings : the run's (``max_angle_deg``, the tolerance of its ``optimal`` rows, names the
+        columns).
 
     Returns
     -------
@@ -496,7 +492,7 @@ def ratios(
     def col(method, name):
         return by.xs(method, level="method")[name]
 
-    a = f"{settings.max_angle_deg if max_angle_deg is None else max_angle_deg:g}°"
+    a = f"{settings.max_angle_deg:g}°"
     rows = {
         m: {
             f"time theirs/ours ({a})": (col(m, "seconds") / col("optimal", "seconds")).mean(),

@@ -63,8 +63,6 @@ class PathPlanningSettings:
     max_angle_deg : orientation tolerance of the discretised target pose (II-E), deg.
     stepper_hz : the controller's set-point rate (``planning.schedule``); None: II-D.3's,
         ``thesis.value("planning_stepper_hz")`` (10 Hz).
-    table_ii_entry_pose : Table II's entry pose (4): ``reproduce_table_ii`` takes the depth from
-        the table's J5 there and at its last pose.
     """
 
     seed: int = 5
@@ -72,7 +70,6 @@ class PathPlanningSettings:
     mask_threshold: float | None = None
     max_angle_deg: float = 2.0
     stepper_hz: float | None = None
-    table_ii_entry_pose: int = 4
 
     def __post_init__(self):
         for name, key in (
@@ -139,10 +136,7 @@ def compare_table_ii(path: PlannedPath, thesis: pd.DataFrame) -> pd.DataFrame:
 
 
 def reproduce_table_ii(
-    table_ii: pd.DataFrame,
-    entry_pose: int | None = None,
-    model: RobotModel = SUNRAM7,
-    settings: PathPlanningSettings = PathPlanningSettings(),  # noqa: B008 (frozen)
+    table_ii: pd.DataFrame, entry_pose: int = 4, model: RobotModel = SUNRAM7
 ) -> pd.DataFrame:
     """Table II from its own target: ``compare_table_ii`` of the path planned back from pose 8.
 
@@ -153,8 +147,7 @@ def reproduce_table_ii(
     Parameters
     ----------
     table_ii : a Table II-layout frame (``thesis.load("table_ii")``), the target pose last.
-    entry_pose : the index of its entry pose; None: ``settings.table_ii_entry_pose`` (4, as in
-        Table II).
+    entry_pose : the index of its entry pose (4 in Table II).
 
     Returns
     -------
@@ -172,7 +165,6 @@ def reproduce_table_ii(
     >>> bool(diff["max_diff_deg"].max() < 0.005 and diff["diff_j5_mm"].max() < 0.005)
     True
     """
-    entry_pose = settings.table_ii_entry_pose if entry_pose is None else entry_pose
     q = table_ii_q(table_ii)
     target, direction = forward(q[-1], model)
     q_target = inverse(target, direction, model)

@@ -76,21 +76,12 @@ class WorkspaceStudySettings:
         return range(self.first_spread_seed, self.first_spread_seed + self.n_seeds_spread)
 
 
-def _study_settings(settings) -> WorkspaceStudySettings:
-    """``settings`` as the study's: a bare ``WorkspaceSettings`` (the maps' alone, as callers
-    passed before ``WorkspaceStudySettings``) gets the study's defaults beside it."""
-    if isinstance(settings, WorkspaceSettings):
-        return WorkspaceStudySettings(maps=settings)
-    return settings
-
-
 def monte_carlo(
     settings: WorkspaceStudySettings = WorkspaceStudySettings(),  # noqa: B008 (frozen)
     model: RobotModel = SUNRAM7,
 ):
     """The Monte Carlo map III-1 reads its numbers from (``robot.workspace.monte_carlo_map``
     seeded ``settings.seed``): ``(VoxelGrid, tips (n, 3))``."""
-    settings = _study_settings(settings)
     return monte_carlo_map(np.random.default_rng(settings.seed), settings.maps, model)
 
 
@@ -116,8 +107,7 @@ def workspace_numbers(
     Parameters
     ----------
     mc_grid, mc_tips : the map and its sampled tips (``monte_carlo``).
-    settings : ``WorkspaceStudySettings`` (or the maps' ``WorkspaceSettings`` alone): the
-        centre region, the number of samples.
+    settings : ``WorkspaceStudySettings``: the centre region, the number of samples.
 
     Returns
     -------
@@ -127,7 +117,6 @@ def workspace_numbers(
         origins) reproduce; the box's volume is III-1's printed box (by construction); the
         workspace volume and the box's share of it are not reproducible (``_VOLUME_REASON``).
     """
-    settings = _study_settings(settings)
     box = np.asarray(settings.centre_region_mm, float)
     centre_share = 100 * share_in_box(mc_tips, box)
     box_volume_l = float(np.prod(np.diff(box, axis=1))) / 1e6
@@ -167,9 +156,7 @@ def grid_origin_readings(
     """Voxel count and centre-region share of the Monte Carlo map for each seed and each
     reading of the grid origin ("rbf", "samples"): one row per (reading, seed).
 
-    ``seeds`` default ``settings.spread_seeds``; ``settings`` may be the maps'
-    ``WorkspaceSettings`` alone."""
-    settings = _study_settings(settings)
+    ``seeds`` default ``settings.spread_seeds``."""
     seeds = settings.spread_seeds if seeds is None else seeds
     rows = []
     for seed in seeds:
@@ -196,8 +183,7 @@ def ik_cone_readings(
     model: RobotModel = SUNRAM7,
 ):
     """The IK map under each reading of the "cone of 90°" and of its normalisation
-    (``settings.cone_half_angles_deg`` x ``settings.ik_normalisations``; ``settings`` may be the
-    maps' ``WorkspaceSettings`` alone).
+    (``settings.cone_half_angles_deg`` x ``settings.ik_normalisations``).
 
     Returns
     -------
@@ -207,8 +193,7 @@ def ik_cone_readings(
         "significant overlap" is the only statement the thesis makes about this map.
     maps : dict (half_angle_deg, normalisation) -> VoxelGrid
     """
-    study = _study_settings(settings)
-    maps_settings = study.maps
+    study, maps_settings = settings, settings.maps
     mc_opaque = mc_grid.quality >= maps_settings.opaque_threshold
     rows, maps = [], {}
     for half_angle_deg in study.cone_half_angles_deg:

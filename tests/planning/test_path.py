@@ -217,8 +217,6 @@ def test_planning_settings_defaults_are_the_thesis(table_ii):
     s = PathPlanningSettings()
     assert s.mask_threshold == thesis.value("planning_entry_mask_threshold")
     assert s.stepper_hz == thesis.value("planning_stepper_hz")
-    entry_j5 = table_ii.set_index("pose").loc[s.table_ii_entry_pose, "j5_mm"]
-    assert entry_j5 == thesis.value("planning_table_ii_entry_j5")
     assert s.workspace.n_samples == thesis.value("workspace_samples")
     assert s.workspace.n_directions == thesis.value("workspace_ik_directions")
     assert PathPlanningSettings(mask_threshold=None, stepper_hz=None) == s  # None: the thesis's
@@ -243,12 +241,11 @@ def test_discretise_and_schedule_follow_the_settings(table_ii):
     assert tight.tip_error_mm > steps.tip_error_mm
 
 
-def test_reproduce_table_ii_takes_its_entry_pose_from_the_settings(table_ii):
+def test_reproduce_table_ii_plans_from_the_entry_pose_it_is_given(table_ii):
     """Pose 5 as the entry leaves 27.88 mm of depth: three stages, one pose short of the table."""
     with pytest.raises(ValueError, match="8 poses planned, the thesis lists 9"):
-        reproduce_table_ii(table_ii, settings=PathPlanningSettings(table_ii_entry_pose=5))
-    given = reproduce_table_ii(table_ii, 4, settings=PathPlanningSettings(table_ii_entry_pose=5))
-    assert given["diff_j5_mm"].max() < PRINT_TOL  # the keyword overrides the settings
+        reproduce_table_ii(table_ii, entry_pose=5)
+    assert reproduce_table_ii(table_ii)["diff_j5_mm"].max() < PRINT_TOL
 
 
 def test_workspace_maps_follow_the_settings():

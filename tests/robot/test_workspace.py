@@ -14,7 +14,12 @@ from sunram_lab.robot.workspace import (
     ik_quality_map,
     monte_carlo_map,
 )
-from sunram_lab.studies.workspace import grid_origin_readings, ik_cone_readings, share_in_box
+from sunram_lab.studies.workspace import (
+    WorkspaceStudySettings,
+    grid_origin_readings,
+    ik_cone_readings,
+    share_in_box,
+)
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +152,9 @@ def test_settings_reject_unknown_readings():
 
 
 def test_grid_origin_readings_rows():
-    table = grid_origin_readings([3], WorkspaceSettings(n_samples=5000))
+    table = grid_origin_readings(
+        [3], WorkspaceStudySettings(maps=WorkspaceSettings(n_samples=5000))
+    )
     assert table["grid_origin"].tolist() == ["rbf", "samples"]
     assert (table["voxels"] > 0).all()
 

@@ -45,7 +45,7 @@ def test_iii5_discretised_pose_rounds_to_the_printed_joints(report):
 def test_workspace_numbers_on_a_small_map_carry_one_comparison_per_row(report):
     settings = WorkspaceSettings(n_samples=20_000)
     grid, tips = monte_carlo_map(np.random.default_rng(3), settings)
-    table, comparisons = workspace_numbers(grid, tips, settings)
+    table, comparisons = workspace_numbers(grid, tips, WorkspaceStudySettings(maps=settings))
     assert [c.quantity for c in comparisons] == list(table.index)
     checked = [c for c in comparisons if c.verdict in CHECKED_VERDICTS]
     assert all(c.tolerance is not None for c in checked)
@@ -78,8 +78,6 @@ def test_workspace_study_settings_drive_the_runs():
     _, other = monte_carlo(dataclasses.replace(s, seed=4))
     assert not np.array_equal(other, tips)
     table, _ = workspace_numbers(grid, tips, s)
-    # the maps' settings alone: the study's defaults beside them
-    pd.testing.assert_frame_equal(workspace_numbers(grid, tips, small)[0], table)
     left_half = ((-40.0, 0.0), (0.0, 75.0), (20.0, 75.0))
     half, _ = workspace_numbers(grid, tips, dataclasses.replace(s, centre_region_mm=left_half))
     assert half.loc["centre region volume (L)", "ours"] == pytest.approx(0.165)
@@ -108,7 +106,6 @@ def test_record_refuses_what_is_not_a_comparison(report):
 
 
 def test_marker_targets_name_what_a_table_misses():
-    import pandas as pd
 
     from sunram_lab.studies.marker_detection import meets_targets, uneven_comparisons
 

@@ -33,7 +33,12 @@ def test_ratios_are_means_over_trials():
 def test_ratios_name_the_tolerance():
     errors = {"grid": [0.2], "optimal": [0.1], "optimal@grid": [0.2]}
     table = _table(errors, errors)
-    assert "time theirs/ours (3°)" in study.ratios(table, ("grid",), max_angle_deg=3.0).columns
+    assert (
+        "time theirs/ours (3°)"
+        in study.ratios(
+            table, ("grid",), settings=study.DiscretisationSettings(max_angle_deg=3.0)
+        ).columns
+    )
 
 
 def test_iteration_statistics_drop_the_largest_as_outlier():
@@ -79,7 +84,10 @@ def test_rerun_table_v_reproduces_the_grid(table_v, trials):
     """Trial 2 only (fast): the grid's printed steps and iteration, rounding's steps."""
     t2 = trials.loc[[2]]
     ours, _ = study.compare_methods(
-        np.stack(t2["tip"]), np.stack(t2["direction"]), list(t2["steps_rounded"]), iterations=50
+        np.stack(t2["tip"]),
+        np.stack(t2["direction"]),
+        list(t2["steps_rounded"]),
+        settings=study.DiscretisationSettings(iterations=50),
     )
     ours["trial"] = 2
     rerun = study.rerun_table_v(table_v[table_v.trial == 2], ours)
@@ -217,8 +225,7 @@ def test_trial_targets_follow_the_settings(trials):
 
 
 def test_compare_methods_runs_the_settings(trials):
-    """Trial 2: the joint effect's iterations and ours' tolerance come from the settings, a
-    keyword given overrides them."""
+    """Trial 2: the joint effect's iterations and ours' tolerance come from the settings."""
     t2 = trials.loc[[2]]
     tips, directions = np.stack(t2["tip"]), np.stack(t2["direction"])
     tight = study.DiscretisationSettings(iterations=7, max_angle_deg=0.5)
@@ -226,8 +233,6 @@ def test_compare_methods_runs_the_settings(trials):
     assert len(histories[0]) == 7 + 1
     optimal = table[table.method == "optimal"].iloc[0]
     assert optimal["angle_deg"] <= 0.5 + 1e-9
-    table2, histories2 = study.compare_methods(tips, directions, iterations=4, settings=tight)
-    assert len(histories2[0]) == 4 + 1
     wide = study.DiscretisationSettings(iterations=4)
     table3, _ = study.compare_methods(tips, directions, settings=wide)
     optimal3 = table3[table3.method == "optimal"].iloc[0]
