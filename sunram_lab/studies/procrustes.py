@@ -60,7 +60,6 @@ class ProcrustesSettings:
 
 def table_iv(
     markers,
-    printed_trials=None,
     markers_rbf_mm=None,
     marker_names=None,
     settings: ProcrustesSettings = ProcrustesSettings(),  # noqa: B008 (frozen)
@@ -68,18 +67,15 @@ def table_iv(
     """Table IV's layout: fitted RBF x, y, z per marker and trial, GT, AAT and AAM.
 
     Rows (marker, axis) in ``marker_names`` order, then ("AAM", "error (mm)") and ("AAM",
-    "SD (mm)"); columns "GT (mm)", the ``printed_trials`` (default
-    ``settings.printed_trials``), "AAT (mm)" and "SD AAT (mm)" (the residual per marker over
-    all trials). AAM is the residual per trial over the markers; the AAM row's AAT cells hold
-    the mean and SD over every marker and trial.
+    "SD (mm)"); columns "GT (mm)", ``settings.printed_trials``, "AAT (mm)" and "SD AAT (mm)"
+    (the residual per marker over all trials). AAM is the residual per trial over the markers;
+    the AAM row's AAT cells hold the mean and SD over every marker and trial.
     """
-    if printed_trials is None:
-        printed_trials = settings.printed_trials
     names = marker_names_or_default(marker_names)
     if markers_rbf_mm is None:
         markers_rbf_mm = SUNRAM7.markers_rbf_mm
     gt = pd.DataFrame(np.asarray(markers_rbf_mm), index=names, columns=["x", "y", "z"])
-    printed = list(printed_trials)
+    printed = list(settings.printed_trials)
     index = pd.MultiIndex.from_product([names, ["x", "y", "z"]], names=["marker", "axis"])
     by = markers.set_index(["scan", "marker"])
     table = pd.DataFrame(index=index, columns=["GT (mm)", *printed], dtype=float)

@@ -57,7 +57,7 @@ def test_table_iii_means_per_marker_in_marker_order():
 def test_table_iv_layout_with_aat_and_aam():
     markers = fake_markers(order=NAMES[::-1])
     printed = ["trial_01", "trial_03"]
-    t = procrustes.table_iv(markers, printed)
+    t = procrustes.table_iv(markers, settings=procrustes.ProcrustesSettings(printed_trials=printed))
     assert list(t.columns) == ["GT (mm)", *printed, "AAT (mm)", "SD AAT (mm)"]
     assert list(t.index[:3]) == [("red", "x"), ("red", "y"), ("red", "z")]
     assert list(t.index[-2:]) == [("AAM", "error (mm)"), ("AAM", "SD (mm)")]

@@ -130,8 +130,6 @@ def test_the_settings_choose_table_ivs_trials_and_the_significant_pairs():
     two = procrustes.ProcrustesSettings(printed_trials=("trial_04", "trial_09"))
     t = procrustes.table_iv(markers, settings=two)
     assert [c for c in t.columns if c.startswith("trial_")] == ["trial_04", "trial_09"]
-    # an explicit printed_trials (the old positional form) still wins
-    assert "trial_07" in procrustes.table_iv(markers, ["trial_07"], settings=two).columns
     _, pairs = procrustes.residual_anova(fake_markers(n_trials=8, big="blue"))
     assert len(procrustes.significant_pairs(pairs)) == 5  # blue against each of the others
     every = procrustes.ProcrustesSettings(alpha=1.01)
