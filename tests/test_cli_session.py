@@ -57,6 +57,7 @@ def test_sigkill_mid_procedure_then_resume_ends_as_if_uninterrupted(tmp_path):
     reference = json.loads(whole.stdout)
     assert reference["status"] == "completed" and reference["tip_error_source"] == "twin truth"
     assert set(reference["phases"]) == {"scan", "preop", "intraop", "postop"}
+    assert reference["artefact_calibrated"] is True  # the finder, calibrated on the twin's needle
     assert _gone(_twin_pid(tmp_path / "whole"))  # the session that finished stopped its twin
 
     folder = tmp_path / "killed"
@@ -100,6 +101,7 @@ def test_sigkill_mid_procedure_then_resume_ends_as_if_uninterrupted(tmp_path):
     assert out["status"] == "completed" and out["log"] == str(folder)
     assert abs(out["final_tip_error_mm"] - reference["final_tip_error_mm"]) <= 0.5
     assert out["reinsertions"] == reference["reinsertions"]
+    assert out["artefact_calibrated"] is True  # the finder got the logged calibration back
     assert _gone(twin)  # the resumed session stopped the twin the first one started
     events = read_events(folder)
     sent = [e["steps"] for e in events if e["kind"] == "command" and e["phase"] == "intraop"]
@@ -128,3 +130,29 @@ def test_session_needs_devices_and_a_log_to_resume(tmp_path, capsys):
     assert "no session log" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["session", "--twin", "--config", "x.json"])  # one or the other
+
+
+def test_the_needle_calibration_follows_the_segmenter_and_the_devices(tmp_path, capsys):
+    import argparse
+
+    from sunram_lab.cli.session import UNCALIBRATED_NEEDLE, _needle_calibration
+    from sunram_lab.session.lab import LabConfig
+
+    def args(**kw):
+        return argparse.Namespace(**{"needle_calibration": None, "no_needle_calibration": False,
+                                     **kw})  # fmt: skip
+
+    twin = LabConfig("tty", "https://h:1", "wss://h:2", insecure=True, needle_segmenter="finder",
+                     twin={"seed": 3, "preset": "thesis", "world": None})  # fmt: skip
+    assert callable(_needle_calibration(args(), twin))  # the twin images its own needle
+    assert capsys.readouterr().err == ""
+    recorded = tmp_path / "needle.npz"
+    assert _needle_calibration(args(needle_calibration=recorded), twin) == recorded
+    lab = LabConfig("tty", "https://h:1", "wss://h:2", insecure=True, needle_segmenter="finder")
+    for config, kw in (
+        (lab, {}),  # the lab without its recording
+        (twin, {"no_needle_calibration": True}),
+        (LabConfig("tty", "https://h:1", "wss://h:2", insecure=True, twin=twin.twin), {}),
+    ):
+        assert _needle_calibration(args(**kw), config) is None
+        assert capsys.readouterr().err.strip() == UNCALIBRATED_NEEDLE

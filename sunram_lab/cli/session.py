@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import signal
@@ -14,10 +15,15 @@ import numpy as np
 
 from ..errors import SessionError, SunramError
 from ..session.devices import DeviceFault, Interrupted
-from ..session.lab import LabConfig, open_devices
+from ..session.lab import NEEDLE_SEGMENTERS, LabConfig, open_devices
 from ..session.log import LOG_NAME, EventLog, read_events
 from ..session.session import Session, SessionSettings, phase_times
-from ..twin.lab import twin_calibration_scan, twin_lesion_pcs_mm, twin_truth
+from ..twin.lab import (
+    twin_calibration_scan,
+    twin_lesion_pcs_mm,
+    twin_needle_calibration,
+    twin_truth,
+)
 from ..twin.process import PACES, TwinProcess
 from ..world.spec import World, preset_and_world
 
@@ -102,6 +108,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--fire", action="store_true", help="post-op: fire the biopsy gun (default: hold)"
     )
+    parser.add_argument(
+        "--segmenter",
+        choices=NEEDLE_SEGMENTERS,
+        default="finder",
+        help="the needle segmenter in this process when the config names no segmentation "
+        "service: finder (the default; calibrated to the needle's artefact before the "
+        "procedure) or classical (no calibration: --fire is then refused)",
+    )
+    parser.add_argument(
+        "--needle-calibration",
+        type=Path,
+        metavar="FILE",
+        help="the lab's recording of the needle held still at a known depth in a calibration "
+        "phantom (.npz, procedure.needle_calibration.NeedleCalibration.save); on the twin the "
+        "twin images its own after the plan",
+    )
+    parser.add_argument(
+        "--no-needle-calibration",
+        action="store_true",
+        help="on the twin: do not calibrate the finder to the needle (--fire is then refused)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -180,6 +207,33 @@ def _print(out: dict, as_json: bool) -> None:
     print(f"log {out['log']} ({out['events']} events); {out['status']}")
     if out["message"]:
         print(out["message"], file=sys.stderr)
+
+
+#: said on stderr when the session's segmenter will not be calibrated to its needle
+UNCALIBRATED_NEEDLE = (
+    "sunram-lab session: WARNING, the needle segmenter is not calibrated to this needle's "
+    "artefact (the twin's lab world measured 5-6 of 40 procedures falsely verified so); --fire "
+    "will be refused"
+)
+
+
+def _needle_calibration(args, config: LabConfig):
+    """What ``Session.run`` calibrates the needle with: the lab's recording
+    (``--needle-calibration``), on the twin a callable imaging the twin's needle along the plan,
+    or None (a warning on stderr: the segmenter will not be calibrated)."""
+    finder = not config.segmenter and config.needle_segmenter == "finder"
+    if args.needle_calibration is not None:
+        return args.needle_calibration
+    twin = config.twin
+    if finder and twin and not args.no_needle_calibration:
+        seed, preset, world = int(twin["seed"]), twin.get("preset", "thesis"), twin.get("world")
+
+        def image_the_twin_needle(plan):
+            return twin_needle_calibration(seed, plan, preset, world)
+
+        return image_the_twin_needle
+    print(UNCALIBRATED_NEEDLE, file=sys.stderr)
+    return None
 
 
 def _scan_phase(log: EventLog, folder: Path, seed: int, pace: str) -> Path:
@@ -338,6 +392,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
             config = None if args.twin else LabConfig.load(args.config)
         except SunramError as err:
             return _fail(str(err))
+        config = dataclasses.replace(config, needle_segmenter=args.segmenter) if config else None
         log = EventLog(folder)
         state["log"] = log
         if args.twin:
@@ -347,7 +402,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 twin_proc.start()  # a signal meanwhile: start() stops it
             except SunramError as err:
                 return _fail(str(err))
-            config = LabConfig.of_twin(twin_proc)
+            config = LabConfig.of_twin(twin_proc, needle_segmenter=args.segmenter)
         log.append("config", pace=pace, **config.to_dict())
         if twin_proc is not None:
             twin_proc.outlive()  # the log names it: from now on it outlives a crash
@@ -403,6 +458,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 scan = args.scan
             else:
                 scan = None
+            needle_calibration = _needle_calibration(args, config)
             target = {}
             if args.target is not None:
                 target["target_rbf_mm"] = np.array(args.target)
@@ -412,7 +468,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 )
             if args.direction is not None:
                 target["direction"] = np.array(args.direction)
-            session.run(scan, **target)
+            session.run(scan, needle_calibration=needle_calibration, **target)
     except DeviceFault as fault:
         status, message, code = "stopped safely", str(fault), 4
     except SessionError as err:

@@ -1,8 +1,9 @@
 """The procedure's spine, between the methods and the world: the devices' ports
-(``ports``), the pre-operative plan (``preop``), the loop's driver (``intraop``) and the
-evaluation (``evaluate``) (II-A's envisioned procedure, II-F, II-G.5)."""
+(``ports``), the pre-operative plan (``preop``), the needle's artefact calibration before the
+procedure (``needle_calibration``), the loop's driver (``intraop``) and the evaluation
+(``evaluate``) (II-A's envisioned procedure, II-F, II-G.5, issue 19.4)."""
 
-from . import evaluate, intraop, ports, preop
+from . import evaluate, intraop, needle_calibration, ports, preop
 from .evaluate import (
     angle_deg,
     evaluation_line,
@@ -13,6 +14,7 @@ from .evaluate import (
     tip_error_mm,
 )
 from .intraop import run_loop
+from .needle_calibration import NeedleCalibration, calibrate_segmenter, calibration_pose
 from .ports import Clock, LinkedRobot, LinkedScanner, Robot, Scanner, Segmenter
 from .preop import (
     LOGGED,
@@ -24,4 +26,12 @@ from .preop import (
     workspace_map,
 )
 
-__all__ = [*ports.__all__, *preop.__all__, "run_loop", *evaluate.__all__]
+__all__ = [
+    *ports.__all__,
+    *preop.__all__,
+    "NeedleCalibration",
+    "calibration_pose",
+    "calibrate_segmenter",
+    "run_loop",
+    *evaluate.__all__,
+]

@@ -5,8 +5,9 @@
 ``twin.process.TwinProcess``) or as ``environment.md`` lists them for the lab.
 ``open_devices(config, log, pace)`` builds the clients: ``hardware.Controller`` on the serial
 port (its frames tapped into the log), ``hardware.AccessiClient`` (registered, in control, the
-certificate pinned when one is given), and the segmenter (the classical one in this process,
-or the segmentation service's client when an address is given). ``pace``
+certificate pinned when one is given), and the segmenter (in this process the classical one or
+the needle finder, ``LabConfig.needle_segmenter``; or the segmentation service's client when an
+address is given). ``pace``
 (``twin.process.PACES``): "fast" shortens the link's cycle as the twin's board runs
 ``FAST_FACTOR`` times faster; "realtime" keeps 100 ms cycles (the lab's).
 """
@@ -19,13 +20,18 @@ from pathlib import Path
 
 from ..errors import ScannerError, SessionError
 from ..feedback.needle import classical_segmenter
+from ..feedback.needle_finder import NeedleFinder
 from ..hardware.accessi import DEFAULT_LICENCE, AccessiClient, AccessiSettings
 from ..hardware.controller import Controller, ControllerSettings
 from ..hardware.segmenter_client import SegmenterClient
 from ..twin.process import FAST_FACTOR, PACES
 from .devices import tapped_serial
 
-__all__ = ["LabConfig", "controller_settings", "open_devices", "Devices"]
+__all__ = ["LabConfig", "NEEDLE_SEGMENTERS", "controller_settings", "open_devices", "Devices"]
+
+
+#: the segmenters that run in the session's process (``LabConfig.needle_segmenter``)
+NEEDLE_SEGMENTERS = ("classical", "finder")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +46,10 @@ class LabConfig:
     accessi_certificate : the scanner's certificate (PEM) to pin, or "" for none (then
         ``insecure`` must say so).
     accessi_licence : the licence ``Hash`` to register with ("": ``DEFAULT_LICENCE``'s).
-    segmenter : ``host:port`` of the segmentation service, or "" for the classical one.
+    segmenter : ``host:port`` of the segmentation service, or "" for one in this process.
+    needle_segmenter : the segmenter in this process (no service): "classical"
+        (``feedback.classical_segmenter``) or "finder" (``feedback.needle_finder.NeedleFinder``,
+        which ``Session.calibrate_needle`` calibrates to the needle's artefact).
     twin : the twin's settings when the devices are the twin (``seed``, ``preset``, ``world``
         (the world's dict, ``world.spec.World.to_dict``, or None for ``preset``'s own), ``pid``,
         and ``token``, ``start_time`` by which ``--resume`` knows the process is that twin).
@@ -58,8 +67,14 @@ class LabConfig:
     twin: dict | None = None
     insecure: bool = False
     accessi_licence: str = ""
+    needle_segmenter: str = "classical"
 
     def __post_init__(self):
+        if self.needle_segmenter not in NEEDLE_SEGMENTERS:
+            raise SessionError(
+                f"lab config: needle_segmenter: expected one of {NEEDLE_SEGMENTERS}, got "
+                f"{self.needle_segmenter!r}"
+            )
         if not isinstance(self.insecure, bool):
             raise SessionError(
                 f"lab config: insecure: expected true or false, got {self.insecure!r}"
@@ -106,9 +121,9 @@ class LabConfig:
             raise SessionError(f"lab config {path}: {err}; expected a JSON object") from err
 
     @classmethod
-    def of_twin(cls, process) -> LabConfig:
+    def of_twin(cls, process, needle_segmenter: str = "classical") -> LabConfig:
         """The addresses of a started ``twin.process.TwinProcess``, with the ``twin`` settings
-        by which ``--resume`` finds that process again."""
+        by which ``--resume`` finds that process again (and ``needle_segmenter``)."""
         e = process.endpoints
         twin = {
             "seed": process.seed,
@@ -128,6 +143,7 @@ class LabConfig:
             e.get("igtl", ""),
             twin,
             accessi_licence=e.get("accessi_licence", ""),
+            needle_segmenter=needle_segmenter,
         )
 
     def to_dict(self) -> dict:
@@ -230,7 +246,7 @@ def open_devices(
     scanner.__enter__()
     log.append("scanner", action="registered", session_id=scanner.session_id, tls=config.tls)
     client = None
-    segmenter = classical_segmenter
+    segmenter = NeedleFinder() if config.needle_segmenter == "finder" else classical_segmenter
     if config.segmenter:
         shost, sport = _host_port(config.segmenter)
         client = SegmenterClient(shost, sport).connect()

@@ -89,16 +89,17 @@ class EventLog:
         """Call ``callback(event)`` after every event written (a live plot, a drill's trigger)."""
         self._observers.append(callback)
 
-    def save_frame(self, pixels, **fields) -> dict:
-        """Log a frame's geometry and timestamp, its pixels in ``frames/<seq>.npz`` (written
-        and fsynced before the event that names it, when the log fsyncs)."""
+    def save_frame(self, pixels, kind: str = "frame", **fields) -> dict:
+        """Log a frame's geometry and timestamp (a ``kind`` event: the loop's frames are
+        "frame"), its pixels in ``frames/<seq>.npz`` (written and fsynced before the event that
+        names it, when the log fsyncs)."""
         name = f"frames/{self._seq:06d}.npz"
         with open(self.folder / name, "wb") as fh:
             np.savez_compressed(fh, pixels=np.asarray(pixels))
             fh.flush()
             if self.fsync:
                 os.fsync(fh.fileno())
-        return self.append("frame", pixels_file=name, **fields)
+        return self.append(kind, pixels_file=name, **fields)
 
     @property
     def closed(self) -> bool:

@@ -14,11 +14,22 @@ Pre-operative (``preop``)
 Intra-operative (``intraop``)
     the path over the controller and the closed loop over the scanner link and the segmenter
     (``procedure.intraop.run_loop`` with ``session.devices``' adapters).
+The needle's artefact calibration (``calibrate_needle``, between the two; issue 19.4)
+    frames of the needle held still at a known depth in a calibration phantom
+    (``procedure.needle_calibration.NeedleCalibration``: the lab's recording, or the twin's,
+    ``twin.lab.twin_needle_calibration``), the segmenter (``NeedleFinder``) calibrated on them
+    and the calibration logged (``artefact_frame`` events with their pixels, an
+    ``artefact_calibration`` event), so a resumed session's segmenter gets it back. A frame the
+    finder cannot read is left out; none read refuses (``SessionError``), nothing has moved.
 Post-operative (``postop``)
     fire the biopsy gun or hold (a logged decision: the gun is the clinician's), retract J5 to
     the home stroke (straight back along the needle), bring J1-J4 home, release the scanner.
-    The gun is fired only on a loop whose outcome is ``"at_target_verified"``: asked to fire
-    otherwise, the session holds and logs the ``decision`` with the reason.
+    The gun is fired only on a loop whose outcome is ``"at_target_verified"`` and, with
+    ``SessionSettings.fire_needs_calibrated_needle`` (the default), a segmenter calibrated to
+    this needle's artefact: asked to fire otherwise, the session holds and logs the
+    ``decision`` with the reason. (Measured on the twin's ``lab`` world, tuning seeds 4000-4039:
+    a loop with an uncalibrated segmenter verified 5-6 of 40 procedures whose tip was 2-3 mm
+    off; with the calibration none.)
 
 Never a claim without a measurement (issue 19): the loop's outcome (``feedback.policy.OUTCOMES``)
 is on the ``loop`` event with ``verified``, ``measured_stages``, ``estimated_error_mm`` and
@@ -60,6 +71,7 @@ from .. import frames
 from ..calibration.pipeline import calibrate
 from ..errors import (
     CalibrationError,
+    FeedbackError,
     PlanningError,
     ScannerError,
     SessionError,
@@ -68,6 +80,12 @@ from ..errors import (
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy
 from ..feedback.scanplane import SliceSettings
 from ..procedure.intraop import run_loop
+from ..procedure.needle_calibration import (
+    NeedleCalibration,
+    artefact_fields,
+    artefact_from_fields,
+    calibrate_segmenter,
+)
 from ..hardware.controller import home_steps
 from ..imaging.dicom import read_series
 from ..imaging.volume import Volume
@@ -84,6 +102,7 @@ from .devices import (
     LoggedClock,
     LoggedSegmenter,
     Replayer,
+    plane_fields,
 )
 from .log import EventLog, read_events
 
@@ -106,6 +125,8 @@ class SessionSettings:
     frame_timeout_s, max_bad_frames : the scanner adapter's stall bound and fault count.
     fire : post-operative decision: fire the biopsy gun (True) or hold (False).
     save_pixels : keep frame pixels in the log (replay needs them only to re-segment).
+    fire_needs_calibrated_needle : fire only when the segmenter was calibrated to this needle
+        (``Session.calibrate_needle``) as well as the loop verified (module docstring).
     """
 
     policy: LoopPolicy = LoopPolicy()
@@ -117,6 +138,7 @@ class SessionSettings:
     max_bad_frames: int = 6
     fire: bool = False
     save_pixels: bool = True
+    fire_needs_calibrated_needle: bool = True
 
     def preop(self) -> PreopSettings:
         """The pre-operative part as ``procedure.PreopSettings``."""
@@ -220,6 +242,7 @@ class Session:
         self.aborted = False
         self.fired: bool | None = None
         self.fire_refused: str | None = None
+        self.artefact = None  # the needle's ArtefactCalibration (calibrate_needle)
 
     # ------------------------------------------------------------------ helpers
 
@@ -330,6 +353,57 @@ class Session:
         self.log.append("plan", **self.plan.fields())
         self._phase("preop", "end")
         return self.plan
+
+    # ------------------------------------------------------------------ the needle
+
+    def calibrate_needle(self, acquisition):
+        """Calibrate the segmenter to this needle's artefact (module docstring): the frames of
+        ``acquisition`` (a ``NeedleCalibration`` or its ``.npz`` file) logged with their pixels,
+        ``segmenter.calibrate`` on them with the known tip, the calibration logged; the
+        ``ArtefactCalibration``.
+
+        Raises
+        ------
+        SessionError
+            after the intra-operative phase began, an unreadable acquisition, a segmenter that
+            takes no calibration, or no frame in which the needle was found: nothing moved.
+        """
+        phase = "needle calibration"
+        if "intraop" in self.completed or self._replayer is not None:
+            self._refuse(
+                phase, "the intra-operative phase has begun: calibrate the needle before it"
+            )
+        if self.segmenter is None:
+            self._refuse(phase, "no segmenter given to calibrate")
+        if not isinstance(acquisition, NeedleCalibration):
+            try:
+                acquisition = NeedleCalibration.load(acquisition)
+            except SessionError as err:
+                self._refuse(phase, str(err))
+        for f in acquisition.frames:
+            fields = plane_fields(f.plane)
+            if self.settings.save_pixels:
+                self.log.save_frame(f.pixels, kind="artefact_frame", **fields)
+            else:
+                self.log.append("artefact_frame", **fields)
+        try:
+            cal = calibrate_segmenter(self.segmenter, acquisition)
+        except SessionError as err:
+            self._refuse(phase, str(err).removeprefix("needle calibration: "))
+        except FeedbackError as err:
+            self._refuse(
+                phase,
+                f"no frame of the {len(acquisition.frames)} could be read ({err}); image the "
+                "still needle in air-free tissue, in the slice, and calibrate again",
+            )
+        self.log.append(
+            "artefact_calibration",
+            frames=len(acquisition.frames),
+            tip_pcs_mm=acquisition.tip_pcs_mm,
+            **artefact_fields(cal),
+        )
+        self.artefact = cal
+        return cal
 
     # ------------------------------------------------------------------ intra-operative
 
@@ -545,7 +619,8 @@ class Session:
 
     def outcome_fields(self) -> dict:
         """``{"outcome", "verified", "measured_stages", "estimated_error_mm",
-        "estimate_bound_mm", "fired", "fire_refused"}`` (None where there is no loop)."""
+        "estimate_bound_mm", "fired", "fire_refused", "artefact_calibrated"}`` (None where there
+        is no loop)."""
         loop = {} if self.loop is None else self.loop.outcome_fields()
         return {
             "outcome": self.outcome,
@@ -555,12 +630,22 @@ class Session:
             "estimate_bound_mm": _finite(loop.get("estimate_bound_mm")),
             "fired": self.fired,
             "fire_refused": self.fire_refused,
+            "artefact_calibrated": self.artefact is not None,
         }
 
     def fire_refusal(self, fire: bool) -> str | None:
         """Why the gun may not be fired now (None: it may, or it was not asked to): only a
         loop that ended ``"at_target_verified"`` fires (issue 19)."""
-        if not fire or self.outcome == "at_target_verified":
+        if not fire:
+            return None
+        if self.outcome == "at_target_verified":
+            if self.settings.fire_needs_calibrated_needle and self.artefact is None:
+                return (
+                    "fire refused: the loop verified the tip, but the segmenter was not "
+                    "calibrated to this needle's artefact (Session.calibrate_needle: the needle "
+                    "at a known depth in a calibration phantom), so its measurement may be "
+                    "offset by the artefact; the gun holds. Image the needle and decide by hand"
+                )
             return None
         tol = self.settings.policy.verify_tolerance_mm
         return (
@@ -618,9 +703,11 @@ class Session:
 
     # ------------------------------------------------------------------ whole
 
-    def run(self, scan=None, **target) -> dict:
+    def run(self, scan=None, *, needle_calibration=None, **target) -> dict:
         """All three phases (``preop`` keywords: ``target_rbf_mm`` / ``target_pcs_mm``,
-        ``direction``); the ``summary``."""
+        ``direction``), the needle calibrated between the first two when
+        ``needle_calibration`` is given (a ``NeedleCalibration``, its file, or a callable
+        ``plan -> NeedleCalibration``) and the needle is not calibrated yet; the ``summary``."""
         if "preop" not in self.completed:
             try:
                 self.preop(scan, **target)
@@ -631,6 +718,18 @@ class Session:
             except BaseException as exc:
                 self._stop_on(exc, None, "preop")
                 raise
+        if needle_calibration is not None and self.artefact is None and not (
+            "intraop" in self.completed or self._replayer is not None
+        ):
+            acquisition = needle_calibration
+            if callable(needle_calibration):
+                try:
+                    acquisition = needle_calibration(self.plan)
+                except SessionError:
+                    raise
+                except Exception as err:  # nothing has moved: no robot to stop
+                    raise self._stop_on(err, None, "needle calibration") from err
+            self.calibrate_needle(acquisition)
         if "intraop" not in self.completed:
             self.intraop()
         if "postop" not in self.completed:
@@ -727,12 +826,23 @@ class Session:
         )
         session.plan = plan
         session.completed = [p for p in PHASES if p in done]
+        calibrations = [e for e in events if e["kind"] == "artefact_calibration"]
+        if calibrations:  # the needle was calibrated: the segmenter gets it back
+            if not hasattr(segmenter, "artefact"):
+                raise SessionError(
+                    f"the log in {folder} calibrated the needle's artefact, but the segmenter "
+                    f"given ({type(segmenter).__name__}) takes no calibration; resume with the "
+                    "needle finder (feedback.needle_finder.NeedleFinder)"
+                )
+            session.artefact = artefact_from_fields(calibrations[-1])
+            segmenter.artefact = session.artefact
         before = [e for e in events if e["kind"] != "scanner"]  # this process's registration
         session.log.append(
             "resume",
             completed=session.completed,
             events=len(events),
             previous_last_mono_s=before[-1]["t_mono_s"] if before else None,
+            artefact_calibrated=session.artefact is not None,
         )
         if "intraop" not in session.completed:
             # the intra-operative events of every earlier attempt, in order

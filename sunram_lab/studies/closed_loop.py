@@ -49,22 +49,24 @@ import pandas as pd
 
 from .. import frames
 from ..errors import FeedbackError
-from ..feedback.needle import classical_segmenter
 from ..feedback.lesion import LesionSpec
+from ..feedback.needle import classical_segmenter
 from ..feedback.needle_finder import NeedleFinder
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy
-from ..feedback.scanplane import SliceSettings, plane_through_needle
+from ..feedback.scanplane import SliceSettings
 from ..procedure.evaluate import evaluation_line, path_error_mm, tip_error_mm
 from ..procedure.intraop import run_loop
+from ..procedure.needle_calibration import calibrate_segmenter, calibration_pose
 from ..procedure.preop import PreopSettings, calibrate_scan, plan, workspace_map
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7
 from ..twin.devices import SimClock, SimulatedRobot, SimulatedScanner
 from ..world.execution import open_loop
-from ..world.realtime import Needle, RealtimeSettings, render_frame, tissue_entry_rbf
+from ..world.needle_phantom import needle_in_phantom
+from ..world.realtime import RealtimeSettings, tissue_entry_rbf
 from ..world.robot_error import RobotErrorModel, draw_errors, estimated_calibration
 from ..world.scans import ScanRecipe, render_calibration_scan
-from ..world.scene import Lesions, default_scene, drawn_lesions
+from ..world.scene import default_scene, drawn_lesions
 from ..world.spec import World
 
 __all__ = [
@@ -85,11 +87,6 @@ __all__ = [
 #: a verified procedure whose true tip error is larger than this is a false verification, mm
 #: (issue 19's targets table)
 FALSE_VERIFIED_MM = 2.0
-
-#: the artefact calibration (``calibrate_finder``): frames of the still needle, and its tip's
-#: depth past the planned entry (at most half the way to the target), mm
-ARTEFACT_FRAMES = 6
-ARTEFACT_DEPTH_MM = 20.0
 
 #: the robot error presets by name (``sunram-lab simulate --preset``)
 PRESETS = {
@@ -401,36 +398,27 @@ OPEN_LOOP_OUTCOME = {
 
 
 def calibrate_finder(finder: NeedleFinder, prep: dict):
-    """Issue 19.4's artefact calibration, before the procedure: the needle held still at a known
-    pose in air-free tissue (along the planned line, its tip ``ARTEFACT_DEPTH_MM`` past the
-    entry: the orientation of the procedure, so a B0-dependent artefact is the procedure's),
-    ``ARTEFACT_FRAMES`` frames through the slice along it (the world's imaging in the phantom's
-    tissue with no lesion, no bubble and no track: a calibration phantom), and ``NeedleFinder.calibrate`` on them with the true tip: the finder then undoes
-    this needle's offset. A frame it cannot read is left out; with none read the finder stays
-    uncalibrated (the row's ``artefact_calibrated`` says so). Returns the
-    ``ArtefactCalibration`` or None; the frames come from their own
+    """Issue 19.4's artefact calibration, before the procedure
+    (``procedure.needle_calibration``): the needle held still in a calibration phantom along
+    the planned line (``calibration_pose``), ``ARTEFACT_FRAMES`` frames through the slice along
+    it in the world's imaging (``world.needle_phantom``), and ``NeedleFinder.calibrate`` on them
+    with the true tip: the finder then undoes this needle's offset. A frame it cannot read is
+    left out; with none read the finder stays uncalibrated (the row's ``artefact_calibrated``
+    says so). Returns the ``ArtefactCalibration`` or None; the frames come from their own
     stream of the seed (every other draw of the procedure is unchanged)."""
     settings, drawn, p = prep["settings"], prep["drawn"], prep["p"]
-    entry, target = np.asarray(p.entry_rbf_mm, float), np.asarray(p.target_rbf_mm, float)
-    d = frames.unit(target - entry)
-    tip = entry + min(ARTEFACT_DEPTH_MM, 0.5 * float(np.linalg.norm(target - entry))) * d
-    t_live = drawn.live_rbf_from_pcs(prep["t_true"])
-    pcs_from_rbf = frames.invert(t_live)
-    tip_pcs = frames.apply(pcs_from_rbf, tip)
-    d_pcs = frames.apply_direction(pcs_from_rbf, d)
-    plane = plane_through_needle(tip_pcs, d_pcs, **settings.slice.keywords())
-    hint = (plane.pixel_from_pcs(tip_pcs)[0], plane.pixel_from_pcs(tip_pcs - 20.0 * d_pcs)[0])
-    rng = np.random.default_rng(np.random.SeedSequence([prep["seed"], 194]))
-    rt = drawn.realtime_settings(settings.realtime)
-    needle = Needle.straight(tip, d)
-    empty = Lesions(np.zeros((0, 3)), np.zeros(0), np.zeros(0))
-    phantom = prep["scene"].replace(lesions=empty, debris=())
-    shots = [
-        render_frame(phantom, plane, t_live, needle, rng, rt, with_truth=False)
-        for _ in range(ARTEFACT_FRAMES)
-    ]
+    tip, d = calibration_pose(p.entry_rbf_mm, p.target_rbf_mm)
+    acquisition = needle_in_phantom(
+        prep["scene"],
+        drawn.live_rbf_from_pcs(prep["t_true"]),
+        drawn.realtime_settings(settings.realtime),
+        tip,
+        d,
+        np.random.default_rng(np.random.SeedSequence([prep["seed"], 194])),
+        settings.slice,
+    )
     try:  # a frame the finder cannot read is left out (``NeedleFinder.calibrate``)
-        return finder.calibrate(shots, tip_pcs, hint)
+        return calibrate_segmenter(finder, acquisition)
     except FeedbackError:  # none could be read: the finder stays uncalibrated
         finder.artefact = None
         return None

@@ -23,9 +23,10 @@ session's adapters over the wire) commands the same set-points and ends at the s
 For a session on the twin (``twin.process.TwinProcess``, or ``DigitalLab`` itself):
 ``twin_calibration_scan`` writes the twin's calibration scan (the phantom at
 the twin's pose, DICOM through ``world.scans.write_scan``), ``twin_lesion_pcs_mm`` a lesion to
-target (picked with the world's scatter), and ``twin_truth`` the physical needle tip, rebuilt from a session log's wire frames
-(every DONE is one set-point the twin's board reached) through the twin's error model drawn
-from its seed, as ``DigitalLab`` does.
+target (picked with the world's scatter), ``twin_needle_calibration`` the needle held in a
+calibration phantom (the artefact calibration's frames), and ``twin_truth`` the physical needle
+tip, rebuilt from a session log's wire frames (every DONE is one set-point the twin's board
+reached) through the twin's error model drawn from its seed, as ``DigitalLab`` does.
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ import numpy as np
 
 from .. import frames
 from ..errors import ControllerError
+from ..feedback.scanplane import SliceSettings
+from ..procedure.needle_calibration import NeedleCalibration, calibration_pose
 from ..hardware.controller import home_steps, steps_from_wire
 from ..robot.model import SUNRAM7
 from ..world.realtime import RealtimeSettings, render_frame
@@ -47,6 +50,7 @@ from ..world.robot_error import ErrorDraw, RobotErrorModel, draw_errors, true_ne
 from ..world.scans import ScanRecipe, nominal_pcs_from_rbf, write_scan
 from ..world.execution import in_tissue_history
 from ..world.robot_error import insertion_index
+from ..world.needle_phantom import needle_in_phantom
 from ..world.scene import default_scene
 from ..world.spec import World
 from .accessi import PIXEL_SCALE, AccessiTwin, AccessiTwinSettings, new_licence_hash
@@ -66,6 +70,7 @@ __all__ = [
     "twin_calibration_scan",
     "twin_lesion_pcs_mm",
     "twin_truth",
+    "twin_needle_calibration",
 ]
 
 PRESETS = ("thesis", "ideal")
@@ -412,6 +417,31 @@ def twin_truth(events, seed: int, preset: str = "thesis", world=None) -> np.ndar
     if tissue is not None:
         return tissue.on_board(history, errors, draw, scene, model)[0].tip_rbf_mm
     return true_needle(q, scene, errors, model, draw=draw, insertion=k).tip_rbf_mm
+
+
+def twin_needle_calibration(
+    seed: int,
+    plan,
+    preset: str = "thesis",
+    world=None,
+    slice_settings: SliceSettings = SliceSettings(),  # noqa: B008 (frozen)
+) -> NeedleCalibration:
+    """The twin's needle held in a calibration phantom before the procedure, imaged (issue
+    19.4; what the lab records, ``procedure.needle_calibration``): along ``plan``'s line (its
+    entry and target, ``calibration_pose``), in the world of ``seed`` / ``preset`` / ``world``
+    (as ``LabSettings``: its imaging, the live frames' pose), the frames' noise from the
+    seed's own stream ``[seed, 21]``."""
+    physics = lab_physics(LabSettings(preset=preset, seed=int(seed), world=world))
+    tip, d = calibration_pose(plan.entry_rbf_mm, plan.target_rbf_mm)
+    return needle_in_phantom(
+        physics.scene,
+        physics.rbf_from_pcs,
+        physics.realtime,
+        tip,
+        d,
+        np.random.default_rng([int(seed), 21]),
+        slice_settings,
+    )
 
 
 # ------------------------------------------------------------- the same lab, in this process

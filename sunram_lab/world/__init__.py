@@ -3,7 +3,8 @@ calibration scans and their recipes (``scans``, ``calibration_lab`` for the lab-
 ``datasets`` for the recipe sets of ``sunram_lab/data/recipes`` and ``sunram-lab datasets``),
 real-time frames (``realtime``), the robot's errors (``robot_error``), the needle in tissue
 (``tissue``: bending, the lesion pushed and shifted, tracks), air and the field in the frames
-(``artefacts``: bubbles, tracks, the B0-dependent artefact) and the whole world as
+(``artefacts``: bubbles, tracks, the B0-dependent artefact), the needle held in a calibration
+phantom (``needle_phantom``) and the whole world as
 one seeded spec of ranges (``spec``: ``World``, loadable from JSON, presets thesis, ideal,
 lab, harsh).
 
@@ -38,6 +39,7 @@ _WHERE = {
     "RealtimeFrame": "realtime",
     "render_frame": "realtime",
     "tissue_entry_rbf": "realtime",
+    "needle_in_phantom": "needle_phantom",
     "TISSUE_SIGNAL": "execution",
     "reached_history": "execution",
     "OpenLoopRun": "execution",

@@ -12,7 +12,7 @@ from sunram_lab.feedback.policy import LoopResult
 from sunram_lab.hardware.controller import home_steps
 from sunram_lab.session.devices import DeviceFault
 from sunram_lab.session.log import EventLog, read_events
-from sunram_lab.session.session import PHASES, Session
+from sunram_lab.session.session import PHASES, Session, SessionSettings
 
 
 def _nothing(frame, hint=None):
@@ -55,7 +55,8 @@ def _loop(outcome):
 
 def test_fire_refusal_follows_the_outcome_and_a_safe_stop_is_aborted(tmp_path):
     with EventLog(tmp_path / "log") as log:
-        s = Session(None, None, None, log)
+        # the outcome's rule alone (the needle's calibration rule: test_needle_calibration)
+        s = Session(None, None, None, log, SessionSettings(fire_needs_calibrated_needle=False))
         assert s.outcome is None and "no loop ran" in s.fire_refusal(True)
         assert s.fire_refusal(False) is None  # asked to hold: nothing to refuse
         s.loop = _loop("unverified")
@@ -85,8 +86,9 @@ def test_the_cli_says_the_fire_was_refused(capsys):
 def test_a_verified_tip_fires(lab, session_on, tmp_path):
     # the post-operative decision alone, over the lab's controller, after a loop that ended
     # verified (whether a wire session verifies depends on the frames the machine's load lets
-    # through; the loop's verification is pinned by the in-process tests)
-    session, _ = session_on(lab, fire=True)
+    # through; the loop's verification is pinned by the in-process tests; the needle's
+    # calibration rule: test_needle_calibration)
+    session, _ = session_on(lab, fire=True, fire_needs_calibrated_needle=False)
     session.loop = _loop("at_target_verified")
     session.postop()
     session.close()
