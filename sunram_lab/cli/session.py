@@ -440,7 +440,9 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 log.close()
                 note = _stop_twin(state, "the procedure cannot go on")
                 return _fail(f"{err}{note}")
-            session.run()
+            # a session that died before it calibrated the needle calibrates it now
+            done = session.artefact is not None or session.loop_begun
+            session.run(needle_calibration=None if done else _needle_calibration(args, config))
         else:
             from ..procedure.preop import workspace_map
 

@@ -79,6 +79,10 @@ from ..errors import (
 )
 from ..feedback.policy import LOOP_KALMAN, LoopPolicy
 from ..feedback.scanplane import SliceSettings
+from ..hardware.controller import home_steps
+from ..imaging.dicom import read_series
+from ..imaging.volume import Volume
+from ..planning.mesh import breast_mesh_from_scan
 from ..procedure.intraop import run_loop
 from ..procedure.needle_calibration import (
     NeedleCalibration,
@@ -86,10 +90,6 @@ from ..procedure.needle_calibration import (
     artefact_from_fields,
     calibrate_segmenter,
 )
-from ..hardware.controller import home_steps
-from ..imaging.dicom import read_series
-from ..imaging.volume import Volume
-from ..planning.mesh import breast_mesh_from_scan
 from ..procedure.preop import Plan, PreopSettings, plan, residual_refusal
 from ..robot.kinematics import forward
 from ..robot.model import SUNRAM7
@@ -356,6 +356,12 @@ class Session:
 
     # ------------------------------------------------------------------ the needle
 
+    @property
+    def loop_begun(self) -> bool:
+        """Whether the intra-operative phase has begun (completed, or a resumed session's: its
+        log holds part of it)."""
+        return "intraop" in self.completed or self._replayer is not None
+
     def calibrate_needle(self, acquisition):
         """Calibrate the segmenter to this needle's artefact (module docstring): the frames of
         ``acquisition`` (a ``NeedleCalibration`` or its ``.npz`` file) logged with their pixels,
@@ -369,7 +375,7 @@ class Session:
             takes no calibration, or no frame in which the needle was found: nothing moved.
         """
         phase = "needle calibration"
-        if "intraop" in self.completed or self._replayer is not None:
+        if self.loop_begun:
             self._refuse(
                 phase, "the intra-operative phase has begun: calibrate the needle before it"
             )
@@ -718,9 +724,7 @@ class Session:
             except BaseException as exc:
                 self._stop_on(exc, None, "preop")
                 raise
-        if needle_calibration is not None and self.artefact is None and not (
-            "intraop" in self.completed or self._replayer is not None
-        ):
+        if needle_calibration is not None and self.artefact is None and not self.loop_begun:
             acquisition = needle_calibration
             if callable(needle_calibration):
                 try:
