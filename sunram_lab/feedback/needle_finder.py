@@ -969,6 +969,10 @@ class NeedleFinder:
     settings : ``FinderSettings``.
     """
 
+    #: what it answers depends on the frames it saw before (a resumed session shows it the
+    #: replayed ones: ``session.devices.Replayer``)
+    remembers_frames = True
+
     def __init__(
         self,
         artefact: ArtefactCalibration | None = None,

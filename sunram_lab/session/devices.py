@@ -618,8 +618,21 @@ class Replayer:
         i = self.replayed["segments"]
         if i < len(self.segments):
             self.replayed["segments"] += 1
+            self._remember(frame, hint)
             return segment_from_fields(self.segments[i])
         return self._live(2, "segmentation")(frame, hint=hint)
+
+    def _remember(self, frame, hint) -> None:
+        """A live segmenter with memory (``remembers_frames``: the needle finder's per-plane
+        history) is shown each replayed frame with its hint, its own answer set aside (the
+        logged one is the loop's), so that it goes live in the state it had when the session
+        died (a frame logged without its pixels cannot be shown)."""
+        if self.live is None or frame is None or getattr(frame, "pixels", None) is None:
+            return
+        live = self.live[2]
+        raw = getattr(live, "segment", live)  # the segmenter inside ``LoggedSegmenter``
+        if getattr(raw, "remembers_frames", False):
+            raw(frame, hint=hint)
 
     def clock(self) -> float:
         i = self.replayed["clock"]

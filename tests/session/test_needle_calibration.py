@@ -183,3 +183,28 @@ def test_a_whole_session_with_the_calibrated_finder_fires_on_a_verified_tip(
     kinds = [e["kind"] for e in read_events(tmp_path / "log")]
     # calibrated after the plan, before the loop's first frame
     assert kinds.index("plan") < kinds.index("artefact_calibration") < kinds.index("frame")
+
+
+def test_a_resumed_finder_is_shown_the_replayed_frames(acquisition):
+    # the finder's answers depend on the frames it saw (its per-plane history): a resumed
+    # session's finder must go live in the state it had, so the replay shows it each frame
+    from sunram_lab.session.devices import LoggedSegmenter, Replayer
+
+    class Recorder:
+        def __init__(self, remembers):
+            self.remembers_frames, self.seen = remembers, []
+
+        def __call__(self, frame, hint=None):
+            self.seen.append((frame, hint))
+            return None
+
+    logged = {"kind": "segment", "found": True, "tip_px": [5.0, 6.0], "base_px": [1.0, 2.0],
+              "confidence": 0.9}  # fmt: skip
+    frame, hint = acquisition.frames[0], acquisition.hint
+    for remembers in (True, False):
+        raw = Recorder(remembers)
+        feed = Replayer([logged], ".", live=(None, None, LoggedSegmenter(raw, None), None))
+        seg = feed.segment(frame, hint=hint)
+        np.testing.assert_array_equal(seg.tip_px, [5.0, 6.0])  # the logged answer, not its own
+        assert raw.seen == ([(frame, hint)] if remembers else [])
+    assert NeedleFinder.remembers_frames is True
