@@ -40,7 +40,13 @@ from ..hardware.controller import split_move
 from ..planning.path import schedule
 from ..robot.model import SUNRAM7, RobotModel
 from ..world.execution import in_tissue_history
-from ..world.realtime import Needle, RealtimeSettings, render_frame, rounded_plane
+from ..world.realtime import (
+    Needle,
+    RealtimeSettings,
+    render_frame,
+    rounded_plane,
+    tissue_image,
+)
 from ..world.robot_error import ErrorDraw, RobotErrorModel, insertion_index, reached_q, true_needle
 from ..world.scene import Scene
 
@@ -291,6 +297,10 @@ class SimFrame:
         return self.plane.pixel_spacing_mm
 
 
+#: tissue images a ``SimulatedScanner`` keeps (``_tissue``): 256² float64 each, 0.5 MiB
+TISSUE_IMAGES_KEPT = 8
+
+
 class SimulatedScanner:
     """The twin's real-time scanner behind ``acquire(plane)`` (module docstring).
 
@@ -355,6 +365,7 @@ class SimulatedScanner:
         self.dropped = 0
         self.rendered = 0
         self._reported = (None, None)  # (the last plane acquired at, as reported)
+        self._tissues: dict = {}  # the last frames' tissue images (``_tissue``)
 
     def _dropped(self, k: int) -> bool:
         if callable(self.drop):
@@ -391,10 +402,33 @@ class SimulatedScanner:
             delivered_s=frame.delivered_s,
             with_truth=False,
             air=air,
+            tissue=self._tissue(scene, plane, air),
         )
         if self.pixel_scale is None:
             return out.pixels
         return raw16_pixels(out.pixels, self.pixel_scale)
+
+    def _tissue(self, scene: Scene, plane: ScanPlane, air) -> np.ndarray:
+        """``world.realtime.tissue_image`` of this frame, kept for the next frames through the
+        same plane of the same tissue (the needle still at the target, re-imaged: about a third
+        of a procedure's frames): keyed by everything it depends on (the plane's pixels, the
+        lesions where they are, the tracks), so a kept image is the one it would compute."""
+        les = scene.lesions
+        key = (
+            plane.pcs_from_ics.tobytes(), plane.pixel_spacing_mm.tobytes(), plane.shape,
+            plane.thickness_mm, les.centres_rbf_mm.tobytes(), les.radii_mm.tobytes(),
+            les.signals.tobytes(), id(scene.breast), id(scene.markers), id(scene.debris),
+            None if air is None else (id(air.bubbles), air.track_radius_mm,
+                                      tuple(np.asarray(t).tobytes() for t in air.tracks)),
+        )  # fmt: skip
+        kept = self._tissues.get(key)
+        if kept is None:
+            kept = tissue_image(scene, plane, self.t_true, self.settings, air)
+            kept.setflags(write=False)
+            self._tissues[key] = kept
+            while len(self._tissues) > TISSUE_IMAGES_KEPT:
+                self._tissues.pop(next(iter(self._tissues)))
+        return kept
 
     @functools.cached_property
     def _seed(self) -> int:

@@ -46,6 +46,7 @@ __all__ = [
     "RealtimeSettings",
     "FrameTruth",
     "RealtimeFrame",
+    "tissue_image",
     "render_frame",
     "render_frames",
     "tissue_entry_rbf",
@@ -415,6 +416,23 @@ def _project_truth(plane, pcs_from_rbf, needle, scene) -> FrameTruth:
     )
 
 
+def tissue_image(
+    scene: Scene, plane: ScanPlane, rbf_from_pcs, settings: RealtimeSettings, air=None
+) -> np.ndarray:
+    """(rows, cols) the noise-free tissue signal a frame at ``plane`` shows before the needle:
+    ``scene`` at the pixel centres (the true ``rbf_from_pcs``), blurred by the PSF, with the
+    air's share of each pixel's slab removed (``air``: bubbles, tracks, or None)."""
+    t = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
+    rows, cols = plane.shape
+    tissue = intensity_xyz(scene, _pixel_axes(t @ plane.pcs_from_ics, plane, rows, cols))
+    tissue = tissue.reshape(rows, cols)
+    if settings.psf_sigma_px > 0:
+        tissue = cv2.GaussianBlur(tissue, (0, 0), settings.psf_sigma_px)
+    if air:  # world.artefacts: bubbles and the tracks of earlier insertions
+        tissue = air.darken(tissue, plane, t)
+    return tissue
+
+
 def render_frame(
     scene: Scene,
     plane: ScanPlane,
@@ -427,6 +445,7 @@ def render_frame(
     delivered_s: float | None = None,
     with_truth: bool = True,
     air=None,
+    tissue: np.ndarray | None = None,
 ) -> RealtimeFrame:
     """A real-time frame of ``scene`` at ``plane`` with the needle's artefact and noise.
 
@@ -443,6 +462,9 @@ def render_frame(
         ``delivered_s`` defaults to acquisition + the mean latency.
     with_truth : also compute the ``FrameTruth`` (tissue entry by ray sampling, ~1 ms).
     air : ``world.artefacts.Air`` (bubbles, old tracks) darkening the tissue, or None.
+    tissue : ``tissue_image(scene, plane, rbf_from_pcs, settings, air)`` when the caller has it
+        already (the twin's scanner keeps the last ones: a frame through the same plane of the
+        same tissue), never written to; None: computed here.
 
     Returns
     -------
@@ -450,12 +472,10 @@ def render_frame(
     """
     t = frames.check_transform(rbf_from_pcs, "rbf_from_pcs")
     rows, cols = plane.shape
-    tissue = intensity_xyz(scene, _pixel_axes(t @ plane.pcs_from_ics, plane, rows, cols))
-    tissue = tissue.reshape(rows, cols)
-    if settings.psf_sigma_px > 0:
-        tissue = cv2.GaussianBlur(tissue, (0, 0), settings.psf_sigma_px)
-    if air:  # world.artefacts: bubbles and the tracks of earlier insertions
-        tissue = air.darken(tissue, plane, t)
+    if tissue is None:
+        tissue = tissue_image(scene, plane, t, settings, air)
+    elif tissue.shape != (rows, cols):
+        raise ValueError(f"tissue: expected the plane's {(rows, cols)} pixels, got {tissue.shape}")
     signal = tissue
     if needle is not None:
         art = settings.artefact

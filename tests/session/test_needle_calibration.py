@@ -1,8 +1,9 @@
 """The needle's artefact calibration before the procedure (issue 19.4,
-``Session.calibrate_needle``): the acquisition saved and loaded, the segmenter calibrated on it and the calibration logged (its
-frames apart from the loop's), a frame with no needle refused, the gun held on an uncalibrated
-needle, a resumed session's finder given the logged calibration back, and a whole session on the
-twin's devices with the finder calibrated."""
+``Session.calibrate_needle``): the acquisition saved and loaded, the segmenter calibrated on it
+and the calibration logged (its frames apart from the loop's), a frame with no needle refused,
+the gun held on an uncalibrated needle, a resumed session's finder given the logged calibration
+back and shown the replayed frames (a whole session with the calibrated finder:
+``test_session.py``)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from sunram_lab.procedure.needle_calibration import (
     calibrate_segmenter,
 )
 from sunram_lab.session.log import EventLog, read_events
-from sunram_lab.session.session import PHASES, Session
+from sunram_lab.session.session import Session
 from sunram_lab.twin.lab import twin_needle_calibration
 
 
@@ -160,29 +161,6 @@ def test_a_resumed_session_gives_the_finder_its_calibration_back(acquisition, pl
     resumed.close()
     with pytest.raises(SessionError, match="takes no calibration"):
         Session.resume(tmp_path / "log", None, None, classical_segmenter, settings())
-
-
-@pytest.mark.usefixtures("nothing_left_behind")
-def test_a_whole_session_with_the_calibrated_finder_fires_on_a_verified_tip(
-    lab, session_on, tmp_path, twin_scan
-):
-    session, _ = session_on(lab, fire=True)
-    session.segmenter = NeedleFinder()
-
-    def image_the_needle(plan):
-        return twin_needle_calibration(SEED, plan, slice_settings=session.settings.slice)
-
-    summary = session.run(twin_scan, needle_calibration=image_the_needle,
-                          target_pcs_mm=target_pcs())  # fmt: skip
-    session.close()
-    assert summary["completed"] == list(PHASES) and summary["artefact_calibrated"] is True
-    # fired exactly when verified (whether a wire session verifies depends on the frames the
-    # machine's load lets through: the rule itself is pinned above)
-    assert summary["fired"] is summary["verified"]
-    assert (summary["fire_refused"] is None) is summary["verified"]
-    kinds = [e["kind"] for e in read_events(tmp_path / "log")]
-    # calibrated after the plan, before the loop's first frame
-    assert kinds.index("plan") < kinds.index("artefact_calibration") < kinds.index("frame")
 
 
 def test_a_resumed_finder_is_shown_the_replayed_frames(acquisition):

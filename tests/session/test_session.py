@@ -10,10 +10,11 @@ import pytest
 from session_support import target_pcs
 
 from sunram_lab.errors import SessionError
+from sunram_lab.feedback.needle_finder import NeedleFinder
 from sunram_lab.hardware.controller import home_steps
 from sunram_lab.session.log import LOG_NAME, EventLog, read_events
 from sunram_lab.session.session import PHASES, Session, phase_times
-from sunram_lab.twin.lab import twin_truth
+from sunram_lab.twin.lab import twin_needle_calibration, twin_truth
 
 pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 
@@ -21,9 +22,22 @@ pytestmark = pytest.mark.usefixtures("nothing_left_behind")
 def test_the_whole_procedure_is_logged_and_replays_to_the_same_estimates(
     lab, session_on, tmp_path, twin_scan
 ):
-    session, _ = session_on(lab)
-    summary = session.run(twin_scan, target_pcs_mm=target_pcs())
+    # the needle finder, calibrated to the twin's needle between the plan and the loop (issue
+    # 19.4), and asked to fire: it fires exactly when the loop verified the tip (whether a wire
+    # session verifies depends on the frames the machine's load lets through; the rule itself:
+    # test_needle_calibration)
+    session, _ = session_on(lab, fire=True)
+    session.segmenter = NeedleFinder()
+
+    def image_the_needle(plan):
+        return twin_needle_calibration(1, plan, slice_settings=session.settings.slice)
+
+    summary = session.run(twin_scan, needle_calibration=image_the_needle,
+                          target_pcs_mm=target_pcs())  # fmt: skip
     assert summary["completed"] == list(PHASES) and summary["stopped"] is None
+    assert summary["artefact_calibrated"] is True
+    assert summary["fired"] is summary["verified"]
+    assert (summary["fire_refused"] is None) is summary["verified"]
     np.testing.assert_array_equal(lab.controller.position_steps, home_steps())  # home again
     assert lab.accessi.control is None and not lab.accessi.sessions  # scanner released
     session.close()
@@ -31,6 +45,9 @@ def test_the_whole_procedure_is_logged_and_replays_to_the_same_estimates(
     kinds = {e["kind"] for e in events}
     assert {"calibration", "plan", "command", "done", "wire", "slice", "frame", "segment"} <= kinds
     assert {"clock", "estimate", "loop", "decision", "phase"} <= kinds
+    order = [e["kind"] for e in events]  # calibrated after the plan, before the loop's frames
+    assert order.index("plan") < order.index("artefact_calibration") < order.index("frame")
+    assert order.count("artefact_frame") == 6
     # every command and its acknowledgement, the board's ACK and DONE on the wire in between
     wire_kinds = {e["frame"] for e in events if e["kind"] == "wire"}
     assert {"MOVE", "ACK", "DONE", "QUERY", "REPORT"} <= wire_kinds
