@@ -153,7 +153,12 @@ class NeedleCalibration:
             )
         except (FeedbackError, IndexError) as err:
             raise SessionError(f"needle calibration {path}: a frame's plane: {err}") from err
-        hint = d["hint"]
+        hint = np.asarray(d["hint"], float)
+        if hint.shape != (2, 2):
+            raise SessionError(
+                f"needle calibration {path}: hint: expected (2, 2) pixels (the tip's and a "
+                f"base's row, col; NaN for none), got shape {hint.shape}"
+            )
         return cls(shots, d["tip_pcs_mm"], None if np.isnan(hint).any() else (hint[0], hint[1]))
 
 

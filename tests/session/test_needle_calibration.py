@@ -69,10 +69,22 @@ def test_the_acquisition_is_saved_and_loaded_as_it_was(acquisition, tmp_path):
     assert NeedleCalibration.load(none.save(tmp_path / "no_hint.npz")).hint is None
 
 
-def test_a_bad_acquisition_file_is_named(tmp_path):
+def test_a_bad_acquisition_file_is_named(tmp_path, acquisition):
+    def acquisition_file(folder):
+        return acquisition.save(folder / "good.npz")
+
     np.savez(tmp_path / "partial.npz", pixels=np.zeros((1, 4, 4)))
     with pytest.raises(SessionError, match=r"missing \['centre_pcs_mm'"):
         NeedleCalibration.load(tmp_path / "partial.npz")
+    good = dict(np.load(acquisition_file(tmp_path)))
+    for name, value, match in (
+        ("hint", np.zeros(3), r"hint: expected \(2, 2\)"),
+        ("centre_pcs_mm", good["centre_pcs_mm"][:2], "a frame's plane"),
+        ("pixels", good["pixels"][0], r"expected \(frames, rows, cols\)"),
+    ):
+        np.savez(tmp_path / "bad.npz", **{**good, name: value})
+        with pytest.raises(SessionError, match=match):
+            NeedleCalibration.load(tmp_path / "bad.npz")
     (tmp_path / "text.npz").write_text("not numpy")
     with pytest.raises(SessionError, match="not readable"):
         NeedleCalibration.load(tmp_path / "text.npz")
