@@ -135,7 +135,13 @@ def test_session_needs_devices_and_a_log_to_resume(tmp_path, capsys):
 def test_the_needle_calibration_follows_the_segmenter_and_the_devices(tmp_path, capsys):
     import argparse
 
-    from sunram_lab.cli.session import UNCALIBRATED_NEEDLE, _needle_calibration
+    import numpy as np
+
+    from sunram_lab.cli.session import (
+        UNCALIBRATED_NEEDLE,
+        _needle_calibration,
+        _recorded_calibration,
+    )
     from sunram_lab.session.lab import LabConfig
 
     def args(**kw):
@@ -146,8 +152,8 @@ def test_the_needle_calibration_follows_the_segmenter_and_the_devices(tmp_path, 
                      twin={"seed": 3, "preset": "thesis", "world": None})  # fmt: skip
     assert callable(_needle_calibration(args(), twin))  # the twin images its own needle
     assert capsys.readouterr().err == ""
-    recorded = tmp_path / "needle.npz"
-    assert _needle_calibration(args(needle_calibration=recorded), twin) == recorded
+    recorded = object()
+    assert _needle_calibration(args(), twin, recorded) is recorded
     lab = LabConfig("tty", "https://h:1", "wss://h:2", insecure=True, needle_segmenter="finder")
     for config, kw in (
         (lab, {}),  # the lab without its recording
@@ -156,3 +162,20 @@ def test_the_needle_calibration_follows_the_segmenter_and_the_devices(tmp_path, 
     ):
         assert _needle_calibration(args(**kw), config) is None
         assert capsys.readouterr().err.strip() == UNCALIBRATED_NEEDLE
+    # a recording that cannot be used is refused before anything is scanned
+    path = tmp_path / "needle.npz"
+    path.write_bytes(b"")
+    for kw, segmenter, service, match in (
+        ({"no_needle_calibration": True}, "finder", "", "not both"),
+        ({}, "finder", "127.0.0.1:9", "segmentation service"),
+        ({}, "classical", "", "classical segmenter cannot be calibrated"),
+        ({}, "finder", "", "not readable"),
+    ):
+        loaded, problem = _recorded_calibration(args(needle_calibration=path, **kw), segmenter,
+                                                service)  # fmt: skip
+        assert loaded is None and match in problem
+    assert _recorded_calibration(args(), "classical", "") == (None, None)
+    np.savez(tmp_path / "partial.npz", pixels=np.zeros((1, 4, 4)))
+    _, problem = _recorded_calibration(args(needle_calibration=tmp_path / "partial.npz"),
+                                       "finder", "")  # fmt: skip
+    assert "missing" in problem

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SessionError, SunramError
+from ..procedure.needle_calibration import NeedleCalibration
 from ..session.devices import DeviceFault, Interrupted
 from ..session.lab import NEEDLE_SEGMENTERS, LabConfig, open_devices
 from ..session.log import LOG_NAME, EventLog, read_events
@@ -111,10 +112,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--segmenter",
         choices=NEEDLE_SEGMENTERS,
-        default="finder",
+        default=None,
         help="the needle segmenter in this process when the config names no segmentation "
-        "service: finder (the default; calibrated to the needle's artefact before the "
-        "procedure) or classical (no calibration: --fire is then refused)",
+        "service: finder (the twin's default; calibrated to the needle's artefact before the "
+        "procedure) or classical (no calibration: --fire is then refused); default: the "
+        "config's needle_segmenter (classical when it names none), the finder on the twin",
     )
     parser.add_argument(
         "--needle-calibration",
@@ -217,13 +219,36 @@ UNCALIBRATED_NEEDLE = (
 )
 
 
-def _needle_calibration(args, config: LabConfig):
-    """What ``Session.run`` calibrates the needle with: the lab's recording
-    (``--needle-calibration``), on the twin a callable imaging the twin's needle along the plan,
-    or None (a warning on stderr: the segmenter will not be calibrated)."""
+def _recorded_calibration(args, needle_segmenter: str, service: str):
+    """``(the lab's recording loaded, None)`` or ``(None, why it cannot be used)``, checked
+    before anything is scanned: ``--needle-calibration`` needs the finder in this process."""
+    if args.needle_calibration is None:
+        return None, None
+    if args.no_needle_calibration:
+        return None, "give --needle-calibration FILE or --no-needle-calibration, not both"
+    if service:
+        return None, (
+            f"--needle-calibration: the segmentation service ({service}) cannot be calibrated "
+            "to the needle; leave the config's segmenter empty to segment in this process"
+        )
+    if needle_segmenter != "finder":
+        return None, (
+            f"--needle-calibration: the {needle_segmenter} segmenter cannot be calibrated to "
+            "the needle; use --segmenter finder"
+        )
+    try:
+        return NeedleCalibration.load(args.needle_calibration), None
+    except SessionError as err:
+        return None, str(err)
+
+
+def _needle_calibration(args, config: LabConfig, recorded=None):
+    """What ``Session.run`` calibrates the needle with: the lab's recording (``recorded``,
+    loaded from ``--needle-calibration``), on the twin a callable imaging the twin's needle
+    along the plan, or None (a warning on stderr: the segmenter will not be calibrated)."""
     finder = not config.segmenter and config.needle_segmenter == "finder"
-    if args.needle_calibration is not None:
-        return args.needle_calibration
+    if recorded is not None:
+        return recorded
     twin = config.twin
     if finder and twin and not args.no_needle_calibration:
         seed, preset, world = int(twin["seed"]), twin.get("preset", "thesis"), twin.get("world")
@@ -354,6 +379,14 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
             config = LabConfig.from_dict(cfg_event)
         except SessionError as err:
             return _fail(f"{folder}: {err}")
+        if args.segmenter is not None and args.segmenter != config.needle_segmenter:
+            return _fail(
+                f"--segmenter: a resumed session segments as its log says "
+                f"({config.needle_segmenter}); leave it out"
+            )
+        recorded, problem = _recorded_calibration(args, config.needle_segmenter, config.segmenter)
+        if problem is not None:
+            return _fail(problem)
         state["twin"] = config.twin
         pace = cfg_event.get("pace", "realtime")
         if config.twin:
@@ -392,7 +425,15 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
             config = None if args.twin else LabConfig.load(args.config)
         except SunramError as err:
             return _fail(str(err))
-        config = dataclasses.replace(config, needle_segmenter=args.segmenter) if config else None
+        # the segmenter in this process: --segmenter, else the config's, else the finder (twin)
+        needle_segmenter = args.segmenter or (config.needle_segmenter if config else "finder")
+        recorded, problem = _recorded_calibration(
+            args, needle_segmenter, config.segmenter if config else ""
+        )
+        if problem is not None:
+            return _fail(problem)
+        if config is not None:
+            config = dataclasses.replace(config, needle_segmenter=needle_segmenter)
         log = EventLog(folder)
         state["log"] = log
         if args.twin:
@@ -402,7 +443,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 twin_proc.start()  # a signal meanwhile: start() stops it
             except SunramError as err:
                 return _fail(str(err))
-            config = LabConfig.of_twin(twin_proc, needle_segmenter=args.segmenter)
+            config = LabConfig.of_twin(twin_proc, needle_segmenter=needle_segmenter)
         log.append("config", pace=pace, **config.to_dict())
         if twin_proc is not None:
             twin_proc.outlive()  # the log names it: from now on it outlives a crash
@@ -433,7 +474,8 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
         if args.resume is not None:
             try:
                 session = Session.resume(
-                    log, devices.controller, devices.scanner, devices.segmenter
+                    log, devices.controller, devices.scanner, devices.segmenter,
+                    SessionSettings(fire=args.fire),
                 )
             except SessionError as err:
                 devices.close()
@@ -442,7 +484,9 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 return _fail(f"{err}{note}")
             # a session that died before it calibrated the needle calibrates it now
             done = session.artefact is not None or session.loop_begun
-            session.run(needle_calibration=None if done else _needle_calibration(args, config))
+            session.run(
+                needle_calibration=None if done else _needle_calibration(args, config, recorded)
+            )
         else:
             from ..procedure.preop import workspace_map
 
@@ -460,7 +504,7 @@ def _run(args, state: dict) -> int:  # noqa: C901 - one procedure, its branches 
                 scan = args.scan
             else:
                 scan = None
-            needle_calibration = _needle_calibration(args, config)
+            needle_calibration = _needle_calibration(args, config, recorded)
             target = {}
             if args.target is not None:
                 target["target_rbf_mm"] = np.array(args.target)

@@ -130,7 +130,9 @@ class NeedleCalibration:
                         f"{list(keys)} (NeedleCalibration.save writes them)"
                     )
                 d = {k: z[k] for k in keys}
-        except (OSError, ValueError) as err:
+        except SessionError:
+            raise
+        except Exception as err:  # noqa: BLE001 - empty, truncated, not a zip, not numpy
             raise SessionError(
                 f"needle calibration {path}: not readable ({err}); expected the .npz that "
                 "NeedleCalibration.save writes"

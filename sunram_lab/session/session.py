@@ -243,6 +243,7 @@ class Session:
         self.fired: bool | None = None
         self.fire_refused: str | None = None
         self.artefact = None  # the needle's ArtefactCalibration (calibrate_needle)
+        self._loop_began = False  # an intra-operative phase start is logged
 
     # ------------------------------------------------------------------ helpers
 
@@ -358,9 +359,9 @@ class Session:
 
     @property
     def loop_begun(self) -> bool:
-        """Whether the intra-operative phase has begun (completed, or a resumed session's: its
-        log holds part of it)."""
-        return "intraop" in self.completed or self._replayer is not None
+        """Whether the intra-operative phase has begun (in this process, or in the one a resumed
+        session's log was written by)."""
+        return "intraop" in self.completed or self._loop_began
 
     def calibrate_needle(self, acquisition):
         """Calibrate the segmenter to this needle's artefact (module docstring): the frames of
@@ -381,11 +382,17 @@ class Session:
             )
         if self.segmenter is None:
             self._refuse(phase, "no segmenter given to calibrate")
+        if not callable(getattr(self.segmenter, "calibrate", None)):
+            self._refuse(
+                phase,
+                f"the segmenter ({type(self.segmenter).__name__}) cannot be calibrated to its "
+                "needle; use feedback.needle_finder.NeedleFinder",
+            )
         if not isinstance(acquisition, NeedleCalibration):
             try:
                 acquisition = NeedleCalibration.load(acquisition)
             except SessionError as err:
-                self._refuse(phase, str(err))
+                self._refuse(phase, str(err).removeprefix("needle calibration "))
         for f in acquisition.frames:
             fields = plane_fields(f.plane)
             if self.settings.save_pixels:
@@ -539,6 +546,7 @@ class Session:
         s = self.settings
         p = self.plan
         self._phase("intraop", "start", resumed=self._replayer is not None)
+        self._loop_began = True
         robot = ControllerRobot(self.controller, self.log, "intraop")
         try:
             robot.connect()
@@ -647,8 +655,8 @@ class Session:
         if self.outcome == "at_target_verified":
             if self.settings.fire_needs_calibrated_needle and self.artefact is None:
                 return (
-                    "fire refused: the loop verified the tip, but the segmenter was not "
-                    "calibrated to this needle's artefact (Session.calibrate_needle: the needle "
+                    "fire refused: the loop verified the tip, but this session logged no "
+                    "calibration of the needle's artefact (Session.calibrate_needle: the needle "
                     "at a known depth in a calibration phantom), so its measurement may be "
                     "offset by the artefact; the gun holds. Image the needle and decide by hand"
                 )
@@ -725,15 +733,22 @@ class Session:
                 self._stop_on(exc, None, "preop")
                 raise
         if needle_calibration is not None and self.artefact is None and not self.loop_begun:
-            acquisition = needle_calibration
-            if callable(needle_calibration):
-                try:
-                    acquisition = needle_calibration(self.plan)
-                except SessionError:
-                    raise
-                except Exception as err:  # nothing has moved: no robot to stop
-                    raise self._stop_on(err, None, "needle calibration") from err
-            self.calibrate_needle(acquisition)
+            try:
+                acquisition = needle_calibration
+                if callable(needle_calibration):
+                    try:
+                        acquisition = needle_calibration(self.plan)
+                    except SessionError as err:  # logged as calibrate_needle's refusals are
+                        message = str(err).removeprefix("needle calibration: ")
+                        self._refuse("needle calibration", message)
+                self.calibrate_needle(acquisition)
+            except SessionError:
+                raise
+            except Exception as err:  # nothing has moved: no robot to stop
+                raise self._stop_on(err, None, "needle calibration") from err
+            except BaseException as exc:
+                self._stop_on(exc, None, "needle calibration")
+                raise
         if "intraop" not in self.completed:
             self.intraop()
         if "postop" not in self.completed:
@@ -831,6 +846,10 @@ class Session:
         session.plan = plan
         session.completed = [p for p in PHASES if p in done]
         calibrations = [e for e in events if e["kind"] == "artefact_calibration"]
+        session._loop_began = any(
+            e["kind"] == "phase" and e["phase"] == "intraop" and e["state"] == "start"
+            for e in events
+        )
         if calibrations:  # the needle was calibrated: the segmenter gets it back
             if not hasattr(segmenter, "artefact"):
                 raise SessionError(

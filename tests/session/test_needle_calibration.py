@@ -85,6 +85,9 @@ def test_a_bad_acquisition_file_is_named(tmp_path, acquisition):
         np.savez(tmp_path / "bad.npz", **{**good, name: value})
         with pytest.raises(SessionError, match=match):
             NeedleCalibration.load(tmp_path / "bad.npz")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    with pytest.raises(SessionError, match="not readable"):
+        NeedleCalibration.load(tmp_path / "empty.npz")
     (tmp_path / "text.npz").write_text("not numpy")
     with pytest.raises(SessionError, match="not readable"):
         NeedleCalibration.load(tmp_path / "text.npz")
@@ -149,7 +152,7 @@ def test_a_verified_tip_fires_only_with_a_calibrated_needle(acquisition, tmp_pat
     s = _session(tmp_path, NeedleFinder())
     s.loop = _verified()
     why = s.fire_refusal(True)
-    assert "not calibrated to this needle" in why and "calibrate_needle" in why
+    assert "logged no calibration of the needle" in why and "calibrate_needle" in why
     s.calibrate_needle(acquisition)
     assert s.fire_refusal(True) is None
     s.close()
@@ -175,6 +178,24 @@ def test_a_resumed_session_gives_the_finder_its_calibration_back(acquisition, pl
         Session.resume(tmp_path / "log", None, None, classical_segmenter, settings())
 
 
+def test_a_session_resumed_before_its_loop_can_still_calibrate(acquisition, planned, tmp_path):
+    # it died after the plan, before the needle was calibrated: the loop has not begun
+    s = _session(tmp_path, NeedleFinder())
+    s.log.append("plan", **planned.fields())
+    s._phase("preop", "end")
+    s.close()
+    resumed = Session.resume(tmp_path / "log", None, None, NeedleFinder(), settings())
+    assert resumed.completed == ["preop"] and not resumed.loop_begun
+    assert resumed.artefact is None and resumed.calibrate_needle(acquisition) is resumed.artefact
+    resumed.close()
+    # once the log holds the loop's start, it is too late
+    with EventLog(tmp_path / "log") as log:
+        log.append("phase", phase="intraop", state="start", resumed=False)
+    late = Session.resume(tmp_path / "log", None, None, NeedleFinder(), settings())
+    assert late.loop_begun and late.artefact is not None  # the first calibration came back
+    late.close()
+
+
 def test_a_resumed_finder_is_shown_the_replayed_frames(acquisition):
     # the finder's answers depend on the frames it saw (its per-plane history): a resumed
     # session's finder must go live in the state it had, so the replay shows it each frame
@@ -197,4 +218,4 @@ def test_a_resumed_finder_is_shown_the_replayed_frames(acquisition):
         seg = feed.segment(frame, hint=hint)
         np.testing.assert_array_equal(seg.tip_px, [5.0, 6.0])  # the logged answer, not its own
         assert raw.seen == ([(frame, hint)] if remembers else [])
-    assert NeedleFinder.remembers_frames is True
+    assert NeedleFinder().remembers_frames

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from session_support import target_pcs
+from session_support import SEED, target_pcs
 
 from sunram_lab.errors import SessionError
 from sunram_lab.feedback.needle_finder import NeedleFinder
@@ -30,7 +30,7 @@ def test_the_whole_procedure_is_logged_and_replays_to_the_same_estimates(
     session.segmenter = NeedleFinder()
 
     def image_the_needle(plan):
-        return twin_needle_calibration(1, plan, slice_settings=session.settings.slice)
+        return twin_needle_calibration(SEED, plan, slice_settings=session.settings.slice)
 
     summary = session.run(twin_scan, needle_calibration=image_the_needle,
                           target_pcs_mm=target_pcs())  # fmt: skip
