@@ -45,7 +45,11 @@ def _intraop_dones(folder: Path) -> int:
 
 
 def test_sigkill_mid_procedure_then_resume_ends_as_if_uninterrupted(tmp_path):
-    common = ["session", "--twin", "--seed", "1", "--json"]
+    # the classical segmenter (stateless): over the wire which frames arrive depends on the
+    # machine's load, and the finder's memory of them makes a resumed run's decisions follow
+    # that more (once 3 re-insertions against 1); its resume is pinned in process
+    # (tests/session/test_needle_calibration.py: the calibration back, the replayed frames shown)
+    common = ["session", "--twin", "--seed", "1", "--json", "--segmenter", "classical"]
     whole = subprocess.run(
         CLI + common + ["--log", str(tmp_path / "whole")],
         capture_output=True,
@@ -57,7 +61,6 @@ def test_sigkill_mid_procedure_then_resume_ends_as_if_uninterrupted(tmp_path):
     reference = json.loads(whole.stdout)
     assert reference["status"] == "completed" and reference["tip_error_source"] == "twin truth"
     assert set(reference["phases"]) == {"scan", "preop", "intraop", "postop"}
-    assert reference["artefact_calibrated"] is True  # the finder, calibrated on the twin's needle
     assert _gone(_twin_pid(tmp_path / "whole"))  # the session that finished stopped its twin
 
     folder = tmp_path / "killed"
@@ -101,7 +104,6 @@ def test_sigkill_mid_procedure_then_resume_ends_as_if_uninterrupted(tmp_path):
     assert out["status"] == "completed" and out["log"] == str(folder)
     assert abs(out["final_tip_error_mm"] - reference["final_tip_error_mm"]) <= 0.5
     assert out["reinsertions"] == reference["reinsertions"]
-    assert out["artefact_calibrated"] is True  # the finder got the logged calibration back
     assert _gone(twin)  # the resumed session stopped the twin the first one started
     events = read_events(folder)
     sent = [e["steps"] for e in events if e["kind"] == "command" and e["phase"] == "intraop"]

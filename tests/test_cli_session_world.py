@@ -41,7 +41,10 @@ def test_session_on_a_twin_in_a_world_file_echoes_it(tmp_path):
     out = json.loads(run.stdout)
     assert out["status"] == "completed" and out["tip_error_source"] == "twin truth"
     assert out["world"] == world.to_dict()
+    # the default segmenter on the twin: the finder, calibrated on the twin's needle in this world
+    assert out["artefact_calibrated"] is True
     config = next(e for e in read_events(folder) if e["kind"] == "config")
+    assert config["needle_segmenter"] == "finder"
     assert config["twin"]["world"] == world.to_dict()
     assert World.from_json(folder / "twin" / "world.json").to_dict() == world.to_dict()
     # the twin the session started ran it: its process was given the file

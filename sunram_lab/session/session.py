@@ -723,37 +723,41 @@ class Session:
         ``needle_calibration`` is given (a ``NeedleCalibration``, its file, or a callable
         ``plan -> NeedleCalibration``) and the needle is not calibrated yet; the ``summary``."""
         if "preop" not in self.completed:
-            try:
-                self.preop(scan, **target)
-            except SessionError:
-                raise
-            except Exception as err:  # nothing has moved: no robot to stop
-                raise self._stop_on(err, None, "preop") from err
-            except BaseException as exc:
-                self._stop_on(exc, None, "preop")
-                raise
+            self._before_motion("preop", lambda: self.preop(scan, **target))
         if needle_calibration is not None and self.artefact is None and not self.loop_begun:
-            try:
-                acquisition = needle_calibration
-                if callable(needle_calibration):
-                    try:
-                        acquisition = needle_calibration(self.plan)
-                    except SessionError as err:  # logged as calibrate_needle's refusals are
-                        message = str(err).removeprefix("needle calibration: ")
-                        self._refuse("needle calibration", message)
-                self.calibrate_needle(acquisition)
-            except SessionError:
-                raise
-            except Exception as err:  # nothing has moved: no robot to stop
-                raise self._stop_on(err, None, "needle calibration") from err
-            except BaseException as exc:
-                self._stop_on(exc, None, "needle calibration")
-                raise
+            self._before_motion(
+                "needle calibration", lambda: self._calibrate_with(needle_calibration)
+            )
         if "intraop" not in self.completed:
             self.intraop()
         if "postop" not in self.completed:
             self.postop()
         return self.summary()
+
+    def _before_motion(self, phase: str, step):
+        """``step()`` of a phase before anything moves: a ``SessionError`` is its refusal; any
+        other exception a fault of ``phase`` (logged, no robot to stop); a signal logged and
+        raised on."""
+        try:
+            return step()
+        except SessionError:
+            raise
+        except Exception as err:  # nothing has moved: no robot to stop
+            raise self._stop_on(err, None, phase) from err
+        except BaseException as exc:
+            self._stop_on(exc, None, phase)
+            raise
+
+    def _calibrate_with(self, needle_calibration):
+        """``calibrate_needle`` on ``run``'s ``needle_calibration`` (a callable is given the
+        plan; its refusal is logged as ``calibrate_needle``'s are)."""
+        acquisition = needle_calibration
+        if callable(needle_calibration):
+            try:
+                acquisition = needle_calibration(self.plan)
+            except SessionError as err:
+                self._refuse("needle calibration", str(err).removeprefix("needle calibration: "))
+        return self.calibrate_needle(acquisition)
 
     def summary(self) -> dict:
         """``{"estimated_tip_error_mm", "reinsertions", "phases", "log", "events",
