@@ -217,6 +217,7 @@ class Controller:
         self.synchronised = False
         self.last_acknowledged_steps: np.ndarray | None = None
         self.sent: list[wire.Frame] = []  # every frame written, in order (a record for tests)
+        self.write_timeouts = 0  # writes pyserial timed out; the board's reply decided them
 
     # ------------------------------------------------------------------ port
 
@@ -263,12 +264,21 @@ class Controller:
         self._seq = (self._seq + 1) % 256
         return self._seq
 
-    def _write(self, frame: wire.Frame) -> None:
+    def _write(self, frame: wire.Frame, *, answered: bool = False) -> None:
+        """Write ``frame``. A write timeout of a frame the board ``answered`` (ACK) is not a
+        lost link: pyserial's POSIX ``write`` checks its deadline after ``os.write`` returns,
+        so a process descheduled for ``write_timeout_s`` is told "Write timeout" about a frame
+        that went out (pyserial issue #281). The board's reply decides such a frame, and
+        ``_exchange`` re-sends it when none comes; any other port error is a lost link."""
         if self._ser is None:
             raise self._lost("unplugged", f"the port {self.port} is closed")
         try:
             self._ser.write(wire.encode(frame))
             self._ser.flush()
+        except serial.SerialTimeoutException as err:
+            if not answered:
+                raise self._lost("unplugged", f"write failed: {err}") from err
+            self.write_timeouts += 1
         except _PORT_ERRORS as err:
             raise self._lost("unplugged", f"write failed: {err}") from err
         self.sent.append(frame)
@@ -323,8 +333,9 @@ class Controller:
         """Send ``frame`` until a reply of ``reply_kinds`` arrives: (reply, retries)."""
         s = self.settings
         nacks = []
+        timeouts_before = self.write_timeouts
         for attempt in range(s.max_retries + 1):
-            self._write(frame)
+            self._write(frame, answered=True)
             reply = self._read_reply(frame.seq, reply_kinds, time.monotonic() + s.ack_timeout_s)
             if reply is None:
                 continue
@@ -339,7 +350,8 @@ class Controller:
         raise self._lost(
             "no_ack",
             f"no ACK for frame {frame.seq} within {s.ack_timeout_s * 1000:.0f} ms, "
-            f"{s.max_retries + 1} tries",
+            f"{s.max_retries + 1} tries"
+            + (f" ({n} writes timed out)" if (n := self.write_timeouts - timeouts_before) else ""),
         )
 
     # ------------------------------------------------------------------ public

@@ -173,6 +173,24 @@ def test_a_silent_board_is_no_ack(lab):
     assert err.value.reason == "no_ack"
 
 
+def test_a_write_timeout_on_a_frame_that_went_out_is_decided_by_the_ack(tmp_path):
+    # pyserial's POSIX write checks its deadline after os.write returns (pyserial #281): a
+    # process descheduled past write_timeout is told "Write timeout" about a frame the board
+    # received. A 1 µs write timeout makes every write such a one, on the real pty.
+    hasty = ControllerSettings(
+        cycle_s=0.005, stepper_hz=1000.0, max_steps_per_cycle=5, write_timeout_s=1e-6
+    )
+    with SimulatedController(tmp_path / "tty", SIM) as sim:
+        with Controller(sim.link_path, hasty) as robot:
+            np.testing.assert_array_equal(robot.move_to(TARGET).acknowledged_steps, TARGET)
+            assert robot.write_timeouts > 0
+            np.testing.assert_array_equal(sim.position_steps, TARGET)
+            sim.go_silent()  # with no reply, the timed-out writes are a lost link, named
+            with pytest.raises(LinkError, match=r"no ACK .*writes timed out") as err:
+                robot.move_to([0, 0, 0, 0, -165])
+            assert err.value.reason == "no_ack"
+
+
 def test_the_board_refuses_out_of_range_as_a_second_line(lab):
     sim, robot = lab
     # bypass the guard on purpose: a raw frame past J5's limit
