@@ -207,7 +207,28 @@ class ArtefactCalibration:
 
     @property
     def blooms(self) -> bool:
-        """The calibrated needle shows a bloom (then a candidate without one is not it)."""
+        """The calibrated needle shows a bloom (then a candidate without one is not it).
+
+        Measured (lab world, tuning seeds 4000-4029, 6 calibration frames each): every lab
+        needle has a 2-4 mm bloom, but this is False for 17 of 30. Either the commonest tip
+        source of the frames is "shaft end" (the bloom found in 0-2 of 6 frames: 4002, 4005,
+        4006, 4009, 4013, 4015, ...) or the median apparent radius is under 1.5 mm (1.1-1.4 mm:
+        4000, 4004, 4020, 4024, 4026). Then check (d) is off, and after two or three
+        re-insertions the finder takes an earlier insertion's track end for the tip. Seed 4020,
+        third insertion: found tips 1-2 mm from an old track's end and 9-12 mm from the needle.
+
+        Tried on lab seeds 4000-4099 (closed loop, final tip error median before: 5.32 mm, 6
+        of 100 verified, none falsely):
+
+        - the bloom taken from the frames that show one when half do, with a 1.0 mm threshold:
+          4.54 mm, 5 verified;
+        - with it, a rule that rejects a tip within 2.5 mm of where an earlier insertion of the
+          procedure ended, unless the hint puts the tip there: 4.45 mm, 4 verified.
+
+        The rule alone: lab 5.13 mm, but thesis seeds 1000-1199 fell from 188 to 177 of 200
+        verified. Its strict form (rejecting only where the hint is more than 5 mm from the end)
+        gave thesis 187 and lab 6.11 mm. None was kept: 100 seeds do not tell these medians
+        apart, and the thesis world lost verifications."""
         return self.bloom_radius_mm is not None and self.bloom_radius_mm >= 1.5
 
 

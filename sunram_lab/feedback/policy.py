@@ -807,7 +807,25 @@ def tip_bound_mm(estimate, P, target_tip) -> float:
     The loop takes ``P`` from its ``NeedleTracker`` (which fused the same frames as the still
     estimate). Until the filter measures per slice (issue 19.2), that P takes a slice's
     across coordinate as measured; the verification therefore also asks for the cross slice,
-    which does measure it (``Evidence.verified``)."""
+    which does measure it (``Evidence.verified``).
+
+    Measured coverage (tuning seeds, the evaluated loop; ``d² = eᵀ P⁻¹ e`` of the estimate's
+    error against the true tip, χ²₃-distributed if P were honest: mean 3, 95 % under 7.81):
+
+    - ``thesis``, seeds 1000-1199: estimate minus true tip median 0.13 mm, p95 0.43 mm; d²
+      mean 0.35, 100 % under 7.81. P is about 8× too large in variance there: the loop's
+      filter takes III-6's 1 mm² per frame (``LOOP_KALMAN``), and the still needle's process
+      noise (0.01 mm² a frame) keeps λmax at 0.11-0.15 mm² after 8-12 frames, so a tip verifies
+      only within about 0.5 mm of its aim.
+    - ``lab``, seeds 4000-4099: estimate minus true tip median 5.3 mm; d² mean 511, 45 % under
+      7.81. Here P is far too small, and not because of R: the frames agree with each other
+      (the found tips of the last pose within about 1 mm of their median) and are wrong together
+      (the finder takes an earlier insertion's track end for the tip: ``feedback.needle_finder``,
+      ``ArtefactCalibration.blooms``).
+    - Tried: the still frames with ``R = segmentation_sd_mm² = 0.25 mm²``. ``thesis`` 191 of
+      200 verified (188 with 1 mm²), d² under 7.81 in 98.5 %; but ``lab`` 11 of 100 verified
+      with one false (seed 4020, true tip 8.15 mm off, estimate 8.5 mm wrong). Not kept: a
+      tighter bound is safe only once the lab's measurements are."""
     e = np.asarray(target_tip, float) - np.asarray(estimate, float)[:3]
     P_tip = np.asarray(P, float)[:3, :3]
     lam = float(np.max(np.linalg.eigvalsh(0.5 * (P_tip + P_tip.T))))
