@@ -24,7 +24,7 @@ import pandas as pd
 from .. import thesis
 from ..report import Comparison
 from ..world.spec import World
-from .closed_loop import ProcedureSettings, run_procedures, run_variants, summary
+from .closed_loop import ProcedureSettings, run_shared, run_variants, summary
 
 __all__ = [
     "REPORT_SEED",
@@ -113,12 +113,12 @@ def run_worlds(
 ) -> pd.DataFrame:
     """Every world and loop over ``settings.seeds``: ``run_procedures``' rows with a ``world``
     column (the same seeds in every world and loop)."""
-    tables = []
-    for world in settings.worlds:  # one task a seed: its loops share the scan and the plan
-        ps = dataclasses.replace(settings.procedure, world=world)
-        t = run_procedures(settings.seeds, tuple(loops), ps, executor=executor)
-        tables.append(t.assign(world=_name(world)))
-    return pd.concat(tables, ignore_index=True)
+    runs = {_name(w): dataclasses.replace(settings.procedure, world=w) for w in settings.worlds}
+    if len(runs) < len(settings.worlds):
+        names = [_name(w) for w in settings.worlds]
+        raise ValueError(f"worlds: expected distinct names, got {names}")
+    # one task a seed: its worlds share the scan and its calibration, its loops the plan too
+    return run_shared(settings.seeds, runs, tuple(loops), column="world", executor=executor)
 
 
 def _distinct_lesions(t: pd.DataFrame) -> int:
@@ -283,11 +283,11 @@ def run_attribution(
     (``world_without``), on the first ``procedures`` reported seeds. Rows of
     ``run_procedures`` with a ``group`` column (the group set back)."""
     seeds = range(settings.first_seed, settings.first_seed + procedures)
-    tables = []
-    for name, keys in groups.items():
-        ps = dataclasses.replace(settings.procedure, world=world_without(world, keys, reference))
-        tables.append(run_procedures(seeds, "closed", ps, executor=executor).assign(group=name))
-    return pd.concat(tables, ignore_index=True)
+    runs = {
+        name: dataclasses.replace(settings.procedure, world=world_without(world, keys, reference))
+        for name, keys in groups.items()
+    }  # one task a seed: the groups share its scan and calibration
+    return run_shared(seeds, runs, "closed", column="group", executor=executor)
 
 
 GROUP_COLUMN = "group at the reference's values"

@@ -30,6 +30,13 @@ of one seed), ``reinsertions``, ``seconds`` (simulated procedure time: the robot
 and the frames' latency, so it does not depend on the machine) and ``compute_s`` (wall time, not
 part of the reproducible numbers).
 
+What is shared: steps 1 depend on the seed, the voxel and the lesions only (``prepare_scan``),
+not on the world; 2-3 and the feed-forward run not on the loop. ``run_seed`` runs one seed's
+loops on one preparation, ``run_variants`` one seed's policies, ``run_shared`` one seed's worlds
+(or any settings with the same ``scan_key``) on one scan and calibration: the rows are those of
+separate runs, bit for bit (tests/studies), and notebook 06's three worlds calibrate each seed's
+scan once instead of three times (its CI run's world sweep 53 → 30 s).
+
 Never a claim without a measurement (issue 19): every row also carries the loop's ``outcome``
 (``feedback.policy.OUTCOMES``), ``verified``, ``measured_stages``, ``estimated_error_mm`` (the
 estimated tip's distance from the target) and ``estimate_bound_mm`` (its 95 % bound). The open
@@ -221,14 +228,19 @@ def run_seed(
     return [_execute(prep, lp) for lp in loops]
 
 
-def _prepare(seed: int, settings: ProcedureSettings) -> dict:
-    """Everything of one seed's procedure before the robot moves (module docstring, 1-3, and
-    the feed-forward run that II-G.5's path error is measured on)."""
-    wall = time.perf_counter()
-    model = SUNRAM7
+def scan_key(settings: ProcedureSettings) -> tuple:
+    """What a seed's scan and calibration depend on besides the seed (``prepare_scan``):
+    settings with the same key share them."""
+    return (tuple(settings.voxel_mm), settings.lesions)
+
+
+def prepare_scan(seed: int, settings: ProcedureSettings) -> dict:
+    """A seed's phantom, its planning scan and the scan's calibration (module docstring, 1-2):
+    ``{"key", "scene", "volume", "truth", "cal"}``. They depend on the seed and ``scan_key``
+    only, not on the world (its fields act on the robot, the live frames and the pick), so
+    one seed's worlds share them (``run_shared``); the draws are those ``_prepare`` makes."""
     ss = np.random.SeedSequence(int(seed))
-    s_scan, s_lesion, s_err, s_image, s_world = ss.spawn(5)  # the first four as before
-    drawn = settings.the_world.draw(np.random.default_rng(s_world))
+    s_scan = ss.spawn(5)[0]  # the streams _prepare spawns, in its order
     scene = default_scene()
     if settings.lesions == "drawn":  # a sixth stream: the first five draw as before
         scene = drawn_lesions(scene, np.random.default_rng(ss.spawn(1)[0]))
@@ -239,6 +251,26 @@ def _prepare(seed: int, settings: ProcedureSettings) -> dict:
     )
     volume, truth = render_calibration_scan(recipe, scene)
     _, cal = calibrate_scan(volume)
+    return dict(key=scan_key(settings), scene=scene, volume=volume, truth=truth, cal=cal)
+
+
+def _prepare(seed: int, settings: ProcedureSettings, scan: dict | None = None) -> dict:
+    """Everything of one seed's procedure before the robot moves (module docstring, 1-3, and
+    the feed-forward run that II-G.5's path error is measured on); ``scan`` a
+    ``prepare_scan`` of this seed with the same ``scan_key`` (None: made here)."""
+    wall = time.perf_counter()
+    model = SUNRAM7
+    ss = np.random.SeedSequence(int(seed))
+    _, s_lesion, s_err, s_image, s_world = ss.spawn(5)  # the first (the scan's): prepare_scan
+    drawn = settings.the_world.draw(np.random.default_rng(s_world))
+    if scan is None:
+        scan = prepare_scan(seed, settings)
+    elif scan["key"] != scan_key(settings):
+        raise ValueError(
+            f"scan: made for {scan['key']} (voxel, lesions), these settings need "
+            f"{scan_key(settings)}: prepare_scan(seed, settings)"
+        )
+    scene, volume, truth, cal = scan["scene"], scan["volume"], scan["truth"], scan["cal"]
     errors = drawn.robot_errors(calibration_from=PRESETS[settings.preset]())
     draw = draw_errors(np.random.default_rng(s_err))
     lesion = int(np.random.default_rng(s_lesion).integers(len(truth.lesion_radii_mm)))
@@ -476,6 +508,51 @@ def run_variants(
     tables = [
         pd.DataFrame([rows[i] for rows in per_seed]).assign(variant=name)
         for i, name in enumerate(names)
+    ]
+    return pd.concat(tables, ignore_index=True)
+
+
+def _shared_task(args) -> list:
+    seed, runs = args
+    scans, out = {}, []
+    for loops, settings in runs:
+        key = scan_key(settings)
+        if key not in scans:
+            scans[key] = prepare_scan(seed, settings)
+        prep = _prepare(seed, settings, scans[key])
+        out.append([_execute(prep, lp) for lp in loops])
+    return out
+
+
+def run_shared(
+    seeds,
+    runs: dict,
+    loop=LOOPS,
+    *,
+    column: str = "run",
+    executor=None,
+) -> pd.DataFrame:
+    """``run_procedures(seeds, loop, settings)`` for each of ``runs`` (label ->
+    ``ProcedureSettings``: one per world, say), one task a seed: its scan and calibration
+    (``prepare_scan``) made once and shared by the runs with the same ``scan_key``, each run's
+    own preparation and loops after it. The rows are those ``run_procedures`` gives, run by run
+    in the order of ``runs``, with the label in ``column``; only ``compute_s`` differs (a run
+    after the first does not spend the shared scan's time again)."""
+    from .sweep import LocalExecutor
+
+    loops = (loop,) if isinstance(loop, str) else tuple(loop)
+    bad = [lp for lp in loops if lp not in LOOPS]
+    if bad or not loops:
+        raise ValueError(f"loop: expected some of {LOOPS}, got {loop!r}")
+    labels = list(runs)
+    if not labels:
+        raise ValueError("runs: expected at least one label -> ProcedureSettings")
+    executor = LocalExecutor(workers=1) if executor is None else executor
+    jobs = tuple((loops, runs[name]) for name in labels)
+    per_seed = executor.map(_shared_task, [(int(s), jobs) for s in seeds])
+    tables = [
+        pd.DataFrame([r for rows in per_seed for r in rows[i]]).assign(**{column: name})
+        for i, name in enumerate(labels)
     ]
     return pd.concat(tables, ignore_index=True)
 

@@ -183,3 +183,38 @@ def test_world_comparisons_state_the_targets_in_their_reasons():
     assert reasons["lab, closed loop: false verifications"] == "issue 19's target: ≤ 0"
     assert reasons["lab, open loop: median true tip error"] == ""
     assert {c.verdict for c in cs} == {"beyond the thesis"}
+
+
+def test_one_seeds_worlds_share_its_scan_and_give_run_procedures_rows():
+    import dataclasses
+
+    from sunram_lab.studies.closed_loop import run_procedures, run_shared
+
+    base = AcrossWorldsSettings().procedure
+    runs = {w: dataclasses.replace(base, world=w) for w in ("thesis", "lab")}
+    t = run_shared([4], runs, "open", column="world")
+    assert t["world"].tolist() == ["thesis", "lab"]
+    for world, settings in runs.items():
+        alone = run_procedures([4], "open", settings).iloc[0]
+        row = t[t["world"] == world].iloc[0]
+        for key in alone.index.drop("compute_s"):  # every field but the CPU time
+            assert repr(row[key]) == repr(alone[key]), (world, key)
+
+
+def test_a_scan_made_for_other_settings_is_refused():
+    import dataclasses
+
+    from sunram_lab.studies.closed_loop import _prepare, prepare_scan, run_shared
+
+    base = AcrossWorldsSettings().procedure
+    scan = prepare_scan(4, base)
+    with pytest.raises(ValueError, match=r"prepare_scan\(seed, settings\)"):
+        _prepare(4, dataclasses.replace(base, lesions="phantom"), scan)
+    with pytest.raises(ValueError, match="at least one"):
+        run_shared([4], {})
+    with pytest.raises(ValueError, match="loop"):
+        run_shared([4], {"a": base}, "sideways")
+    with pytest.raises(ValueError, match="distinct names"):
+        from sunram_lab.studies.across_worlds import run_worlds
+
+        run_worlds(AcrossWorldsSettings(worlds=("lab", "lab"), procedures=1))
