@@ -151,3 +151,42 @@ def test_the_longest_notebooks_start_first(tmp_path):
     ]  # fmt: skip
     (tmp_path / "timings.json").write_text('{"05_x": 90.0, "01_x": 5.0, "07_x": 120.0}')
     assert [p.stem[:2] for p in reproduce._start_order(paths, tmp_path)][:3] == ["07", "05", "01"]
+
+
+def test_a_channel_waits_in_steps_and_sees_a_message_a_long_wait_would_miss():
+    import asyncio
+    import queue
+
+    from sunram_lab.cli.reproduce import wait_in_steps
+
+    class MissedWakeUp:
+        """A channel whose message is there from the 3rd look on, but whose first wait never
+        wakes for it (the missed edge): a single long get_msg waits its whole timeout."""
+
+        def __init__(self):
+            self.looks = []
+
+        async def get_msg(self, timeout=None):
+            self.looks.append(timeout)
+            if len(self.looks) >= 3:
+                return {"msg": "reply"}
+            await asyncio.sleep(timeout)
+            raise queue.Empty
+
+    channel = MissedWakeUp()
+    wait_in_steps(channel, step_s=0.01)
+    assert asyncio.run(channel.get_msg(timeout=60)) == {"msg": "reply"}
+    assert len(channel.looks) == 3 and max(channel.looks) <= 0.01
+    assert asyncio.run(channel.get_msg(timeout=None)) == {"msg": "reply"}  # for ever: in steps
+
+    class Silent(MissedWakeUp):
+        async def get_msg(self, timeout=None):
+            self.looks.append(timeout)
+            await asyncio.sleep(timeout)
+            raise queue.Empty
+
+    silent = Silent()
+    wait_in_steps(silent, step_s=0.01)
+    with pytest.raises(queue.Empty):  # nothing comes: Empty at the deadline, as before
+        asyncio.run(silent.get_msg(timeout=0.05))
+    assert 3 <= len(silent.looks) <= 8

@@ -95,6 +95,39 @@ class NotebookFailed(RuntimeError):
     """A notebook's cell failed (or its run died); the message is the whole failure."""
 
 
+#: how long one wait on a kernel channel lasts before it looks at the socket again, s
+CHANNEL_STEP_S = 1.0
+
+
+def wait_in_steps(channel, step_s: float = CHANNEL_STEP_S) -> None:
+    """Make ``channel.get_msg(timeout)`` (a kernel client's asyncio channel) wait in steps of
+    ``step_s``, polling the socket anew each step, until ``timeout`` (None: for ever); it
+    raises ``queue.Empty`` at the deadline as before.
+
+    Why: nbclient waits for a cell's reply with one ``get_msg`` of the cell's whole timeout.
+    On a zmq asyncio socket that one poll can miss the reply's wake-up (the socket's file
+    descriptor is edge-triggered, and other traffic on it can take the edge). Then nbclient
+    waits on an idle kernel until the timeout. That is nbclient#312, with a widget in the cell.
+    We saw it twice in the main job, both times in notebook 05 (the picker widget): 10 min
+    idle with TCP channels, and again with the ipc ones. A fresh poll each step sees a message
+    that is waiting, so a missed wake-up costs at most ``step_s``."""
+    import queue
+
+    get_msg = channel.get_msg
+
+    async def get_msg_in_steps(timeout: float | None = None):
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = step_s if deadline is None else max(deadline - time.monotonic(), 0.0)
+            try:
+                return await get_msg(timeout=min(step_s, left))
+            except queue.Empty:
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise
+
+    channel.get_msg = get_msg_in_steps
+
+
 def execute_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> None:
     """Execute one notebook in this process (nbclient); write .ipynb and .html to ``out_dir``.
 
@@ -125,6 +158,12 @@ def execute_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> None:
         resources={"metadata": {"path": str(path.parent)}},
         config=config,
     )
+
+    def on_start(**_):  # the kernel client exists now: its channels wait in steps
+        wait_in_steps(client.kc.shell_channel)
+        wait_in_steps(client.kc.iopub_channel)
+
+    client.on_notebook_start = on_start
     try:
         # the kernel's own warnings go to a log beside the notebook, not over the progress bar
         with open(out_dir / f"{path.stem}.kernel.log", "w") as kernel_stderr:
