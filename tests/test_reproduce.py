@@ -189,4 +189,4 @@ def test_a_channel_waits_in_steps_and_sees_a_message_a_long_wait_would_miss():
     wait_in_steps(silent, step_s=0.01)
     with pytest.raises(queue.Empty):  # nothing comes: Empty at the deadline, as before
         asyncio.run(silent.get_msg(timeout=0.05))
-    assert 3 <= len(silent.looks) <= 8
+    assert 1 <= len(silent.looks) <= 7 and max(silent.looks) <= 0.01  # 0.05 s in 0.01 s steps
