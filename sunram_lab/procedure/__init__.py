@@ -14,7 +14,12 @@ from .evaluate import (
     tip_error_mm,
 )
 from .intraop import run_loop
-from .needle_calibration import NeedleCalibration, calibrate_segmenter, calibration_pose
+from .needle_calibration import (
+    NeedleCalibration,
+    calibrate_segmenter,
+    calibration_pose,
+    takes_calibration,
+)
 from .ports import Clock, LinkedRobot, LinkedScanner, Robot, Scanner, Segmenter
 from .preop import (
     LOGGED,
@@ -32,6 +37,7 @@ __all__ = [
     "NeedleCalibration",
     "calibration_pose",
     "calibrate_segmenter",
+    "takes_calibration",
     "run_loop",
     *evaluate.__all__,
 ]

@@ -39,6 +39,7 @@ __all__ = [
     "calibrate_segmenter",
     "artefact_fields",
     "artefact_from_fields",
+    "takes_calibration",
 ]
 
 #: frames of the still needle, and its tip's depth past the planned entry (at most half the way
@@ -164,12 +165,19 @@ class NeedleCalibration:
         return cls(shots, d["tip_pcs_mm"], None if np.isnan(hint).any() else (hint[0], hint[1]))
 
 
+def takes_calibration(segmenter) -> bool:
+    """Whether ``segmenter`` can be calibrated to the needle and keep it: a callable
+    ``calibrate`` and an ``artefact`` (``NeedleFinder``; not the classical segmenter or a
+    remote service)."""
+    return callable(getattr(segmenter, "calibrate", None)) and hasattr(segmenter, "artefact")
+
+
 def calibrate_segmenter(segmenter, acquisition: NeedleCalibration) -> ArtefactCalibration:
     """``segmenter.calibrate`` (``NeedleFinder``'s) on the acquisition's frames with its known
     tip: the ``ArtefactCalibration`` it keeps. A frame it cannot read is left out; with none
     read it raises ``FeedbackError`` (the segmenter keeps what it had). A segmenter with no
     ``calibrate`` (the classical one, a remote service) raises ``SessionError``."""
-    if not callable(getattr(segmenter, "calibrate", None)):
+    if not takes_calibration(segmenter):
         raise SessionError(
             f"needle calibration: the segmenter ({type(segmenter).__name__}) cannot be "
             "calibrated to its needle; use feedback.needle_finder.NeedleFinder"

@@ -89,6 +89,7 @@ from ..procedure.needle_calibration import (
     artefact_fields,
     artefact_from_fields,
     calibrate_segmenter,
+    takes_calibration,
 )
 from ..procedure.preop import Plan, PreopSettings, plan, residual_refusal
 from ..robot.kinematics import forward
@@ -382,7 +383,7 @@ class Session:
             )
         if self.segmenter is None:
             self._refuse(phase, "no segmenter given to calibrate")
-        if not callable(getattr(self.segmenter, "calibrate", None)):
+        if not takes_calibration(self.segmenter):
             self._refuse(
                 phase,
                 f"the segmenter ({type(self.segmenter).__name__}) cannot be calibrated to its "
@@ -855,7 +856,7 @@ class Session:
             for e in events
         )
         if calibrations:  # the needle was calibrated: the segmenter gets it back
-            if not hasattr(segmenter, "artefact"):
+            if not takes_calibration(segmenter):
                 raise SessionError(
                     f"the log in {folder} calibrated the needle's artefact, but the segmenter "
                     f"given ({type(segmenter).__name__}) takes no calibration; resume with the "
