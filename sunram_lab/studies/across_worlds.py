@@ -205,16 +205,39 @@ def run_ablation(
     variants: dict = ABLATIONS,  # noqa: B006 (read only)
     world="thesis",
     executor=None,
+    as_built: pd.DataFrame | None = None,
 ) -> pd.DataFrame:
     """The closed loop with each variant's ``LoopPolicy`` fields, on the first
-    ``ablation_procedures`` reported seeds of ``world``: rows with a ``variant`` column."""
+    ``ablation_procedures`` reported seeds of ``world``: rows with a ``variant`` column.
+
+    ``as_built``: ``run_worlds``' rows of these ``settings`` (optional). A variant that changes
+    nothing (``"as built"``) then takes ``world``'s closed rows of those seeds from it
+    (``first_seeds``) instead of running them again: the same procedures, the same rows
+    (``compute_s`` aside)."""
     seeds = range(settings.first_seed, settings.first_seed + settings.ablation_procedures)
     base = dataclasses.replace(settings.procedure, world=world)
+    reused = {}
+    if as_built is not None:
+        have = first_seeds(as_built, _name(world), settings, settings.ablation_procedures)
+        if sorted(have["seed"]) != list(seeds):
+            raise ValueError(
+                f"as_built: expected the {_name(world)!r} world's closed rows of seeds "
+                f"{seeds.start}-{seeds.stop - 1}, got seeds {sorted(have['seed'])}: run_worlds "
+                "with procedures >= ablation_procedures, or leave as_built out"
+            )
+        have = have.sort_values("seed").drop(columns="world")
+        reused = {name: have for name, change in variants.items() if not change}
     ablated = {
         name: dataclasses.replace(base, policy=dataclasses.replace(base.policy, **change))
         for name, change in variants.items()
+        if name not in reused
     }  # one preparation a seed, shared by the variants (run_variants)
-    return run_variants(seeds, ablated, "closed", executor=executor)
+    ran = run_variants(seeds, ablated, "closed", executor=executor) if ablated else None
+    parts = [
+        reused[name].assign(variant=name) if name in reused else ran[ran["variant"] == name]
+        for name in variants
+    ]
+    return pd.concat(parts, ignore_index=True)
 
 
 def ablation_table(table: pd.DataFrame) -> pd.DataFrame:

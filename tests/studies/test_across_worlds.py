@@ -218,3 +218,24 @@ def test_a_scan_made_for_other_settings_is_refused():
         from sunram_lab.studies.across_worlds import run_worlds
 
         run_worlds(AcrossWorldsSettings(worlds=("lab", "lab"), procedures=1))
+
+
+def test_the_ablation_takes_the_as_built_rows_from_the_world_sweep():
+    """``run_ablation(as_built=run_worlds rows)`` gives the rows it would run (compute_s
+    aside) and refuses rows that do not cover its seeds."""
+    from sunram_lab.studies.across_worlds import run_ablation, run_worlds
+
+    settings = AcrossWorldsSettings(worlds=("thesis",), procedures=1, ablation_procedures=1)
+    variants = {"as built": {}, "no cross slice": {"cross_plane": False}}
+    sweep = run_worlds(settings, loops=("closed",))
+    reused = run_ablation(settings, variants, as_built=sweep)
+    ran = run_ablation(settings, variants)
+    assert list(reused["variant"]) == list(ran["variant"]) == ["as built", "no cross slice"]
+    assert list(reused.columns) == list(ran.columns)
+    for col in ran.columns.drop("compute_s"):
+        assert reused[col].astype(str).tolist() == ran[col].astype(str).tolist(), col
+    with pytest.raises(ValueError, match="as_built: expected the 'thesis' world's closed rows"):
+        run_ablation(
+            AcrossWorldsSettings(worlds=("thesis",), procedures=1, ablation_procedures=2),
+            variants, as_built=sweep,
+        )
