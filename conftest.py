@@ -12,6 +12,9 @@ os.environ.setdefault("SUNRAM_LAB_REPORTS", tempfile.mkdtemp(prefix="sunram_lab_
 # notebooks read this to run their long sweeps small under test (notebook 06: 20 procedures
 # instead of 200); `sunram-lab reproduce` runs them whole
 os.environ.setdefault("SUNRAM_LAB_QUICK", "1")
+# two pytest workers on two cores (and the kernels nbval starts from them): OpenCV on one thread
+# in each, as `sunram-lab reproduce` runs its kernels (cli.reproduce.OPENCV_THREADS)
+os.environ.setdefault("OPENCV_FOR_THREADS_NUM", "1")
 
 # conftest files are plugins, not modules with doctests: collecting them as doctest modules
 # imports several files all named ``conftest`` and trips pytest's import-mismatch check

@@ -58,6 +58,20 @@ def test_a_run_writes_verdicts_an_inline_page_and_passes_its_check(notebooks, tm
     assert "verdicts: reproduced 1" in printed and "beyond the thesis 1" in printed
 
 
+def test_the_kernels_run_opencv_on_one_thread(notebooks, tmp_path, monkeypatch):
+    """Two notebooks run at once on the cores: each kernel's OpenCV on one thread
+    (``OPENCV_THREADS``), set for the kernel even when this process has none."""
+    monkeypatch.delenv("OPENCV_FOR_THREADS_NUM", raising=False)
+    _notebook(
+        notebooks, "97_threads",
+        "import cv2\nfrom sunram_lab.report import Report\nr = Report('97_threads')\n"
+        "r.compare('threads', thesis=None, ours=cv2.getNumThreads(), verdict='beyond the thesis')\n",
+    )  # fmt: skip
+    out = tmp_path / "reports"
+    assert main(["reproduce", "--notebooks", str(notebooks), "--out", str(out)]) == 0
+    assert pd.read_csv(out / "comparisons.csv")["ours"].tolist() == [1]
+
+
 def test_check_fails_when_a_reproduced_number_is_perturbed(notebooks, tmp_path, capsys):
     _notebook(notebooks, "98_tiny", "OFFSET = 0.8\n" + TINY)  # 42.8: outside ±0.5
     out = tmp_path / "reports"

@@ -175,6 +175,15 @@ def execute_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> None:
         (out_dir / f"{path.stem}.html").write_text(body, encoding="utf-8")
 
 
+#: OpenCV's thread count, read from the environment when it is imported, for processes that are
+#: one of several on the cores (two notebooks at once, each forking a pool of workers): their
+#: threads would only contend. Measured on 2 cores: the needle finder spends 42 % less CPU a
+#: frame on one thread (19.8 -> 11.5 ms over 515 recorded frames, the findings the same value
+#: for value) and a closed-loop procedure 15-20 % less. Set at a process's start, never after:
+#: ``cv2.setNumThreads`` in a forked worker hangs on the pool it inherited.
+OPENCV_THREADS = ("OPENCV_FOR_THREADS_NUM", "1")
+
+
 def run_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> Path:
     """Execute one notebook in a process of its own; the path of its HTML.
 
@@ -204,9 +213,15 @@ def run_notebook(path: Path, out_dir: Path, timeout_s: int = 1800) -> Path:
     )
     # a whole notebook may take its cells' time and a margin; never longer
     budget_s = timeout_s * 4 + 600
+    # the notebooks run beside each other on the cores: OpenCV on one thread in each kernel
+    # and in the process pools they fork (``OPENCV_THREADS``), unless the caller's environment
+    # says otherwise
+    env = dict(os.environ)
+    env.setdefault(*OPENCV_THREADS)
     try:
         done = subprocess.run(
             [sys.executable, "-c", code, str(path), str(out_dir), str(timeout_s), str(failure)],
+            env=env,
             timeout=budget_s,
             capture_output=True,
             text=True,
