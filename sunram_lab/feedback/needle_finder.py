@@ -354,7 +354,10 @@ def _isolated(prep: _Prep, keep, c, u, t_lim, sp, margin):
     hi = np.minimum(np.ceil(ends.max(0) + pad).astype(int) + 1, prep.darkness.shape)
     lab = prep.labels[lo[0] : hi[0], lo[1] : hi[1]]
     field = prep.darkness[lo[0] : hi[0], lo[1] : hi[1]].copy()
-    field[(lab != 0) & ~np.isin(lab, list(keep))] = 0.0
+    others = np.ones(prep.n, bool)  # by label: a component not kept
+    others[0] = False
+    others[list(keep)] = False
+    field[others[lab]] = 0.0
     return field, lo * sp, lo, hi
 
 
@@ -375,6 +378,13 @@ def _running_median(vals, w: int):
     pad = [(0, 0)] * (vals.ndim - 1) + [(half, w - 1 - half)]
     p = np.pad(vals, pad)
     rows = [p[..., i : i + n] for i in range(w)]
+    if w == 5:  # the default window: a median-of-5 network (Paeth), 10 minima and maxima
+        mn, mx = np.minimum, np.maximum
+        a0, a1 = mn(rows[0], rows[1]), mx(rows[0], rows[1])
+        a3, a4 = mn(rows[3], rows[4]), mx(rows[3], rows[4])
+        b3, b1 = mx(a0, a3), mn(a1, a4)
+        c1, c2 = mn(b1, rows[2]), mx(b1, rows[2])
+        return mx(c1, mn(c2, b3, out=c2), out=c1)
     for r in range(w):
         for i in range(r % 2, w - 1, 2):
             lo = np.minimum(rows[i], rows[i + 1])
@@ -412,10 +422,13 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     angles = np.radians(np.arange(-st.hint_angle_deg, st.hint_angle_deg + 1e-9, 2.0))
     offs = y[(y >= -st.hint_across_mm - 3.0) & (y <= st.hint_across_mm + 3.0)]
     yy = offs[None, :, None] + np.tan(angles)[:, None, None] * x[None, None, :]
-    iy = np.rint((yy - y[0]) / g).astype(int)
+    yy -= y[0]
+    yy /= g
+    iy = np.rint(yy, out=yy).astype(np.intp)  # the grid row of each line's sample
     inside = (iy >= 0) & (iy < len(y))
-    cols = np.arange(len(x))[None, None, :]
-    lines = np.where(inside, rot[np.clip(iy, 0, len(y) - 1), cols], False)
+    # the samples of each line in the resampled grids (flat indices, clipped once for both)
+    flat = np.clip(iy, 0, len(y) - 1) * len(x) + np.arange(len(x))[None, None, :]
+    lines = np.where(inside, rot.ravel().take(flat), False)
     if st.line_window_mm:
         # the darkness's median along each line: noise falls with the independent samples in
         # the window (one per pixel or smoothing length, σ·1.2533/√n), a line's darkness not
@@ -424,7 +437,7 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
             (pts[..., 0] / sp[0]).astype(np.float32), cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
         )  # fmt: skip
-        vals = np.where(inside, rotd[np.clip(iy, 0, len(y) - 1), cols], 0.0)
+        vals = np.where(inside, rotd.ravel().take(flat), 0.0)
         w = max(1, int(round(st.line_window_mm / g)))
         # the median, not the mean: a row of bubbles with tissue between them is no line
         med = _running_median(vals, w)
