@@ -9,7 +9,14 @@ of seeds 4000-4002): before the robust calibration fit and the finder's line med
 1.63 + 1.69, lab 1.27 + 3.47, harsh 1.20 + 0.77 (seeds 4000-4003); after, thesis 1.32 + 1.58,
 lab 1.04 + 2.86, harsh 1.10 + 2.16; the finder 16-28 ms per 256² frame. Issue 19's 0.5 s is
 not met (ratio 6-8): the loop renders and segments ~80 frames of 256² at ~15 + ~20 ms each;
-the iteration's compute (segmentation, filter, aim) is 6-9 ms against its 10 ms."""
+the iteration's compute (segmentation, filter, aim) is 6-9 ms against its 10 ms.
+
+Measured 2026-12-18, the same seeds, by the OpenCV threads this process runs with (OpenCV's
+default on 2 cores, then ``OPENCV_FOR_THREADS_NUM=1`` as ``sunram-lab reproduce`` and pytest
+run it; the finder's rows are the same value for value): thesis 0.75 + 0.95 -> 0.71 + 0.76 s,
+lab 0.70 + 2.03 -> 0.70 + 1.62 s, harsh 0.70 + 1.34 -> 0.69 + 1.09 s; the finder 11-14 ->
+6.6-8.6 ms a frame; the iteration's compute 4.5 -> 4.4 ms. Issue 19's 0.5 s is still not met
+(ratio 3.0-4.6 with one thread)."""
 
 from __future__ import annotations
 
@@ -103,6 +110,11 @@ def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> tuple[float,
 
 
 if __name__ == "__main__":
+    import cv2
+
+    # OpenCV's threads as the environment sets them (OPENCV_FOR_THREADS_NUM, read at import):
+    # `sunram-lab reproduce` and pytest run with 1, a plain process with the machine's cores
+    print(f"OpenCV threads: {cv2.getNumThreads()}")
     workspace_map()
     for world in ("thesis", "lab", "harsh"):
         prep, loop, finder_ms = evaluated_procedure_cpu(world)
