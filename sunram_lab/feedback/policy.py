@@ -132,7 +132,12 @@ class LoopPolicy:
         re-inserted a second time for that alone, and ended no better).
     target_tolerance_mm : the estimated tip this close to the target ends the loop, mm, once it
         is verified (``verify_tolerance_mm``); a prediction alone never ends it.
-    max_reinsertions : re-insertions allowed per procedure.
+    max_reinsertions : re-insertions allowed per procedure. Measured 2026-12-18 on tuning seeds
+        (lab 4000-4099, thesis 1000-1199): in the lab, where every re-insertion leaves a track the
+        finder can take for the needle, 1 instead of 3 lowers the median true error from 5.32 to
+        4.63 mm (p95 19.8 -> 13.9 mm; paired Wilcoxon p = 0.033) but verifies 3 instead of 6 of
+        100; 0 gives 8.35 mm, 2 gives 5.24 mm. In the thesis world 1 costs 32 verified procedures
+        (188 -> 156 of 200, p95 1.16 -> 4.58 mm). The loop does not know its world, so 3 is kept.
     max_final_adjustments : in-tissue corrections (J1-J5) at the target depth per insertion.
     max_final_adjustment_mm : largest J5 change of one such correction, mm.
     retract_clearance_mm : J5 retracts this far behind the entry for a re-orientation, mm.

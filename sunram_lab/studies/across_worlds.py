@@ -261,7 +261,17 @@ def ablation_table(table: pd.DataFrame) -> pd.DataFrame:
 
 
 #: the world's fields in groups, for ``run_attribution``: each group set back to the reference
-#: world's values at a time (which field breaks a target, and by how much)
+#: world's values at a time (which field breaks a target, and by how much).
+#:
+#: Within "needle artefact", one field breaks the lab's targets (measured 2026-12-18 on tuning
+#: seeds 4000-4039, the lab world with one field at the thesis's value, the closed loop: median /
+#: p95 / verified of 40): as is 4.77 / 20.3 mm / 2; ``imaging.artefact_width_b0_dependent`` off
+#: 1.71 / 8.75 mm / 8; the other four alone change little (contrast 5.26 / 22.3 / 3, bloom radius
+#: 7.51 / 22.4 / 2, bloom offset along 5.23 / 20.7 / 0, across 6.35 / 15.8 / 3). The planned
+#: lines run 12-77° from B0 (sin 0.22-0.81 on those seeds), so the void thins to the needle and
+#: the bloom shrinks by that sine in every lab frame. A finder smoothing less (0.5 or 0.3 mm, not
+#: 0.8) did not help on 100 lab seeds: median 5.32 -> 4.56 / 4.64 mm, verified 6 -> 12 / 12,
+#: paired Wilcoxon p = 0.56 / 0.66; not kept.
 FIELD_GROUPS = {
     "robot errors": (
         "robot.j3_shortfall_steps", "robot.j3_shortfall_per_move", "robot.j4_sag_steps",
