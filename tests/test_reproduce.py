@@ -65,7 +65,8 @@ def test_the_kernels_run_opencv_on_one_thread(notebooks, tmp_path, monkeypatch):
     _notebook(
         notebooks, "97_threads",
         "import cv2\nfrom sunram_lab.report import Report\nr = Report('97_threads')\n"
-        "r.compare('threads', thesis=None, ours=cv2.getNumThreads(), verdict='beyond the thesis')\n",
+        "r.compare('threads', thesis=None, ours=cv2.getNumThreads(),\n"
+        "          verdict='beyond the thesis')\n",
     )  # fmt: skip
     out = tmp_path / "reports"
     assert main(["reproduce", "--notebooks", str(notebooks), "--out", str(out)]) == 0

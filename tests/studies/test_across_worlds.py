@@ -237,5 +237,6 @@ def test_the_ablation_takes_the_as_built_rows_from_the_world_sweep():
     with pytest.raises(ValueError, match="as_built: expected the 'thesis' world's closed rows"):
         run_ablation(
             AcrossWorldsSettings(worlds=("thesis",), procedures=1, ablation_procedures=2),
-            variants, as_built=sweep,
+            variants,
+            as_built=sweep,
         )
