@@ -176,6 +176,10 @@ class LoopPolicy:
     aim_tip_tolerance_mm : the re-aimed nominal tip this close to its aim point is good enough:
         the orientation tolerance is widened until it is, mm.
     max_aim_angle_deg : the widest orientation tolerance a re-aimed insertion may use, deg.
+    aim_j5_reserve_mm : a re-aimed insertion's pose at the target depth leaves J5 this much
+        travel before its limit when a pose within ``max_aim_angle_deg`` does (the tip falls
+        short by the steps J5 misses in tissue, a different number each insertion, and an
+        in-tissue correction can only deepen it with travel left), mm; 0: no reserve.
     verify_tolerance_mm : the 95 % bound on the tip's distance from the target
         (``tip_bound_mm``) under which a tip measured in both slices is verified at the target,
         mm. 1.5 mm: the radius of the smallest lesion the thesis names (IV-E: "average lesion
@@ -224,6 +228,7 @@ class LoopPolicy:
     plane_orientation: str = "pitch"
     aim_tip_tolerance_mm: float = 0.25
     max_aim_angle_deg: float = 8.0
+    aim_j5_reserve_mm: float = 3.0
     verify_tolerance_mm: float = 1.5
     max_reimages: int = 2
     reinsert_unverified: bool = True
@@ -262,6 +267,11 @@ class LoopPolicy:
         if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
             raise FeedbackError(
                 f"LoopPolicy.max_correction_deg_at_entry: expected a finite angle >= 0, got {v!r}"
+            )
+        v = self.aim_j5_reserve_mm
+        if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise FeedbackError(
+                f"LoopPolicy.aim_j5_reserve_mm: expected a finite length >= 0, got {v!r}"
             )
         v = self.segmentation_sd_mm
         if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -1149,25 +1159,18 @@ def aim_steps(tip_rbf_mm, fallback, setup: LoopSetup, policy) -> np.ndarray:
     """The step vector whose nominal tip is nearest ``tip_rbf_mm`` with the needle within the
     orientation tolerance of the plan's (II-E's optimal discretisation, the tolerance widened
     step by step up to ``max_aim_angle_deg`` while the tip is off by more than
-    ``aim_tip_tolerance_mm``); ``aim_by_jacobian`` from ``fallback`` when no such pose is
-    near enough."""
+    ``aim_tip_tolerance_mm``), J5 ``aim_j5_reserve_mm`` short of its limit when such a pose
+    exists (else without the reserve); ``aim_by_jacobian`` from ``fallback`` when no such pose
+    is near enough."""
     model = setup.model
-    best = None
-    angle = policy.orientation_tolerance_deg
-    while True:
-        try:
-            res = optimal_steps(tip_rbf_mm, setup.target_dir, angle, model)
-            if best is None or res.tip_error_mm < best.tip_error_mm - 1e-9:
-                best = res
-        except UnreachableError:
-            pass
-        if (best is not None and best.tip_error_mm <= policy.aim_tip_tolerance_mm) or (
-            angle >= policy.max_aim_angle_deg
-        ):
-            break
-        angle = min(2.0 * angle, policy.max_aim_angle_deg)
-    if best is not None and best.tip_error_mm <= policy.aim_tip_tolerance_mm:
-        return np.asarray(best.steps, dtype=np.int64)
+    reserve = int(math.ceil(policy.aim_j5_reserve_mm / setup.j5_step - 1e-9))
+    boxes = [None]
+    if reserve > 0:
+        boxes.insert(0, np.r_[model.step_upper[:4], model.step_upper[4] - reserve])
+    for upper in boxes:
+        best = _aim_within(tip_rbf_mm, upper, setup, policy)
+        if best is not None and best.tip_error_mm <= policy.aim_tip_tolerance_mm:
+            return np.asarray(best.steps, dtype=np.int64)
     # no pose along a direction near the plan's (the offset line misses a helper circle of the
     # IK, or a joint limit): turn the needle as little as the tip needs
     near = aim_by_jacobian(fallback, tip_rbf_mm, model)
@@ -1175,6 +1178,28 @@ def aim_steps(tip_rbf_mm, fallback, setup: LoopSetup, policy) -> np.ndarray:
         return near
     near_err = float(np.linalg.norm(nominal(near, model)[0] - tip_rbf_mm))
     return near if near_err < best.tip_error_mm else np.asarray(best.steps, dtype=np.int64)
+
+
+def _aim_within(tip_rbf_mm, step_upper, setup: LoopSetup, policy):
+    """``optimal_steps`` within ``step_upper`` (None: the joint limits), the orientation
+    tolerance doubled from ``orientation_tolerance_deg`` up to ``max_aim_angle_deg`` until the
+    tip is within ``aim_tip_tolerance_mm``: the best ``Discretisation`` found, or None."""
+    best = None
+    angle = policy.orientation_tolerance_deg
+    while True:
+        try:
+            res = optimal_steps(
+                tip_rbf_mm, setup.target_dir, angle, setup.model, step_upper=step_upper
+            )
+            if best is None or res.tip_error_mm < best.tip_error_mm - 1e-9:
+                best = res
+        except UnreachableError:
+            pass
+        if (best is not None and best.tip_error_mm <= policy.aim_tip_tolerance_mm) or (
+            angle >= policy.max_aim_angle_deg
+        ):
+            return best
+        angle = min(2.0 * angle, policy.max_aim_angle_deg)
 
 
 def reaim(goal, entry_steps, final_offset, setup: LoopSetup, policy) -> np.ndarray:

@@ -298,6 +298,24 @@ def test_reaim_puts_the_nominal_tip_where_the_measured_offset_is_undone():
     assert np.all(goal >= SUNRAM7.step_lower) and np.all(goal <= SUNRAM7.step_upper)
 
 
+def test_a_re_aim_leaves_j5_travel_for_the_steps_it_misses_in_tissue():
+    # a tip the plan's direction reaches only one step short of J5's limit: a re-aim there could
+    # not deepen the needle when it falls short (thesis preset, seeds 1066, 1132: J5 at 24 of 24)
+    deep = np.r_[GOAL[:4], SUNRAM7.step_upper[4] - 1]
+    tip, _ = forward(SUNRAM7.q_from_steps(deep))
+    reserve = int(math.ceil(POLICY.aim_j5_reserve_mm / SETUP.j5_step))
+    steps = rules.aim_steps(tip, deep, SETUP, POLICY)
+    reached, d = forward(SUNRAM7.q_from_steps(steps))
+    assert steps[4] <= SUNRAM7.step_upper[4] - reserve
+    assert np.linalg.norm(reached - tip) <= POLICY.aim_tip_tolerance_mm
+    assert math.degrees(math.acos(min(1.0, float(d @ SETUP.target_dir)))) <= POLICY.max_aim_angle_deg
+    # without the reserve the plan's own direction is kept, J5 where the tip needs it
+    none = rules.aim_steps(tip, deep, SETUP, LoopPolicy(aim_j5_reserve_mm=0.0))
+    np.testing.assert_array_equal(none, deep)
+    with pytest.raises(FeedbackError, match="aim_j5_reserve_mm"):
+        LoopPolicy(aim_j5_reserve_mm=-1.0)
+
+
 # -- the inputs ---------------------------------------------------------------------------------
 
 
