@@ -28,6 +28,7 @@ def test_simulate_json_same_for_one_and_two_workers(capsys):
         "measured_stages",
         "estimated_error_mm",
         "estimate_bound_mm",
+        "reason",
         "lesion_moved_mm",
         "lesion_sightings",
         "lesion_displacement_mm",
@@ -38,6 +39,7 @@ def test_simulate_json_same_for_one_and_two_workers(capsys):
         ("unverified", False, 0)
     }
     assert one["procedures"][0]["estimate_bound_mm"] is None
+    assert one["procedures"][0]["reason"] == "open loop: nothing was measured"
     assert one["world"]["name"] == "thesis"
     assert set(one["summary"]) == {
         "median_mm",

@@ -196,7 +196,9 @@ def _print(out: dict, as_json: bool) -> None:
         print(f"world {out['world']['name']}")
     if out.get("outcome") is not None:
         refused = out.get("fire_refused")
-        print(f"outcome {out['outcome']}" + (f"; {refused}" if refused else ""))
+        why = out.get("reason") if out["outcome"] != "at_target_verified" else None
+        print(f"outcome {out['outcome']}" + (f" ({why})" if why and not refused else "")
+              + (f"; {refused}" if refused else ""))
     phases = out["phases"]
     total = sum(phases.values())
     for name, seconds in phases.items():

@@ -7,7 +7,7 @@ calibration -> a lesion as target -> plan -> discretise -> execute. With ``--jso
      "loop": {"loop", "segmenter", "artefact_calibration", "track_lesion"},
      "procedures": [{"seed", "final_tip_error_mm", "path_error_mm", "reinsertions",
                      "seconds", "outcome", "verified", "measured_stages",
-                     "estimated_error_mm", "estimate_bound_mm", "lesion_moved_mm",
+                     "estimated_error_mm", "estimate_bound_mm", "reason", "lesion_moved_mm",
                      "lesion_sightings", "lesion_displacement_mm", "drawn": {...}}, ...],
      "summary": {"median_mm", "p95_mm", "max_mm", "verified_share", "success_share",
                  "false_verified"}}
@@ -17,7 +17,8 @@ calibration -> a lesion as target -> plan -> discretise -> execute. With ``--jso
 ``outcome`` is how the procedure ended (``"at_target_verified"``: the tip measured in both
 slices at the target, its 95 % bound ``estimate_bound_mm`` under the loop's tolerance;
 ``"unverified"`` otherwise, always for the open loop, which measures nothing; its estimate's
-error and bound are then null). ``success_share`` counts only verified procedures under 1.5 mm.
+error and bound are then null; ``reason`` says in words why a procedure ended unverified, ""
+when verified). ``success_share`` counts only verified procedures under 1.5 mm.
 ``lesion_moved_mm`` is how far the needle truly moved the lesion (the world's tissue keys);
 with ``--track-lesion`` the loop follows it in its frames: ``lesion_sightings`` frames showed
 it, ``lesion_displacement_mm`` is what it measured (null without a sighting).
@@ -142,6 +143,7 @@ def run(args: argparse.Namespace) -> int:
             executor.close()
     keys = ["seed", "final_tip_error_mm", "path_error_mm", "reinsertions", "seconds"]
     keys += ["outcome", "verified", "measured_stages", "estimated_error_mm", "estimate_bound_mm"]
+    keys += ["reason"]
     keys += ["lesion_moved_mm", "lesion_sightings", "lesion_displacement_mm"]
     procedures = [{k: row[k] for k in keys} for row in table[keys].to_dict("records")]
     for p, drawn in zip(procedures, table["drawn"], strict=True):

@@ -89,6 +89,7 @@ __all__ = [
     "look_frames",
     "look_plane",
     "outcome_of",
+    "unverified_reason",
     "control_input",
     "measurement_settings",
     "still_plane",
@@ -179,7 +180,11 @@ class LoopPolicy:
     aim_j5_reserve_mm : a re-aimed insertion's pose at the target depth leaves J5 this much
         travel before its limit when a pose within ``max_aim_angle_deg`` does (the tip falls
         short by the steps J5 misses in tissue, a different number each insertion, and an
-        in-tissue correction can only deepen it with travel left), mm; 0: no reserve.
+        in-tissue correction can only deepen it with travel left), mm; 0: no reserve. Measured
+        on thesis tuning seeds 1000-1199: without it 8 of the 12 unverified procedures ended
+        with J5 at its limit (24 of 24 steps) and the tip 1.4-3 mm short; 3 mm: 188 -> 190 of
+        200 verified (p95 1.16 -> 0.93 mm), no procedure worse verified; 5 mm: 190 as well. For
+        the rest no pose within ``max_aim_angle_deg`` reaches the tip with travel to spare.
     verify_tolerance_mm : the 95 % bound on the tip's distance from the target
         (``tip_bound_mm``) under which a tip measured in both slices is verified at the target,
         mm. 1.5 mm: the radius of the smallest lesion the thesis names (IV-E: "average lesion
@@ -420,6 +425,7 @@ class LoopResult:
         has no result: the session records ``"aborted"``).
     lesion : what the loop measured of the lesion (``feedback.lesion.LesionWatch.fields``:
         sightings, displacement), empty when it did not follow it.
+    reason : why an unverified loop held, in words (``unverified_reason``); "" when verified.
     """
 
     commands: list
@@ -431,6 +437,7 @@ class LoopResult:
     seconds: float
     outcome: str = "unverified"
     lesion: dict = dataclasses.field(default_factory=dict)
+    reason: str = ""
 
     @property
     def verified(self) -> bool:
@@ -454,13 +461,14 @@ class LoopResult:
 
     def outcome_fields(self) -> dict:
         """``{"outcome", "verified", "measured_stages", "estimated_error_mm",
-        "estimate_bound_mm"}`` (for tables, JSON and the session's log)."""
+        "estimate_bound_mm", "reason"}`` (for tables, JSON and the session's log)."""
         return {
             "outcome": self.outcome,
             "verified": self.verified,
             "measured_stages": self.measured_stages,
             "estimated_error_mm": self.estimated_error_mm,
             "estimate_bound_mm": self.estimate_bound_mm,
+            "reason": self.reason,
         }
 
     @property
@@ -915,6 +923,33 @@ def look_plane(kind, i: int, found: list, plane_a: ScanPlane, x_first, setup, po
         return dataclasses.replace(plane_a, centre_pcs_mm=centre), True, ref
     p_a = frames.apply_direction(setup.rbf_from_pcs, plane_a.phase)
     return cross_plane(plane_a, ref[:3] + o * p_a, setup), False, ref
+
+
+def unverified_reason(evidence: Evidence | None, steps, estimate, reinsertions: int,
+                      setup: LoopSetup, policy) -> str:
+    """Why a loop that ends on "hold" at ``steps`` could not verify the tip, in words: what
+    was not measured, what held the bound over the tolerance, what was left (issue 19: an
+    unverified loop holds and says so)."""
+    ev = Evidence() if evidence is None else evidence
+    if not ev.measured:
+        looked = f"{ev.reimages} re-imaging round(s)"
+        looked += ", the widened search" if ev.widened else ""
+        return f"the needle was not found in any frame at the target depth (after {looked})"
+    parts = []
+    if not (ev.in_plane and ev.cross):
+        which = "the first slice" if ev.in_plane else "the cross slice"
+        parts.append(f"the tip was found in {which} only")
+    short = float((setup.target_tip - np.asarray(estimate, float)[:3]) @ setup.target_dir)
+    if int(steps[4]) >= int(setup.model.step_upper[4]) and short > 0.0:
+        parts.append(f"J5 is at its travel limit with the tip {short:.1f} mm short of the target")
+    dist = float(np.linalg.norm(setup.target_tip - np.asarray(estimate, float)[:3]))
+    parts.append(
+        f"the tip is estimated {dist:.1f} mm from the target, its 95 % bound {ev.bound_mm:.1f} mm"
+        f" over the {policy.verify_tolerance_mm:g} mm tolerance"
+    )
+    if reinsertions >= policy.max_reinsertions:
+        parts.append(f"all {policy.max_reinsertions} re-insertions were used")
+    return "; ".join(parts)
 
 
 def outcome_of(action: str) -> str:

@@ -244,7 +244,9 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
             send(p, "reorient", d0, d1)
     q_now = model.q_from_steps(cmd.current)
     delta = joint_offset_from_estimate(q_now, x_est, P, s.prior_sd, q_start=q_now, model=model)
-    return LoopResult(cmd.commands, stages, reinsertions, x_est, delta, trackers,  # the outcome:
-                      float(clock()) - t0, rules.outcome_of(d.action),  # only on a measurement
-                      {} if watch is None else watch.fields())
+    outcome = rules.outcome_of(d.action)  # the outcome: only on a measurement, and why not
+    why = "" if outcome == "at_target_verified" else rules.unverified_reason(
+        ev, cmd.current, x_est, reinsertions, s_now, policy)
+    return LoopResult(cmd.commands, stages, reinsertions, x_est, delta, trackers,
+                      float(clock()) - t0, outcome, {} if watch is None else watch.fields(), why)
 # fmt: on

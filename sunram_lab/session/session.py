@@ -634,8 +634,8 @@ class Session:
 
     def outcome_fields(self) -> dict:
         """``{"outcome", "verified", "measured_stages", "estimated_error_mm",
-        "estimate_bound_mm", "fired", "fire_refused", "artefact_calibrated"}`` (None where there
-        is no loop)."""
+        "estimate_bound_mm", "reason", "fired", "fire_refused", "artefact_calibrated"}`` (None
+        where there is no loop; ``reason``: why the loop held unverified, or the abort's)."""
         loop = {} if self.loop is None else self.loop.outcome_fields()
         return {
             "outcome": self.outcome,
@@ -643,10 +643,18 @@ class Session:
             "measured_stages": loop.get("measured_stages"),
             "estimated_error_mm": _finite(loop.get("estimated_error_mm")),
             "estimate_bound_mm": _finite(loop.get("estimate_bound_mm")),
+            "reason": self._outcome_reason(loop),
             "fired": self.fired,
             "fire_refused": self.fire_refused,
             "artefact_calibrated": self.artefact is not None,
         }
+
+    def _outcome_reason(self, loop: dict) -> str | None:
+        """Why the procedure did not end verified: the safe stop's fault, the loop's
+        ``reason``; "" when verified, None before the loop ended."""
+        if self.aborted:
+            return self.stopped
+        return loop.get("reason")
 
     def fire_refusal(self, fire: bool) -> str | None:
         """Why the gun may not be fired now (None: it may, or it was not asked to): only a
@@ -668,6 +676,8 @@ class Session:
             "'at_target_verified' (the tip measured at the target in the first and the cross "
             f"slice, its 95 % bound under {tol} mm); the gun holds. Image the needle and decide "
             "by hand, or run the procedure again"
+            + (f". Why: {why}" if (why := self._outcome_reason(
+                {} if self.loop is None else self.loop.outcome_fields())) else "")
         )
 
     @property

@@ -36,6 +36,9 @@ __all__ = [
     "world_table",
     "against_targets",
     "shortfalls",
+    "UNVERIFIED_CAUSES",
+    "unverified_cause",
+    "unverified_reasons",
     "run_ablation",
     "ablation_table",
     "FIELD_GROUPS",
@@ -198,6 +201,46 @@ def shortfalls(targets: pd.DataFrame) -> list:
                 f"{r.world}: {r.quantity} = {r.measured:.3g} against {r.target:g}: {verdict}"
             )
     return lines
+
+
+#: the causes of an unverified procedure, from its ``reason`` (``policy.unverified_reason``):
+#: the first whose words the reason holds names it
+UNVERIFIED_CAUSES = (
+    ("the needle was not found in any frame", "needle not found at the target depth"),
+    ("J5 is at its travel limit", "J5 at its travel limit, the tip short"),
+    ("slice only", "tip found in one slice only"),
+    ("95 % bound", "tip measured, its 95 % bound over the tolerance"),
+)
+
+
+def unverified_cause(reason: str) -> str:
+    """The ``UNVERIFIED_CAUSES`` name of an unverified procedure's ``reason`` ("other" when none
+    fits)."""
+    for words, name in UNVERIFIED_CAUSES:
+        if words in (reason or ""):
+            return name
+    return "other"
+
+
+def unverified_reasons(table: pd.DataFrame, loop: str = "closed") -> pd.DataFrame:
+    """Why the ``loop``'s procedures ended unverified, per world: procedures per cause
+    (``unverified_cause``), their median true tip error (mm) and share of the world's
+    procedures."""
+    rows = []
+    for world, t in table[table["loop"] == loop].groupby("world", sort=False):
+        un = t[~t["verified"].astype(bool)]
+        causes = un["reason"].map(unverified_cause) if len(un) else pd.Series(dtype=str)
+        for cause, g in un.groupby(causes, sort=False):
+            rows.append({
+                "world": world,
+                "cause": cause,
+                "procedures": len(g),
+                "share": len(g) / len(t),
+                "median_true_error_mm": float(g["final_tip_error_mm"].median()),
+            })  # fmt: skip
+    cols = ["world", "cause", "procedures", "share", "median_true_error_mm"]
+    out = pd.DataFrame(rows, columns=cols)
+    return out.sort_values(["world", "procedures"], ascending=[True, False]).reset_index(drop=True)
 
 
 def run_ablation(

@@ -426,6 +426,7 @@ OPEN_LOOP_OUTCOME = {
     "measured_stages": 0,
     "estimated_error_mm": float("nan"),
     "estimate_bound_mm": float("nan"),
+    "reason": "open loop: nothing was measured",
 }
 
 

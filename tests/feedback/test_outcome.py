@@ -289,6 +289,10 @@ def test_a_segmenter_that_finds_nothing_never_ends_verified(seed):
     assert math.isfinite(result.estimate_bound_mm)
     assert result.estimate_bound_mm >= POLICY.verify_tolerance_mm
     assert true_error > 2.0  # the claim it does not make would have been false
+    # and it says why it holds
+    assert result.reason.startswith("the needle was not found in any frame at the target depth")
+    assert "the widened search" in result.reason
+    assert result.outcome_fields()["reason"] == result.reason
 
 
 def test_a_perfect_plan_with_nothing_segmented_still_holds():
@@ -307,6 +311,7 @@ def test_a_scanner_that_rounds_its_slice_position_still_measures_and_verifies():
     assert result.outcome == "at_target_verified" and result.verified
     assert result.estimate_bound_mm < POLICY.verify_tolerance_mm
     assert true_error < POLICY.verify_tolerance_mm
+    assert result.reason == ""
 
 
 def test_a_reported_plane_beyond_the_tolerance_is_counted_and_never_used():

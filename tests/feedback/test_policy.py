@@ -308,7 +308,8 @@ def test_a_re_aim_leaves_j5_travel_for_the_steps_it_misses_in_tissue():
     reached, d = forward(SUNRAM7.q_from_steps(steps))
     assert steps[4] <= SUNRAM7.step_upper[4] - reserve
     assert np.linalg.norm(reached - tip) <= POLICY.aim_tip_tolerance_mm
-    assert math.degrees(math.acos(min(1.0, float(d @ SETUP.target_dir)))) <= POLICY.max_aim_angle_deg
+    angle = math.degrees(math.acos(min(1.0, float(d @ SETUP.target_dir))))
+    assert angle <= POLICY.max_aim_angle_deg
     # without the reserve the plan's own direction is kept, J5 where the tip needs it
     none = rules.aim_steps(tip, deep, SETUP, LoopPolicy(aim_j5_reserve_mm=0.0))
     np.testing.assert_array_equal(none, deep)
@@ -324,3 +325,22 @@ def test_plane_settings_refuse_a_key_the_slice_does_not_take():
         _setup(plane_settings={"model": SUNRAM7, "fov_mm": (300.0, 300.0)})
     ok = _setup(plane_settings={"fov_mm": (200.0, 200.0), "prefer": "axial"})
     assert ok.plane_kw == {"fov_mm": (200.0, 200.0), "prefer": "axial"}
+
+
+def test_an_unverified_loop_says_why_it_holds():
+    at_limit = np.r_[GOAL[:4], SUNRAM7.step_upper[4]]
+    short = np.r_[SETUP.target_tip - 2.0 * SETUP.target_dir, SETUP.target_dir]
+    ev = rules.Evidence(in_plane=2, cross=2, bound_mm=3.1, reimages=2)
+    why = rules.unverified_reason(ev, at_limit, short, 3, SETUP, POLICY)
+    assert "J5 is at its travel limit with the tip 2.0 mm short of the target" in why
+    assert "the tip is estimated 2.0 mm from the target, its 95 % bound 3.1 mm over the 1.5" in why
+    assert "all 3 re-insertions were used" in why
+    # J5 with travel left, one slice only, re-insertions left: none of those words
+    one = rules.Evidence(in_plane=3, cross=0, bound_mm=2.0, reimages=2, widened=True)
+    why = rules.unverified_reason(one, GOAL, short, 1, SETUP, POLICY)
+    assert why.startswith("the tip was found in the first slice only")
+    assert "J5" not in why and "re-insertions" not in why
+    nothing = rules.unverified_reason(rules.Evidence(reimages=2, widened=True), GOAL, short, 0,
+                                      SETUP, POLICY)
+    assert nothing == ("the needle was not found in any frame at the target depth (after 2 "
+                       "re-imaging round(s), the widened search)")

@@ -40,6 +40,8 @@ def test_fire_is_refused_when_the_loop_could_not_verify_the_tip(
     loop = next(e for e in events if e["kind"] == "loop")
     assert loop["outcome"] == "unverified" and loop["verified"] is False
     assert loop["estimate_bound_mm"] >= session.settings.policy.verify_tolerance_mm
+    assert loop["reason"].startswith("the needle was not found in any frame")  # says why
+    assert summary["reason"] == loop["reason"] and loop["reason"] in summary["fire_refused"]
     decision = next(e for e in events if e["kind"] == "decision")
     assert (decision["decision"], decision["requested"]) == ("hold", "fire")
     assert decision["outcome"] == "unverified" and "fire refused" in decision["reason"]
@@ -65,6 +67,7 @@ def test_fire_refusal_follows_the_outcome_and_a_safe_stop_is_aborted(tmp_path):
         assert s.fire_refusal(True) is None and s.outcome_fields()["verified"] is True
         s._safe_stop(None, DeviceFault("scanner", "stalled", "drill: no frames"), "intraop")
         assert s.outcome == "aborted" and "'aborted'" in s.fire_refusal(True)
+        assert "drill: no frames" in s.outcome_fields()["reason"]
     abort = next(e for e in read_events(tmp_path / "log") if e["kind"] == "abort")
     assert abort["outcome"] == "aborted"
 

@@ -5,6 +5,7 @@ import pandas as pd
 import pytest
 
 from sunram_lab.report import Report
+from sunram_lab.studies import across_worlds
 from sunram_lab.studies.across_worlds import (
     REPORT_SEED,
     AcrossWorldsSettings,
@@ -240,3 +241,29 @@ def test_the_ablation_takes_the_as_built_rows_from_the_world_sweep():
             variants,
             as_built=sweep,
         )
+
+
+def test_unverified_reasons_counts_each_cause_per_world():
+    table = pd.DataFrame({
+        "world": ["thesis"] * 4 + ["lab"] * 2,
+        "loop": ["closed"] * 5 + ["open"],
+        "verified": [True, False, False, False, False, False],
+        "final_tip_error_mm": [0.3, 9.0, 2.5, 3.5, 6.0, 8.0],
+        "reason": [
+            "",
+            "the needle was not found in any frame at the target depth (after 2 ...)",
+            "J5 is at its travel limit with the tip 2.4 mm short of the target; its 95 % bound ...",
+            "J5 is at its travel limit with the tip 3.0 mm short of the target; its 95 % bound ...",
+            "the tip was found in the first slice only; its 95 % bound ...",
+            "open loop: nothing was measured",
+        ],
+    })  # fmt: skip
+    out = across_worlds.unverified_reasons(table)
+    got = {(r.world, r.cause): (r.procedures, r.share, r.median_true_error_mm)
+           for r in out.itertuples()}
+    assert got == {
+        ("thesis", "J5 at its travel limit, the tip short"): (2, 0.5, 3.0),
+        ("thesis", "needle not found at the target depth"): (1, 0.25, 9.0),
+        ("lab", "tip found in one slice only"): (1, 1.0, 6.0),
+    }
+    assert across_worlds.unverified_cause("something new") == "other"
