@@ -139,6 +139,10 @@ class LoopPolicy:
         4.63 mm (p95 19.8 -> 13.9 mm; paired Wilcoxon p = 0.033) but verifies 3 instead of 6 of
         100; 0 gives 8.35 mm, 2 gives 5.24 mm. In the thesis world 1 costs 32 verified procedures
         (188 -> 156 of 200, p95 1.16 -> 4.58 mm). The loop does not know its world, so 3 is kept.
+        Nor does a re-insertion only when the tip is farther off than earlier re-aims landed
+        (the median of their first measured errors at the target depth; in the lab a re-aim
+        that turns J3 or J4 can land 20 mm off, seed 4056): lab 5.32 -> 4.28 mm (paired
+        Wilcoxon p = 0.36, 4 instead of 6 verified), thesis 190 -> 169 of 200 verified.
     max_final_adjustments : in-tissue corrections (J1-J5) at the target depth per insertion.
     max_final_adjustment_mm : largest J5 change of one such correction, mm.
     retract_clearance_mm : J5 retracts this far behind the entry for a re-orientation, mm.
@@ -196,7 +200,10 @@ class LoopPolicy:
         after the re-imaging, with no in-tissue correction left that moves a joint, is
         re-inserted (while re-insertions are left) rather than held, when it is the measured
         error that holds the bound up (the bound's spread from P alone is under the tolerance:
-        a re-aim can undo the error, not the spread). False: it holds.
+        a re-aim can undo the error, not the spread). False: it holds. Measured on tuning seeds
+        (2026-12-18): re-inserting only a tip estimated 1.5 mm or more from the target verifies
+        174 instead of 190 of 200 thesis procedures, and changes 5 of 100 lab ones (median the
+        same, 5.32 mm); not kept.
     widen_offsets_mm : the widened search: the first slice shifted along its normal and the
         cross slice along its own by each of these, mm (a needle off both slices by more than
         half their 5 mm thickness); empty: no widened search.
