@@ -761,7 +761,16 @@ def frame_request(steps, offset, depth_mm: float, setup: LoopSetup, policy, plan
 
 def cross_plane(plane: ScanPlane, tip_rbf_mm, setup: LoopSetup) -> ScanPlane:
     """The slice through the needle at right angles to ``plane``, centred on ``tip_rbf_mm``: it
-    sees the needle's offset across ``plane``, which ``plane`` cannot."""
+    sees the needle's offset across ``plane``, which ``plane`` cannot.
+
+    It holds ``plane``'s read, the direction the needle was expected along, not the one
+    ``plane`` measured. A needle turned within ``plane`` leaves it early (thesis seed 1057: 14°,
+    out of the 5 mm slab 10 mm behind the tip, only its bloom seen). Tried on tuning seeds
+    (2026-12-18): the cross slice along the measured in-plane direction verifies 192 instead of
+    190 of 200 thesis procedures (p95 0.93 -> 0.79 mm), but in the lab, where the first slice may
+    have measured a track, it follows the track: median 5.32 -> 6.64 mm (paired Wilcoxon
+    p = 0.11) and one false verification (seed 4002: verified at 0.24 mm, truly 5.5 mm off).
+    The cross slice's independence of the first one's finding is kept."""
     return ScanPlane(
         frames.apply(setup.pcs_from_rbf, tip_rbf_mm), plane.read, -plane.normal, plane.phase,
         plane.pixel_spacing_mm, plane.shape, plane.thickness_mm,
