@@ -195,7 +195,9 @@ class LoopPolicy:
         size ranging from 3 mm to 70 mm"), and the studies' success threshold.
     max_reimages : at the target depth, rounds of ``final_frames`` more frames of the still
         needle (alternately across and in the first slice) before the search is widened, when
-        the tip is not verified.
+        the tip is not verified. 4 instead of 2, on tuning seeds (2026-12-18): thesis 190 ->
+        192 of 200 verified (four procedures changed either way), lab median 5.32 -> 5.55 mm,
+        6 verified either way; not kept.
     reinsert_unverified : a tip measured in both slices whose bound stays over the tolerance
         after the re-imaging, with no in-tissue correction left that moves a joint, is
         re-inserted (while re-insertions are left) rather than held, when it is the measured
