@@ -228,7 +228,13 @@ class ArtefactCalibration:
         The rule alone: lab 5.13 mm, but thesis seeds 1000-1199 fell from 188 to 177 of 200
         verified. Its strict form (rejecting only where the hint is more than 5 mm from the end)
         gave thesis 187 and lab 6.11 mm. None was kept: 100 seeds do not tell these medians
-        apart, and the thesis world lost verifications."""
+        apart, and the thesis world lost verifications.
+
+        Check (d) is brittle where the bloom is small (the lab's B0-scaled bloom, 1.4-2.8 mm at
+        sin θ 0.7: seed 4007 had about half of its in-plane frames with the needle 0-2 mm off
+        the slice centre rejected as "no bloom at its end"), but without it the finder takes
+        the tracks for the needle: check (d) off, lab seeds 4000-4099, 5.32 -> 8.25 mm, 6 -> 1
+        verified (2026-12-18)."""
         return self.bloom_radius_mm is not None and self.bloom_radius_mm >= 1.5
 
 

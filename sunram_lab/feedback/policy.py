@@ -181,6 +181,9 @@ class LoopPolicy:
     aim_tip_tolerance_mm : the re-aimed nominal tip this close to its aim point is good enough:
         the orientation tolerance is widened until it is, mm.
     max_aim_angle_deg : the widest orientation tolerance a re-aimed insertion may use, deg.
+        16° instead of 8° (thesis tuning seeds 1000-1199, with ``aim_j5_reserve_mm``): 191
+        instead of 190 of 200 verified; not kept (a re-aim turned that far takes another path
+        through the breast than the one planned).
     aim_j5_reserve_mm : a re-aimed insertion's pose at the target depth leaves J5 this much
         travel before its limit when a pose within ``max_aim_angle_deg`` does (the tip falls
         short by the steps J5 misses in tissue, a different number each insertion, and an
