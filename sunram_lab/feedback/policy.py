@@ -90,6 +90,8 @@ __all__ = [
     "look_plane",
     "outcome_of",
     "unverified_reason",
+    "UNVERIFIED_CAUSES",
+    "unverified_cause",
     "control_input",
     "measurement_settings",
     "still_plane",
@@ -971,6 +973,25 @@ def unverified_reason(evidence: Evidence | None, steps, estimate, reinsertions: 
     if reinsertions >= policy.max_reinsertions:
         parts.append(f"all {policy.max_reinsertions} re-insertions were used")
     return "; ".join(parts)
+
+
+#: the causes an ``unverified_reason`` names, as (cause, the words its part of the reason holds),
+#: in the order ``unverified_cause`` tries them
+UNVERIFIED_CAUSES = (
+    ("needle not found at the target depth", "the needle was not found in any frame"),
+    ("J5 at its travel limit, the tip short", "J5 is at its travel limit"),
+    ("tip found in one slice only", " slice only"),
+    ("tip measured, its 95 % bound over the tolerance", "its 95 % bound"),
+)
+
+
+def unverified_cause(reason: str) -> str:
+    """The first ``UNVERIFIED_CAUSES`` cause whose words an ``unverified_reason`` holds ("other"
+    when none does: a reason from elsewhere, e.g. the open loop's)."""
+    for cause, words in UNVERIFIED_CAUSES:
+        if words in (reason or ""):
+            return cause
+    return "other"
 
 
 def outcome_of(action: str) -> str:

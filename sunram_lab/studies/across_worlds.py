@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from .. import thesis
+from ..feedback.policy import unverified_cause
 from ..report import Comparison
 from ..world.spec import World
 from .closed_loop import ProcedureSettings, run_shared, run_variants, summary
@@ -36,8 +37,6 @@ __all__ = [
     "world_table",
     "against_targets",
     "shortfalls",
-    "UNVERIFIED_CAUSES",
-    "unverified_cause",
     "unverified_reasons",
     "run_ablation",
     "ablation_table",
@@ -203,29 +202,10 @@ def shortfalls(targets: pd.DataFrame) -> list:
     return lines
 
 
-#: the causes of an unverified procedure, from its ``reason`` (``policy.unverified_reason``):
-#: the first whose words the reason holds names it
-UNVERIFIED_CAUSES = (
-    ("the needle was not found in any frame", "needle not found at the target depth"),
-    ("J5 is at its travel limit", "J5 at its travel limit, the tip short"),
-    ("slice only", "tip found in one slice only"),
-    ("95 % bound", "tip measured, its 95 % bound over the tolerance"),
-)
-
-
-def unverified_cause(reason: str) -> str:
-    """The ``UNVERIFIED_CAUSES`` name of an unverified procedure's ``reason`` ("other" when none
-    fits)."""
-    for words, name in UNVERIFIED_CAUSES:
-        if words in (reason or ""):
-            return name
-    return "other"
-
-
 def unverified_reasons(table: pd.DataFrame, loop: str = "closed") -> pd.DataFrame:
     """Why the ``loop``'s procedures ended unverified, per world: procedures per cause
-    (``unverified_cause``), their median true tip error (mm) and share of the world's
-    procedures."""
+    (``feedback.policy.unverified_cause``), their median true tip error (mm) and share of the
+    world's procedures."""
     rows = []
     for world, t in table[table["loop"] == loop].groupby("world", sort=False):
         un = t[~t["verified"].astype(bool)]

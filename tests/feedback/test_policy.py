@@ -344,3 +344,11 @@ def test_an_unverified_loop_says_why_it_holds():
                                       SETUP, POLICY)
     assert nothing == ("the needle was not found in any frame at the target depth (after 2 "
                        "re-imaging round(s), the widened search)")
+    # each reason names its cause (the words the notebook's table groups by)
+    assert rules.unverified_cause(nothing) == "needle not found at the target depth"
+    assert rules.unverified_cause(why) == "tip found in one slice only"
+    limit = rules.unverified_reason(ev, at_limit, short, 3, SETUP, POLICY)
+    assert rules.unverified_cause(limit) == "J5 at its travel limit, the tip short"
+    bound = rules.unverified_reason(ev, GOAL, short, 1, SETUP, POLICY)
+    assert rules.unverified_cause(bound) == "tip measured, its 95 % bound over the tolerance"
+    assert rules.unverified_cause("open loop: nothing was measured") == "other"

@@ -266,4 +266,3 @@ def test_unverified_reasons_counts_each_cause_per_world():
         ("thesis", "needle not found at the target depth"): (1, 0.25, 9.0),
         ("lab", "tip found in one slice only"): (1, 1.0, 6.0),
     }
-    assert across_worlds.unverified_cause("something new") == "other"
