@@ -863,6 +863,24 @@ class LesionSpec:
         quantile of this probability (3 degrees of freedom); until then the plan's target
         (a still lesion's sightings scatter by a few tenths of a millimetre, and a target that
         follows the scatter only widens the bound). None: follow every sighting.
+
+        A known defect of this gate (measured 2026-12-18, tuning seeds; the test
+        ``test_a_lesion_pushed_where_the_needle_hides_it_is_not_verified_as_reached`` holds it
+        as a strict xfail): while the displacement is not significant the aim is the plan
+        *with a zero covariance*, so the bound leaves the lesion out. A lesion pushed in the
+        last stage is then reached only on paper: at the target the needle's void and bloom
+        cover its disc in both slices (``search_lesion``: "no disc of the lesion's contrast
+        above the noise" in every still frame), the last sighting is a stage (~10 mm of
+        advance) before it, and the tracker's P (SD ~1 mm in plane, ~4 mm across the needle's
+        slice, which no slice at the target measures) makes the displacement seen so far
+        insignificant. The thesis world with the lab's lesion push (``world_without("thesis",
+        FIELD_GROUPS["lesion pushed"], "lab")``, seeds 1000-1039): median 0.82 mm, p95 3.93,
+        15 of 40 verified, one falsely (seed 1002: verified 0.3 mm from the plan, the lesion
+        pushed 2.2 mm, 2.1 mm truly). With ``None`` (the estimate and its P always): 0.45 / 2.55
+        mm, 14 of 40, none falsely, but the thesis world (seeds 1000-1199) fell from 190 to 76
+        of 200 verified: the across-slice part of P widens every bound. Not kept; the way out
+        is to measure the lesion at the target (slices beside the needle, through the lesion's
+        disc but clear of the artefact) rather than to bend the gate.
     """
 
     radius_mm: float

@@ -35,3 +35,26 @@ def test_following_the_lesion_ends_at_where_it_is_now(runs):
     assert seen["lesion_displacement_mm"] == pytest.approx(seen["lesion_moved_mm"], abs=0.6)
     assert seen["final_tip_error_mm"] < 1.0
     assert seen["final_tip_error_mm"] < runs[False]["final_tip_error_mm"] - 1.5
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known defect, measured 2026-12-18 (see LesionSpec.significance): the lesion pushed "
+    "in the last stage, hidden by the needle's artefact at the target, is not followed there, "
+    "and an insignificant displacement drops the lesion's covariance from the bound",
+)
+def test_a_lesion_pushed_where_the_needle_hides_it_is_not_verified_as_reached():
+    import dataclasses
+
+    from sunram_lab.studies.across_worlds import (
+        FIELD_GROUPS,
+        AcrossWorldsSettings,
+        world_without,
+    )
+
+    # the thesis world with the lab's lesion push (drawn per seed in the lab's ranges)
+    world = world_without("thesis", FIELD_GROUPS["lesion pushed"], "lab")
+    settings = dataclasses.replace(AcrossWorldsSettings().procedure, world=world)
+    row = run_procedure(1002, "closed", settings)  # a tuning seed
+    assert row["lesion_moved_mm"] > 2.0  # pushed, most of it in the last 10 mm of advance
+    assert not (row["verified"] and row["final_tip_error_mm"] > 2.0)
