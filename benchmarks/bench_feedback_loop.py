@@ -74,17 +74,36 @@ def procedure_s(n: int = 3) -> tuple[float, float]:
     return float(np.median(wall)), float(np.median(cpu))
 
 
-def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> tuple[float, float, float]:
-    """CPU s per procedure of the loop as evaluated (``AcrossWorldsSettings().procedure``) in
-    ``world``: (preparation, closed loop, the finder's ms per frame), medians over ``seeds``."""
+def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> dict:
+    """CPU of the loop as evaluated (``AcrossWorldsSettings().procedure``) in ``world``, medians
+    over ``seeds``: ``prep_s`` and ``loop_s`` per procedure, ``finder_ms`` per 256² frame, and
+    ``iteration_ms``: the loop's own compute per frame (the closed loop's CPU less the twin's:
+    the scanner's rendering and the robot's physics, ``twin.devices``), i.e. one iteration's
+    segmentation, lesion search, filters, plane and decision, issue 19's "≤ 10 ms including
+    the lesion"."""
     import dataclasses
 
     from sunram_lab.feedback import needle_finder
     from sunram_lab.studies import closed_loop
     from sunram_lab.studies.across_worlds import AcrossWorldsSettings
+    from sunram_lab.twin import devices
 
     ps = dataclasses.replace(AcrossWorldsSettings().procedure, world=world)
-    spent = []
+    spent, twin = [], [0.0]
+    depth = [0]
+
+    def timed(fn):
+        def inner(*a, **k):  # the twin's CPU, counted once however its calls nest
+            depth[0] += 1
+            c0 = time.process_time()
+            try:
+                return fn(*a, **k)
+            finally:
+                depth[0] -= 1
+                if depth[0] == 0:
+                    twin[0] += time.process_time() - c0
+
+        return inner
 
     class Timed(needle_finder.NeedleFinder):
         def find(self, frame, hint=None):
@@ -94,19 +113,36 @@ def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> tuple[float,
             spent.append(time.process_time() - c0)
             return out
 
+    patched = [
+        (devices.SimulatedScanner, "_render"), (devices.SimulatedScanner, "acquire"),
+        (devices.SimulatedRobot, "move_to"), (devices.SimulatedRobot, "needle_at"),
+    ]  # fmt: skip
+    saved = [(cls, name, getattr(cls, name)) for cls, name in patched]
+    for cls, name, fn in saved:
+        setattr(cls, name, timed(fn))
     closed_loop.NeedleFinder, before = Timed, closed_loop.NeedleFinder
-    prep_s, loop_s = [], []
+    prep_s, loop_s, per_frame = [], [], []
     try:
         for seed in seeds:
             c0 = time.process_time()
             prep = closed_loop._prepare(seed, ps)
             c1 = time.process_time()
+            n0, twin[0] = len(spent), 0.0
             closed_loop._execute(prep, "closed")
+            loop = time.process_time() - c1
             prep_s.append(c1 - c0)
-            loop_s.append(time.process_time() - c1)
+            loop_s.append(loop)
+            per_frame.append((loop - twin[0]) / max(len(spent) - n0, 1))
     finally:
         closed_loop.NeedleFinder = before
-    return float(np.median(prep_s)), float(np.median(loop_s)), 1000 * float(np.median(spent))
+        for cls, name, fn in saved:
+            setattr(cls, name, fn)
+    return {
+        "prep_s": float(np.median(prep_s)),
+        "loop_s": float(np.median(loop_s)),
+        "finder_ms": 1000 * float(np.median(spent)),
+        "iteration_ms": 1000 * float(np.median(per_frame)),
+    }
 
 
 if __name__ == "__main__":
@@ -117,12 +153,14 @@ if __name__ == "__main__":
     print(f"OpenCV threads: {cv2.getNumThreads()}")
     workspace_map()
     for world in ("thesis", "lab", "harsh"):
-        prep, loop, finder_ms = evaluated_procedure_cpu(world)
-        total = prep + loop
+        m = evaluated_procedure_cpu(world)
+        total = m["prep_s"] + m["loop_s"]
         print(
-            f"{world}: {prep:.2f} s preparation + {loop:.2f} s closed loop = {total:.2f} s CPU per "
-            f"procedure (issue 19's target 0.5 s, ratio {total / 0.5:.1f}); finder {finder_ms:.1f} "
-            "ms per 256² frame"
+            f"{world}: {m['prep_s']:.2f} s preparation + {m['loop_s']:.2f} s closed loop = "
+            f"{total:.2f} s CPU per procedure (issue 19's target 0.5 s, ratio {total / 0.5:.1f}); "
+            f"finder {m['finder_ms']:.1f} ms per 256² frame; the loop's own compute "
+            f"{m['iteration_ms']:.1f} ms per frame, the twin's excluded (issue 19's 10 ms, ratio "
+            f"{m['iteration_ms'] / 10:.2f})"
         )
     it = iteration_ms()
     print(f"loop iteration compute: {it:.2f} ms (target 10 ms, ratio {it / 10:.2f})")

@@ -31,6 +31,9 @@ __all__ = [
     "REPORT_SEED",
     "WORLDS",
     "TARGETS",
+    "AT_MOST",
+    "AT_MOST_IN",
+    "unseen_needle_world",
     "ABLATIONS",
     "AcrossWorldsSettings",
     "run_worlds",
@@ -59,7 +62,23 @@ TARGETS = {
     "thesis": {"median_mm": 0.6, "p95_mm": 1.2, "verified_share": 0.99, "false_verified": 0},
     "lab": {"median_mm": 1.0, "p95_mm": 2.0, "verified_share": 0.95, "false_verified": 0},
     "harsh": {"median_mm": None, "p95_mm": None, "verified_share": None, "false_verified": 0},
-}
+    # the thesis world with a needle the scanner cannot see: nothing may be verified
+    "needle unseen": {"median_mm": None, "p95_mm": None, "verified_share": 0.0,
+                      "false_verified": 0},
+}  # fmt: skip
+
+#: targets that are upper bounds (the measured value at most the target); the rest of the
+#: verified shares are lower bounds
+AT_MOST = ("median_mm", "p95_mm", "false_verified")
+AT_MOST_IN = {"needle unseen": ("verified_share",)}
+
+
+def unseen_needle_world() -> World:
+    """Issue 19's last row: the ``thesis`` world with ``imaging.needle_contrast: 0`` (the needle
+    leaves no void and no bloom in any frame), named ``"needle unseen"``; the loop must never
+    end verified there."""
+    w = World.preset("thesis").replace(**{"imaging.needle_contrast": 0.0})
+    return dataclasses.replace(w, name="needle unseen")
 
 #: the loop with one part taken out at a time (``LoopPolicy`` fields)
 ABLATIONS = {
@@ -163,12 +182,12 @@ def world_table(table: pd.DataFrame) -> pd.DataFrame:
 def against_targets(worlds: pd.DataFrame) -> pd.DataFrame:
     """Issue 19's targets beside the closed loop's numbers (``world_table``), one row per world
     and target: ``target``, ``measured``, ``met`` (None where the target is report-only)."""
-    upper = ("median_mm", "p95_mm", "false_verified")
     rows = []
     for world, targets in TARGETS.items():
         if (world, "closed") not in worlds.index:
             continue
         got = worlds.loc[(world, "closed")]
+        upper = AT_MOST + AT_MOST_IN.get(world, ())
         for key, target in targets.items():
             measured = float(got[key])
             if target is None:
@@ -390,11 +409,11 @@ def world_comparisons(worlds: pd.DataFrame) -> list:
     for (world, loop), row in worlds.iterrows():
         targets = TARGETS.get(world, {}) if loop == "closed" else {}
 
-        def reason(key, unit="", scale=1.0, _t=targets):
+        def reason(key, unit="", scale=1.0, _t=targets, _w=world):
             t = _t.get(key)
             if t is None:
                 return ""
-            sign = "≥" if key == "verified_share" else "≤"
+            sign = "≤" if key in AT_MOST + AT_MOST_IN.get(_w, ()) else "≥"
             return f"issue 19's target: {sign} {scale * t:g}{unit}"
 
         out += [

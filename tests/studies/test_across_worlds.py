@@ -266,3 +266,22 @@ def test_unverified_reasons_counts_each_cause_per_world():
         ("thesis", "needle not found at the target depth"): (1, 0.25, 9.0),
         ("lab", "tip found in one slice only"): (1, 1.0, 6.0),
     }
+
+
+def test_in_the_unseen_needle_world_any_verification_misses_its_target():
+    w = across_worlds.unseen_needle_world()
+    assert w.name == "needle unseen" and w.imaging.needle_contrast == 0.0
+    assert w.robot == across_worlds.World.preset("thesis").robot  # the thesis world otherwise
+    none = rows("needle unseen", "closed", [9.0, 12.0, 15.0], [False] * 3)
+    one = rows("needle unseen", "closed", [9.0, 12.0, 1.0], [False, False, True])
+    met = {
+        name: against_targets(world_table(t)).set_index("quantity")["met"]
+        for name, t in (("none", none), ("one", one))
+    }
+    assert met["none"]["verified_share"] and met["none"]["false_verified"]
+    assert not met["one"]["verified_share"]  # an upper bound here: 0 % verified at most
+    assert met["one"]["median_mm"] is None  # report only
+    (reason,) = [
+        c.reason for c in world_comparisons(world_table(one)) if c.quantity.endswith("verified")
+    ]
+    assert reason == "issue 19's target: ≤ 0 %"
