@@ -16,7 +16,17 @@ default on 2 cores, then ``OPENCV_FOR_THREADS_NUM=1`` as ``sunram-lab reproduce`
 run it; the finder's rows are the same value for value): thesis 0.75 + 0.95 -> 0.71 + 0.76 s,
 lab 0.70 + 2.03 -> 0.70 + 1.62 s, harsh 0.70 + 1.34 -> 0.69 + 1.09 s; the finder 11-14 ->
 6.6-8.6 ms a frame; the iteration's compute 4.5 -> 4.4 ms. Issue 19's 0.5 s is still not met
-(ratio 3.0-4.6 with one thread)."""
+(ratio 3.0-4.6 with one thread).
+
+Measured 2026-12-18 again, one OpenCV thread, the same seeds, with the loop's own compute per
+frame (``evaluated_procedure_cpu``'s ``own_ms_per_frame``: ``run_loop``'s CPU less the twin's
+rendering and robot physics inside it, over the frames the finder saw): thesis 0.79 + 0.86 = 1.66 s per
+procedure (ratio 3.3 to issue 19's 0.5 s), lab 0.76 + 1.74 = 2.50 s (5.0), harsh 0.73 + 1.14 =
+1.87 s (3.7); the finder 9.9 / 9.7 / 6.8 ms a frame; **the loop's own compute 17.8 / 15.4 /
+13.1 ms a frame against issue 19's 10 ms including the lesion (ratio 1.3-1.8): not met**. The
+``iteration_ms`` below (4.8 ms) times the first segmenter (``segment_needle``) on one frame, not
+the finder, the lesion search and the decisions the evaluated loop runs; it is kept as the
+baseline the issue names ("today's code")."""
 
 from __future__ import annotations
 
@@ -77,10 +87,10 @@ def procedure_s(n: int = 3) -> tuple[float, float]:
 def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> dict:
     """CPU of the loop as evaluated (``AcrossWorldsSettings().procedure``) in ``world``, medians
     over ``seeds``: ``prep_s`` and ``loop_s`` per procedure, ``finder_ms`` per 256² frame, and
-    ``iteration_ms``: the loop's own compute per frame (the closed loop's CPU less the twin's:
-    the scanner's rendering and the robot's physics, ``twin.devices``), i.e. one iteration's
-    segmentation, lesion search, filters, plane and decision, issue 19's "≤ 10 ms including
-    the lesion"."""
+    ``own_ms_per_frame``: the loop's own compute per frame, i.e. ``run_loop``'s CPU less the
+    twin's inside it (the scanner's rendering and the robot's physics, ``twin.devices``) over the
+    frames the finder saw: one iteration's segmentation, lesion search, filters, plane and
+    decision, issue 19's "≤ 10 ms including the lesion" (NaN for a loop that saw no frame)."""
     import dataclasses
 
     from sunram_lab.feedback import needle_finder
@@ -89,8 +99,7 @@ def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> dict:
     from sunram_lab.twin import devices
 
     ps = dataclasses.replace(AcrossWorldsSettings().procedure, world=world)
-    spent, twin = [], [0.0]
-    depth = [0]
+    spent, twin, depth, loops = [], [0.0], [0], []
 
     def timed(fn):
         def inner(*a, **k):  # the twin's CPU, counted once however its calls nest
@@ -113,35 +122,42 @@ def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> dict:
             spent.append(time.process_time() - c0)
             return out
 
+    def run_loop(*a, **k):  # the loop alone: not the finder's calibration before it
+        n0, twin[0], c0 = len(spent), 0.0, time.process_time()
+        try:
+            return loop_before(*a, **k)
+        finally:
+            frames = len(spent) - n0
+            own = time.process_time() - c0 - twin[0]
+            loops.append(own / frames if frames else float("nan"))
+
     patched = [
         (devices.SimulatedScanner, "_render"), (devices.SimulatedScanner, "acquire"),
         (devices.SimulatedRobot, "move_to"), (devices.SimulatedRobot, "needle_at"),
     ]  # fmt: skip
     saved = [(cls, name, getattr(cls, name)) for cls, name in patched]
-    for cls, name, fn in saved:
-        setattr(cls, name, timed(fn))
-    closed_loop.NeedleFinder, before = Timed, closed_loop.NeedleFinder
-    prep_s, loop_s, per_frame = [], [], []
+    finder_before, loop_before = closed_loop.NeedleFinder, closed_loop.run_loop
+    prep_s, loop_s = [], []
     try:
+        for cls, name, fn in saved:
+            setattr(cls, name, timed(fn))
+        closed_loop.NeedleFinder, closed_loop.run_loop = Timed, run_loop
         for seed in seeds:
             c0 = time.process_time()
             prep = closed_loop._prepare(seed, ps)
             c1 = time.process_time()
-            n0, twin[0] = len(spent), 0.0
             closed_loop._execute(prep, "closed")
-            loop = time.process_time() - c1
             prep_s.append(c1 - c0)
-            loop_s.append(loop)
-            per_frame.append((loop - twin[0]) / max(len(spent) - n0, 1))
+            loop_s.append(time.process_time() - c1)
     finally:
-        closed_loop.NeedleFinder = before
+        closed_loop.NeedleFinder, closed_loop.run_loop = finder_before, loop_before
         for cls, name, fn in saved:
             setattr(cls, name, fn)
     return {
         "prep_s": float(np.median(prep_s)),
         "loop_s": float(np.median(loop_s)),
         "finder_ms": 1000 * float(np.median(spent)),
-        "iteration_ms": 1000 * float(np.median(per_frame)),
+        "own_ms_per_frame": 1000 * float(np.nanmedian(loops)),
     }
 
 
@@ -159,8 +175,8 @@ if __name__ == "__main__":
             f"{world}: {m['prep_s']:.2f} s preparation + {m['loop_s']:.2f} s closed loop = "
             f"{total:.2f} s CPU per procedure (issue 19's target 0.5 s, ratio {total / 0.5:.1f}); "
             f"finder {m['finder_ms']:.1f} ms per 256² frame; the loop's own compute "
-            f"{m['iteration_ms']:.1f} ms per frame, the twin's excluded (issue 19's 10 ms, ratio "
-            f"{m['iteration_ms'] / 10:.2f})"
+            f"{m['own_ms_per_frame']:.1f} ms per frame, the twin's excluded (issue 19's 10 ms, "
+            f"ratio {m['own_ms_per_frame'] / 10:.2f})"
         )
     it = iteration_ms()
     print(f"loop iteration compute: {it:.2f} ms (target 10 ms, ratio {it / 10:.2f})")

@@ -194,13 +194,14 @@ class LoopPolicy:
         with J5 at its limit (24 of 24 steps) and the tip 1.4-3 mm short; 3 mm: 188 -> 190 of
         200 verified (p95 1.16 -> 0.93 mm), no procedure worse verified; 5 mm: 190 as well. For
         the rest no pose within ``max_aim_angle_deg`` reaches the tip with travel to spare.
-        The same reserve at planning (Algorithm 1 taking only entries whose target pose has J5
-        6 mm below its limit; tried 2026-12-18, not kept, Algorithm 1 is the thesis's): 190 ->
-        191 of 200; of the four J5-limited procedures two verified, two stayed limited and one
-        more became so (seed 1010). Those follow a first insertion 11-14 mm off the target
-        (the thesis world's path error, median 10.5 mm on these seeds): the re-aim moves J1,
-        which the plan had at or near its limit, by ~30 steps and the new pose's J5 takes the
-        travel the plan left.
+        A reserve at planning as well (Algorithm 1 taking only entries whose target pose has J5
+        6 mm below its limit; tried 2026-12-18, not kept: Algorithm 1 is the thesis's): 190 ->
+        191 of 200. Of the four procedures still J5-limited with the 3 mm re-aim reserve, two
+        verified and two stayed limited, and one more became so (seed 1010). Each of those
+        limited procedures followed a first insertion 11-14 mm off the target (the thesis
+        world's path error, median 10.5 mm on these seeds): the re-aim moves J1, which the plan
+        had at or near its limit, by ~30 steps, and the new pose's J5 takes the travel the plan
+        left.
     verify_tolerance_mm : the 95 % bound on the tip's distance from the target
         (``tip_bound_mm``) under which a tip measured in both slices is verified at the target,
         mm. 1.5 mm: the radius of the smallest lesion the thesis names (IV-E: "average lesion

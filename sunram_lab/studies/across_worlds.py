@@ -80,6 +80,7 @@ def unseen_needle_world() -> World:
     w = World.preset("thesis").replace(**{"imaging.needle_contrast": 0.0})
     return dataclasses.replace(w, name="needle unseen")
 
+
 #: the loop with one part taken out at a time (``LoopPolicy`` fields)
 ABLATIONS = {
     "as built": {},

@@ -168,6 +168,8 @@ class ProcedureSettings:
             raise ValueError(f"lesions: expected 'phantom' or 'drawn', got {self.lesions!r}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
+        if not 0.0 <= self.drop_rate < 1.0:
+            raise ValueError(f"drop_rate: expected a probability in [0, 1), got {self.drop_rate}")
         if self.world is not None:
             object.__setattr__(self, "world", World.named(self.world).require_modelled())
 
@@ -175,8 +177,6 @@ class ProcedureSettings:
     def the_world(self) -> World:
         """The world the procedures run in (``world``, else ``preset``'s)."""
         return World.preset(self.preset) if self.world is None else self.world
-        if not 0.0 <= self.drop_rate < 1.0:
-            raise ValueError(f"drop_rate: expected a probability in [0, 1), got {self.drop_rate}")
 
 
 def run_procedure(

@@ -145,3 +145,9 @@ def test_variants_that_prepare_differently_are_refused():
         run_variants([2], {"a": ProcedureSettings(), "b": ProcedureSettings(preset="ideal")})
     with pytest.raises(ValueError, match="at least one"):
         run_variants([2], {})
+
+
+@pytest.mark.parametrize("rate", [-0.1, 1.0, float("nan")])
+def test_a_drop_rate_outside_zero_to_one_is_refused_by_name(rate):
+    with pytest.raises(ValueError, match="drop_rate"):
+        ProcedureSettings(drop_rate=rate)

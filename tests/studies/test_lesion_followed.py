@@ -39,6 +39,7 @@ def test_following_the_lesion_ends_at_where_it_is_now(runs):
 
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason="known defect, measured 2026-12-18 (see LesionSpec.significance): the lesion pushed "
     "in the last stage, hidden by the needle's artefact at the target, is not followed there, "
     "and an insignificant displacement drops the lesion's covariance from the bound",
@@ -56,5 +57,9 @@ def test_a_lesion_pushed_where_the_needle_hides_it_is_not_verified_as_reached():
     world = world_without("thesis", FIELD_GROUPS["lesion pushed"], "lab")
     settings = dataclasses.replace(AcrossWorldsSettings().procedure, world=world)
     row = run_procedure(1002, "closed", settings)  # a tuning seed
-    assert row["lesion_moved_mm"] > 2.0  # pushed, most of it in the last 10 mm of advance
-    assert not (row["verified"] and row["final_tip_error_mm"] > 2.0)
+    if not row["lesion_moved_mm"] > 2.0:  # pushed, most of it in the last 10 mm of advance
+        pytest.fail(f"the premise changed: the lesion moved {row['lesion_moved_mm']:.2f} mm")
+    # a verified tip is within the 1.5 mm tolerance of where the lesion is (today: verified,
+    # truly 2.1 mm off)
+    tolerance = settings.policy.verify_tolerance_mm
+    assert not (row["verified"] and row["final_tip_error_mm"] > tolerance)
