@@ -18,15 +18,16 @@ lab 0.70 + 2.03 -> 0.70 + 1.62 s, harsh 0.70 + 1.34 -> 0.69 + 1.09 s; the finder
 6.6-8.6 ms a frame; the iteration's compute 4.5 -> 4.4 ms. Issue 19's 0.5 s is still not met
 (ratio 3.0-4.6 with one thread).
 
-Measured 2026-12-18 again, one OpenCV thread, the same seeds, with the loop's own compute per
-frame (``evaluated_procedure_cpu``'s ``own_ms_per_frame``: ``run_loop``'s CPU less the twin's
-rendering and robot physics inside it, over the frames the finder saw): thesis 0.79 + 0.86 = 1.66 s per
-procedure (ratio 3.3 to issue 19's 0.5 s), lab 0.76 + 1.74 = 2.50 s (5.0), harsh 0.73 + 1.14 =
-1.87 s (3.7); the finder 9.9 / 9.7 / 6.8 ms a frame; **the loop's own compute 17.8 / 15.4 /
-13.1 ms a frame against issue 19's 10 ms including the lesion (ratio 1.3-1.8): not met**. The
-``iteration_ms`` below (4.8 ms) times the first segmenter (``segment_needle``) on one frame, not
-the finder, the lesion search and the decisions the evaluated loop runs; it is kept as the
-baseline the issue names ("today's code")."""
+Measured 2026-12-18 again, one OpenCV thread, the same seeds, two runs (their spread is the
+machine's noise), with the loop's own compute per frame (``own_ms_per_frame``: ``run_loop``'s
+CPU less the twin's rendering and robot physics inside it, over the frames the finder saw): per
+procedure thesis 1.61-1.65 s (ratio 3.2-3.3 to issue 19's 0.5 s), lab 2.69-3.43 s (5.4-6.9),
+harsh 2.11-3.19 s (4.2-6.4); the finder 10.2-10.3 / 10.1-12.0 / 7.7-8.9 ms a frame; **the loop's
+own compute 14.4-15.6 / 15.2-20.9 / 12.9-20.0 ms a frame against issue 19's 10 ms including the
+lesion (ratio 1.3-2.1): not met**. The ``iteration_ms`` below (4.5-7.9 ms) times the first
+segmenter (``segment_needle``) on one frame, not the finder, the lesion search and the
+decisions the evaluated loop runs; it is kept as the baseline the issue names ("today's
+code")."""
 
 from __future__ import annotations
 

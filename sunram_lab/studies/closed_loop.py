@@ -438,7 +438,17 @@ def calibrate_finder(finder: NeedleFinder, prep: dict):
     with the true tip: the finder then undoes this needle's offset. A frame it cannot read is
     left out; with none read the finder stays uncalibrated (the row's ``artefact_calibrated``
     says so). Returns the ``ArtefactCalibration`` or None; the frames come from their own
-    stream of the seed (every other draw of the procedure is unchanged)."""
+    stream of the seed (every other draw of the procedure is unchanged).
+
+    A session refuses to go on when no frame can be read (``session.Session``: a
+    ``SessionError``, nothing moved); a study runs the loop uncalibrated instead, so that its
+    row says what that loop does. Measured 2026-12-18: the calibration read none of its frames
+    in 9 of 40 ``harsh`` tuning seeds (4000-4039) and in every ``needle unseen`` procedure
+    (``across_worlds.unseen_needle_world``), where the uncalibrated finder took a dark lesion at
+    the hinted tip for the bloom in one slice in 3 of 100 tuning seeds (1000-1099; e.g. 1003,
+    "found in the cross slice only", truly 14.9 mm off) and 2 of the 200 reported ones: never
+    verified (both slices are needed); one more (1034) re-inserted once before it held "not
+    found", and the 200 reported procedures re-inserted 0.03 times each on average."""
     settings, drawn, p = prep["settings"], prep["drawn"], prep["p"]
     tip, d = calibration_pose(p.entry_rbf_mm, p.target_rbf_mm)
     acquisition = needle_in_phantom(
