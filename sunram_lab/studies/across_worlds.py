@@ -154,10 +154,21 @@ def _distinct_lesions(t: pd.DataFrame) -> int:
     return len(keys)
 
 
+def _uncalibrated_share(segmentation: pd.Series) -> float:
+    """The share of procedures whose needle calibration read none of its frames (the rows'
+    ``segmentation["artefact_calibrated"]`` False); NaN where no row says (the open loop, a
+    segmenter with no calibration)."""
+    said = [d["artefact_calibrated"] for d in segmentation if isinstance(d, dict) and d]
+    return float(np.mean([not ok for ok in said])) if said else float("nan")
+
+
 def world_table(table: pd.DataFrame) -> pd.DataFrame:
     """Per world and loop: procedures, distinct lesions, median / p95 / largest true tip error,
     verified share, success share (verified and under 1.5 mm), false verifications, re-insertions
-    per procedure; the lesion's movement (mean, mm) where the world moves it."""
+    per procedure; the lesion's movement (mean, mm) where the world moves it; and the share of
+    procedures whose needle calibration read none of its frames (``needle_uncalibrated_share``:
+    a session refuses to go on then, before the needle moves; the study runs the loop
+    uncalibrated, ``closed_loop.calibrate_finder``)."""
     rows = []
     for (world, loop), t in table.groupby(["world", "loop"], sort=False):
         s = summary(t)
@@ -176,6 +187,8 @@ def world_table(table: pd.DataFrame) -> pd.DataFrame:
         }
         if "lesion_moved_mm" in t:
             row["lesion_moved_mm"] = float(np.nanmean(t["lesion_moved_mm"].to_numpy(float)))
+        if "segmentation" in t:
+            row["needle_uncalibrated_share"] = _uncalibrated_share(t["segmentation"])
         rows.append(row)
     return pd.DataFrame(rows).set_index(["world", "loop"])
 

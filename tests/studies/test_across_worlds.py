@@ -285,3 +285,16 @@ def test_in_the_unseen_needle_world_any_verification_misses_its_target():
         c.reason for c in world_comparisons(world_table(one)) if c.quantity.endswith("verified")
     ]
     assert reason == "issue 19's target: ≤ 0 %"
+
+
+def test_the_share_of_needle_calibrations_that_read_nothing_is_reported_per_world():
+    closed = rows("harsh", "closed", [8.0, 9.0, 10.0, 11.0], [False] * 4)
+    closed["segmentation"] = [
+        {"found": 3, "artefact_calibrated": ok} for ok in (True, False, True, True)
+    ]
+    opened = rows("harsh", "open", [12.0, 13.0], [False] * 2)
+    opened["segmentation"] = [{}, {}]
+    w = world_table(pd.concat([closed, opened]))
+    assert w.loc[("harsh", "closed"), "needle_uncalibrated_share"] == pytest.approx(0.25)
+    assert np.isnan(w.loc[("harsh", "open"), "needle_uncalibrated_share"])
+    assert "needle_uncalibrated_share" not in world_table(rows("thesis", "closed", [0.3], [True]))
