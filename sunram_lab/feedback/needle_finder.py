@@ -137,6 +137,16 @@ class FinderSettings:
         4000-4019 the closed loop's median 5.3 -> 3.0 mm, on 4040-4079 6.8 -> 4.9 mm (p95 25 ->
         12 mm), thesis seeds 4000-4015 16 of 16 verified as before (a mean over 3 or 10 mm did
         worse; the mean also joined a row of bubbles into a line, the median does not).
+    max_artefact_offset_mm : ``calibrate_artefact`` refuses a frame whose found tip is farther
+        than this from where the needle is held: not this needle's artefact but something else
+        dark near it (the modelled bloom offsets reach 1.2 mm in the lab, 2.5 mm in ``harsh``;
+        measured 2026-12-18 on tuning seeds, the calibrations' offsets reach 0.18 mm in the
+        thesis world and 2.67 mm in the lab, while a needle no frame shows, ``needle_contrast
+        0``, was "calibrated" at 6-17 mm, from noise, in 4 of seeds 1060-1199, and ``harsh``
+        seeds 4000-4039 at 16.8, 6.1 and 5.1 mm among 31 others of 0.1-4.7 mm). With it, thesis
+        seeds 1000-1199 are unchanged value for value; lab seeds 4000-4099 change in 6 rows
+        (a single frame's finding beyond 5 mm left out of the median: 3 better, 3 worse), median
+        5.32 -> 5.04 mm, 6 verified as before), mm.
     """
 
     segmenter: SegmenterSettings = SegmenterSettings()
@@ -169,6 +179,7 @@ class FinderSettings:
     min_new_mm: float = 2.0
     history_planes: int = 8
     line_window_mm: float | None = 5.0
+    max_artefact_offset_mm: float = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -934,7 +945,8 @@ def calibrate_artefact(
     Raises
     ------
     FeedbackError
-        when the needle is not found (or ambiguous) in the calibration frame.
+        when the needle is not found (or ambiguous) in the calibration frame, or found farther
+        than ``max_artefact_offset_mm`` from the true tip.
     """
     img, sp = check_frame(pixels, spacing_mm)
     true_tip = np.asarray(true_tip_px, dtype=float).reshape(2)
@@ -952,6 +964,13 @@ def calibrate_artefact(
     best = next(cd for cd in cands if cd.get("chosen"))
     d = best["tip_mm"] - true_tip * sp
     d_end = best["tip_end_mm"] - true_tip * sp
+    off = float(np.linalg.norm(d))
+    if off > settings.max_artefact_offset_mm:
+        raise FeedbackError(
+            f"calibration frame: the tip found is {off:.1f} mm from where the needle is held "
+            f"(more than max_artefact_offset_mm = {settings.max_artefact_offset_mm:g} mm): not "
+            "this needle's artefact; image the needle in air-free tissue, in the slice"
+        )
     return ArtefactCalibration(
         along_mm=float(d @ best["u"]),
         across_mm=float(d @ best["v"]),

@@ -344,3 +344,14 @@ def test_the_running_median_is_scipys_median_filter_exactly():
         v = rng.random((3, 4, 40)).astype(np.float32)
         want = ndimage.median_filter(v, size=(1, 1, w), mode="constant")
         assert np.array_equal(_running_median(v, w), want), w
+
+
+def test_a_calibration_that_finds_a_tip_far_from_the_held_needle_is_refused():
+    f = F.make_frame(
+        np.random.default_rng(99), bloom_radius_mm=3.0, bubbles=0, tracks=0, snr=14.0,
+        depth_mm=30.0, **NEEDLE,
+    )  # fmt: skip
+    assert calibrate_artefact(f.pixels, f.spacing_mm, f.tip_px, f.hint).along_mm < 2.0
+    away = f.tip_px + np.array([6.0, 0.0]) / f.spacing_mm  # "held" 6 mm from the needle's tip
+    with pytest.raises(FeedbackError, match="max_artefact_offset_mm"):
+        calibrate_artefact(f.pixels, f.spacing_mm, away, f.hint)
