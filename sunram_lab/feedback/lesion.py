@@ -744,6 +744,16 @@ class LesionTracker:
         """Sightings the filter used (accepted or reacquired)."""
         return sum(1 for u in self.updates if u.used)
 
+    @property
+    def evidence_P(self) -> np.ndarray:
+        """(3, 3) the covariance the last used sighting left (that update's posterior), mm²:
+        what the sightings established, before the predictions since grew it (no sighting:
+        the prior's covariance)."""
+        for u in reversed(self.updates):
+            if u.used:
+                return u.P.copy()
+        return self.prior_covariance.copy()
+
     def variance_along(self, direction_rbf) -> float:
         """The estimate's variance along a direction (normalised here), mm²."""
         d = np.asarray(direction_rbf, dtype=float)
@@ -859,28 +869,51 @@ class LesionSpec:
     tracker : the ``LesionTracker``'s settings.
     max_shift_mm : the aim moves at most this far from the planned target (``aim_target``).
     significance : the aim moves only once the measured displacement is significant: its
-        squared Mahalanobis distance from zero under the tracker's P above the chi-square
-        quantile of this probability (3 degrees of freedom); until then the plan's target
-        (a still lesion's sightings scatter by a few tenths of a millimetre, and a target that
-        follows the scatter only widens the bound). None: follow every sighting.
+        squared Mahalanobis distance from zero under the covariance the last used sighting left
+        (``LesionTracker.evidence_P``) above the chi-square quantile of this probability (3
+        degrees of freedom); until then the plan's target (a still lesion's sightings scatter
+        by a few tenths of a millimetre, and a target that follows the scatter only widens the
+        bound). None: follow every sighting.
 
-        A known defect of this gate (measured 2026-12-18, tuning seeds; the test
-        ``test_a_lesion_pushed_where_the_needle_hides_it_is_not_verified_as_reached`` holds it
-        as a strict xfail): while the displacement is not significant the aim is the plan
-        *with a zero covariance*, so the bound leaves the lesion out. A lesion pushed in the
-        last stage is then reached only on paper: at the target the needle's void and bloom
-        cover its disc in both slices (``search_lesion``: "no disc of the lesion's contrast
-        above the noise" in every still frame), the last sighting is a stage (~10 mm of
-        advance) before it, and the tracker's P (SD ~1 mm in plane, ~4 mm across the needle's
-        slice, which no slice at the target measures) makes the displacement seen so far
-        insignificant. The thesis world with the lab's lesion push (``world_without("thesis",
-        FIELD_GROUPS["lesion pushed"], "lab")``, seeds 1000-1039): median 0.82 mm, p95 3.93,
-        15 of 40 verified, one falsely (seed 1002: verified 0.3 mm from the plan, the lesion
-        pushed 2.2 mm, 2.1 mm truly). With ``None`` (the estimate and its P always): 0.45 / 2.55
-        mm, 14 of 40, none falsely, but the thesis world (seeds 1000-1199) fell from 190 to 76
-        of 200 verified: the across-slice part of P widens every bound. Not kept; the way out
-        is to measure the lesion at the target (slices beside the needle, through the lesion's
-        disc but clear of the artefact) rather than to bend the gate.
+        **Why the sightings' covariance, not the prediction's.** At the target the needle's void
+        and bloom cover the lesion's disc in both slices for most lesions (radius 3.5-6 mm, a
+        3 mm bloom), so the last sighting is a stage before it, and the tracker's P grows with
+        every millimetre the needle advances unseen (``advance_variance_mm2_per_mm``). Tested
+        under that grown P, a move the sightings did show became "insignificant" as the needle
+        advanced, and the aim fell back to the plan *with a zero covariance*: a lesion pushed
+        in the last stage was reached only on paper. Growth of uncertainty is not evidence of
+        stillness. **Why 0.95, not 0.99:** the two errors are not alike. A still lesion taken
+        for moved costs a verification (the aim takes the tracker's P, and the tip is then
+        rarely verified); a moved lesion taken for still can cost a false one.
+
+        Measured 2026-12-18 on tuning seeds 1000-1199; "push": the thesis world with the lab's
+        lesion push (``world_without("thesis", FIELD_GROUPS["lesion pushed"], "lab")``), the
+        lesion pushed 2.0 mm (median); "lab": the lab world, seeds 4000-4099:
+
+        =========================================  =======  =================  ===============
+        gate (and ``LoopPolicy.final_look_mm``)    thesis   push: verified,    lab: median,
+                                                   verified >1.5 mm, >2 mm   verified, false
+        =========================================  =======  =================  ===============
+        0.99 under the grown P (before; no look)   190      90, 12, 4          5.04 mm, 6, 0
+        0.99 under the sightings' P                186      81, 8, 2
+        **0.95 under the sightings' P (kept)**     183      77, 6, 1           4.50 mm, 8, 0
+        0.95, the last look 5 mm before the target 186      81, 5, 0           6.56 mm, 3, 0
+        =========================================  =======  =================  ===============
+
+        The look (not kept: it costs the lab) shows the push the last stage hides: with it no
+        pushed lesion is falsely verified. The one false verification left (push, tuning seed
+        1115: verified, truly 2.15 mm off) is held as a strict xfail by
+        ``test_a_lesion_pushed_in_the_last_stage_is_not_falsely_verified``.
+        The first row's 190 leaned on that dilution. Tried as well: ``find_lesion``'s
+        covariance scaled by ``(8 / cnr)²`` below a CNR of 8 (the sightings' z² against the
+        twin's truth, 786 sightings of thesis seeds 1000-1039, averages 3.8 at CNR 5-6 and 1.4
+        above 10, where χ²₂ averages 2; scaled, 1.9-2.1 in every band): thesis 188, push 88
+        verified with 3 false. Not kept: an honester R makes the push's moves insignificant
+        again. With ``None`` (the estimate and its P always): push 14 of 40 (seeds 1000-1039)
+        verified, none falsely, but the thesis world fell to 76 of 200: the across-slice part
+        of P widens every bound. What remains: the push in the last stage is unseen; the way
+        out is to measure the lesion at the target, which the bloom prevents for lesions under
+        ~5 mm radius.
     """
 
     radius_mm: float
@@ -888,7 +921,7 @@ class LesionSpec:
     settings: LesionSettings = LesionSettings()
     tracker: LesionTrackerSettings = LesionTrackerSettings()
     max_shift_mm: float = 10.0
-    significance: float | None = 0.99
+    significance: float | None = 0.95
 
 
 class LesionWatch:
@@ -943,8 +976,8 @@ class LesionWatch:
             setup.target_tip, self.tracker, max_shift_mm=self.spec.max_shift_mm
         )
         if self.spec.significance is not None and self.tracker.sightings:
-            shift = self.tracker.displacement_rbf_mm
-            m2 = float(shift @ np.linalg.solve(self.tracker.P, shift))
+            shift = self.tracker.displacement_rbf_mm  # under what the sightings established
+            m2 = float(shift @ np.linalg.solve(self.tracker.evidence_P, shift))
             if m2 <= chi2.ppf(self.spec.significance, 3):  # not (yet) a move: the plan
                 return setup, np.zeros((3, 3))
         return dataclasses.replace(setup, target_tip=aim), cov

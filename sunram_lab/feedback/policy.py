@@ -226,6 +226,15 @@ class LoopPolicy:
         than this from the one asked for, or whose axes (read, phase, normal) turn by more, is a
         plane mismatch (not used); within them it is used as reported, mm and deg (a scanner
         that reports its position rounded to 0.01 mm is within them).
+    final_look_mm : the stage that would reach the target depth stops this far before it
+        first (when the stage is more than 1 mm longer than that), mm; 0: no such stage. Its
+        frames see the lesion a few millimetres ahead of the tip, where the bloom does not yet
+        cover it (at the target it does, for most lesions), so less of a push goes unseen.
+        Measured with 5 mm (tuning seeds; ``feedback.lesion.LesionSpec``'s ``significance``
+        has the table): thesis 183 -> 186 of 200 verified, the pushed lesions' false
+        verifications 1 -> 0 of 200, but the lab world's median 4.50 -> 6.56 mm and 8 -> 3 of
+        100 verified (the extra stage's frames, under the lab's artefact, move the needle
+        estimate). Not kept: 0.
     """
 
     stage_mm: float = 10.0
@@ -262,6 +271,7 @@ class LoopPolicy:
     widen_offsets_mm: tuple = (-5.0, 5.0, -10.0, 10.0)
     plane_tolerance_mm: float = 0.5
     plane_tolerance_deg: float = 0.5
+    final_look_mm: float = 0.0
 
     def __post_init__(self):
         positive = (
@@ -294,6 +304,11 @@ class LoopPolicy:
         if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
             raise FeedbackError(
                 f"LoopPolicy.max_correction_deg_at_entry: expected a finite angle >= 0, got {v!r}"
+            )
+        v = self.final_look_mm
+        if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise FeedbackError(
+                f"LoopPolicy.final_look_mm: expected a finite length >= 0, got {v!r}"
             )
         v = self.aim_j5_reserve_mm
         if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
@@ -690,6 +705,9 @@ def stage_setpoint(current, goal, entry_steps, depth_mm: float, stage: int, poli
     step_mm = policy.first_feedback_depth_mm if stage == 0 else policy.stage_mm
     pass_depth = float((goal[4] - entry_steps[4]) * j5_step)
     new_depth = min(depth_mm + step_mm, pass_depth)
+    look = policy.final_look_mm  # a last look this far before the goal
+    if look and new_depth >= pass_depth - 0.5 * j5_step and pass_depth - depth_mm > look + 1.0:
+        new_depth = pass_depth - look
     nxt = np.array(current, dtype=np.int64)
     nxt[4] = entry_steps[4] + int(round(new_depth / j5_step))
     if new_depth >= pass_depth - 0.5 * j5_step:

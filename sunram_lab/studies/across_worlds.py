@@ -33,6 +33,7 @@ __all__ = [
     "TARGETS",
     "AT_MOST",
     "AT_MOST_IN",
+    "is_upper_bound",
     "unseen_needle_world",
     "ABLATIONS",
     "AcrossWorldsSettings",
@@ -71,6 +72,12 @@ TARGETS = {
 #: verified shares are lower bounds
 AT_MOST = ("median_mm", "p95_mm", "false_verified")
 AT_MOST_IN = {"needle unseen": ("verified_share",)}
+
+
+def is_upper_bound(world: str, key: str) -> bool:
+    """Whether ``TARGETS[world][key]`` bounds the measured value from above (``AT_MOST``, and
+    ``AT_MOST_IN`` for that world); else from below."""
+    return key in AT_MOST or key in AT_MOST_IN.get(world, ())
 
 
 def unseen_needle_world() -> World:
@@ -201,13 +208,12 @@ def against_targets(worlds: pd.DataFrame) -> pd.DataFrame:
         if (world, "closed") not in worlds.index:
             continue
         got = worlds.loc[(world, "closed")]
-        upper = AT_MOST + AT_MOST_IN.get(world, ())
         for key, target in targets.items():
             measured = float(got[key])
             if target is None:
                 met = None
             else:
-                met = bool(measured <= target if key in upper else measured >= target)
+                met = bool(measured <= target if is_upper_bound(world, key) else measured >= target)
             rows.append(
                 {
                     "world": world,
@@ -427,7 +433,7 @@ def world_comparisons(worlds: pd.DataFrame) -> list:
             t = _t.get(key)
             if t is None:
                 return ""
-            sign = "≤" if key in AT_MOST + AT_MOST_IN.get(_w, ()) else "≥"
+            sign = "≤" if is_upper_bound(_w, key) else "≥"
             return f"issue 19's target: {sign} {scale * t:g}{unit}"
 
         out += [

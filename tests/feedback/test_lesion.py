@@ -43,8 +43,10 @@ from sunram_lab.feedback.lesion import (
     REASONS,
     LesionSettings,
     LesionSighting,
+    LesionSpec,
     LesionTracker,
     LesionTrackerSettings,
+    LesionWatch,
     aim_target,
     find_lesion,
     search_lesion,
@@ -403,6 +405,44 @@ def test_the_advance_grows_the_variance():
     t.predict(advance_mm=10.0)
     assert t.P[0, 0] == pytest.approx(1.0 + 0.01 + 1.0)
     assert t.track(None, RBF_FROM_PCS)[2] == "no sighting"
+
+
+def test_the_evidence_is_what_the_sightings_left_not_the_prediction_since():
+    plan = SCENE.lesions.centres_rbf_mm[TARGET]
+    tracker = LesionTracker(plan)
+    np.testing.assert_allclose(tracker.evidence_P, tracker.prior_covariance)  # none yet
+    rng = np.random.default_rng(15)
+    for p in ("sagittal", "axial"):
+        for s in _sightings(_moved_scene(SHIFT_RBF), plan, rng, 2, p):
+            tracker.track(s, RBF_FROM_PCS)
+    seen = tracker.P.copy()
+    tracker.predict(advance_mm=30.0)  # the needle advances, the lesion unseen
+    assert np.all(np.diag(tracker.P) > np.diag(seen) + 2.9)
+    np.testing.assert_allclose(tracker.evidence_P, seen)  # what the sightings established
+
+
+@dataclasses.dataclass(frozen=True)
+class _Setup:
+    target_tip: np.ndarray
+
+
+def test_a_move_seen_stays_a_move_while_the_needle_advances_unseen():
+    plan = SCENE.lesions.centres_rbf_mm[TARGET]
+    watch = LesionWatch(LesionSpec(float(SCENE.lesions.radii_mm[TARGET])), plan, RBF_FROM_PCS)
+    setup = _Setup(plan.copy())
+    rng = np.random.default_rng(16)
+    for p in ("sagittal", "axial"):
+        for s in _sightings(_moved_scene(SHIFT_RBF), plan, rng, 2, p):
+            watch.tracker.track(s, RBF_FROM_PCS)
+    moved, _ = watch.aimed(setup)
+    assert np.linalg.norm(moved.target_tip - (plan + SHIFT_RBF)) < 0.5  # the 2.15 mm seen
+    for _ in range(3):  # 30 mm more of advance with the lesion hidden (the needle's artefact)
+        watch.tracker.predict(advance_mm=10.0)
+    shift = watch.tracker.displacement_rbf_mm
+    assert shift @ np.linalg.solve(watch.tracker.P, shift) < 11.34  # no longer "significant"
+    still_moved, cov = watch.aimed(setup)  # ... under the grown P; the aim stays at the lesion
+    np.testing.assert_allclose(still_moved.target_tip, moved.target_tip)
+    np.testing.assert_allclose(cov, watch.tracker.P)
 
 
 def test_aim_target():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -176,17 +177,38 @@ def test_clip_setpoint_keeps_the_limits_and_the_in_tissue_bound():
 # -- set-points ---------------------------------------------------------------------------------
 
 
-def test_stage_setpoints_go_first_feedback_depth_then_stages_to_the_goal_exactly():
+def _stage_depths(policy):
     entry = np.r_[GOAL[:4], SETUP.steps[PATH.entry_pose][4]]
     current, depth, stage, depths = entry.copy(), 0.0, 0, []
-    while (nxt := rules.stage_setpoint(current, GOAL, entry, depth, stage, POLICY, SUNRAM7)):
+    while (nxt := rules.stage_setpoint(current, GOAL, entry, depth, stage, policy, SUNRAM7)):
         current, depth, stage = nxt[0], nxt[1], stage + 1
         depths.append(depth)
         np.testing.assert_array_equal(current[:4], GOAL[:4])
     assert current[4] == GOAL[4]
+    return np.array(depths)
+
+
+def test_stage_setpoints_go_first_feedback_depth_then_stages_to_the_goal_exactly():
+    depths = _stage_depths(POLICY)
+    assert POLICY.final_look_mm == 0.0  # measured, not kept (LoopPolicy's docstring)
     assert depths[0] == POLICY.first_feedback_depth_mm
     assert np.all(np.diff(depths[:-1]) == POLICY.stage_mm)
     assert np.diff(depths)[-1] <= POLICY.stage_mm
+
+
+def test_the_last_stage_looks_final_look_mm_before_the_goal():
+    look = dataclasses.replace(POLICY, final_look_mm=5.0)
+    policy = dataclasses.replace(look, stage_mm=15.0)  # a last stage of 7 mm on this path
+    plain = _stage_depths(dataclasses.replace(policy, final_look_mm=0.0))
+    depths = _stage_depths(policy)
+    assert plain[-1] - plain[-2] > look.final_look_mm + 1.0  # so this path gets a look
+    np.testing.assert_array_equal(depths[:-2], plain[:-1])  # the stages before are the same
+    assert depths[-1] == plain[-1]
+    assert depths[-1] - depths[-2] == pytest.approx(look.final_look_mm, abs=0.5 * 0.604)
+    # a last stage no more than 1 mm longer than the look is not split
+    np.testing.assert_array_equal(_stage_depths(look), _stage_depths(POLICY))
+    with pytest.raises(FeedbackError, match="final_look_mm"):
+        dataclasses.replace(POLICY, final_look_mm=-1.0)
 
 
 def test_reorientation_ends_every_joint_from_the_side_the_plan_approached():

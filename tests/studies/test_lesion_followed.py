@@ -37,14 +37,7 @@ def test_following_the_lesion_ends_at_where_it_is_now(runs):
     assert seen["final_tip_error_mm"] < runs[False]["final_tip_error_mm"] - 1.5
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="known defect, measured 2026-12-18 (see LesionSpec.significance): the lesion pushed "
-    "in the last stage, hidden by the needle's artefact at the target, is not followed there, "
-    "and an insignificant displacement drops the lesion's covariance from the bound",
-)
-def test_a_lesion_pushed_where_the_needle_hides_it_is_not_verified_as_reached():
+def _pushed(seed):
     import dataclasses
 
     from sunram_lab.studies.across_worlds import (
@@ -56,10 +49,28 @@ def test_a_lesion_pushed_where_the_needle_hides_it_is_not_verified_as_reached():
     # the thesis world with the lab's lesion push (drawn per seed in the lab's ranges)
     world = world_without("thesis", FIELD_GROUPS["lesion pushed"], "lab")
     settings = dataclasses.replace(AcrossWorldsSettings().procedure, world=world)
-    row = run_procedure(1002, "closed", settings)  # a tuning seed
+    row = run_procedure(seed, "closed", settings)  # a tuning seed
     if not row["lesion_moved_mm"] > 2.0:  # pushed, most of it in the last 10 mm of advance
         pytest.fail(f"the premise changed: the lesion moved {row['lesion_moved_mm']:.2f} mm")
-    # a verified tip is within the 1.5 mm tolerance of where the lesion is (today: verified,
-    # truly 2.1 mm off)
-    tolerance = settings.policy.verify_tolerance_mm
+    return row, settings.policy.verify_tolerance_mm
+
+
+def test_a_lesion_pushed_where_the_needle_hides_it_is_not_verified_as_reached():
+    # seed 1002: the last sighting a stage before the target, the move it showed diluted by
+    # the unseen advance's variance; until 2026-12-18: verified, truly 2.1 mm off (see
+    # LesionSpec.significance). Now the move counts: the aim follows the lesion
+    row, tolerance = _pushed(1002)
+    assert row["lesion_sightings"] > 0
     assert not (row["verified"] and row["final_tip_error_mm"] > tolerance)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="known limit, measured 2026-12-18 (LesionSpec.significance): the push in the last "
+    "stage is unseen (the needle's bloom hides the lesion at the target); 1 of 200 pushed "
+    "lesions (tuning seeds) is falsely verified, this one: truly 2.15 mm off",
+)
+def test_a_lesion_pushed_in_the_last_stage_is_not_falsely_verified():
+    row, _ = _pushed(1115)
+    assert not (row["verified"] and row["final_tip_error_mm"] > 2.0)  # issue 19's "false"
