@@ -890,21 +890,22 @@ class LesionSpec:
         lesion push (``world_without("thesis", FIELD_GROUPS["lesion pushed"], "lab")``), the
         lesion pushed 2.0 mm (median); "lab": the lab world, seeds 4000-4099:
 
-        =========================================  =======  =================  ===============
-        gate (and ``LoopPolicy.final_look_mm``)    thesis   push: verified,    lab: median,
-                                                   verified >1.5 mm, >2 mm   verified, false
-        =========================================  =======  =================  ===============
-        0.99 under the grown P (before; no look)   190      90, 12, 4          5.04 mm, 6, 0
-        0.99 under the sightings' P                186      81, 8, 2
-        **0.95 under the sightings' P (kept)**     183      77, 6, 1           4.50 mm, 8, 0
-        0.95, the last look 5 mm before the target 186      81, 5, 0           6.56 mm, 3, 0
-        =========================================  =======  =================  ===============
+        ==========================================  ========  ===============  ===============
+        gate (and ``LoopPolicy.final_look_mm``)     thesis    push: verified,  lab: median,
+                                                    verified  >1.5 mm, >2 mm   verified, false
+        ==========================================  ========  ===============  ===============
+        0.99 under the grown P (before; no look)    190       90, 12, 4        5.04 mm, 6, 0
+        0.99 under the sightings' P                 186       81, 8, 2
+        **0.95 under the sightings' P (kept)**      183       77, 6, 1         4.50 mm, 8, 0
+        0.95, the last look 5 mm before the target  186       81, 5, 0         6.56 mm, 3, 0
+        ==========================================  ========  ===============  ===============
 
         The look (not kept: it costs the lab) shows the push the last stage hides: with it no
         pushed lesion is falsely verified. The one false verification left (push, tuning seed
         1115: verified, truly 2.15 mm off) is held as a strict xfail by
         ``test_a_lesion_pushed_in_the_last_stage_is_not_falsely_verified``.
-        The first row's 190 leaned on that dilution. Tried as well: ``find_lesion``'s
+
+        The first row's 190 leaned on the grown P's dilution. Tried as well: ``find_lesion``'s
         covariance scaled by ``(8 / cnr)²`` below a CNR of 8 (the sightings' z² against the
         twin's truth, 786 sightings of thesis seeds 1000-1039, averages 3.8 at CNR 5-6 and 1.4
         above 10, where χ²₂ averages 2; scaled, 1.9-2.1 in every band): thesis 188, push 88
