@@ -116,10 +116,10 @@ def evaluated_procedure_cpu(world: str, seeds=range(4000, 4003)) -> dict:
         return inner
 
     class Timed(needle_finder.NeedleFinder):
-        def find(self, frame, hint=None):
+        def find(self, frame, hint=None, dark_disc=None):
             frame.pixels  # rendered outside the finder's time  # noqa: B018
             c0 = time.process_time()
-            out = super().find(frame, hint)
+            out = super().find(frame, hint, dark_disc)
             spent.append(time.process_time() - c0)
             return out
 

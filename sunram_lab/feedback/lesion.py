@@ -949,6 +949,7 @@ class LesionWatch:
         self.pcs_from_rbf = frames.invert(self.rbf_from_pcs)
         self.tracker = LesionTracker(planned_rbf_mm, spec.tracker)
         self._j5_mm = None
+        self._contrasts: list[float] = []  # the sightings' (``dark_disc``)
 
     def see(self, frame, segment, hint, j5_mm: float):
         """Search one frame (``frame.pixels``, ``frame.plane`` as the scanner reported it);
@@ -968,7 +969,24 @@ class LesionWatch:
         advance = 0.0 if self._j5_mm is None else abs(float(j5_mm) - self._j5_mm)
         self._j5_mm = float(j5_mm)
         self.tracker.track(sighting, self.rbf_from_pcs, advance_mm=advance)
+        if sighting is not None:
+            self._contrasts.append(sighting.contrast)
         return sighting
+
+    def dark_disc(self, plane):
+        """``(centre_px (2,), radius_mm, signal)``: where a dark lesion (``spec.polarity ==
+        "dark"``) is expected to cut ``plane`` (its disc, from the tracker's estimate and the
+        spec's radius) and its signal relative to the tissue (1 + the median contrast of its
+        sightings so far, each with the needle's void masked), or None: a bright or
+        either-polarity lesion, no sighting yet, or a slice that misses it. The needle finder
+        takes a dark disc ahead of the shaft for its bloom otherwise
+        (``needle_finder.flatten_dark_disc``)."""
+        if self.spec.polarity != "dark" or not self._contrasts:
+            return None
+        rc, off = plane.pixel_from_pcs(frames.apply(self.pcs_from_rbf, self.tracker.estimate))
+        r2 = self.spec.radius_mm**2 - float(off) ** 2
+        signal = 1.0 + float(np.median(self._contrasts))
+        return None if r2 <= 0 else (np.asarray(rc, float), math.sqrt(r2), signal)
 
     def aimed(self, setup):
         """``(setup with target_tip at the lesion now, its covariance (3, 3) mm²)``

@@ -56,6 +56,13 @@ made of it:
    **ambiguous** and no needle is reported. A frame with no candidate left gives none, with
    the reason.
 
+5. **A dark lesion.** A hypo-intense lesion (the phantom's 0.7 one) cut by the slice is a dark
+   disc of a bloom's size: ahead of the shaft it is the bloom at the void's end, and where the
+   needle's own bloom is small (a needle nearer B0's direction) the tip is found at the
+   lesion's far side. Given the lesion's disc and signal (``dark_disc``, from the loop's
+   ``LesionWatch``), the finder first brings the disc to the tissue's level
+   (``flatten_dark_disc``); the needle's void inside it stays as dark as elsewhere.
+
 ``find_needle`` works on one frame; ``NeedleFinder`` is the loop's segmenter (``finder(frame,
 hint=...)`` like ``classical_segmenter``), with the per-plane history of (e) and the counts of
 found / none / ambiguous frames; ``finder.last`` is the last ``NeedleFinding`` with its reason.
@@ -89,6 +96,7 @@ __all__ = [
     "calibrate_artefact",
     "combine_calibrations",
     "NeedleFinder",
+    "flatten_dark_disc",
 ]
 
 _ = segment_needle  # the method this one builds on (module docstring)
@@ -137,6 +145,18 @@ class FinderSettings:
         4000-4019 the closed loop's median 5.3 -> 3.0 mm, on 4040-4079 6.8 -> 4.9 mm (p95 25 ->
         12 mm), thesis seeds 4000-4015 16 of 16 verified as before (a mean over 3 or 10 mm did
         worse; the mean also joined a row of bubbles into a line, the median does not).
+    flatten_dark_disc : a ``dark_disc`` given with a frame is brought to the tissue's level
+        before the search (module docstring, 5). Measured 2026-12-18 on tuning seeds (closed
+        loop, verified of all; p95 of the true tip error), before -> after. The thesis world
+        with one of the lab's needle-artefact fields, seeds 1000-1029: the B0-scaled width
+        (``imaging.artefact_width_b0_dependent``) 19 -> 21 of 30 (p95 9.9 -> 6.2 mm), the
+        bloom's radius 24 -> 28 (4.1 -> 1.3 mm), the needle's contrast 26 -> 28 (1.3 -> 0.6
+        mm), the bloom across 26 -> 27. The thesis world, seeds 1000-1199: 183 -> 184 of 200,
+        median 0.364 -> 0.315 mm, p95 1.32 -> 1.22 mm (the 60 procedures aimed at the dark
+        lesion: median 0.50 -> 0.33 mm, 59 -> 60 verified). The lab world, seeds 4000-4099:
+        median 4.50 -> 3.70 mm, p95 18.7 -> 13.4 mm, 8 -> 10 of 100 verified, none
+        falsely. Only procedures aimed at the dark lesion change (a bright lesion gives no
+        disc): in the thesis world the other 140 are unchanged.
     max_artefact_offset_mm : ``calibrate_artefact`` refuses a frame whose found tip is farther
         than this from where the needle is held: not this needle's artefact but something else
         dark near it (the modelled bloom offsets reach 1.2 mm in the lab, 2.5 mm in ``harsh``;
@@ -180,6 +200,7 @@ class FinderSettings:
     history_planes: int = 8
     line_window_mm: float | None = 5.0
     max_artefact_offset_mm: float = 5.0
+    flatten_dark_disc: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -896,6 +917,7 @@ def find_needle(
     *,
     artefact: ArtefactCalibration | None = None,
     settings: FinderSettings = FinderSettings(),
+    dark_disc=None,
 ) -> NeedleFinding:
     """The needle in one real-time slice (module docstring), without history.
 
@@ -906,6 +928,8 @@ def find_needle(
     hint : optional ``(tip_px, base_px)`` (row, col): the expected needle.
     artefact : this needle's ``ArtefactCalibration`` (None: not calibrated).
     settings : ``FinderSettings``.
+    dark_disc : a known dark structure's ``(centre_px, radius_mm, signal)`` in the slice (a
+        dark lesion), brought to the tissue's level first (``flatten_dark_disc``); None: none.
 
     Returns
     -------
@@ -913,7 +937,44 @@ def find_needle(
     """
     img, sp = check_frame(pixels, spacing_mm)
     h = check_hint(hint)
+    if dark_disc is not None and settings.flatten_dark_disc:
+        img = flatten_dark_disc(img, sp, dark_disc)
     return _find(_prepare(img, sp, settings.segmenter), sp, h, artefact, settings, None)
+
+
+def flatten_dark_disc(img, sp, disc):
+    """``img`` with a known dark disc brought to the tissue's level: ``disc`` = ``(centre_px,
+    radius_mm, signal)``, a hypo-intense lesion cut by the slice and its signal relative to the
+    tissue (``LesionWatch.dark_disc``: from the lesion's own sightings, with the needle's void
+    masked), the disc divided by ``signal`` with an edge a pixel soft. A dark lesion as large
+    as a bloom, ahead of the shaft, is otherwise the bloom at the void's end, and the tip is
+    found at the lesion's far side (the thesis world with the lab's B0-scaled artefact, tuning
+    seeds 1000-1029: all 7 procedures aimed at the phantom's dark lesion unverified, tips
+    found 2-9 mm ahead of the needle). Inside the lesion the needle's void stays as dark
+    against it as against the tissue. ``img`` itself for a ``signal`` of 0.9 or more."""
+    try:
+        (r0, c0), rad, signal = np.asarray(disc[0], float).reshape(2), float(disc[1]), float(
+            disc[2])
+    except (TypeError, ValueError, IndexError) as e:
+        raise FeedbackError(
+            f"dark_disc: expected (centre_px (2,), radius_mm, signal), got {disc!r}"
+        ) from e
+    if not np.all(np.isfinite([r0, c0, rad, signal])) or rad < 0 or signal <= 0:
+        raise FeedbackError(f"dark_disc: a finite centre, radius >= 0, signal > 0; got {disc!r}")
+    if signal >= 0.9 or rad == 0:
+        return img
+    reach = rad + 2.0 * float(np.max(sp))
+    lo = np.maximum(np.floor([r0 - reach / sp[0], c0 - reach / sp[1]]).astype(int), 0)
+    hi = np.minimum(np.ceil([r0 + reach / sp[0], c0 + reach / sp[1]]).astype(int) + 1,
+                    img.shape)  # fmt: skip
+    if np.any(hi <= lo):
+        return img
+    rr = (np.arange(lo[0], hi[0], dtype=float)[:, None] - r0) * sp[0]
+    cc = (np.arange(lo[1], hi[1], dtype=float)[None, :] - c0) * sp[1]
+    mask = np.clip((rad - np.hypot(rr, cc)) / float(np.max(sp)) + 0.5, 0.0, 1.0)
+    out = img.copy()
+    out[lo[0] : hi[0], lo[1] : hi[1]] *= (1.0 + (1.0 / signal - 1.0) * mask).astype(img.dtype)
+    return out
 
 
 # --------------------------------------------------------------------------- calibration
@@ -1028,6 +1089,9 @@ class NeedleFinder:
     settings : ``FinderSettings``.
     """
 
+    #: the loop may pass ``dark_disc`` (``LesionWatch.dark_disc``) with each frame
+    takes_dark_disc = True
+
     #: what it answers depends on the frames it saw before (a resumed session shows it the
     #: replayed ones: ``session.devices.Replayer``)
     remembers_frames = True
@@ -1103,12 +1167,17 @@ class NeedleFinder:
             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
         )
 
-    def find(self, frame, hint=None) -> NeedleFinding:
-        """The full ``NeedleFinding`` of one frame (and it is remembered for the next)."""
+    def find(self, frame, hint=None, dark_disc=None) -> NeedleFinding:
+        """The full ``NeedleFinding`` of one frame (and it is remembered for the next);
+        ``dark_disc`` a known dark structure's ``(centre_px, radius_mm, signal)`` in it (a dark
+        lesion: ``LesionWatch.dark_disc``), brought to the tissue's level first
+        (``flatten_dark_disc``)."""
         plane: ScanPlane = frame.plane
         img, sp = check_frame(frame.pixels, plane.pixel_spacing_mm)
         h = check_hint(hint)
         st = self.settings
+        if dark_disc is not None and st.flatten_dark_disc:
+            img = flatten_dark_disc(img, sp, dark_disc)
         prep = _prepare(img, sp, st.segmenter)
         key, rec = self._same_plane(plane)
         previous = None
@@ -1144,6 +1213,6 @@ class NeedleFinder:
         self.last = finding
         return finding
 
-    def __call__(self, frame, hint=None) -> NeedleSegment | None:
+    def __call__(self, frame, hint=None, dark_disc=None) -> NeedleSegment | None:
         """The loop's segmenter call: the needle, or None (no needle, or ambiguous: ``last``)."""
-        return self.find(frame, hint).segment
+        return self.find(frame, hint, dark_disc).segment

@@ -135,7 +135,9 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
         ``fov_mm``, ``matrix``, ``thickness_mm``, ``centre_offset_mm``; ``prefer`` counts with
         ``plane_orientation="scanner"``); any other key is refused.
     lesion : ``feedback.lesion.LesionSpec``: follow the lesion in every frame and aim (and
-        verify) at where it is now (issue 19.3); None: the planned target throughout.
+        verify) at where it is now (issue 19.3); None: the planned target throughout. A dark
+        lesion's disc goes with each frame to a segmenter that ``takes_dark_disc`` (the
+        ``NeedleFinder``: ``LesionWatch.dark_disc``), which must not take it for the bloom.
 
     Returns
     -------
@@ -165,7 +167,10 @@ def run_loop(robot, scanner, segmenter, path_steps, entry_pose: int, q_target, r
         for _ in range(policy.max_frame_attempts):
             frame = scanner.acquire(plane)
             if (why := rules.frame_check(frame, plane, cmd.settled_s, clock(), policy)) is None:
-                seg = segmenter(frame, hint=hint)  # through the plane as the scanner reports it
+                takes = watch is not None and getattr(segmenter, "takes_dark_disc", False)
+                disc = watch.dark_disc(frame.plane) if takes else None  # not the bloom
+                extra = {} if disc is None else {"dark_disc": disc}
+                seg = segmenter(frame, hint=hint, **extra)  # the plane as the scanner reports it
                 _ = watch and watch.see(frame, seg, hint, model.q_from_steps(cmd.current)[4])
                 return None if seg is None else seg.to_rbf(frame.plane, s.rbf_from_pcs), plane
             lost += rules.LOST_COUNTS[why]

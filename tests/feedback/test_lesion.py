@@ -512,3 +512,32 @@ def test_a_pushed_lesion_is_followed_through_an_insertion():
     assert tracker.sightings >= 6, [u.action for u in tracker.updates]
     assert errors[-1] < 0.7, errors  # where it is now, not where it was planned
     assert abs(tracker.displacement_mm - moved) < 0.7
+
+
+def test_the_watch_gives_the_finder_a_dark_lesions_disc_only():
+    """``LesionWatch.dark_disc``: the disc a dark lesion cuts in the slice, at the tracker's
+    estimate, with the chord's radius and the signal its sightings measured; none before a
+    sighting, for a bright lesion or for a slice that misses it."""
+    dark = 1  # the phantom's Ø8 mm lesion, 0.7 × the PVC
+    centre, r = SCENE.lesions.centres_rbf_mm[dark], float(SCENE.lesions.radii_mm[dark])
+    watch = LesionWatch(LesionSpec(r, polarity="dark"), centre, RBF_FROM_PCS)
+    plane = _plane(centre, [0.0, 1.0, 0.0])
+    assert watch.dark_disc(plane) is None  # nothing seen of it yet
+    rng = np.random.default_rng(5)
+    seen = [watch.see(_render(plane, rng, 20.0), None, None, 0.0) for _ in range(3)]
+    assert all(s is not None for s in seen)
+    for h in (0.0, 2.5):
+        moved = _plane(centre, [0.0, 1.0, 0.0], h)
+        rc, radius, signal = watch.dark_disc(moved)
+        expected, _ = moved.pixel_from_pcs(frames.apply(PCS_FROM_RBF, watch.tracker.estimate))
+        np.testing.assert_allclose(rc, expected, atol=1e-9)
+        _, off = moved.pixel_from_pcs(frames.apply(PCS_FROM_RBF, watch.tracker.estimate))
+        assert radius == pytest.approx(np.sqrt(r * r - float(off) ** 2))
+        assert signal == pytest.approx(1.0 + np.median([s.contrast for s in seen]))
+        assert signal == pytest.approx(0.7, abs=0.05)
+    assert watch.dark_disc(_plane(centre, [0.0, 1.0, 0.0], r + 1.5)) is None
+    c0, r0 = SCENE.lesions.centres_rbf_mm[TARGET], float(SCENE.lesions.radii_mm[TARGET])
+    bright = LesionWatch(LesionSpec(r0, polarity="bright"), c0, RBF_FROM_PCS)
+    p0 = _plane(c0, [0.0, 1.0, 0.0])
+    assert bright.see(_render(p0, rng, 20.0), None, None, 0.0) is not None
+    assert bright.dark_disc(p0) is None

@@ -16,10 +16,11 @@ from sunram_lab.feedback.needle_finder import (
     NeedleFinder,
     calibrate_artefact,
     find_needle,
+    flatten_dark_disc,
 )
 from sunram_lab.world.realtime import Needle, NeedleArtefact, RealtimeSettings, render_frame
 from sunram_lab.world.scans import nominal_pcs_from_rbf
-from sunram_lab.world.scene import default_scene
+from sunram_lab.world.scene import Lesions, default_scene
 
 PCS_FROM_RBF = nominal_pcs_from_rbf()
 RBF_FROM_PCS = frames.invert(PCS_FROM_RBF)
@@ -355,3 +356,89 @@ def test_a_calibration_that_finds_a_tip_far_from_the_held_needle_is_refused():
     away = f.tip_px + np.array([6.0, 0.0]) / f.spacing_mm  # "held" 6 mm from the needle's tip
     with pytest.raises(FeedbackError, match="max_artefact_offset_mm"):
         calibrate_artefact(f.pixels, f.spacing_mm, away, f.hint)
+
+
+# ------------------------------------------------------------------------ a dark lesion
+
+
+#: the lab's needle at sin θ ≈ 0.47 to B0 (``world.artefacts.b0_scaled``): the void at the
+#: needle's own Ø 2.1 mm, the bloom 1.4 mm, about as dark in a 1 mm pixel as a 0.7 lesion
+SMALL_BLOOM = NeedleArtefact(void_radius_mm=1.05, bloom_radius_mm=1.4)
+
+
+def _dark_lesion_errors(ahead_mm, seed=7, count=14):
+    """Tip errors (mm, PCS) of ``find_needle`` on twin frames of a small-bloom needle with a dark
+    lesion (0.7, radius 3.5-6 mm, its centre ~1 mm off the needle's line) whose surface is
+    ``ahead_mm`` beyond the tip (negative: the tip inside it): (without the lesion's disc, with
+    it, the same frame with no lesion at all)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    no_lesions = SCENE.replace(lesions=Lesions(np.zeros((0, 3)), [], []))
+    while len(out) < count:
+        tip = np.array([0.0, 105.0, 40.0]) + rng.uniform([-25, -20, -15], [25, 10, 15])
+        d = np.array([0.0, 1.0, 0.0]) + rng.normal(0, 0.25, 3)
+        d /= np.linalg.norm(d)
+        r = rng.uniform(3.5, 6.0)
+        c = tip + d * (r + ahead_mm) + rng.normal(0, 1.0, 3)
+        plane = plane_through_needle(frames.apply(PCS_FROM_RBF, tip),
+                                     frames.apply_direction(PCS_FROM_RBF, d))  # fmt: skip
+        settings = RealtimeSettings(snr=14.0, artefact=SMALL_BLOOM)
+        needle = Needle.straight(tip, d)
+        scene = SCENE.replace(lesions=Lesions(np.array([c]), [r], [0.7]))
+        f = render_frame(scene, plane, RBF_FROM_PCS, needle, rng, settings)
+        if not f.truth.needle_in_tissue or np.linalg.norm(tip - f.truth.entry_rbf_mm) < 10:
+            continue
+        bare = render_frame(no_lesions, plane, RBF_FROM_PCS, needle, rng, settings)
+        hint = (f.truth.tip_px + rng.normal(0, 2, 2), f.truth.entry_px + rng.normal(0, 2, 2))
+        rc, off = plane.pixel_from_pcs(frames.apply(PCS_FROM_RBF, c))
+        disc = (rc, float(np.sqrt(max(r * r - off * off, 0.01))), 0.7)
+        sp = plane.pixel_spacing_mm
+
+        def err(found, plane=plane, tip=tip):
+            if not found.found:
+                return np.inf
+            return float(np.linalg.norm(found.segment.to_pcs(plane)[0]
+                                        - frames.apply(PCS_FROM_RBF, tip)))  # fmt: skip
+
+        out.append((err(find_needle(f.pixels, sp, hint)),
+                    err(find_needle(f.pixels, sp, hint, dark_disc=disc)),
+                    err(find_needle(bare.pixels, sp, hint))))  # fmt: skip
+    return np.array(out).T
+
+
+def test_a_dark_lesion_ahead_of_a_small_bloom_is_not_taken_for_it():
+    """The lesion's disc, flattened, leaves the tip where it is without the lesion; without it
+    the lesion is the "bloom" and the tip lands at its far side (measured: medians 6.9 mm
+    without the disc, 1.6 mm with it, 1.55 mm with no lesion: the uncalibrated finder's own
+    offset for this artefact)."""
+    without, with_disc, bare = _dark_lesion_errors(ahead_mm=2.0)
+    assert np.median(without) > 4.0
+    assert np.median(with_disc) < np.median(bare) + 0.3
+    assert np.mean(with_disc < np.median(bare) + 1.0) >= 0.85
+
+
+def test_a_tip_inside_a_dark_lesion_is_found_as_without_it():
+    without, with_disc, bare = _dark_lesion_errors(ahead_mm=-4.0, seed=8)
+    assert np.median(with_disc) < np.median(bare) + 0.3
+    assert np.mean(with_disc < np.median(bare) + 1.5) >= 0.85
+
+
+def test_flattening_brings_a_dark_disc_to_the_tissue_and_leaves_the_rest():
+    rng = np.random.default_rng(3)
+    img = np.ones((80, 80), np.float32) + rng.normal(0, 0.03, (80, 80)).astype(np.float32)
+    rr, cc = np.mgrid[:80, :80]
+    d = np.hypot(rr - 40.0, cc - 40.0)
+    dark = np.where(d <= 5.0, 0.7 * img, img)
+    dark[39:42, 10:41] *= 0.1  # a 14 G needle's void (3 px of 1 mm) into it, to its centre
+    out = flatten_dark_disc(dark, np.array([1.0, 1.0]), (np.array([40.0, 40.0]), 5.0, 0.7))
+    np.testing.assert_allclose(out[d <= 4.0], img[d <= 4.0] * np.where(
+        (rr[d <= 4.0] >= 39) & (rr[d <= 4.0] < 42) & (cc[d <= 4.0] < 41), 0.1, 1.0), rtol=1e-5)
+    np.testing.assert_array_equal(out[d > 7.0], dark[d > 7.0])
+    assert out.dtype == dark.dtype
+    for faint in (0.9, 1.25):  # not darker than 0.9 (or bright): the frame as it is
+        same = flatten_dark_disc(dark, np.array([1.0, 1.0]), (np.array([40.0, 40.0]), 5.0, faint))
+        assert same is dark
+    c = np.array([40.0, 40.0])
+    for bad in ((np.array([40.0]), 5.0, 0.7), (c, 5.0), (c, np.nan, 0.7), (c, 5.0, 0.0)):
+        with pytest.raises(FeedbackError, match="dark_disc"):
+            flatten_dark_disc(dark, np.array([1.0, 1.0]), bad)

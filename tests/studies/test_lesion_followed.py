@@ -74,3 +74,20 @@ def test_a_lesion_pushed_where_the_needle_hides_it_is_not_verified_as_reached():
 def test_a_lesion_pushed_in_the_last_stage_is_not_falsely_verified():
     row, _ = _pushed(1115)
     assert not (row["verified"] and row["final_tip_error_mm"] > 2.0)  # issue 19's "false"
+
+
+def test_a_dark_lesion_ahead_of_a_small_bloom_is_not_taken_for_the_tip():
+    """The thesis world with the lab's B0-scaled artefact (the bloom 1.4 mm at this needle's
+    angle): tuning seed 1003 aims at the phantom's dark lesion. Until 2026-12-18 the finder took
+    the lesion's disc ahead of the shaft for the bloom, the tips found 2-9 mm ahead of the
+    needle, and the procedure ended unverified 7.5 mm off after 2 re-insertions. With the
+    lesion's disc flattened (``LesionWatch.dark_disc``) it is reached."""
+    import dataclasses
+
+    from sunram_lab.studies.across_worlds import AcrossWorldsSettings, world_without
+
+    world = world_without("thesis", ("imaging.artefact_width_b0_dependent",), "lab")
+    settings = dataclasses.replace(AcrossWorldsSettings().procedure, world=world)
+    row = run_procedure(1003, "closed", settings)
+    assert row["lesion"] == 1  # the dark one (0.7)
+    assert row["final_tip_error_mm"] < 1.5
