@@ -953,8 +953,11 @@ def flatten_dark_disc(img, sp, disc):
     found 2-9 mm ahead of the needle). Inside the lesion the needle's void stays as dark
     against it as against the tissue. ``img`` itself for a ``signal`` of 0.9 or more."""
     try:
-        (r0, c0), rad, signal = np.asarray(disc[0], float).reshape(2), float(disc[1]), float(
-            disc[2])
+        (r0, c0), rad, signal = (
+            np.asarray(disc[0], float).reshape(2),
+            float(disc[1]),
+            float(disc[2]),
+        )
     except (TypeError, ValueError, IndexError) as e:
         raise FeedbackError(
             f"dark_disc: expected (centre_px (2,), radius_mm, signal), got {disc!r}"

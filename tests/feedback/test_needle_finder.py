@@ -431,8 +431,9 @@ def test_flattening_brings_a_dark_disc_to_the_tissue_and_leaves_the_rest():
     dark = np.where(d <= 5.0, 0.7 * img, img)
     dark[39:42, 10:41] *= 0.1  # a 14 G needle's void (3 px of 1 mm) into it, to its centre
     out = flatten_dark_disc(dark, np.array([1.0, 1.0]), (np.array([40.0, 40.0]), 5.0, 0.7))
-    np.testing.assert_allclose(out[d <= 4.0], img[d <= 4.0] * np.where(
-        (rr[d <= 4.0] >= 39) & (rr[d <= 4.0] < 42) & (cc[d <= 4.0] < 41), 0.1, 1.0), rtol=1e-5)
+    disc = d <= 4.0
+    void = (rr[disc] >= 39) & (rr[disc] < 42) & (cc[disc] < 41)
+    np.testing.assert_allclose(out[disc], img[disc] * np.where(void, 0.1, 1.0), rtol=1e-5)
     np.testing.assert_array_equal(out[d > 7.0], dark[d > 7.0])
     assert out.dtype == dark.dtype
     for faint in (0.9, 1.25):  # not darker than 0.9 (or bright): the frame as it is
