@@ -155,7 +155,8 @@ class FinderSettings:
         median 0.364 -> 0.315 mm, p95 1.32 -> 1.22 mm (the 60 procedures aimed at the dark
         lesion: median 0.50 -> 0.33 mm, 59 -> 60 verified). The lab world, seeds 4000-4099:
         median 4.50 -> 3.70 mm, p95 18.7 -> 13.4 mm, 8 -> 10 of 100 verified, none
-        falsely. Only procedures aimed at the dark lesion change (a bright lesion gives no
+        falsely. The thesis world with the lab's lesion push, 1000-1199: 77 -> 82 verified, 1
+        falsely as before (seed 1115). Only procedures aimed at the dark lesion change (a bright lesion gives no
         disc): in the thesis world the other 140 are unchanged.
     max_artefact_offset_mm : ``calibrate_artefact`` refuses a frame whose found tip is farther
         than this from where the needle is held: not this needle's artefact but something else
