@@ -154,10 +154,10 @@ class FinderSettings:
         mm), the bloom across 26 -> 27. The thesis world, seeds 1000-1199: 183 -> 184 of 200,
         median 0.364 -> 0.315 mm, p95 1.32 -> 1.22 mm (the 60 procedures aimed at the dark
         lesion: median 0.50 -> 0.33 mm, 59 -> 60 verified). The lab world, seeds 4000-4099:
-        median 4.50 -> 3.70 mm, p95 18.7 -> 13.4 mm, 8 -> 10 of 100 verified, none
-        falsely. The thesis world with the lab's lesion push, 1000-1199: 77 -> 82 verified, 1
-        falsely as before (seed 1115). Only procedures aimed at the dark lesion change (a bright lesion gives no
-        disc): in the thesis world the other 140 are unchanged.
+        median 4.50 -> 3.70 mm, p95 18.7 -> 13.4 mm, 8 -> 10 of 100 verified, none falsely.
+        The thesis world with the lab's lesion push, 1000-1199: 77 -> 82 verified, 1 falsely
+        as before (seed 1115). Only procedures aimed at the dark lesion change (a bright
+        lesion gives no disc): in the thesis world the other 140 are unchanged.
     max_artefact_offset_mm : ``calibrate_artefact`` refuses a frame whose found tip is farther
         than this from where the needle is held: not this needle's artefact but something else
         dark near it (the modelled bloom offsets reach 1.2 mm in the lab, 2.5 mm in ``harsh``;

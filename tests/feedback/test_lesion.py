@@ -529,9 +529,8 @@ def test_the_watch_gives_the_finder_a_dark_lesions_disc_only():
     for h in (0.0, 2.5):
         moved = _plane(centre, [0.0, 1.0, 0.0], h)
         rc, radius, signal = watch.dark_disc(moved)
-        expected, _ = moved.pixel_from_pcs(frames.apply(PCS_FROM_RBF, watch.tracker.estimate))
+        expected, off = moved.pixel_from_pcs(frames.apply(PCS_FROM_RBF, watch.tracker.estimate))
         np.testing.assert_allclose(rc, expected, atol=1e-9)
-        _, off = moved.pixel_from_pcs(frames.apply(PCS_FROM_RBF, watch.tracker.estimate))
         assert radius == pytest.approx(np.sqrt(r * r - float(off) ** 2))
         assert signal == pytest.approx(1.0 + np.median([s.contrast for s in seen]))
         assert signal == pytest.approx(0.7, abs=0.05)
