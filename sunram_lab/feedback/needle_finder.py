@@ -432,6 +432,21 @@ def _running_median(vals, w: int):
     return rows[half]
 
 
+def _running_count_at_least(bits, w: int, k: int, pad: int = 0):
+    """Whether at least ``k`` of each ``w`` consecutive 0/1 samples along the last axis,
+    centred as ``_running_median``'s window, are 1 (``pad`` beyond the ends): with ``bits``
+    the samples above a threshold and ``k = w − w//2``, exactly where ``_running_median`` of the
+    samples is above it (the median is the sorted window's element w//2)."""
+    n = bits.shape[-1]
+    half = w // 2
+    p = np.pad(bits.astype(np.uint8), [(0, 0)] * (bits.ndim - 1) + [(half, w - 1 - half)],
+               constant_values=pad)  # fmt: skip
+    count = p[..., 0:n].copy()
+    for i in range(1, w):
+        count += p[..., i : i + n]
+    return count >= k
+
+
 def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     """Candidate lines along the hinted direction: continuity along the shaft.
 
@@ -453,39 +468,57 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     y = np.arange(-(st.hint_across_mm + 6.0), st.hint_across_mm + 6.0 + 1e-9, g)
     pts = ht + x[None, :, None] * hd + y[:, None, None] * hv
     thr = max(seg.noise_k * prep.sigma, seg.min_darkness)
+    map_c = (pts[..., 1] / sp[1]).astype(np.float32)
+    map_r = (pts[..., 0] / sp[0]).astype(np.float32)
     mask = (prep.labels > 0).astype(np.float32)
     rot = cv2.remap(
-        mask, (pts[..., 1] / sp[1]).astype(np.float32), (pts[..., 0] / sp[0]).astype(np.float32),
-        cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
+        mask, map_c, map_r, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0
     ) > 0.5  # (ny, nx)
     angles = np.radians(np.arange(-st.hint_angle_deg, st.hint_angle_deg + 1e-9, 2.0))
     offs = y[(y >= -st.hint_across_mm - 3.0) & (y <= st.hint_across_mm + 3.0)]
     yy = offs[None, :, None] + np.tan(angles)[:, None, None] * x[None, None, :]
     yy -= y[0]
-    yy /= g
-    iy = np.rint(yy, out=yy).astype(np.intp)  # the grid row of each line's sample
-    inside = (iy >= 0) & (iy < len(y))
-    # the samples of each line in the resampled grids (flat indices, clipped once for both)
-    flat = np.clip(iy, 0, len(y) - 1) * len(x) + np.arange(len(x))[None, None, :]
-    lines = np.where(inside, rot.ravel().take(flat), False)
+    if g != 1.0:
+        yy /= g
+    # the grid row of each line's sample, -1 and len(y) for the rows beyond the grid's edges
+    iy = np.clip(np.rint(yy, out=yy), -1, len(y), out=yy).astype(np.int32)
+    # each line's samples as one code per sample, taken once from the resampled grid padded by
+    # a row on either side (flat indices): bit 0 the candidate mask, bit 1 the darkness above
+    # the line threshold, bit 2 beyond the grid (its mask 0, its darkness 0)
+    code = rot.astype(np.uint8)
+    med_thr = None
     if st.line_window_mm:
         # the darkness's median along each line: noise falls with the independent samples in
         # the window (one per pixel or smoothing length, σ·1.2533/√n), a line's darkness not
         rotd = cv2.remap(
-            prep.darkness.astype(np.float32), (pts[..., 1] / sp[1]).astype(np.float32),
-            (pts[..., 0] / sp[0]).astype(np.float32), cv2.INTER_LINEAR,
+            prep.darkness.astype(np.float32), map_c, map_r, cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0,
         )  # fmt: skip
-        vals = np.where(inside, rotd.ravel().take(flat), 0.0)
-        w = max(1, int(round(st.line_window_mm / g)))
-        # the median, not the mean: a row of bubbles with tissue between them is no line
-        med = _running_median(vals, w)
         n_eff = max(1.0, st.line_window_mm / (float(sp.max()) + seg.smooth_sigma_mm))
-        lines |= inside & (med > max(1.2533 * thr / np.sqrt(n_eff), seg.min_darkness))
+        med_thr = max(1.2533 * thr / np.sqrt(n_eff), seg.min_darkness)
+        code |= (rotd > med_thr).astype(np.uint8) << 1
+    edge = 4  # beyond the grid: a zero darkness, above the threshold only if it is negative
+    if med_thr is not None and bool((np.zeros(1, np.float32) > med_thr)[0]):
+        edge |= 2
+    edge_row = np.full((1, len(x)), edge, np.uint8)
+    code = np.concatenate([edge_row, code, edge_row])
+    iy += 1
+    iy *= len(x)
+    iy += np.arange(len(x), dtype=np.int32)
+    samples = code.ravel().take(iy)
+    inside = samples < 4
+    lines = (samples & 1).astype(bool)
+    if med_thr is not None:
+        # the median, not the mean: a row of bubbles with tissue between them is no line. The
+        # median of w samples (zeros beyond the ends) is above the threshold exactly when at
+        # least w − w//2 of them are (``_running_median`` computes the median itself)
+        w = max(1, int(round(st.line_window_mm / g)))
+        above = _running_count_at_least((samples >> 1) & 1, w, w - w // 2, (edge >> 1) & 1)
+        lines |= inside & above
     # bridge one-sample gaps
     lines[..., 1:-1] |= lines[..., :-2] & lines[..., 2:]
-    ar = np.arange(len(x))
-    last0 = np.maximum.accumulate(np.where(~lines, ar, -1), axis=-1)
+    ar = np.arange(len(x), dtype=np.int16 if len(x) < 2**15 else np.int64)  # the run lengths
+    last0 = np.maximum.accumulate(np.where(lines, ar.dtype.type(-1), ar), axis=-1)
     run = ar - last0
     run[~lines] = 0
     longest = run.max(axis=-1) * g

@@ -36,6 +36,7 @@ Frames
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -145,21 +146,26 @@ class ScanPlane:
         """(2,) mm, (rows·Δr, columns·Δc)."""
         return self.pixel_spacing_mm * np.asarray(self.shape)
 
-    @property
+    @functools.cached_property
     def pcs_from_ics(self) -> np.ndarray:
         """(4, 4): ICS mm ``(col·Δc, row·Δr, normal offset)`` -> PCS mm (columns read, phase,
-        normal; translation the centre of pixel (0, 0))."""
+        normal; translation the centre of pixel (0, 0)). Read-only, computed once per plane
+        (the plane is frozen; every pixel mapping uses it)."""
         dr, dc = self.pixel_spacing_mm
         rows, cols = self.shape
         p00 = (
             self.centre_pcs_mm - (cols - 1) / 2 * dc * self.read - (rows - 1) / 2 * dr * self.phase
         )
-        return frames.make_transform(np.stack([self.read, self.phase, self.normal], 1), p00)
+        m = frames.make_transform(np.stack([self.read, self.phase, self.normal], 1), p00)
+        m.setflags(write=False)
+        return m
 
-    @property
+    @functools.cached_property
     def ics_from_pcs(self) -> np.ndarray:
-        """(4, 4) the inverse of ``pcs_from_ics`` (rigid)."""
-        return frames.invert(self.pcs_from_ics)
+        """(4, 4) the inverse of ``pcs_from_ics`` (rigid); read-only, computed once."""
+        m = frames.invert(self.pcs_from_ics)
+        m.setflags(write=False)
+        return m
 
     def rbf_from_ics(self, rbf_from_pcs) -> np.ndarray:
         """(4, 4): ICS mm -> RBF mm through the calibration ``rbf_from_pcs``."""

@@ -173,7 +173,30 @@ def forward(q, model: RobotModel = SUNRAM7, *, check: bool = True):
     """
     if check:
         q = _check_q(q)
-    return _forward_unchecked(q, model)
+    q = np.asarray(q, dtype=float)
+    if q.shape != (5,):
+        return _forward_unchecked(q, model)
+    # one configuration: the loop asks for the same few poses again and again (the nominal
+    # needle of a set-point, the twin's true needle); kept per model, the values as computed
+    key = q.tobytes()
+    kept = _ONE_POSE.get(id(model))
+    if kept is None or kept[0] is not model:
+        _ONE_POSE[id(model)] = kept = (model, {})  # the model held: its id stays its own
+        while len(_ONE_POSE) > 8:
+            _ONE_POSE.pop(next(iter(_ONE_POSE)))
+    out = kept[1].get(key)
+    if out is None:
+        out = _forward_unchecked(q, model)
+        for a in out:
+            a.setflags(write=False)
+        if len(kept[1]) >= 4096:
+            kept[1].clear()
+        kept[1][key] = out
+    return out[0].copy(), out[1].copy()
+
+
+#: ``forward``'s single configurations already computed: {id(model): (model, {q bytes: out})}
+_ONE_POSE: dict = {}
 
 
 def forward_pose(q, model: RobotModel = SUNRAM7) -> np.ndarray:

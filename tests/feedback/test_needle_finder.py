@@ -347,6 +347,22 @@ def test_the_running_median_is_scipys_median_filter_exactly():
         assert np.array_equal(_running_median(v, w), want), w
 
 
+def test_the_running_count_is_the_running_median_above_a_threshold_exactly():
+    """``_hint_lines`` thresholds the darkness's running median by counting the samples above
+    the threshold (w − w//2 of w): the same lines, sample for sample, for odd and even
+    windows, ties at the threshold, a threshold below the zero padding, and float64 ones."""
+    from sunram_lab.feedback.needle_finder import _running_count_at_least, _running_median
+
+    rng = np.random.default_rng(11)
+    for w in (1, 2, 3, 4, 5, 6, 7):
+        v = np.round(rng.random((3, 4, 40)), 1).astype(np.float32)  # ties at 0.1 steps
+        for thr in (0.5, np.float64(0.3), -0.1, np.float32(0.7)):
+            want = _running_median(v, w) > thr
+            pad = int(bool((np.zeros(1, np.float32) > thr)[0]))
+            got = _running_count_at_least(v > thr, w, w - w // 2, pad)
+            assert np.array_equal(got, want), (w, thr)
+
+
 def test_a_calibration_that_finds_a_tip_far_from_the_held_needle_is_refused():
     f = F.make_frame(
         np.random.default_rng(99), bloom_radius_mm=3.0, bubbles=0, tracks=0, snr=14.0,

@@ -1,5 +1,7 @@
 """Scan plane from a pose (eq. 23): the needle in-plane, round trips, the two encodings."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -138,3 +140,17 @@ def test_bad_inputs_raise_feedback_errors():
         ScanPlane([0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], (0, 1), (4, 4))
     with pytest.raises(FeedbackError, match="Access-i slice group"):
         ScanPlane.from_accessi_slice_group({"normal": {}})
+
+
+def test_the_planes_transforms_are_computed_once_and_read_only():
+    """Every pixel mapping uses ``pcs_from_ics`` and its inverse: kept on the (frozen) plane,
+    read-only, and the same values as computed afresh."""
+    plane = plane_through_needle(np.array([10.0, -20.0, 30.0]), np.array([0.0, 0.6, 0.8]))
+    m, inv = plane.pcs_from_ics, plane.ics_from_pcs
+    assert m is plane.pcs_from_ics and inv is plane.ics_from_pcs
+    assert not m.flags.writeable and not inv.flags.writeable
+    with pytest.raises(ValueError):
+        m[0, 3] = 1.0
+    fresh = dataclasses.replace(plane)
+    assert np.array_equal(fresh.pcs_from_ics, m) and np.array_equal(fresh.ics_from_pcs, inv)
+    np.testing.assert_allclose(m @ inv, np.eye(4), atol=1e-12)

@@ -213,3 +213,20 @@ def test_inverse_rejects_bad_input(tip, direction, match):
 def test_forward_rejects_bad_input(q, match):
     with pytest.raises(ValueError, match=match):
         forward(q)
+
+
+def test_one_configurations_pose_is_kept_as_computed_and_handed_out_as_a_copy():
+    """``forward`` keeps the single configurations it computed (the loop asks for the same
+    poses again): the values are those of the batch path, bit for bit, and what a caller
+    changes in a returned array is not what the next caller gets."""
+    import dataclasses
+
+    q = np.array([0.1, -0.2, 0.05, 0.02, -30.0])
+    batch_tip, batch_d = forward(np.stack([q, q]))
+    tip, d = forward(q)
+    assert np.array_equal(tip, batch_tip[0]) and np.array_equal(d, batch_d[0])
+    tip[:] = 0.0
+    again, _ = forward(q)
+    assert np.array_equal(again, batch_tip[0])
+    other = dataclasses.replace(SUNRAM7, p_ee_mm=SUNRAM7.p_ee_mm + 1.0)  # kept per model
+    assert not np.array_equal(forward(q, other)[0], again)
