@@ -141,13 +141,16 @@ def run_worlds(
     executor=None,
 ) -> pd.DataFrame:
     """Every world and loop over ``settings.seeds``: ``run_procedures``' rows with a ``world``
-    column (the same seeds in every world and loop)."""
+    column (the same seeds in every world and loop). ``loops``: every world's, or a dict world
+    name -> loops (``closed_loop.run_shared``: the unseen needle's world, say, closed only,
+    beside the others so it shares their scans)."""
     runs = {_name(w): dataclasses.replace(settings.procedure, world=w) for w in settings.worlds}
     if len(runs) < len(settings.worlds):
         names = [_name(w) for w in settings.worlds]
         raise ValueError(f"worlds: expected distinct names, got {names}")
+    loops = loops if isinstance(loops, dict) else tuple(loops)
     # one task a seed: its worlds share the scan and its calibration, its loops the plan too
-    return run_shared(settings.seeds, runs, tuple(loops), column="world", executor=executor)
+    return run_shared(settings.seeds, runs, loops, column="world", executor=executor)
 
 
 def _distinct_lesions(t: pd.DataFrame) -> int:

@@ -546,20 +546,29 @@ def run_shared(
     """``run_procedures(seeds, loop, settings)`` for each of ``runs`` (label ->
     ``ProcedureSettings``: one per world, say), one task a seed: its scan and calibration
     (``prepare_scan``) made once and shared by the runs with the same ``scan_key``, each run's
-    own preparation and loops after it. The rows are those ``run_procedures`` gives, run by run
+    own preparation and loops after it. ``loop``: the loops of every run, or a dict label ->
+    loops (a run not in it: every loop). The rows are those ``run_procedures`` gives, run by run
     in the order of ``runs``, with the label in ``column``; only ``compute_s`` differs (a run
     after the first does not spend the shared scan's time again)."""
     from .sweep import LocalExecutor
 
-    loops = (loop,) if isinstance(loop, str) else tuple(loop)
-    bad = [lp for lp in loops if lp not in LOOPS]
-    if bad or not loops:
-        raise ValueError(f"loop: expected some of {LOOPS}, got {loop!r}")
     labels = list(runs)
     if not labels:
         raise ValueError("runs: expected at least one label -> ProcedureSettings")
+    per_run = loop if isinstance(loop, dict) else dict.fromkeys(labels, loop)
+    unknown = sorted(set(per_run) - set(labels))
+    if unknown:
+        raise ValueError(f"loop: loops for runs that are not in runs: {unknown}")
+    jobs = []
+    for name in labels:
+        lp = per_run.get(name, LOOPS)
+        loops = (lp,) if isinstance(lp, str) else tuple(lp)
+        bad = [x for x in loops if x not in LOOPS]
+        if bad or not loops:
+            raise ValueError(f"loop: expected some of {LOOPS}, got {lp!r} for {name!r}")
+        jobs.append((loops, runs[name]))
+    jobs = tuple(jobs)
     executor = LocalExecutor(workers=1) if executor is None else executor
-    jobs = tuple((loops, runs[name]) for name in labels)
     per_seed = executor.map(_shared_task, [(int(s), jobs) for s in seeds])
     tables = [
         pd.DataFrame([r for rows in per_seed for r in rows[i]]).assign(**{column: name})

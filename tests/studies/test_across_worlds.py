@@ -200,6 +200,13 @@ def test_one_seeds_worlds_share_its_scan_and_give_run_procedures_rows():
         row = t[t["world"] == world].iloc[0]
         for key in alone.index.drop("compute_s"):  # every field but the CPU time
             assert repr(row[key]) == repr(alone[key]), (world, key)
+    # loops per run (notebook 06: the unseen needle's world closed only, beside the others)
+    per_run = run_shared([4], runs, {"thesis": ("open",), "lab": "open"}, column="world")
+    assert per_run["world"].tolist() == ["thesis", "lab"]
+    for key in t.columns.drop("compute_s"):
+        assert per_run[key].astype(str).tolist() == t[key].astype(str).tolist(), key
+    with pytest.raises(ValueError, match="not in runs: \\['harsh'\\]"):
+        run_shared([4], runs, {"harsh": "open"})
 
 
 def test_a_scan_made_for_other_settings_is_refused():
