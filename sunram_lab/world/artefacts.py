@@ -48,6 +48,7 @@ __all__ = [
     "Air",
     "b0_sine",
     "b0_scaled",
+    "cylinders_fraction",
     "pixel_blocks",
     "segments_near",
 ]
@@ -182,8 +183,8 @@ class Air:
                 continue
             lo, hi = box
             grid = (tuple(hi - lo), rc - lo, off, plane.pixel_spacing_mm)
-            frac = _cylinders_fraction(_grid(plane, lo, hi), plane.normal, pts_pcs,
-                                       self.track_radius_mm, half, grid=grid)
+            frac = cylinders_fraction(_grid(plane, lo, hi), plane.normal, pts_pcs,
+                                      self.track_radius_mm, half, grid=grid)
             tissue[lo[0] : hi[0], lo[1] : hi[1]] *= (1.0 - frac).reshape(hi - lo)
         return tissue
 
@@ -203,72 +204,85 @@ def _grid(plane, lo, hi) -> np.ndarray:
     return g.reshape(-1, 3)
 
 
-def _cylinders_fraction(points, normal, polyline, radius, half, *, grid=None) -> np.ndarray:
-    """Fraction (n,) of the slab [−half, half] along ``normal`` through each point that the
-    cylinders of ``radius`` about the polyline's segments fill (the largest over segments):
+def cylinders_fraction(points, normal, polyline, radius, half, *, grid=None) -> np.ndarray:
+    """Fraction (n,) of the slab [−half, half] along ``normal`` through each point (n, 3) that
+    the cylinders of ``radius`` about the polyline's segments fill (the largest over segments):
     along p + u·n the squared distance to a segment's axis is a quadratic in u; its roots bound
-    the chord.
+    the chord. A segment along the normal is a disc: 1 inside its radius, 0 outside.
 
     ``grid`` (optional): ``(shape, rc, offset, spacing)`` when the points are a (h, w) block of
     pixel centres of the plane (row-major): ``rc`` (m, 2) the polyline's fractional pixels in
-    that block, ``offset`` (m,) its distances from the plane, ``spacing`` (row, col) mm. Then,
-    as the needle's void (``world.realtime``'s), each segment is evaluated only on
-    the pixels within radius + half (+ one pixel) of its projection, and not at all when it lies
-    farther than radius + half (+ 0.5 mm) off the slab on one side: no other pixel's chord
-    meets it, so the fractions are the same, value for value, as over every point.
+    that block, ``offset`` (m,) its distances from the plane, ``spacing`` (row, col) mm. Then
+    each segment is evaluated only on the pixels within radius + half (+ one pixel) of its
+    projection, and not at all when it lies farther than radius + half (+ 0.5 mm) off the slab
+    on one side (``segments_near``): no other pixel's chord meets it, so the fractions are the
+    same, value for value, as over every point.
+
+    Every (pixel, segment) pair is one element of flat arrays (no loop over segments: the
+    needle's void and the tracks have tens of segments each, a few hundred pixels apart), each
+    pair's arithmetic elementwise, so it does not depend on which pairs are evaluated together
+    (the grid's and the whole box's values agree exactly); the segments' own quantities are
+    computed once over the whole polyline either way.
     """
-    frac = np.zeros(len(points))
-    r2 = radius * radius
-    n_seg = len(polyline) - 1
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    poly = np.asarray(polyline, dtype=float).reshape(-1, 3)
+    normal = np.asarray(normal, dtype=float)
+    frac = np.zeros(len(pts))
+    if len(poly) < 2 or not len(pts):
+        return frac
+    seg = poly[1:] - poly[:-1]
+    length = np.sqrt(seg[:, 0] * seg[:, 0] + seg[:, 1] * seg[:, 1] + seg[:, 2] * seg[:, 2])
+    real = length >= 1e-9
+    d_all = seg / np.where(real, length, 1.0)[:, None]
+    nd = d_all[:, 0] * normal[0] + d_all[:, 1] * normal[1] + d_all[:, 2] * normal[2]
+    m_all = normal[None, :] - nd[:, None] * d_all  # the normal's part across each segment
+    mm_all = m_all[:, 0] * m_all[:, 0] + m_all[:, 1] * m_all[:, 1] + m_all[:, 2] * m_all[:, 2]
     if grid is not None:
         shape, rc, offset, spacing = grid
-        pts = np.asarray(points).reshape(*shape, 3)
-        frac2 = frac.reshape(shape)
         blocks, todo = segments_near(shape, rc, offset, spacing, radius + half)
+        cols = int(shape[1])
+        parts = [(i, blocks[i]) for i in todo if real[i]]
+        if not parts:
+            return frac
+        idx = np.concatenate([
+            (np.arange(r.start, r.stop)[:, None] * cols + np.arange(c.start, c.stop)).ravel()
+            for _, (r, c) in parts
+        ])  # fmt: skip
+        sid = np.repeat([i for i, _ in parts], [(r.stop - r.start) * (c.stop - c.start)
+                                                for _, (r, c) in parts])  # fmt: skip
+        _pairs_fraction(frac, pts, idx, sid, poly, d_all, length, m_all, mm_all, radius, half)
     else:
-        todo = range(n_seg)
-    for i in todo:
-        a, b = polyline[i], polyline[i + 1]
-        seg = b - a
-        length = float(np.linalg.norm(seg))
-        if length < 1e-9:
-            continue
-        d = seg / length
-        if grid is None:
-            sub, out = points, frac
-        else:
-            cut = blocks[i]
-            sub, out = pts[cut].reshape(-1, 3), frac2[cut].reshape(-1)
-        w = sub - a
-        t = w @ d
-        on = (t >= 0.0) & (t <= length)
-        if not on.any():
-            continue
-        rv = w[on] - t[on, None] * d
-        m = normal - (normal @ d) * d
-        mm = m @ m
-        rr = np.einsum("ij,ij->i", rv, rv)
-        if mm < 1e-12:  # along the normal: a disc
-            out[on] = np.maximum(out[on], np.where(rr <= r2, 1.0, 0.0))
-        else:
-            rm = _rows_dot(rv, m)
-            disc = rm * rm - mm * (rr - r2)
-            ok = disc > 0
-            sq = np.sqrt(np.where(ok, disc, 0.0))
-            ov = np.where(ok, _overlap((-rm - sq) / mm, (-rm + sq) / mm, half), 0.0)
-            out[on] = np.maximum(out[on], ov / (2 * half))
-        if grid is not None:
-            frac2[cut] = out.reshape(frac2[cut].shape)
+        segs = np.flatnonzero(real)
+        step = max(1, 200_000 // len(pts))  # pairs per batch
+        for k in range(0, len(segs), step):
+            sid = np.repeat(segs[k : k + step], len(pts))
+            idx = np.tile(np.arange(len(pts)), min(step, len(segs) - k))
+            _pairs_fraction(frac, pts, idx, sid, poly, d_all, length, m_all, mm_all, radius, half)
     return np.minimum(frac, 1.0)
 
 
-def _rows_dot(a, v) -> np.ndarray:
-    """``a @ v`` for (k, 3) rows: a single row as one of two (numpy's matrix-vector product of
-    one row rounds otherwise than of several; over a block of pixels the rows near a segment
-    may be one where over the whole box they were many)."""
-    if len(a) == 1:
-        return (np.concatenate([a, a]) @ v)[:1]
-    return a @ v
+def _pairs_fraction(frac, pts, idx, sid, poly, d_all, length, m_all, mm_all, radius, half):
+    """``cylinders_fraction`` of the pairs (point ``idx``, segment ``sid``), into ``frac`` (the
+    largest per point)."""
+    d = d_all[sid]
+    w = pts[idx] - poly[sid]
+    t = w[:, 0] * d[:, 0] + w[:, 1] * d[:, 1] + w[:, 2] * d[:, 2]
+    on = (t >= 0.0) & (t <= length[sid])  # beside the segment, not beyond its ends
+    if not on.any():
+        return
+    idx, sid, w, t, d = idx[on], sid[on], w[on], t[on], d[on]
+    rv = w - t[:, None] * d  # the radial vector
+    m, mm = m_all[sid], mm_all[sid]
+    rm = rv[:, 0] * m[:, 0] + rv[:, 1] * m[:, 1] + rv[:, 2] * m[:, 2]
+    rr = rv[:, 0] * rv[:, 0] + rv[:, 1] * rv[:, 1] + rv[:, 2] * rv[:, 2]
+    r2 = radius * radius
+    along = mm < 1e-12  # along the normal: a disc
+    mm_ = np.where(along, 1.0, mm)
+    disc = rm * rm - mm_ * (rr - r2)
+    sq = np.sqrt(np.where(disc > 0, disc, 0.0))  # no root: an empty chord (u_lo = u_hi)
+    ov = _overlap((-rm - sq) / mm_, (-rm + sq) / mm_, half) / (2 * half)
+    ov = np.where(along, np.where(rr <= r2, 1.0, 0.0), ov)
+    np.maximum.at(frac, idx, ov)
 
 
 def pixel_blocks(shape, lo, hi) -> list:

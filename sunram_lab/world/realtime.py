@@ -35,7 +35,7 @@ import numpy as np
 from .. import frames
 from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
-from .artefacts import pixel_blocks, segments_near
+from .artefacts import cylinders_fraction, pixel_blocks
 from .scene import Scene, intensity_rbf, intensity_xyz
 
 __all__ = [
@@ -331,50 +331,16 @@ def _void_fraction(
     inside the slab), so the fractions are the same, value for value, as over every pixel.
     """
     half = max(thickness_mm, 1e-9) / 2.0
-    frac = np.zeros(len(points_pcs))
-    r = artefact.void_radius_mm
-    n_seg = len(needle_pcs) - 1
     if grid is not None:
         shape, rc, offset, spacing, bloom_rc = grid
         pts = np.asarray(points_pcs).reshape(*shape, 3)
+    # the shaft: the void's cylinders about the needle's segments (``artefacts``' kernel)
+    frac = cylinders_fraction(
+        points_pcs, normal, needle_pcs, artefact.void_radius_mm, half,
+        grid=None if grid is None else (shape, rc, offset, spacing),
+    )  # fmt: skip
+    if grid is not None:
         frac2 = frac.reshape(shape)
-        blocks, todo = segments_near(shape, rc, offset, spacing, r + half)
-    else:
-        todo = range(n_seg)
-    for i in todo:
-        a, b = needle_pcs[i], needle_pcs[i + 1]
-        seg = b - a
-        length = np.linalg.norm(seg)
-        if length < 1e-9:
-            continue
-        d = seg / length
-        if grid is None:
-            sub, out = points_pcs, frac
-        else:
-            cut = blocks[i]
-            sub, out = pts[cut].reshape(-1, 3), frac2[cut].reshape(-1)
-        w = sub - a
-        t = w @ d
-        on = (t >= 0.0) & (t <= length)
-        if not on.any():
-            continue
-        rv = w[on] - t[on, None] * d  # radial vector
-        m = normal - (normal @ d) * d
-        mm = m @ m
-        rm = rv @ m
-        rr = np.einsum("ij,ij->i", rv, rv)
-        if mm < 1e-12:  # the needle runs along the normal: a disc in the plane
-            chord = np.where(rr <= r * r, 2 * half, 0.0)
-            out[on] = np.maximum(out[on], chord / (2 * half))
-        else:
-            disc = rm * rm - mm * (rr - r * r)
-            ok = disc > 0
-            sq = np.sqrt(np.where(ok, disc, 0.0))
-            u_lo, u_hi = (-rm - sq) / mm, (-rm + sq) / mm
-            ov = np.where(ok, _slab_overlap(u_lo, u_hi, half), 0.0)
-            out[on] = np.maximum(out[on], ov / (2 * half))
-        if grid is not None:
-            frac2[cut] = out.reshape(frac2[cut].shape)
     rb = artefact.bloom_radius_mm
     if rb > 0:
         sub, out, cut = points_pcs, frac, None

@@ -316,3 +316,52 @@ def test_the_wire_twin_takes_the_bending_and_its_board_history():
     _, scene, air = t.on_board(history, e, dr, LESION_SCENE)
     np.testing.assert_allclose(scene.lesions.centres_rbf_mm, LESION_SCENE.lesions.centres_rbf_mm)
     assert len(air.tracks) == 1
+
+
+@pytest.mark.parametrize("normal", [[0.0, 0.0, 1.0], [0.3, -0.2, 0.93], [1.0, 0.0, 0.0]])
+def test_the_cylinders_chords_are_the_slab_sampled_densely(normal):
+    """``cylinders_fraction`` (the tracks' and the needle void's kernel, every pixel-segment
+    pair at once): the share of the slab along the normal through each point inside any
+    segment's cylinder, against 4001 samples of the slab, for a bent polyline crossing the slab
+    (one segment of zero length among them); a segment along the normal through the slab is a
+    disc; the grid path equals the whole block's."""
+    from sunram_lab.world.artefacts import cylinders_fraction, segments_near
+
+    n = np.asarray(normal) / np.linalg.norm(normal)
+    e1 = np.cross(n, [0.0, 1.0, 0.0] if abs(n[1]) < 0.9 else [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    frame = np.stack([e1, e2, n])
+    poly = np.array([[-9.0, -1.0, -3.0], [-3.0, 0.5, -0.5], [2.0, 0.2, 1.0], [2.0, 0.2, 1.0],
+                     [6.0, -1.5, 1.8]]) @ frame  # fmt: skip
+    radius, half, sp = 1.05, 1.5, 0.5
+    rows, cols = np.mgrid[0:36, 0:44]
+    origin = -10.0 * e1 - 9.0 * e2
+    pts = origin + (rows[..., None] * sp) * e2 + (cols[..., None] * sp) * e1
+    got = cylinders_fraction(pts.reshape(-1, 3), n, poly, radius, half)
+    # the dense reference, the model's: a segment is the cylinder about its line for the
+    # points whose own (mid-slab) point lies beside it, not beyond its ends; the largest share
+    u = np.linspace(-half, half, 4001)
+    want = np.zeros(pts.size // 3)
+    for a, b in zip(poly[:-1], poly[1:], strict=True):
+        ab = b - a
+        if ab @ ab < 1e-18:
+            continue
+        beside = (pts.reshape(-1, 3) - a) @ ab / (ab @ ab)
+        q = pts.reshape(-1, 3)[None] + u[:, None, None] * n - a
+        t = q @ ab / (ab @ ab)
+        dist2 = np.einsum("kij,kij->ki", q - t[..., None] * ab, q - t[..., None] * ab)
+        share = (dist2 <= radius**2).mean(axis=0)
+        want = np.maximum(want, np.where((beside >= 0) & (beside <= 1), share, 0.0))
+    np.testing.assert_allclose(got, want, atol=2e-3)
+    assert 50 < np.count_nonzero(got) < got.size
+    disc_axis = np.array([[5.0, 5.0, -2.5], [5.0, 5.0, 2.5]]) @ frame  # along the normal
+    disc = cylinders_fraction(pts.reshape(-1, 3), n, disc_axis, radius, half)
+    in_disc = np.linalg.norm((pts.reshape(-1, 3) - disc_axis[0]) @ frame[:2].T, axis=1) <= radius
+    assert np.array_equal(disc, in_disc.astype(float)) and in_disc.sum() > 5
+    # the grid path (pixels near each segment only) gives the same values as the whole block
+    rc = np.stack([(poly - origin) @ e2 / sp, (poly - origin) @ e1 / sp], axis=1)
+    grid = (rows.shape, rc, poly @ n, np.array([sp, sp]))
+    np.testing.assert_array_equal(cylinders_fraction(pts.reshape(-1, 3), n, poly, radius, half,
+                                                     grid=grid), got)  # fmt: skip
+    assert segments_near(*grid, radius + half)[1]
