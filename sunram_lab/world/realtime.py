@@ -343,7 +343,7 @@ def _void_fraction(
         frac2 = frac.reshape(shape)
     rb = artefact.bloom_radius_mm
     if rb > 0:
-        sub, out, cut = points_pcs, frac, None
+        sub, cut = points_pcs, None
         if grid is not None:
             reach_b = (rb + half) / np.asarray(spacing, float) + 1.0
             cut = pixel_blocks(shape, (bloom_rc - reach_b)[None], (bloom_rc + reach_b)[None])[0]
