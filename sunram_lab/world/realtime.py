@@ -469,17 +469,21 @@ def render_frame(
             frac = _void_fraction(
                 box, plane.normal, needle_pcs, art, plane.thickness_mm, grid=grid
             )
-            signal = tissue.copy()
-            sub = signal[lo[0] : hi[0], lo[1] : hi[1]]
+            box_rc = (slice(lo[0], hi[0]), slice(lo[1], hi[1]))
             depth = 1.0 - art.void_signal
             if art.contrast != 1.0:  # world field imaging.needle_contrast
                 depth = art.contrast * depth
-            sub *= 1.0 - depth * frac.reshape(sub.shape)
+            # the signal in single precision, the void's box multiplied in double first
+            signal = tissue.astype(np.float32)
+            signal[box_rc] = tissue[box_rc] * (1.0 - depth * frac.reshape(hi - lo))
+    if signal is tissue:  # no needle in the frame: a new array, never the caller's tissue
+        signal = tissue.astype(np.float32)
     if settings.snr is not None:
         sigma = np.float32(1.0 / settings.snr)
         noise = rng.standard_normal((2, rows, cols), dtype=np.float32)
         noise *= sigma
-        pixels = np.hypot(signal.astype(np.float32) + noise[0], noise[1])
+        signal += noise[0]
+        pixels = np.hypot(signal, noise[1], out=signal)
     else:
         pixels = signal
     if delivered_s is None:
@@ -487,7 +491,7 @@ def render_frame(
         delivered_s = acquired_s + 0.5 * (seq.latency_min_s + seq.latency_max_s)
     truth = _project_truth(plane, frames.invert(t), needle, scene) if with_truth else FrameTruth()
     return RealtimeFrame(
-        pixels=pixels.astype(np.float32),
+        pixels=pixels,
         plane=plane,
         acquired_s=float(acquired_s),
         delivered_s=float(delivered_s),
