@@ -27,7 +27,21 @@ own compute 14.4-15.6 / 15.2-20.9 / 12.9-20.0 ms a frame against issue 19's 10 m
 lesion (ratio 1.3-2.1): not met**. The ``iteration_ms`` below (4.5-7.9 ms) times the first
 segmenter (``segment_needle``) on one frame, not the finder, the lesion search and the
 decisions the evaluated loop runs; it is kept as the baseline the issue names ("today's
-code")."""
+code").
+
+Measured 2026-12-18 (a slower machine: the same code took ~1.5× yesterday's CPU), one OpenCV
+thread, before and after the speed-ups that change no result (the hint's lines thresholded by a
+count instead of a running median, the plane's transforms and single poses kept, the twin's
+void and tracks in one vectorised cylinders kernel, the frame's signal in single precision;
+22 closed-loop rows identical, bit for bit), two interleaved runs each, the closed loop's CPU
+per procedure: thesis 1.31-1.40 -> 1.13-1.26 s, lab 2.72-2.99 -> 2.30-2.37 s, harsh
+1.94-1.98 -> 1.66-1.77 s (12-17 % less); the preparation unchanged (1.10-1.29 s: the
+calibration scan's rendering ~0.45 s and its calibration ~0.55 s); whole procedure thesis
+2.40-2.64 -> 2.32-2.55 s (ratio 4.6-5.1 to issue 19's 0.5 s), lab 3.84-4.18 -> 3.49-3.64 s
+(7.0-7.3); the finder's median 13.2-14.5 -> 12.1-14.5 ms a frame (its mean over the frames
+of 3 thesis and 4 lab procedures replayed, each frame's best of 5: 16.4 -> 13.0 and 16.0 ->
+11.0 ms); the loop's own compute 21.7-23.9 -> 19.9-22.3 ms a frame. **Issue 19's 0.5 s and
+10 ms are not met.**"""
 
 from __future__ import annotations
 

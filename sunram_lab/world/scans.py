@@ -632,13 +632,31 @@ def _fraction_in_box(centres_dcs, radius_mm, lo, hi, step_mm=0.5) -> np.ndarray:
 
 
 def _signal_centroids_rbf(scene: Scene, step_mm: float = 0.25) -> np.ndarray:
-    """(n, 3) RBF mm: centroid of each marker's signal on a ``step_mm`` grid in its ball."""
-    grid = _ball_grid(scene.markers.radius_mm, step_mm)
+    """(n, 3) RBF mm: centroid of each marker's signal on a ``step_mm`` grid in its ball.
+
+    A marker overrides everything in its ball (``scene.intensity_xyz`` paints it last), so a
+    centroid depends on the marker alone (centre, radius, look, signal): kept per marker, as
+    computed (every procedure's scan of the same phantom has the same markers)."""
+    mk = scene.markers
+    grid = None
     out = []
-    for c in scene.markers.centres_rbf_mm:
-        w = scene_mod.intensity_rbf(scene, c + grid)  # markers override everything in their ball
-        out.append(c + (w @ grid) / w.sum() if w.sum() > 0 else c)
+    for c, look in zip(mk.centres_rbf_mm, mk.looks, strict=True):
+        key = (np.asarray(c, float).tobytes(), float(mk.radius_mm), look, float(mk.signal),
+               float(step_mm))  # fmt: skip
+        kept = _CENTROIDS.get(key)
+        if kept is None:
+            grid = _ball_grid(mk.radius_mm, step_mm) if grid is None else grid
+            w = scene_mod.intensity_rbf(scene, c + grid)
+            kept = c + (w @ grid) / w.sum() if w.sum() > 0 else np.asarray(c, float)
+            if len(_CENTROIDS) > 1024:
+                _CENTROIDS.clear()
+            _CENTROIDS[key] = np.array(kept, dtype=float)
+        out.append(kept)
     return np.array(out)
+
+
+#: ``_signal_centroids_rbf``'s markers already computed: {marker key: centroid (3,)}
+_CENTROIDS: dict = {}
 
 
 def render_calibration_scan(recipe: ScanRecipe, scene: Scene | None = None):
