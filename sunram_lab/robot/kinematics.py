@@ -181,9 +181,9 @@ def forward(q, model: RobotModel = SUNRAM7, *, check: bool = True):
     key = q.tobytes()
     kept = _ONE_POSE.get(id(model))
     if kept is None or kept[0] is not model:
+        if len(_ONE_POSE) >= 8:
+            _ONE_POSE.clear()
         _ONE_POSE[id(model)] = kept = (model, {})  # the model held: its id stays its own
-        while len(_ONE_POSE) > 8:
-            _ONE_POSE.pop(next(iter(_ONE_POSE)))
     out = kept[1].get(key)
     if out is None:
         out = _forward_unchecked(q, model)

@@ -643,14 +643,18 @@ def _signal_centroids_rbf(scene: Scene, step_mm: float = 0.25) -> np.ndarray:
     for c, look in zip(mk.centres_rbf_mm, mk.looks, strict=True):
         key = (np.asarray(c, float).tobytes(), float(mk.radius_mm), look, float(mk.signal),
                float(step_mm))  # fmt: skip
-        kept = _CENTROIDS.get(key)
+        try:
+            kept = _CENTROIDS.get(key)
+        except TypeError:  # a look holding arrays (not hashable): computed, not kept
+            key, kept = None, None
         if kept is None:
             grid = _ball_grid(mk.radius_mm, step_mm) if grid is None else grid
             w = scene_mod.intensity_rbf(scene, c + grid)
             kept = c + (w @ grid) / w.sum() if w.sum() > 0 else np.asarray(c, float)
-            if len(_CENTROIDS) > 1024:
-                _CENTROIDS.clear()
-            _CENTROIDS[key] = np.array(kept, dtype=float)
+            if key is not None:
+                if len(_CENTROIDS) > 1024:
+                    _CENTROIDS.clear()
+                _CENTROIDS[key] = np.array(kept, dtype=float)
         out.append(kept)
     return np.array(out)
 

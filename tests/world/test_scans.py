@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -222,3 +223,20 @@ def test_unevenness_levels(level):
     assert n_even == (6 if level == "even" else 0)
     n_partial = sum(look.fill_fraction < 1 for look in sc.markers.looks)
     assert n_partial == (2 if level == "strong" else 0)
+
+
+def test_a_markers_signal_centroid_is_kept_as_computed_and_depends_on_the_marker_alone():
+    """``_signal_centroids_rbf`` keeps each marker's centroid (a marker overrides everything in
+    its ball): a scene with other lesions gives the same values, and they are those computed
+    with nothing kept."""
+    from sunram_lab.world.scene import default_scene
+
+    scene = default_scene()
+    scans._CENTROIDS.clear()
+    first = scans._signal_centroids_rbf(scene)
+    assert len(scans._CENTROIDS) == len(scene.markers.centres_rbf_mm)
+    moved = scene.replace(lesions=dataclasses.replace(
+        scene.lesions, centres_rbf_mm=scene.lesions.centres_rbf_mm + 3.0))  # fmt: skip
+    assert np.array_equal(scans._signal_centroids_rbf(moved), first)
+    scans._CENTROIDS.clear()
+    assert np.array_equal(scans._signal_centroids_rbf(moved), first)
