@@ -272,7 +272,10 @@ class SimFrame:
     plane : the ``ScanPlane`` it was acquired at.
     acquired_s, delivered_s : timestamps on the ``SimClock``, s.
     index : the frame's number in the sequence.
-    needle : the physical needle at acquisition (twin only, never given to the loop's logic).
+    needle : the physical needle at acquisition (twin only, never given to the loop's logic),
+        or a callable giving it (``SimulatedRobot.needle_at`` at the acquisition time: made on
+        first access, the robot's history up to then being fixed; most frames a loop receives
+        while the robot settles are discarded unseen).
     acquired_plane : where it was really acquired, when ``plane`` (the reported one) is
         rounded (twin only; None: ``plane``).
     """
@@ -281,10 +284,16 @@ class SimFrame:
     acquired_s: float
     delivered_s: float
     index: int
-    needle: Needle
+    _needle: object = dataclasses.field(repr=False)
     _render: object = dataclasses.field(repr=False, default=None)
     acquired_plane: ScanPlane | None = dataclasses.field(repr=False, default=None)
     _pixels: np.ndarray | None = dataclasses.field(repr=False, default=None)
+
+    @property
+    def needle(self) -> Needle:
+        if callable(self._needle):
+            self._needle = self._needle()
+        return self._needle
 
     @property
     def pixels(self) -> np.ndarray:
@@ -477,7 +486,7 @@ class SimulatedScanner:
                 acquired_s=acquired,
                 delivered_s=delivered,
                 index=k - 1,
-                needle=self.robot.needle_at(acquired),
+                _needle=functools.partial(self.robot.needle_at, acquired),
                 _render=self._render,
             )
 
