@@ -221,10 +221,14 @@ def test_one_configurations_pose_is_kept_as_computed_and_handed_out_as_a_copy():
     changes in a returned array is not what the next caller gets."""
     import dataclasses
 
+    from sunram_lab.robot import kinematics
+
+    kinematics._ONE_POSE.clear()
     q = np.array([0.1, -0.2, 0.05, 0.02, -30.0])
-    batch_tip, batch_d = forward(np.stack([q, q]))
+    batch_tip, batch_d = forward(q[None])  # a batch of one: computed, not kept
     tip, d = forward(q)
     assert np.array_equal(tip, batch_tip[0]) and np.array_equal(d, batch_d[0])
+    assert kinematics._ONE_POSE  # kept
     tip[:] = 0.0
     again, _ = forward(q)
     assert np.array_equal(again, batch_tip[0])
