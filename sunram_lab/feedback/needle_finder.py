@@ -439,7 +439,8 @@ def _running_count_at_least(bits, w: int, k: int, pad: int = 0):
     samples is above it (the median is the sorted window's element w//2)."""
     n = bits.shape[-1]
     half = w // 2
-    p = np.pad(bits.astype(np.uint8), [(0, 0)] * (bits.ndim - 1) + [(half, w - 1 - half)],
+    dtype = np.uint8 if w < 256 else np.int32  # the count's
+    p = np.pad(bits.astype(dtype), [(0, 0)] * (bits.ndim - 1) + [(half, w - 1 - half)],
                constant_values=pad)  # fmt: skip
     count = p[..., 0:n].copy()
     for i in range(1, w):
