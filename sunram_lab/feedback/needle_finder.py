@@ -407,36 +407,12 @@ def _seg_dist(p, a, b) -> float:
     return float(np.linalg.norm(p - a - t * ab))
 
 
-def _running_median(vals, w: int):
-    """The median of each ``w`` consecutive samples along the last axis, centred, zeros beyond
-    the ends (``ndimage.median_filter(vals, size=(1, ..., w), mode="constant")`` for an odd
-    ``w``, exactly): an odd-even transposition sort of the ``w`` shifted copies, a handful of
-    elementwise minima and maxima instead of a sort per sample (about 8× faster here)."""
-    n = vals.shape[-1]
-    half = w // 2
-    pad = [(0, 0)] * (vals.ndim - 1) + [(half, w - 1 - half)]
-    p = np.pad(vals, pad)
-    rows = [p[..., i : i + n] for i in range(w)]
-    if w == 5:  # the default window: a median-of-5 network (Paeth), 10 minima and maxima
-        mn, mx = np.minimum, np.maximum
-        a0, a1 = mn(rows[0], rows[1]), mx(rows[0], rows[1])
-        a3, a4 = mn(rows[3], rows[4]), mx(rows[3], rows[4])
-        b3, b1 = mx(a0, a3), mn(a1, a4)
-        c1, c2 = mn(b1, rows[2]), mx(b1, rows[2])
-        return mx(c1, mn(c2, b3, out=c2), out=c1)
-    for r in range(w):
-        for i in range(r % 2, w - 1, 2):
-            lo = np.minimum(rows[i], rows[i + 1])
-            rows[i + 1] = np.maximum(rows[i], rows[i + 1])
-            rows[i] = lo
-    return rows[half]
-
-
 def _running_count_at_least(bits, w: int, k: int, pad: int = 0):
-    """Whether at least ``k`` of each ``w`` consecutive 0/1 samples along the last axis,
-    centred as ``_running_median``'s window, are 1 (``pad`` beyond the ends): with ``bits``
-    the samples above a threshold and ``k = w − w//2``, exactly where ``_running_median`` of the
-    samples is above it (the median is the sorted window's element w//2)."""
+    """Whether at least ``k`` of each ``w`` consecutive 0/1 samples along the last axis are 1,
+    the window centred (``w // 2`` samples before, the rest after; ``pad`` beyond the ends):
+    with ``bits`` the samples above a threshold and ``k = w − w//2``, exactly where the
+    samples' running median (the sorted window's element ``w // 2``; for an odd ``w``
+    ``ndimage.median_filter(mode="constant")``) is above it, without sorting a window."""
     n = bits.shape[-1]
     half = w // 2
     dtype = np.uint8 if w < 256 else np.int32  # the count's
@@ -512,7 +488,7 @@ def _hint_lines(prep: _Prep, sp, hint, st: FinderSettings):
     if med_thr is not None:
         # the median, not the mean: a row of bubbles with tissue between them is no line. The
         # median of w samples (zeros beyond the ends) is above the threshold exactly when at
-        # least w − w//2 of them are (``_running_median`` computes the median itself)
+        # least w − w//2 of them are (``_running_count_at_least``)
         w = max(1, int(round(st.line_window_mm / g)))
         above = _running_count_at_least((samples >> 1) & 1, w, w - w // 2, (edge >> 1) & 1)
         lines |= inside & above

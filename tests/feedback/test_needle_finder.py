@@ -335,32 +335,29 @@ def test_a_tip_found_another_way_than_the_calibration_takes_the_void_ends_offset
     assert abs(float(shift[0] * needle[1] - shift[1] * needle[0])) < 0.05
 
 
-def test_the_running_median_is_scipys_median_filter_exactly():
-    from scipy import ndimage
-
-    from sunram_lab.feedback.needle_finder import _running_median
-
-    rng = np.random.default_rng(5)
-    for w in (1, 3, 5, 7):
-        v = rng.random((3, 4, 40)).astype(np.float32)
-        want = ndimage.median_filter(v, size=(1, 1, w), mode="constant")
-        assert np.array_equal(_running_median(v, w), want), w
-
-
 def test_the_running_count_is_the_running_median_above_a_threshold_exactly():
     """``_hint_lines`` thresholds the darkness's running median by counting the samples above
-    the threshold (w − w//2 of w): the same lines, sample for sample, for odd and even
-    windows, ties at the threshold, a threshold below the zero padding, and float64 ones."""
-    from sunram_lab.feedback.needle_finder import _running_count_at_least, _running_median
+    the threshold (w − w//2 of w): the same lines, sample for sample, as the median itself
+    (each window sorted; scipy's median filter for an odd window), for odd and even windows,
+    ties at the threshold, a threshold below the zero padding, float64 and float32 ones."""
+    from scipy import ndimage
+
+    from sunram_lab.feedback.needle_finder import _running_count_at_least
 
     rng = np.random.default_rng(11)
     for w in (1, 2, 3, 4, 5, 6, 7):
         v = np.round(rng.random((3, 4, 40)), 1).astype(np.float32)  # ties at 0.1 steps
+        padded = np.pad(v, [(0, 0), (0, 0), (w // 2, w - 1 - w // 2)])
+        median = np.sort(np.lib.stride_tricks.sliding_window_view(padded, w, axis=-1))[
+            ..., w // 2
+        ]
+        if w % 2:
+            want = ndimage.median_filter(v, size=(1, 1, w), mode="constant")
+            assert np.array_equal(median, want), w
         for thr in (0.5, np.float64(0.3), -0.1, np.float32(0.7)):
-            want = _running_median(v, w) > thr
             pad = int(bool((np.zeros(1, np.float32) > thr)[0]))
             got = _running_count_at_least(v > thr, w, w - w // 2, pad)
-            assert np.array_equal(got, want), (w, thr)
+            assert np.array_equal(got, median > thr), (w, thr)
 
 
 def test_a_calibration_that_finds_a_tip_far_from_the_held_needle_is_refused():
