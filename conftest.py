@@ -9,7 +9,7 @@ import os
 import tempfile
 
 os.environ.setdefault("SUNRAM_LAB_REPORTS", tempfile.mkdtemp(prefix="sunram_lab_reports_"))
-# notebooks read this to run their long sweeps small under test (notebook 06: 10 procedures per
+# notebooks read this to run their long sweeps small under test (notebook 06: 5 procedures per
 # world and loop instead of 20); `sunram-lab reproduce` runs them whole
 os.environ.setdefault("SUNRAM_LAB_QUICK", "1")
 # two pytest workers on two cores (and the kernels nbval starts from them): OpenCV on one thread
