@@ -915,6 +915,15 @@ class LesionSpec:
         of P widens every bound. What remains: the push in the last stage is unseen; the way
         out is to measure the lesion at the target, which the bloom prevents for lesions under
         ~5 mm radius.
+
+        Tried 2026-12-18 (stop 32), not kept: a significant move followed only along the
+        directions the sightings measured (``evidence_P``'s eigenvectors with at most half the
+        prior's variance; the aim and its covariance projected on them, the plan elsewhere), for
+        the faint lesion whose sightings all lie in parallel slices (the third axis's SD grows to
+        3.6-4.4 mm and bounds of 10-13 mm follow): thesis tuning seeds 1000-1199, 184 -> 185 of
+        200 verified (6 procedures changed: 2 gained, 1 lost). The bound stays over the
+        tolerance because the lesion, unseen at the target under the bloom, keeps the
+        advance's growth (``advance_variance_mm2_per_mm``) in the measured directions too.
     """
 
     radius_mm: float

@@ -25,6 +25,9 @@ and the tracks of earlier insertions show as dark lines and blobs like the needl
     needle's tip segment, today's sizes being those of a needle at right angles to B0. The void
     is never narrower than the needle itself (Ø 2.1 mm titanium gives no signal, thesis II-B).
     World field ``imaging.artefact_width_b0_dependent``.
+``cylinders_fraction``, ``sphere_fraction``
+    the share of each pixel's slab that a polyline of cylinders or a ball fills (the tracks, the
+    bubbles, and the needle's void and bloom in ``world.realtime``).
 ``pixel_blocks``, ``segments_near``
     the pixel blocks about each piece of a shape's projection that its slab chords can reach,
     and the pieces that reach the slab at all (the tracks here and the needle's void in
@@ -49,6 +52,7 @@ __all__ = [
     "b0_sine",
     "b0_scaled",
     "cylinders_fraction",
+    "sphere_fraction",
     "pixel_blocks",
     "segments_near",
 ]
@@ -165,13 +169,7 @@ class Air:
                 if box is None:
                     continue
                 lo, hi = box
-                pts = _grid(plane, lo, hi)
-                w = pts - c
-                u0 = -(w @ plane.normal)
-                perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
-                ok = perp2 < r * r
-                h = np.sqrt(np.where(ok, r * r - perp2, 0.0))
-                frac = np.where(ok, _overlap(u0 - h, u0 + h, half), 0.0) / (2 * half)
+                frac = sphere_fraction(_grid(plane, lo, hi), plane.normal, c, r, half)
                 tissue[lo[0] : hi[0], lo[1] : hi[1]] *= (1.0 - frac).reshape(hi - lo)
         for track in self.tracks:
             pts_pcs = frames.apply(pcs_from_rbf, np.asarray(track, float))
@@ -192,6 +190,20 @@ class Air:
 def _overlap(u_lo, u_hi, half):
     """Length of [u_lo, u_hi] ∩ [−half, half] (0 if empty)."""
     return np.clip(np.minimum(u_hi, half) - np.maximum(u_lo, -half), 0.0, None)
+
+
+def sphere_fraction(points, normal, centre, radius, half) -> np.ndarray:
+    """(n,) the share of the slab ``|u| <= half`` along ``normal`` through each of ``points``
+    (n, 3) that a ball (``centre`` (3,), ``radius``) fills: the normal line through a point
+    cuts the ball in the chord ``u0 ± h`` (``u0`` the ball's centre along the line, ``h`` from
+    the point's distance to the centre across it), clipped to the slab. A bubble here and the
+    needle's bloom in ``world.realtime``."""
+    w = points - centre
+    u0 = -(w @ normal)
+    perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
+    ok = perp2 < radius * radius
+    h = np.sqrt(np.where(ok, radius * radius - perp2, 0.0))
+    return np.where(ok, _overlap(u0 - h, u0 + h, half), 0.0) / (2 * half)
 
 
 def _grid(plane, lo, hi) -> np.ndarray:

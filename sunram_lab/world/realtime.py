@@ -35,7 +35,7 @@ import numpy as np
 from .. import frames
 from ..errors import FeedbackError
 from ..feedback.scanplane import ScanPlane
-from .artefacts import cylinders_fraction, pixel_blocks
+from .artefacts import cylinders_fraction, pixel_blocks, sphere_fraction
 from .scene import Scene, intensity_rbf, intensity_xyz
 
 __all__ = [
@@ -280,11 +280,6 @@ class RealtimeFrame:
         return self.plane.pixel_spacing_mm
 
 
-def _slab_overlap(u_lo, u_hi, half):
-    """Length of [u_lo, u_hi] ∩ [−half, half] (0 if empty)."""
-    return np.clip(np.minimum(u_hi, half) - np.maximum(u_lo, -half), 0.0, None)
-
-
 def _pixel_grid(x_from_ics, plane: ScanPlane, lo, hi) -> np.ndarray:
     """(h, w, 3) points of pixels rows lo[0]:hi[0], cols lo[1]:hi[1] in the frame of
     ``x_from_ics`` (4, 4): one outer sum, no per-pixel matrix product."""
@@ -349,16 +344,11 @@ def _void_fraction(
             cut = pixel_blocks(shape, (bloom_rc - reach_b)[None], (bloom_rc + reach_b)[None])[0]
             sub = None if cut is None else pts[cut].reshape(-1, 3)
         if sub is not None:
-            w = sub - artefact.bloom_centre_pcs(needle_pcs)
-            u0 = -(w @ normal)
-            perp2 = np.einsum("ij,ij->i", w, w) - u0 * u0
-            ok = perp2 < rb * rb
-            h = np.sqrt(np.where(ok, rb * rb - perp2, 0.0))
-            ov = np.where(ok, _slab_overlap(u0 - h, u0 + h, half), 0.0)
+            ov = sphere_fraction(sub, normal, artefact.bloom_centre_pcs(needle_pcs), rb, half)
             if cut is None:
-                frac = np.maximum(frac, ov / (2 * half))
+                frac = np.maximum(frac, ov)
             else:
-                frac2[cut] = np.maximum(frac2[cut], ov.reshape(frac2[cut].shape) / (2 * half))
+                frac2[cut] = np.maximum(frac2[cut], ov.reshape(frac2[cut].shape))
     return np.minimum(frac, 1.0)
 
 

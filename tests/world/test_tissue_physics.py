@@ -365,3 +365,30 @@ def test_the_cylinders_chords_are_the_slab_sampled_densely(normal):
     np.testing.assert_array_equal(cylinders_fraction(pts.reshape(-1, 3), n, poly, radius, half,
                                                      grid=grid), got)  # fmt: skip
     assert segments_near(*grid, radius + half)[1]
+
+
+@pytest.mark.parametrize("normal", [(0.0, 0.0, 1.0), (0.3, -0.5, 0.8)])
+def test_the_spheres_chords_are_the_slab_sampled_densely(normal):
+    """``sphere_fraction`` (a bubble's kernel and the needle's bloom's): the share of the slab
+    along the normal through each point inside the ball, against 4001 samples of the slab, for
+    a ball cutting the slab's face and one inside it; zero beyond the ball's reach."""
+    from sunram_lab.world.artefacts import sphere_fraction
+
+    n = np.asarray(normal) / np.linalg.norm(normal)
+    e1 = np.cross(n, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    half, sp = 1.5, 0.25
+    rows, cols = np.mgrid[0:40, 0:48]
+    pts = (-5.0 * e1 - 5.0 * e2 + (rows[..., None] * sp) * e2 + (cols[..., None] * sp) * e1)
+    pts = pts.reshape(-1, 3)
+    u = np.linspace(-half, half, 4001)
+    for centre, radius in (([0.5, 0.2, 1.2], 2.0), ([1.0, -0.5, -0.3], 1.0)):
+        c = np.asarray(centre) @ np.stack([e1, e2, n])
+        got = sphere_fraction(pts, n, c, radius, half)
+        q = pts[None] + u[:, None, None] * n - c
+        want = (np.einsum("kij,kij->ki", q, q) <= radius**2).mean(axis=0)
+        np.testing.assert_allclose(got, want, atol=2e-3)
+        assert 20 < np.count_nonzero(got) < got.size
+        far = np.linalg.norm((pts - c) - np.outer((pts - c) @ n, n), axis=1) > radius + 1e-6
+        assert np.all(got[far] == 0.0)
