@@ -267,7 +267,11 @@ class ArtefactCalibration:
         sin θ 0.7: seed 4007 had about half of its in-plane frames with the needle 0-2 mm off
         the slice centre rejected as "no bloom at its end"), but without it the finder takes
         the tracks for the needle: check (d) off, lab seeds 4000-4099, 5.32 -> 8.25 mm, 6 -> 1
-        verified (2026-12-18)."""
+        verified (2026-12-18). Nor does check (d) waived for a candidate that moved with the
+        hint since the last frame through the same plane (check (e) passed; a track or a bubble
+        does not move), tried at stop 32: lab seeds 4000-4099 3.70 -> 4.10 mm (p95 13.4 -> 18.9
+        mm), 10 verified either way, 31 procedures changed (11 better, 20 worse); thesis seeds
+        1000-1199 184 -> 185 of 200. Not kept."""
         return self.bloom_radius_mm is not None and self.bloom_radius_mm >= 1.5
 
 
